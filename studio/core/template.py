@@ -1,0 +1,272 @@
+"""Landmark templates: point names and order, the triangulated mesh, segments and groups.
+
+A template is what makes two landmark sets comparable: the same points in the same order.
+It also carries the mesh (triangles over the points) used by the piecewise-affine warp, and
+the *segments* (sets of triangles) that get separate appearance models in a multi-segment AAM.
+
+The shipped iBUG-68 template lives in ``resources/templates/ibug68.json``. Any other point
+set works too: :func:`delaunay_template` builds a template from a mean shape.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from studio.errors import TemplateError
+
+RESOURCES = Path(__file__).resolve().parents[2] / "resources"
+TEMPLATE_DIR = RESOURCES / "templates"
+TEMPLATE_FORMAT = "studio-template"
+TEMPLATE_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class Template:
+    """A landmark template.
+
+    Attributes
+    ----------
+    name : str
+        Short identifier, e.g. ``"ibug68"``.
+    point_names : tuple of str
+        One name per point, in order.
+    triangles : (n_triangles, 3) int32
+        Mesh over the points (indices into the points), counter-clockwise in image
+        coordinates of the mean shape is not required.
+    segments : dict of str to (k,) int32
+        Segment name to the indices of the triangles it covers. Every triangle belongs to
+        exactly one segment. A template with no segments has one, ``"face"``.
+    groups : dict of str to (k,) int32
+        Named point groups (``"jaw"``, ``"left_eye"``, ...), used for drawing and for
+        measures such as the interocular distance.
+    outline : (k,) int32 or None
+        Points forming the face outline polygon (in order), if known.
+    """
+
+    name: str
+    point_names: tuple[str, ...]
+    triangles: np.ndarray
+    segments: dict[str, np.ndarray] = field(default_factory=dict)
+    groups: dict[str, np.ndarray] = field(default_factory=dict)
+    outline: np.ndarray | None = None
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        tri = np.asarray(self.triangles, dtype=np.int32)
+        n = len(self.point_names)
+        if tri.ndim != 2 or tri.shape[1] != 3 or len(tri) == 0:
+            raise TemplateError(f"template {self.name!r}: triangles must be (n, 3), got {tri.shape}")
+        if tri.min() < 0 or tri.max() >= n:
+            raise TemplateError(
+                f"template {self.name!r}: triangle index out of range 0..{n - 1}"
+            )
+        object.__setattr__(self, "triangles", tri)
+        segs = {k: np.asarray(v, dtype=np.int32) for k, v in self.segments.items()}
+        if not segs:
+            segs = {"face": np.arange(len(tri), dtype=np.int32)}
+        owner = np.full(len(tri), -1)
+        for i, (k, v) in enumerate(segs.items()):
+            if len(v) and (v.min() < 0 or v.max() >= len(tri)):
+                raise TemplateError(f"template {self.name!r}: segment {k!r} names a missing triangle")
+            if np.any(owner[v] >= 0):
+                raise TemplateError(f"template {self.name!r}: segment {k!r} overlaps another segment")
+            owner[v] = i
+        if np.any(owner < 0):
+            missing = np.flatnonzero(owner < 0)[:5].tolist()
+            raise TemplateError(
+                f"template {self.name!r}: triangles {missing} belong to no segment"
+            )
+        object.__setattr__(self, "segments", segs)
+        groups = {k: np.asarray(v, dtype=np.int32) for k, v in self.groups.items()}
+        for k, v in groups.items():
+            if len(v) and (v.min() < 0 or v.max() >= n):
+                raise TemplateError(f"template {self.name!r}: group {k!r} names a missing point")
+        object.__setattr__(self, "groups", groups)
+        if self.outline is not None:
+            object.__setattr__(self, "outline", np.asarray(self.outline, dtype=np.int32))
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_points(self) -> int:
+        return len(self.point_names)
+
+    @property
+    def segment_names(self) -> tuple[str, ...]:
+        return tuple(self.segments)
+
+    def triangle_segment(self) -> np.ndarray:
+        """(n_triangles,) int32: the index (in ``segment_names``) of each triangle's segment."""
+        out = np.empty(len(self.triangles), dtype=np.int32)
+        for i, v in enumerate(self.segments.values()):
+            out[v] = i
+        return out
+
+    def edges(self) -> np.ndarray:
+        """(n_edges, 2) int32: the unique mesh edges, for drawing."""
+        t = self.triangles
+        e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+        e = np.sort(e, axis=1)
+        return np.unique(e, axis=0)
+
+    def interocular(self, points: np.ndarray) -> float:
+        """Distance between eye centres (groups ``left_eye`` and ``right_eye``); falls back to
+        the diagonal of the bounding box when the template has no eyes."""
+        pts = np.asarray(points, dtype=np.float64)
+        if "left_eye" in self.groups and "right_eye" in self.groups:
+            a = pts[self.groups["left_eye"]].mean(0)
+            b = pts[self.groups["right_eye"]].mean(0)
+            return float(np.hypot(*(a - b)))
+        return face_size(pts)
+
+    def fingerprint(self) -> str:
+        """A hash of what makes shapes comparable: point count, names and mesh."""
+        h = hashlib.sha256()
+        h.update("\n".join(self.point_names).encode())
+        h.update(self.triangles.astype("<i4").tobytes())
+        return h.hexdigest()[:16]
+
+    def check_points(self, points: np.ndarray, source: str | Path | None = None) -> np.ndarray:
+        """Validate a landmark set against this template; returns it as (n, 2) float64."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise TemplateError(f"landmarks must be (n, 2), got shape {pts.shape}", source)
+        if len(pts) != self.n_points:
+            raise TemplateError(
+                f"has {len(pts)} points but template {self.name!r} has {self.n_points}", source
+            )
+        if not np.all(np.isfinite(pts)):
+            bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))[:5].tolist()
+            raise TemplateError(f"points {bad} are not finite (NaN or inf)", source)
+        return pts
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict:
+        return {
+            "format": TEMPLATE_FORMAT,
+            "version": TEMPLATE_VERSION,
+            "name": self.name,
+            "description": self.description,
+            "point_names": list(self.point_names),
+            "triangles": self.triangles.tolist(),
+            "segments": {k: v.tolist() for k, v in self.segments.items()},
+            "groups": {k: v.tolist() for k, v in self.groups.items()},
+            "outline": None if self.outline is None else self.outline.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str | Path | None = None) -> Template:
+        if d.get("format") != TEMPLATE_FORMAT:
+            raise TemplateError(f"not a studio template (format={d.get('format')!r})", source)
+        if int(d.get("version", -1)) > TEMPLATE_VERSION:
+            raise TemplateError(
+                f"template version {d.get('version')} is newer than this studio supports "
+                f"({TEMPLATE_VERSION})",
+                source,
+            )
+        try:
+            return cls(
+                name=str(d["name"]),
+                point_names=tuple(str(n) for n in d["point_names"]),
+                triangles=np.asarray(d["triangles"], dtype=np.int32),
+                segments={k: np.asarray(v, dtype=np.int32) for k, v in d.get("segments", {}).items()},
+                groups={k: np.asarray(v, dtype=np.int32) for k, v in d.get("groups", {}).items()},
+                outline=None if d.get("outline") is None else np.asarray(d["outline"]),
+                description=str(d.get("description", "")),
+            )
+        except KeyError as e:
+            raise TemplateError(f"template is missing the key {e.args[0]!r}", source) from None
+        except TemplateError as e:
+            raise TemplateError(e.problem, source) from None
+
+
+def load_template(name_or_path: str | Path) -> Template:
+    """Load a shipped template by name (``"ibug68"``) or a template JSON file by path."""
+    p = Path(name_or_path)
+    if not p.suffix and not p.exists():
+        p = TEMPLATE_DIR / f"{name_or_path}.json"
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        shipped = sorted(f.stem for f in TEMPLATE_DIR.glob("*.json"))
+        raise TemplateError(f"no such template (shipped: {', '.join(shipped)})", p) from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise TemplateError(f"not valid JSON: {e.msg}", p, e.lineno) from None
+    return Template.from_dict(d, p)
+
+
+def face_size(points: np.ndarray) -> float:
+    """Face size as in the 300-W/menpo convention: mean of bounding-box width and height."""
+    pts = np.asarray(points, dtype=np.float64)
+    wh = pts.max(0) - pts.min(0)
+    return float(wh.mean())
+
+
+def delaunay_template(
+    mean_points: np.ndarray,
+    name: str = "custom",
+    outline: np.ndarray | None = None,
+    point_names: tuple[str, ...] | None = None,
+) -> Template:
+    """A template for any point set: a Delaunay triangulation of the mean shape.
+
+    Parameters
+    ----------
+    mean_points : (n_points, 2) float64
+    outline : (k,) int, optional
+        Points forming the face outline polygon, in order; triangles whose centroid lies
+        outside it are removed.
+    """
+    import cv2
+
+    pts = np.asarray(mean_points, dtype=np.float64)
+    n = len(pts)
+    if n < 3:
+        raise TemplateError(f"a mesh needs at least 3 points, got {n}")
+    tri = _delaunay(pts)
+    if outline is not None:
+        poly = pts[np.asarray(outline)].astype(np.float32)
+        cent = pts[tri].mean(1)
+        keep = [cv2.pointPolygonTest(poly, (float(c[0]), float(c[1])), False) >= 0 for c in cent]
+        tri = tri[np.asarray(keep, dtype=bool)]
+    # drop degenerate slivers (zero area)
+    a = _signed_area(pts, tri)
+    tri = tri[np.abs(a) > 1e-9 * max(1.0, face_size(pts)) ** 2]
+    names = point_names or tuple(f"p{i}" for i in range(n))
+    return Template(name=name, point_names=names, triangles=tri, outline=outline,
+                    description=f"Delaunay mesh over {n} points")
+
+
+def _signed_area(pts: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1]))
+
+
+def _delaunay(pts: np.ndarray) -> np.ndarray:
+    """Delaunay triangulation returning point indices (OpenCV Subdiv2D, no scipy needed)."""
+    import cv2
+
+    lo = pts.min(0) - 10.0
+    hi = pts.max(0) + 10.0
+    scale = 1000.0 / max(1e-9, float((hi - lo).max()))
+    q = (pts - lo) * scale
+    sub = cv2.Subdiv2D((0, 0, int(np.ceil((hi - lo).max() * scale)) + 2,
+                        int(np.ceil((hi - lo).max() * scale)) + 2))
+    for x, y in q:
+        sub.insert((float(x), float(y)))
+    tris = sub.getTriangleList().reshape(-1, 3, 2)
+    out = []
+    for t in tris:
+        d = np.linalg.norm(q[None, :, :] - t[:, None, :], axis=2)
+        idx = d.argmin(1)
+        if np.all(d[np.arange(3), idx] < 1e-3) and len(set(idx.tolist())) == 3:
+            out.append(idx)
+    if not out:
+        raise TemplateError("Delaunay triangulation produced no triangles (collinear points?)")
+    return np.asarray(out, dtype=np.int32)
