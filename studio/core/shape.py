@@ -244,4 +244,10 @@ def build_shape_model(
     var = full.variances[:k]
     keep = n_modes_for(var, variance, n_modes)
     pca = PCA(mean.reshape(-1), comps[:keep], var[:keep], float(full.total_variance))
-    return ShapeModel(mean=mean, pca=pca)
+    model = ShapeModel(mean=mean, pca=pca)
+    if keep and len(X) > 1:
+        # "sd of the training data" literally: the spread of the training shapes' own
+        # parameters as ``project`` computes them (least-squares pose, then projection)
+        P = np.stack([model.project(x.reshape(-1, 2))[0] * model.sd for x in X])
+        pca.variances = np.maximum(P.var(axis=0, ddof=1), 1e-12 * var[0])
+    return model
