@@ -107,7 +107,7 @@ def test_shape_model_separates_pose_from_expression():
     assert model.n_modes == 1  # one expression mode; pose is not in the modes
     B = model.similarity_basis()
     np.testing.assert_allclose(model.components @ B.T, 0, atol=1e-10)
-    for s, w in zip(shapes, ws):
+    for s in shapes:
         p, q = model.project(s)
         # one mode keeps 99% of the variance; the rest is Procrustes' second-order curvature
         size = (s.max(0) - s.min(0)).mean()
