@@ -257,7 +257,14 @@ class AAM:
                 else (int(np.ceil(pts[:, 1].max() + 2)), int(np.ceil(pts[:, 0].max() + 2)))
             )
         tex = self.appearance_image(appearance_params)
-        rgb, cov = render_face(tex, self.base.base_points, self.template.triangles, pts, out_shape)
+        rgb, cov = render_face(
+            tex,
+            self.base.base_points,
+            self.template.triangles,
+            pts,
+            out_shape,
+            tex_mask=self.base.mask,
+        )
         bg = (
             np.zeros((*out_shape, 3), np.float32)
             if background is None
