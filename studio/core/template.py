@@ -46,6 +46,9 @@ class Template:
         measures such as the interocular distance.
     outline : (k,) int32 or None
         Points forming the face outline polygon (in order), if known.
+    reference_points : (n_points, 2) float64 or None
+        A typical shape for this template (x then y, pixels of an arbitrary frame), on which
+        the mesh was designed: every triangle has positive area there. Optional.
     """
 
     name: str
@@ -55,16 +58,17 @@ class Template:
     groups: dict[str, np.ndarray] = field(default_factory=dict)
     outline: np.ndarray | None = None
     description: str = ""
+    reference_points: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         tri = np.asarray(self.triangles, dtype=np.int32)
         n = len(self.point_names)
         if tri.ndim != 2 or tri.shape[1] != 3 or len(tri) == 0:
-            raise TemplateError(f"template {self.name!r}: triangles must be (n, 3), got {tri.shape}")
-        if tri.min() < 0 or tri.max() >= n:
             raise TemplateError(
-                f"template {self.name!r}: triangle index out of range 0..{n - 1}"
+                f"template {self.name!r}: triangles must be (n, 3), got {tri.shape}"
             )
+        if tri.min() < 0 or tri.max() >= n:
+            raise TemplateError(f"template {self.name!r}: triangle index out of range 0..{n - 1}")
         object.__setattr__(self, "triangles", tri)
         segs = {k: np.asarray(v, dtype=np.int32) for k, v in self.segments.items()}
         if not segs:
@@ -72,15 +76,17 @@ class Template:
         owner = np.full(len(tri), -1)
         for i, (k, v) in enumerate(segs.items()):
             if len(v) and (v.min() < 0 or v.max() >= len(tri)):
-                raise TemplateError(f"template {self.name!r}: segment {k!r} names a missing triangle")
+                raise TemplateError(
+                    f"template {self.name!r}: segment {k!r} names a missing triangle"
+                )
             if np.any(owner[v] >= 0):
-                raise TemplateError(f"template {self.name!r}: segment {k!r} overlaps another segment")
+                raise TemplateError(
+                    f"template {self.name!r}: segment {k!r} overlaps another segment"
+                )
             owner[v] = i
         if np.any(owner < 0):
             missing = np.flatnonzero(owner < 0)[:5].tolist()
-            raise TemplateError(
-                f"template {self.name!r}: triangles {missing} belong to no segment"
-            )
+            raise TemplateError(f"template {self.name!r}: triangles {missing} belong to no segment")
         object.__setattr__(self, "segments", segs)
         groups = {k: np.asarray(v, dtype=np.int32) for k, v in self.groups.items()}
         for k, v in groups.items():
@@ -89,6 +95,17 @@ class Template:
         object.__setattr__(self, "groups", groups)
         if self.outline is not None:
             object.__setattr__(self, "outline", np.asarray(self.outline, dtype=np.int32))
+        if self.reference_points is not None:
+            try:
+                ref = np.asarray(self.reference_points, dtype=np.float64)
+            except (TypeError, ValueError):
+                ref = np.full((0,), np.nan)
+            if ref.shape != (n, 2) or not np.all(np.isfinite(ref)):
+                raise TemplateError(
+                    f"template {self.name!r}: reference_points must be ({n}, 2) finite numbers, "
+                    f"got shape {ref.shape}"
+                )
+            object.__setattr__(self, "reference_points", ref)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -156,6 +173,9 @@ class Template:
             "segments": {k: v.tolist() for k, v in self.segments.items()},
             "groups": {k: v.tolist() for k, v in self.groups.items()},
             "outline": None if self.outline is None else self.outline.tolist(),
+            "reference_points": (
+                None if self.reference_points is None else self.reference_points.tolist()
+            ),
         }
 
     @classmethod
@@ -173,10 +193,13 @@ class Template:
                 name=str(d["name"]),
                 point_names=tuple(str(n) for n in d["point_names"]),
                 triangles=np.asarray(d["triangles"], dtype=np.int32),
-                segments={k: np.asarray(v, dtype=np.int32) for k, v in d.get("segments", {}).items()},
+                segments={
+                    k: np.asarray(v, dtype=np.int32) for k, v in d.get("segments", {}).items()
+                },
                 groups={k: np.asarray(v, dtype=np.int32) for k, v in d.get("groups", {}).items()},
                 outline=None if d.get("outline") is None else np.asarray(d["outline"]),
                 description=str(d.get("description", "")),
+                reference_points=d.get("reference_points"),
             )
         except KeyError as e:
             raise TemplateError(f"template is missing the key {e.args[0]!r}", source) from None
@@ -239,13 +262,21 @@ def delaunay_template(
     a = _signed_area(pts, tri)
     tri = tri[np.abs(a) > 1e-9 * max(1.0, face_size(pts)) ** 2]
     names = point_names or tuple(f"p{i}" for i in range(n))
-    return Template(name=name, point_names=names, triangles=tri, outline=outline,
-                    description=f"Delaunay mesh over {n} points")
+    return Template(
+        name=name,
+        point_names=names,
+        triangles=tri,
+        outline=outline,
+        description=f"Delaunay mesh over {n} points",
+        reference_points=pts,
+    )
 
 
 def _signed_area(pts: np.ndarray, tri: np.ndarray) -> np.ndarray:
     a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1]))
+    return 0.5 * (
+        (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    )
 
 
 def _delaunay(pts: np.ndarray) -> np.ndarray:
@@ -256,8 +287,9 @@ def _delaunay(pts: np.ndarray) -> np.ndarray:
     hi = pts.max(0) + 10.0
     scale = 1000.0 / max(1e-9, float((hi - lo).max()))
     q = (pts - lo) * scale
-    sub = cv2.Subdiv2D((0, 0, int(np.ceil((hi - lo).max() * scale)) + 2,
-                        int(np.ceil((hi - lo).max() * scale)) + 2))
+    sub = cv2.Subdiv2D(
+        (0, 0, int(np.ceil((hi - lo).max() * scale)) + 2, int(np.ceil((hi - lo).max() * scale)) + 2)
+    )
     for x, y in q:
         sub.insert((float(x), float(y)))
     tris = sub.getTriangleList().reshape(-1, 3, 2)
