@@ -52,7 +52,9 @@ def face_layout() -> np.ndarray:
         return np.stack([cx + xs, -0.18 + ys], 1)
 
     P[36:42] = eye(-0.22, False)
-    P[42:48] = eye(0.22, True)[[0, 1, 2, 3, 4, 5]]
+    # iBUG order for the subject's left eye: inner corner, upper (inner, outer), outer
+    # corner, lower (outer, inner)
+    P[42:48] = eye(0.22, True)[[3, 2, 1, 0, 5, 4]]
     # mouth outer 48..59 (from the right corner clockwise), inner 60..67
     a = np.linspace(np.pi, -np.pi, 13)[:-1]
     P[48:60, 0] = 0.20 * np.cos(a)
