@@ -1,0 +1,1263 @@
+"""Video files in and out, over PyAV (FFmpeg).
+
+* :class:`VideoReader` -- exact frame count, fast sequential decoding (RGB or grey), random
+  access with a small cache for a frame strip, thumbnails, clean handling of truncated files.
+* :class:`VideoWriter` -- H.264 (libx264, yuv420p) at an exact frame rate, written atomically,
+  optionally carrying over the audio of a source file, trimmed to the video.
+* :func:`probe` -- a :class:`VideoInfo` summary; :func:`file_sha256` -- a content hash for
+  settings records.
+
+Frame indices are 0-based positions in presentation order; timestamps are seconds since the
+first frame of the video stream. Images follow docs/dev/CONVENTIONS.md: RGB ``(H, W, 3)``
+uint8, grey ``(H, W)`` uint8.
+
+Every problem a user can cause (missing file, not a video, no video stream, a truncated or
+damaged file, an unsupported output name) raises :class:`studio.errors.VideoError` naming the
+file and the problem; PyAV exceptions never leave this module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import math
+import weakref
+from collections import OrderedDict
+from collections.abc import Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Literal
+
+import av
+import cv2
+import numpy as np
+from av.video.reformatter import ColorRange, Colorspace
+
+from studio.errors import StudioError, VideoError
+from studio.io.atomic import atomic_path
+
+__all__ = [
+    "VideoInfo",
+    "VideoReader",
+    "VideoWriter",
+    "file_sha256",
+    "frame_rate_fraction",
+    "probe",
+]
+
+# 8-bit pixel formats whose first plane is the luma (Y) plane, one byte per pixel.
+_Y_FIRST_8BIT = frozenset(
+    "yuv420p yuvj420p yuv422p yuvj422p yuv444p yuvj444p yuv440p yuvj440p yuv411p yuv410p "
+    "nv12 nv21 nv16 gray".split()
+)
+# Limited-range luma (16..235) to full range (0..255).
+_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * (255 / 219)), 0, 255).astype(np.uint8)
+
+# Output containers the writer accepts, and the audio codecs they carry without re-encoding
+# that common players (QuickTime, browsers, PsychoPy) also play.
+_OUTPUT_FORMATS = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".mkv": "matroska"}
+_REMUX_AUDIO = {
+    "mp4": {"aac", "mp3", "alac", "ac3"},
+    "mov": {"aac", "mp3", "alac", "ac3", "pcm_s16le", "pcm_s24le"},
+    "matroska": {"aac", "mp3", "ac3", "opus", "vorbis", "flac", "pcm_s16le", "pcm_s24le"},
+}
+_AAC_RATES = (96000, 88200, 64000, 48000, 44100, 32000, 24000, 22050, 16000, 12000, 11025, 8000)
+
+
+# --------------------------------------------------------------------------------------------
+# small helpers
+
+
+def _av_message(err: BaseException) -> str:
+    """A short description of a PyAV/FFmpeg error, without errno noise."""
+    text = getattr(err, "strerror", None) or str(err) or type(err).__name__
+    return str(text).strip().rstrip(".")
+
+
+def frame_rate_fraction(fps: float | int | str | Fraction) -> Fraction:
+    """The exact frame rate meant by ``fps``.
+
+    Integers and fractions are taken as they are; floats near an integer snap to it, floats
+    near an NTSC rate ``N * 1000 / 1001`` (29.97, 23.976, 59.94) snap to that fraction, and
+    other floats become the nearest fraction with a denominator of at most 1001.
+
+    Parameters
+    ----------
+    fps : float, int, str or Fraction
+        e.g. ``25``, ``29.97``, ``"30000/1001"``, ``Fraction(24000, 1001)``.
+
+    Returns
+    -------
+    rate : Fraction
+    """
+    if isinstance(fps, Fraction | int) and not isinstance(fps, bool):
+        rate = Fraction(fps)
+    elif isinstance(fps, str):
+        rate = Fraction(fps.strip())
+    else:
+        value = float(fps)
+        if not math.isfinite(value):
+            raise ValueError(f"frame rate must be a finite number, not {fps!r}")
+        ntsc = round(value * 1.001)
+        if abs(value - round(value)) < 1e-6:
+            rate = Fraction(round(value))
+        elif ntsc > 0 and abs(value - ntsc * 1000 / 1001) < 0.005:
+            rate = Fraction(ntsc * 1000, 1001)
+        else:
+            rate = Fraction(value).limit_denominator(1001)
+    if rate <= 0:
+        raise ValueError(f"frame rate must be positive, not {fps!r}")
+    return rate
+
+
+def file_sha256(path: str | Path, chunk_size: int = 1 << 20) -> str:
+    """SHA-256 of a file's contents as 64 lower-case hex digits (for settings records).
+
+    Raises
+    ------
+    StudioError
+        If the file cannot be read.
+    """
+    path = Path(path)
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            while block := f.read(chunk_size):
+                digest.update(block)
+    except FileNotFoundError:
+        raise StudioError("file not found", path) from None
+    except IsADirectoryError:
+        raise StudioError("is a folder, not a file", path) from None
+    except OSError as e:
+        raise StudioError(f"cannot be read ({e.strerror or e})", path) from None
+    return digest.hexdigest()
+
+
+def _open_input(path: Path) -> av.container.InputContainer:
+    """Open ``path`` with PyAV, turning every failure into a :class:`VideoError`."""
+    if not path.exists():
+        raise VideoError("file not found", path)
+    if path.is_dir():
+        raise VideoError("is a folder, not a video file", path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(12)
+    except OSError as e:
+        raise VideoError(f"cannot be read ({e.strerror or e})", path) from None
+    if size == 0:
+        raise VideoError("file is empty", path)
+    try:
+        return av.open(str(path), mode="r")
+    except av.error.InvalidDataError:
+        if head[4:8] == b"ftyp":
+            raise VideoError(
+                "cannot be opened: the MP4/MOV index ('moov' atom) is missing, so the file is "
+                "truncated or damaged (was the recording interrupted?)",
+                path,
+            ) from None
+        raise VideoError("is not a video file (or a format FFmpeg cannot read)", path) from None
+    except (av.FFmpegError, OSError) as e:
+        raise VideoError(f"cannot be opened ({_av_message(e)})", path) from None
+
+
+def _stream_duration(stream) -> float | None:
+    """Duration of a stream in seconds from its header, or None if it does not say."""
+    if stream.duration and stream.time_base:
+        return float(stream.duration * stream.time_base)
+    tag = (stream.metadata or {}).get("DURATION")  # Matroska writes it as a tag
+    if tag:
+        with contextlib.suppress(ValueError):
+            h, m, sec = tag.split(":")
+            return int(h) * 3600 + int(m) * 60 + float(sec)
+    return None
+
+
+def _to_rgb(frame: av.VideoFrame) -> np.ndarray:
+    return frame.to_ndarray(format="rgb24")
+
+
+def _to_grey(frame: av.VideoFrame) -> np.ndarray:
+    """Full-range luma, read straight from the Y plane when the pixel format allows."""
+    fmt = frame.format.name
+    if fmt in _Y_FIRST_8BIT:
+        plane = frame.planes[0]
+        y = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
+        y = y[:, : frame.width]
+        if fmt == "gray" or fmt.startswith("yuvj") or frame.color_range == ColorRange.JPEG:
+            return y.copy()
+        return cv2.LUT(y, _LIMITED_TO_FULL)
+    return frame.to_ndarray(format="gray")
+
+
+class _PacketError(Exception):
+    """Internal: the decoder rejected a packet that belongs to the usable part of the file."""
+
+    def __init__(self, err: BaseException):
+        super().__init__(_av_message(err))
+        self.err = err
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What :func:`probe` reports about a video file.
+
+    Attributes
+    ----------
+    path : Path
+    fps : float
+        Average frame rate (``rate`` as a float).
+    rate : Fraction
+        Exact average frame rate, e.g. ``Fraction(30000, 1001)``.
+    n_frames : int
+        Number of decodable frames (exact; counted from the packets).
+    size : (width, height)
+    duration : float
+        ``n_frames / rate`` in seconds.
+    codec : str
+        Video codec name, e.g. ``"h264"``.
+    has_audio : bool
+    audio_codec : str or None
+    truncated_at : int or None
+        ``None`` for a complete file; otherwise the index of the first frame the file should
+        have but does not (see :attr:`VideoReader.truncated_at`).
+    """
+
+    path: Path
+    fps: float
+    rate: Fraction
+    n_frames: int
+    size: tuple[int, int]
+    duration: float
+    codec: str
+    has_audio: bool
+    audio_codec: str | None = None
+    truncated_at: int | None = None
+
+    @property
+    def width(self) -> int:
+        return self.size[0]
+
+    @property
+    def height(self) -> int:
+        return self.size[1]
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+
+
+class VideoReader:
+    """Read the frames of a video file: sequentially (fast), by index, or as thumbnails.
+
+    Opening a file demuxes it once, without decoding, to count its frames exactly and to
+    record the timestamp and keyframe flag of each (about 10 us per frame), and decodes the
+    first 16 frames to check that the stream decodes and that its timestamps can be trusted.
+
+    Parameters
+    ----------
+    path : str or Path
+    cache_size : int
+        Number of decoded frames :meth:`read` keeps (as compact YUV frames, not RGB), so that
+        stepping back and forth in a labelling UI's frame strip rarely decodes twice.
+
+    Attributes
+    ----------
+    path : Path
+    fps : float
+        Average frame rate.
+    rate : Fraction
+        The same, exactly (``Fraction(30000, 1001)`` for 29.97).
+    n_frames : int
+        Number of frames that can be decoded (exact).
+    width, height : int
+        Frame size in pixels, as stored (see ``rotation``).
+    duration : float
+        ``n_frames / rate``, seconds.
+    codec : str
+        Video codec, e.g. ``"h264"``.
+    has_audio : bool
+    audio_codec : str or None
+    rotation : int
+        Display rotation in degrees recorded by the camera (phones). Frames are returned as
+        stored, not rotated.
+
+    Raises
+    ------
+    VideoError
+        The file is missing, is not a video, has no video stream, is truncated so badly that
+        it cannot be opened (an MP4 whose index was never written), or cannot be decoded.
+
+    Notes
+    -----
+    A reader is not thread-safe, but each :meth:`frames` iterator owns its own decoder, so
+    several iterators (and :meth:`read`) can be used side by side in one thread.
+
+    Examples
+    --------
+    >>> with VideoReader("clip.mp4") as video:            # doctest: +SKIP
+    ...     for index, t, grey in video.frames(grey=True):
+    ...         fit(grey)
+    ...     if video.truncated_at is not None:
+    ...         print(video.problem)
+    """
+
+    def __init__(self, path: str | Path, *, cache_size: int = 32):
+        self.path = Path(path)
+        self._closed = False
+        self._cache_size = max(1, int(cache_size))
+        self._cache: OrderedDict[int, av.VideoFrame] = OrderedDict()
+        self._truncated_at: int | None = None
+        self._problem: str | None = None
+        container = _open_input(self.path)
+        try:
+            self._read_header(container)
+            self._build_index(container)
+            self._ra = container
+            self._ra_stream = container.streams.video[self._stream_pos]
+            self._ra_iter: Iterator[tuple[int, av.VideoFrame]] | None = None
+            self._ra_next = 0
+            self._check_decoding()
+        except BaseException:
+            container.close()
+            raise
+
+    # -- opening ------------------------------------------------------------------------------
+
+    def _read_header(self, container) -> None:
+        streams = container.streams.video
+        if not streams:
+            n_audio = len(container.streams.audio)
+            only = f" (only {n_audio} audio stream{'s' if n_audio > 1 else ''})" if n_audio else ""
+            raise VideoError(f"contains no video stream{only}", self.path)
+        stream = streams[0]
+        self._stream_pos = 0
+        if stream.codec_context is None:
+            raise VideoError("no decoder is available for its video codec", self.path)
+        cc = stream.codec_context
+        rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+        if not rate or rate <= 0:
+            raise VideoError("its video stream has no frame rate", self.path)
+        self.rate = Fraction(rate.numerator, rate.denominator)
+        self.fps = float(self.rate)
+        self.width = int(cc.width)
+        self.height = int(cc.height)
+        if self.width <= 0 or self.height <= 0:
+            raise VideoError("its video stream has no frame size", self.path)
+        self.codec = cc.name
+        self._time_base = stream.time_base or Fraction(1, 1)
+        self._header_frames = int(stream.frames or 0)
+        self._header_duration = _stream_duration(stream)
+        audio = container.streams.audio
+        self.has_audio = bool(audio)
+        self.audio_codec = audio[0].codec_context.name if audio and audio[0].codec_context else None
+
+    def _n_complete_packets(self, stream) -> int | None:
+        """For MP4/MOV: how many video samples of the index lie wholly inside the file."""
+        if self._header_frames <= 0:
+            return None
+        entries = stream.index_entries
+        if len(entries) != self._header_frames:
+            return None
+        size = self.path.stat().st_size
+        last = entries[len(entries) - 1]
+        if last.pos + last.size <= size:
+            return None  # complete
+        return sum(1 for e in entries if e.pos + e.size <= size)
+
+    def _build_index(self, container) -> None:
+        """Demux every video packet once: presentation timestamps and keyframe flags."""
+        stream = container.streams.video[self._stream_pos]
+        limit = self._n_complete_packets(stream)
+        pts: list[int | None] = []  # decode order
+        dts: list[int | None] = []
+        keys: list[bool] = []
+        durs: list[int] = []
+        read_problem = None
+        # Decode timestamp of the last complete packet of a truncated file: the decoder is
+        # never given the cut-off packet after it (a frame-threaded decoder that rejects it
+        # also loses the frames still in flight).
+        self._last_dts: int | None = None
+        n_packets = 0
+        try:
+            for packet in container.demux(stream):
+                if packet.size == 0:
+                    continue
+                if limit is not None and n_packets >= limit:
+                    break
+                n_packets += 1
+                if limit is not None:
+                    self._last_dts = packet.dts
+                if packet.is_discard:
+                    continue
+                pts.append(packet.pts if packet.pts is not None else packet.dts)
+                dts.append(packet.dts)
+                keys.append(bool(packet.is_keyframe))
+                durs.append(int(packet.duration or 0))
+        except (av.FFmpegError, OSError) as e:
+            read_problem = _av_message(e)
+
+        # Is the file shorter than its header says?
+        expected = f"{self._header_frames}"
+        short = len(pts) < self._header_frames
+        if self._header_frames == 0 and self._header_duration is not None:
+            # No frame count in the header (Matroska, WebM): compare with its duration.
+            about = round(self._header_duration * self.fps)
+            short = len(pts) < about - 1
+            expected = f"about {about}"
+        truncated = short or (read_problem is not None and self._header_frames == 0)
+        if truncated and limit is None and len(pts) > 1 and dts[-2] is not None:
+            # Without an index of packet sizes the last packet read may be cut off: drop it.
+            for column in (pts, dts, keys, durs):
+                column.pop()
+            self._last_dts = dts[-1]
+        if not pts:
+            why = f" ({read_problem})" if read_problem else ""
+            raise VideoError(f"its video stream contains no frames{why}", self.path)
+
+        if any(t is None for t in pts):
+            self._use_count_mode(len(pts))
+            n = len(pts)
+        else:
+            order = np.argsort(np.asarray(pts, np.int64), kind="stable")
+            pts_arr = np.asarray(pts, np.int64)[order]
+            key_arr = np.asarray(keys, bool)[order]
+            dur_arr = np.asarray(durs, np.int64)[order]
+            n = len(pts_arr)
+            if truncated:
+                # With B-frames, the last packets present may be frames whose neighbours in
+                # display order are missing. Keep the run of frames without a gap.
+                steps = np.diff(pts_arr)
+                gaps = np.flatnonzero((dur_arr[:-1] > 0) & (steps > dur_arr[:-1]))
+                if len(gaps):
+                    n = int(gaps[0]) + 1
+            self._pts = pts_arr[:n]
+            self._index_of = {int(t): i for i, t in enumerate(self._pts)}
+            self._key_idx = np.flatnonzero(key_arr[:n]).astype(np.int64)
+            if len(self._key_idx) == 0 or self._key_idx[0] != 0:
+                self._key_idx = np.concatenate([[0], self._key_idx]).astype(np.int64)
+            self._times = (self._pts - self._pts[0]).astype(np.float64) * float(self._time_base)
+        self.n_frames = int(n)
+        self.duration = float(self.n_frames / self.rate)
+        if truncated:
+            detail = f"; {read_problem}" if read_problem else ""
+            self._mark_truncated(
+                self.n_frames,
+                f"the file is truncated: it holds {self.n_frames} of {expected} frames{detail}",
+            )
+
+    def _use_count_mode(self, n: int) -> None:
+        """Index frames by counting decoded frames, for streams without usable timestamps.
+
+        Raw H.264 files have no timestamps; AVI files with B-frames carry decode-order
+        timestamps that do not follow the frames out of the decoder. Such files are decoded
+        from the start for every backward jump (forward reads still continue decoding).
+        """
+        self._pts = None
+        self._index_of: dict[int, int] | None = None
+        self._key_idx = np.array([0], np.int64)
+        self._last_dts = None
+        self._times = np.arange(n, dtype=np.float64) / self.fps
+
+    def _check_decoding(self, n_check: int = 16) -> None:
+        """Decode the first frames: the stream must decode, and the frames' timestamps must
+        be the packets' in display order (else fall back to counting frames)."""
+        container = _open_input(self.path)
+        try:
+            stream = container.streams.video[self._stream_pos]
+            stream.thread_type = "AUTO"
+            want = min(n_check, self.n_frames)
+            got: list[int | None] = []
+            first = None
+            try:
+                for frame in self._decoded(container, stream):
+                    first = frame if first is None else first
+                    got.append(frame.pts)
+                    if len(got) >= want:
+                        break
+            except _PacketError as e:
+                raise VideoError(f"its video stream cannot be decoded ({e})", self.path) from None
+            if first is None:
+                raise VideoError(
+                    "its video stream cannot be decoded (no frame came out)", self.path
+                )
+            self.rotation = int(getattr(first, "rotation", 0) or 0)
+            if self._pts is not None and got != self._pts[: len(got)].tolist():
+                self._use_count_mode(self.n_frames)
+        finally:
+            container.close()
+
+    # -- public state -------------------------------------------------------------------------
+
+    @property
+    def truncated_at(self) -> int | None:
+        """Index of the first frame that could not be delivered, or ``None``.
+
+        Set when opening finds the file shorter than its header says, or when iterating with
+        :meth:`frames` ends early (file cut off, or a damaged frame with ``on_error="stop"``).
+        Frames ``0 .. truncated_at - 1`` are good; a caller can keep a partial result.
+        """
+        return self._truncated_at
+
+    @property
+    def truncated(self) -> bool:
+        """Whether :attr:`truncated_at` is set."""
+        return self._truncated_at is not None
+
+    @property
+    def problem(self) -> str | None:
+        """A sentence for the user describing why the video ended early, or ``None``."""
+        return self._problem
+
+    def _mark_truncated(self, index: int, problem: str) -> None:
+        if self._truncated_at is None or index < self._truncated_at:
+            self._truncated_at = int(index)
+            self._problem = problem
+
+    def info(self) -> VideoInfo:
+        """A :class:`VideoInfo` summary of this video."""
+        return VideoInfo(
+            path=self.path,
+            fps=self.fps,
+            rate=self.rate,
+            n_frames=self.n_frames,
+            size=(self.width, self.height),
+            duration=self.duration,
+            codec=self.codec,
+            has_audio=self.has_audio,
+            audio_codec=self.audio_codec,
+            truncated_at=self._truncated_at,
+        )
+
+    def timestamp(self, frame_index: int) -> float:
+        """Seconds from the first frame to frame ``frame_index``."""
+        return float(self._times[self._check_index(frame_index)])
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def __repr__(self) -> str:
+        return (
+            f"VideoReader({str(self.path)!r}, {self.width}x{self.height}, "
+            f"{self.n_frames} frames at {self.fps:.6g} fps)"
+        )
+
+    # -- decoding machinery --------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise VideoError("the video reader has been closed", self.path)
+
+    def _check_index(self, frame_index: int) -> int:
+        i = int(frame_index)
+        if not 0 <= i < self.n_frames:
+            raise IndexError(f"frame index {frame_index} outside 0..{self.n_frames - 1}")
+        return i
+
+    def _keyframe_before(self, index: int) -> int:
+        k = int(np.searchsorted(self._key_idx, index, side="right")) - 1
+        return int(self._key_idx[max(k, 0)])
+
+    def _seek_points(self, target: int) -> list[int]:
+        """Keyframes to try seeking to, best first: the one at/before ``target``, then earlier."""
+        if self._pts is None or target == 0:
+            return [0]
+        k = int(np.searchsorted(self._key_idx, target, side="right")) - 1
+        points = [int(self._key_idx[k])] if k >= 0 else []
+        if k >= 1:
+            points.append(int(self._key_idx[k - 1]))
+        if not points or points[-1] != 0:
+            points.append(0)
+        return points
+
+    def _decoded(self, container, stream) -> Iterator[av.VideoFrame]:
+        """Demux and decode ``stream`` from the current position, frames in display order.
+
+        A packet outside the usable part of the file (the cut-off last packet of a truncated
+        file) that the decoder rejects is skipped; any other rejected packet raises
+        :class:`_PacketError`. A read error ends the stream after flushing the decoder.
+        """
+        cc = stream.codec_context
+        last_dts = self._last_dts
+        packets = container.demux(stream)
+        while True:
+            try:
+                packet = next(packets)
+            except StopIteration:
+                return
+            except (av.FFmpegError, OSError):
+                with contextlib.suppress(av.FFmpegError):
+                    yield from cc.decode(None)
+                return
+            if last_dts is not None and packet.dts is not None and packet.dts > last_dts:
+                continue  # beyond the complete part of a truncated file
+            try:
+                frames = cc.decode(packet)
+            except av.FFmpegError as e:
+                usable = self._index_of is None or (
+                    packet.pts is not None and packet.pts in self._index_of
+                )
+                if usable and packet.size > 0:
+                    raise _PacketError(e) from None
+                continue
+            yield from frames
+
+    def _seek(self, container, stream, index: int) -> None:
+        try:
+            if self._pts is None:
+                try:
+                    container.seek(0)
+                except av.FFmpegError:  # raw streams: rewind the file itself
+                    container.seek(0, unsupported_byte_offset=True)
+            else:
+                container.seek(int(self._pts[index]), stream=stream, backward=True)
+        except (av.FFmpegError, OSError) as e:
+            raise VideoError(
+                f"cannot seek to frame {index} ({_av_message(e)})", self.path
+            ) from None
+
+    def _iter_from(
+        self, container, stream, target: int, fresh: bool = False
+    ) -> Iterator[tuple[int, av.VideoFrame]]:
+        """``(index, frame)`` in display order from the first frame with index >= target.
+
+        Seeks to the keyframe at or before ``target`` (not needed for frame 0 of a ``fresh``,
+        just opened container); if the demuxer lands after ``target`` (seen with some edit
+        lists), retries from an earlier keyframe, then from the start.
+        """
+        for point in self._seek_points(target):
+            if not (fresh and point == 0):
+                self._seek(container, stream, point)
+            fresh = False
+            expected = point
+            first = True
+            overshot = False
+            for frame in self._decoded(container, stream):
+                if self._index_of is None or frame.pts is None:
+                    idx = expected
+                else:
+                    idx = self._index_of.get(frame.pts)
+                    if idx is None:
+                        continue
+                if first and point > 0 and idx > target:
+                    overshot = True
+                    break
+                first = False
+                expected = idx + 1
+                if idx >= target:
+                    yield idx, frame
+            if not overshot:
+                return
+
+    def _fetch(self, index: int) -> av.VideoFrame:
+        """Decoded frame ``index`` for :meth:`read`: from the cache, by decoding on from the
+        previous request, or by seeking."""
+        frame = self._cache.get(index)
+        if frame is not None:
+            self._cache.move_to_end(index)
+            return frame
+        key = self._keyframe_before(index)
+        if self._ra_iter is None or not key <= self._ra_next <= index:
+            self._ra_iter = self._iter_from(self._ra, self._ra_stream, key)
+            self._ra_next = key
+        keep_from = index - self._cache_size + 1
+        try:
+            for idx, frame in self._ra_iter:
+                self._ra_next = idx + 1
+                if idx >= keep_from:
+                    self._cache[idx] = frame
+                    self._cache.move_to_end(idx)
+                    while len(self._cache) > self._cache_size:
+                        self._cache.popitem(last=False)
+                if idx >= index:
+                    break
+        except _PacketError as e:
+            self._ra_iter = None
+            raise VideoError(f"cannot decode frame {index} ({e})", self.path) from None
+        frame = self._cache.get(index)
+        if frame is None:
+            self._ra_iter = None
+            raise VideoError(f"frame {index} cannot be decoded (the file is damaged)", self.path)
+        return frame
+
+    # -- public reading -----------------------------------------------------------------------
+
+    def frames(
+        self,
+        start: int = 0,
+        stop: int | None = None,
+        *,
+        grey: bool = False,
+        on_error: Literal["raise", "stop"] = "raise",
+    ) -> Iterator[tuple[int, float, np.ndarray]]:
+        """Decode frames ``start .. stop - 1`` in order.
+
+        Parameters
+        ----------
+        start, stop : int
+            Frame range, like a slice (``stop=None`` for the end).
+        grey : bool
+            Yield grey images taken straight from the decoded luma plane (no RGB
+            conversion; limited-range luma is stretched to 0..255), close to
+            ``cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)``.
+        on_error : {"raise", "stop"}
+            What to do when the decoder rejects a damaged frame in the middle of the file:
+            raise :class:`VideoError`, or stop cleanly and set :attr:`truncated_at`.
+            A file that is cut off always stops cleanly and sets :attr:`truncated_at`.
+
+        Yields
+        ------
+        frame_index : int
+        timestamp : float
+            Seconds since the first frame of the video.
+        image : (height, width, 3) uint8 RGB, or (height, width) uint8 grey
+            A new array each time; the caller may keep or modify it.
+        """
+        self._check_open()
+        if on_error not in ("raise", "stop"):
+            raise ValueError(f"on_error must be 'raise' or 'stop', not {on_error!r}")
+        start = max(0, int(start))
+        stop = self.n_frames if stop is None else min(int(stop), self.n_frames)
+        return self._frames(start, stop, _to_grey if grey else _to_rgb, on_error)
+
+    def _frames(self, start, stop, convert, on_error):
+        if start >= stop:
+            return
+        container = _open_input(self.path)
+        try:
+            stream = container.streams.video[self._stream_pos]
+            stream.thread_type = "AUTO"
+            times = self._times
+            expected = start
+            try:
+                for idx, frame in self._iter_from(container, stream, start, fresh=True):
+                    if idx >= stop:
+                        break
+                    if self._closed:
+                        raise VideoError("the video reader was closed while reading", self.path)
+                    yield idx, float(times[idx]), convert(frame)
+                    expected = idx + 1
+            except _PacketError as e:
+                problem = f"frame {expected} cannot be decoded ({e}); the file is damaged"
+                if on_error == "raise":
+                    raise VideoError(problem, self.path) from None
+                self._mark_truncated(expected, problem)
+                return
+            if expected < stop:
+                self._mark_truncated(
+                    expected,
+                    f"decoding ended after {expected} of {self.n_frames} frames "
+                    "(the file is damaged or truncated)",
+                )
+        finally:
+            container.close()
+
+    def read(self, frame_index: int, *, grey: bool = False) -> np.ndarray:
+        """Decode one frame by index (random access).
+
+        Seeks to the keyframe at or before the frame and decodes forward; requests that
+        move forward a little continue decoding without seeking, and the last
+        ``cache_size`` frames decoded are kept, so a frame strip stays responsive.
+
+        Parameters
+        ----------
+        frame_index : int
+            ``0 <= frame_index < n_frames``.
+        grey : bool
+            Return the grey (luma) image as :meth:`frames` does.
+
+        Returns
+        -------
+        image : (height, width, 3) uint8 RGB, or (height, width) uint8 grey
+            A new array; modifying it does not affect later reads.
+
+        Raises
+        ------
+        IndexError
+            ``frame_index`` is outside the video.
+        VideoError
+            The frame cannot be decoded.
+        """
+        self._check_open()
+        frame = self._fetch(self._check_index(frame_index))
+        return _to_grey(frame) if grey else _to_rgb(frame)
+
+    def thumbnails(
+        self, n: int, size: int | tuple[int, int] = 96, *, exact: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Evenly spaced small frames for an overview strip.
+
+        Parameters
+        ----------
+        n : int
+            Number of thumbnails (fewer if the video has fewer frames).
+        size : int or (width, height)
+            An int is the length of the longer side (aspect ratio kept); a pair is the exact
+            thumbnail size.
+        exact : bool
+            True: exactly evenly spaced frames, decoded with as few seeks as possible.
+            False: the keyframe nearest each position instead (one decode per thumbnail, much
+            faster on long files with sparse keyframes; duplicates are dropped, so fewer than
+            ``n`` may come back).
+
+        Returns
+        -------
+        indices : (m,) int64
+            Frame index of each thumbnail, increasing.
+        images : (m, thumb_height, thumb_width, 3) uint8 RGB
+        """
+        self._check_open()
+        n = int(n)
+        if n <= 0:
+            raise ValueError(f"number of thumbnails must be positive, not {n}")
+        if isinstance(size, int | np.integer):
+            scale = int(size) / max(self.width, self.height)
+            tw = max(1, round(self.width * scale))
+            th = max(1, round(self.height * scale))
+        else:
+            tw, th = (int(v) for v in size)
+        targets = np.unique(np.round(np.linspace(0, self.n_frames - 1, n)).astype(np.int64))
+        if not exact:
+            keys = self._key_idx
+            nearest = np.abs(targets[:, None] - keys[None, :]).argmin(axis=1)
+            targets = np.unique(keys[nearest])
+
+        self._ra_iter = None  # thumbnails move the random-access decoder
+        indices, images = [], []
+        it: Iterator[tuple[int, av.VideoFrame]] | None = None
+        pos = -1
+        for target in (int(t) for t in targets):
+            if it is None or not self._keyframe_before(target) <= pos <= target:
+                it = self._iter_from(self._ra, self._ra_stream, target)
+            try:
+                for idx, frame in it:
+                    pos = idx + 1
+                    if idx >= target:
+                        small = frame.reformat(
+                            width=tw, height=th, format="rgb24", interpolation="AREA"
+                        )
+                        indices.append(idx)
+                        images.append(small.to_ndarray())
+                        break
+                else:
+                    it = None
+            except _PacketError:
+                it = None
+        self._ra_iter = None
+        if not images:
+            raise VideoError("no thumbnails could be decoded", self.path)
+        return np.asarray(indices, np.int64), np.stack(images)
+
+    # -- closing ------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Release the file. Iterators from :meth:`frames` stop with a VideoError if used."""
+        if self._closed:
+            return
+        self._closed = True
+        self._cache.clear()
+        self._ra_iter = None
+        self._ra.close()
+
+    def __enter__(self) -> VideoReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def probe(path: str | Path) -> VideoInfo:
+    """Summarise a video file: frame rate, exact frame count, size, duration, codecs.
+
+    Raises
+    ------
+    VideoError
+        As :class:`VideoReader`.
+    """
+    with VideoReader(path, cache_size=1) as reader:
+        return reader.info()
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+
+# AVColorSpace / AVColorPrimaries / AVColorTransferCharacteristic SMPTE170M (BT.601, as used by
+# the RGB -> YUV conversion below) and AVCOL_RANGE_MPEG, written into the H.264 stream so that
+# players convert back with the same matrix.
+_AVCOL_SMPTE170M = 6
+_AVCOL_RANGE_MPEG = 1
+
+
+class _AudioCarrier:
+    """Copy the first audio stream of a source file into a :class:`VideoWriter`'s output.
+
+    Packets are remuxed unchanged when the output container (and common players) accept the
+    codec, otherwise decoded and re-encoded to AAC. Source time ``ref`` seconds (the source's
+    first video frame plus ``audio_start``) becomes output time 0, so audio stays in sync with
+    a video whose frame 0 is that source frame. Output ends at the video's duration: exactly
+    when re-encoding, within one audio packet (about 23 ms for AAC) when remuxing.
+    """
+
+    def __init__(self, source: Path, fmt: str, audio_start: float):
+        self.source = source
+        self._in = _open_input(source)
+        try:
+            streams = self._in.streams.audio
+            if not streams:
+                raise VideoError("has no audio stream to carry over", source)
+            self._ain = streams[0]
+            if self._ain.codec_context is None:
+                raise VideoError("no decoder is available for its audio codec", source)
+            video = self._in.streams.video
+            v0 = Fraction(0)
+            if video and video[0].start_time is not None:
+                v0 = video[0].start_time * video[0].time_base
+            self._ref = v0 + Fraction(audio_start).limit_denominator(10**9)
+            self.codec = self._ain.codec_context.name
+            self.remux = self.codec in _REMUX_AUDIO[fmt]
+        except BaseException:
+            self._in.close()
+            raise
+        self._packets = self._in.demux(self._ain)
+        self._pending = None
+        self._src_done = False
+        self.problem: str | None = None
+
+    # -- setup --------------------------------------------------------------------------------
+
+    def add_stream(self, container) -> None:
+        if self.remux:
+            try:
+                self._out = container.add_stream_from_template(self._ain)
+                self._tick = self._ain.time_base
+                self._offset = round(self._ref / self._tick)
+                return
+            except ValueError:
+                self.remux = False
+        cc = self._ain.codec_context
+        src_rate = int(cc.sample_rate or 48000)
+        self._rate = src_rate if src_rate in _AAC_RATES else 48000
+        self._layout = "mono" if cc.channels == 1 else "stereo"
+        self._out = container.add_stream("aac", rate=self._rate)
+        self._out.codec_context.layout = self._layout
+        self._out.codec_context.bit_rate = 128_000 if self._layout == "mono" else 192_000
+        self._resampler = av.AudioResampler(format="fltp", layout=self._layout, rate=self._rate)
+        self._buf = np.zeros((1 if self._layout == "mono" else 2, 0), np.float32)
+        self._out_pos = 0  # samples encoded
+        self._skip: int | None = None  # samples to drop (>0) or pad (<0) before the first
+
+    # -- feeding ------------------------------------------------------------------------------
+
+    def _next_packet(self):
+        if self._pending is not None:
+            packet, self._pending = self._pending, None
+            return packet
+        if self._src_done:
+            return None
+        while True:
+            try:
+                packet = next(self._packets)
+            except StopIteration:
+                self._src_done = True
+                return None
+            except (av.FFmpegError, OSError) as e:
+                self._src_done = True
+                self.problem = f"the audio of {self.source} ends early ({_av_message(e)})"
+                return None
+            if packet.size > 0 or not self.remux:
+                return packet
+
+    def pump(self, container, until: Fraction) -> None:
+        """Write the audio for output time ``[.., until)`` seconds."""
+        if self.remux:
+            self._pump_remux(container, until)
+        else:
+            self._pump_encode(container, until)
+
+    def _pump_remux(self, container, until: Fraction) -> None:
+        tick = self._tick
+        while (packet := self._next_packet()) is not None:
+            if packet.pts is None:
+                continue
+            start = (packet.pts - self._offset) * tick
+            if start >= until:
+                self._pending = packet
+                return
+            if start + (packet.duration or 0) * tick < 0:
+                continue  # before the output starts (a packet ending at 0 is kept: priming)
+            packet.pts -= self._offset
+            if packet.dts is not None:
+                packet.dts -= self._offset
+            packet.stream = self._out
+            container.mux(packet)
+
+    def _decode_more(self) -> bool:
+        """Decode source audio into the sample buffer; False once the source is exhausted."""
+        packet = self._next_packet()
+        try:
+            frames = self._ain.codec_context.decode(packet)  # None flushes
+        except av.FFmpegError as e:
+            self.problem = f"the audio of {self.source} is damaged ({_av_message(e)})"
+            frames = []
+        pieces = []
+        for frame in frames:
+            if self._skip is None:
+                t0 = Fraction(0) if frame.pts is None else frame.pts * frame.time_base
+                self._skip = round((self._ref - t0) * self._rate)
+            for res in self._resampler.resample(frame):
+                pieces.append(res.to_ndarray())
+        if packet is None:
+            pieces.extend(r.to_ndarray() for r in self._resampler.resample(None))
+        if pieces:
+            data = np.concatenate([self._buf, *pieces], axis=1).astype(np.float32, copy=False)
+            if self._skip is not None and self._skip != 0:
+                if self._skip > 0:  # the source starts before the output: drop the excess
+                    drop = min(self._skip, data.shape[1])
+                    data = data[:, drop:]
+                    self._skip -= drop
+                else:  # the source starts after the output: pad with silence
+                    data = np.concatenate(
+                        [np.zeros((data.shape[0], -self._skip), np.float32), data], 1
+                    )
+                    self._skip = 0
+            self._buf = data
+        return packet is not None
+
+    def _pump_encode(self, container, until: Fraction) -> None:
+        target = round(until * self._rate)
+        more = True
+        while self._out_pos + self._buf.shape[1] < target and more:
+            more = self._decode_more()
+        k = min(target - self._out_pos, self._buf.shape[1])
+        if k <= 0:
+            return
+        frame = av.AudioFrame.from_ndarray(
+            np.ascontiguousarray(self._buf[:, :k]), format="fltp", layout=self._layout
+        )
+        frame.sample_rate = self._rate
+        frame.pts = self._out_pos
+        frame.time_base = Fraction(1, self._rate)
+        for packet in self._out.encode(frame):
+            container.mux(packet)
+        self._out_pos += k
+        self._buf = self._buf[:, k:]
+
+    def finish(self, container, duration: Fraction) -> None:
+        self.pump(container, duration)
+        if not self.remux:
+            for packet in self._out.encode(None):
+                container.mux(packet)
+        self.close()
+
+    def close(self) -> None:
+        self._in.close()
+
+
+def _discard(container, tmp: Path) -> None:
+    """Finalizer for a writer that was never closed: drop its temporary file."""
+    with contextlib.suppress(Exception):
+        container.close()
+    with contextlib.suppress(OSError):
+        tmp.unlink()
+
+
+class VideoWriter:
+    """Write an H.264 video (libx264, yuv420p) at an exact frame rate, atomically.
+
+    Frames go to a temporary file beside ``path``; :meth:`close` finishes it and moves it into
+    place with ``os.replace``. If anything fails, or the ``with`` block raises, the temporary
+    file is removed and an existing file at ``path`` is left untouched.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.mp4`` (or ``.m4v``), ``.mov`` or ``.mkv``. MP4/MOV files are written with the index
+        at the front ("faststart").
+    fps : float, int, str or Fraction
+        Frame rate; see :func:`frame_rate_fraction` (29.97 means exactly 30000/1001). Frame
+        ``i`` is stamped at exactly ``i / fps``.
+    width, height : int
+        Size of the frames given to :meth:`write`. H.264 in yuv420p needs even sizes; an odd
+        width or height is padded by repeating the last column/row, see ``output_size``.
+    crf : int
+        libx264 constant rate factor (0 lossless, 18 visually lossless, 23 default).
+    audio_from : str or Path, optional
+        A file whose first audio stream is carried over: copied without re-encoding when the
+        codec suits the container (AAC, MP3, ALAC, AC-3 in MP4), otherwise re-encoded to AAC;
+        trimmed to the video's duration.
+    audio_start : float
+        Where in the source (seconds after its first video frame) output frame 0 begins, for
+        a video made from a later part of the source.
+    preset : str
+        libx264 speed preset (``"ultrafast"`` .. ``"veryslow"``).
+
+    Attributes
+    ----------
+    path : Path
+    rate : Fraction
+    fps : float
+    output_size : (width, height)
+        Size in the file (``width``/``height`` rounded up to even).
+    n_written : int
+        Frames written so far.
+
+    Raises
+    ------
+    VideoError
+        Unsupported file extension, an ``audio_from`` file that is missing or has no audio,
+        or a failure while writing (e.g. the disk is full).
+
+    Examples
+    --------
+    >>> out = VideoWriter("stimulus.mp4", 25, 360, 288, audio_from="source.mp4")  # doctest: +SKIP
+    >>> with out:  # doctest: +SKIP
+    ...     for image in images:
+    ...         out.write(image)
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        fps: float | int | str | Fraction,
+        width: int,
+        height: int,
+        crf: int = 18,
+        audio_from: str | Path | None = None,
+        *,
+        audio_start: float = 0.0,
+        preset: str = "medium",
+    ):
+        self.path = Path(path)
+        fmt = _OUTPUT_FORMATS.get(self.path.suffix.lower())
+        if fmt is None:
+            raise VideoError(
+                f"cannot write '{self.path.suffix}' videos; use .mp4, .m4v, .mov or .mkv",
+                self.path,
+            )
+        self.rate = frame_rate_fraction(fps)
+        self.fps = float(self.rate)
+        self.width, self.height = int(width), int(height)
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"frame size must be positive, not {width}x{height}")
+        self.output_size = (self.width + self.width % 2, self.height + self.height % 2)
+        self.n_written = 0
+        self._closed = False
+        self._audio = None
+        if audio_from is not None:
+            self._audio = _AudioCarrier(Path(audio_from), fmt, audio_start)
+        self._atomic = atomic_path(self.path, suffix=self.path.suffix)
+        self._tmp = self._atomic.__enter__()
+        try:
+            options = {"movflags": "+faststart"} if fmt in ("mp4", "mov") else {}
+            self._container = av.open(str(self._tmp), mode="w", format=fmt, options=options)
+            stream = self._container.add_stream(
+                "libx264", rate=self.rate, options={"crf": str(int(crf)), "preset": preset}
+            )
+            stream.width, stream.height = self.output_size
+            stream.pix_fmt = "yuv420p"
+            cc = stream.codec_context
+            cc.time_base = 1 / self.rate
+            cc.colorspace = _AVCOL_SMPTE170M
+            cc.color_primaries = _AVCOL_SMPTE170M
+            cc.color_trc = _AVCOL_SMPTE170M
+            cc.color_range = _AVCOL_RANGE_MPEG
+            self._stream = stream
+            if self._audio is not None:
+                self._audio.add_stream(self._container)
+        except BaseException as e:
+            self._abort(e)
+            if isinstance(e, av.FFmpegError | OSError):
+                raise VideoError(f"cannot be written ({_av_message(e)})", self.path) from None
+            raise
+        self._finalizer = weakref.finalize(self, _discard, self._container, self._tmp)
+
+    @property
+    def audio_problem(self) -> str | None:
+        """Why the carried-over audio ended before the video, if it did because of damage."""
+        return None if self._audio is None else self._audio.problem
+
+    def write(self, image: np.ndarray) -> None:
+        """Append one frame.
+
+        Parameters
+        ----------
+        image : (height, width, 3) uint8 RGB
+        """
+        if self._closed:
+            raise VideoError("the video writer is already closed", self.path)
+        arr = np.asarray(image)
+        if arr.dtype != np.uint8 or arr.shape != (self.height, self.width, 3):
+            raise ValueError(
+                f"expected a ({self.height}, {self.width}, 3) uint8 RGB image, "
+                f"got {arr.shape} {arr.dtype}"
+            )
+        pad_w = self.output_size[0] - self.width
+        pad_h = self.output_size[1] - self.height
+        if pad_w or pad_h:
+            arr = np.pad(arr, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(arr), format="rgb24")
+        frame = frame.reformat(
+            format="yuv420p", dst_colorspace=Colorspace.ITU601, dst_color_range=ColorRange.MPEG
+        )
+        frame.pts = self.n_written
+        frame.time_base = 1 / self.rate
+        try:
+            for packet in self._stream.encode(frame):
+                self._container.mux(packet)
+            self.n_written += 1
+            if self._audio is not None:
+                self._audio.pump(self._container, self.n_written / self.rate)
+        except (av.FFmpegError, OSError) as e:
+            self._abort(e)
+            raise VideoError(f"writing failed ({_av_message(e)})", self.path) from None
+
+    def close(self) -> None:
+        """Finish the file and move it into place. Idempotent."""
+        if self._closed:
+            return
+        if self.n_written == 0:
+            err = VideoError("no frames were written, so no video was saved", self.path)
+            self._abort(err)
+            raise err
+        try:
+            for packet in self._stream.encode(None):
+                self._container.mux(packet)
+            if self._audio is not None:
+                self._audio.finish(self._container, self.n_written / self.rate)
+            self._container.close()
+        except (av.FFmpegError, OSError) as e:
+            self._abort(e)
+            raise VideoError(f"writing failed ({_av_message(e)})", self.path) from None
+        self._closed = True
+        self._finalizer.detach()
+        self._atomic.__exit__(None, None, None)
+
+    def abort(self) -> None:
+        """Stop without saving: remove the temporary file, leave ``path`` untouched."""
+        if not self._closed:
+            self._abort(VideoError("writing was aborted", self.path))
+
+    def _abort(self, exc: BaseException) -> None:
+        self._closed = True
+        finalizer = getattr(self, "_finalizer", None)
+        if finalizer is not None:
+            finalizer.detach()
+        container = getattr(self, "_container", None)
+        if container is not None:
+            with contextlib.suppress(Exception):
+                container.close()
+        if self._audio is not None:
+            with contextlib.suppress(Exception):
+                self._audio.close()
+        # atomic_path removes the temporary file when the exception is thrown into it.
+        self._atomic.__exit__(type(exc), exc, exc.__traceback__)
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
