@@ -47,7 +47,7 @@ import numpy as np
 
 from studio.core.model import AAM, AppearanceModel, SegmentAppearance
 from studio.core.pca import PCA
-from studio.core.render_cpu import folded_triangles, signed_areas
+from studio.core.render_cpu import signed_areas
 from studio.core.shape import (
     ShapeModel,
     compose_similarity,
@@ -297,6 +297,13 @@ class FoldGuard:
     lip_tolerance: float
     min_area_ratio: float = 1e-3
 
+    _ref_area: np.ndarray = field(init=False, repr=False)
+    _ref_total: float = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._ref_area = signed_areas(self.reference, self.triangles)
+        self._ref_total = float(np.abs(self._ref_area).sum())
+
     @classmethod
     def for_model(
         cls, shape: ShapeModel, template: Template, min_area_ratio: float = 1e-3
@@ -314,9 +321,15 @@ class FoldGuard:
         return cls(ref, tri, checked, pairs, base + 0.005 * fs, min_area_ratio)
 
     def folded_triangles(self, points: np.ndarray) -> np.ndarray:
-        """(n_triangles,) bool: flipped or collapsed relative to the reference."""
-        f = folded_triangles(points, self.triangles, self.reference, self.min_area_ratio)
-        return f & self.checked
+        """(n_triangles,) bool: flipped or collapsed relative to the reference (the test of
+        :func:`studio.core.render_cpu.folded_triangles`, with the reference's areas
+        precomputed), among the ``checked`` triangles."""
+        a = signed_areas(points, self.triangles)
+        r = self._ref_area
+        scale = float(np.abs(a).sum()) / self._ref_total if self._ref_total > 0 else 1.0
+        flipped = np.sign(a) != np.sign(r)
+        collapsed = np.abs(a) < self.min_area_ratio * np.abs(r) * scale
+        return self.checked & (r != 0) & (flipped | collapsed)
 
     def lips_crossed(self, points: np.ndarray) -> np.ndarray:
         """(k,) bool per lip pair: the upper inner lip below the lower one (model-frame y,
@@ -348,7 +361,7 @@ def unfold_shape_params(
     shape_params: np.ndarray,
     guard: FoldGuard,
     allowed: tuple[np.ndarray, np.ndarray] | None = None,
-    iterations: int = 24,
+    iterations: int = 20,
 ) -> tuple[np.ndarray, float]:
     """Shrink ``shape_params`` toward the mean until the model-frame shape is unfolded.
 

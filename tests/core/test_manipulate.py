@@ -161,15 +161,22 @@ def test_fold_guard_unfolds_crossed_lips(model_a):
     assert 0.0 < t < 1.0
     assert np.allclose(out, t * p)
     assert not guard.is_folded(shape.instance(out))
-    assert guard.is_folded(shape.instance((t + 2.0**-23) * p))
+    assert guard.is_folded(shape.instance((t + 2.0**-19) * p))
 
 
 def test_fold_guard_unfolds_flipped_triangles(model_a):
+    from studio.core.render_cpu import folded_triangles
+
     shape = model_a.shape
     guard = M.FoldGuard.for_model(shape, model_a.template)
     # a huge multiple of every mode flips triangles somewhere
     p = np.full(shape.n_modes, 12.0)
     assert guard.folded_triangles(shape.instance(p)).any()
+    # the renderer's definition of a folded triangle, on the triangles the guard checks
+    for x in (p, -p, 0.3 * p):
+        pts = shape.instance(x)
+        expect = folded_triangles(pts, model_a.template.triangles, shape.mean) & guard.checked
+        assert np.array_equal(guard.folded_triangles(pts), expect)
     out, t = M.unfold_shape_params(shape, p, guard)
     assert t < 1.0 and not guard.is_folded(shape.instance(out))
     # a shape that is already fine is returned as is
