@@ -1,0 +1,713 @@
+"""Project-out inverse compositional AAM fitting, coarse to fine.
+
+The fitter finds the shape ``s = N(s0 + S p; q)`` whose warp of the image best matches the
+appearance model, with the appearance variation (and global brightness gain and bias)
+projected out of the error, so that the only per-iteration work is: warp the image onto the
+base frame, subtract the mean appearance, one small matrix product, and a cheap update of
+68 vertices. Everything else (template gradient, warp Jacobian, steepest-descent images,
+Hessian and its inverse) is computed once per model and level.
+
+Roles (menpofit): :class:`ProjectOutLevel` is the algorithm at one resolution
+(``run(level_image, initial_points) -> (points, info)``), :class:`ProjectOutFitter` the
+multi-resolution fitter (``fit(image, initial_points) -> FitResult``).
+
+Notation inside the algorithm follows the paper: ``A0`` mean appearance, ``dW_dp`` the warp
+Jacobian, ``SD`` steepest-descent images, ``H`` the Gauss-Newton Hessian, ``R = H^-1 SD^T``.
+The parameters of the increment ``dp`` live in the combined orthonormal basis
+``[similarity basis (4); shape modes (k)]`` in level base-frame pixels (paper sec. 4.2).
+In the public API the shape parameters are in standard deviations and the pose is the
+similarity ``q = (a, b, tx, ty)`` in image pixels.
+
+References
+----------
+Matthews, I. & Baker, S. (2004). Active Appearance Models Revisited. IJCV 60(2):135-164.
+Sec. 4.1 (the inverse compositional algorithm, its precomputation list, Fig. 10), eq. 34
+(piecewise-affine warp Jacobian from barycentric coordinates), sec. 4.1.4 and eqs. 39-40
+(composition of the warp with the inverted increment, averaged over a vertex's triangles),
+sec. 4.2 (the normalising similarity transform), sec. 4.2.3 and 6.2 (project-out, with the
+appearance basis augmented to cover global gain and bias).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from studio.core.model import AAM, FitLevel, level_image, scale_points, to_grey
+from studio.core.pca import orthonormalise
+from studio.core.template import face_size
+from studio.core.warp import BaseFrame
+
+__all__ = [
+    "FitResult",
+    "LevelInfo",
+    "ProjectOutFitter",
+    "ProjectOutLevel",
+    "WarpComposer",
+    "extend_image",
+    "steepest_descent_images",
+    "warp_jacobian",
+]
+
+_F32 = np.float32
+
+
+# ------------------------------------------------------------------ results (plain data)
+
+
+@dataclass
+class LevelInfo:
+    """What happened at one resolution.
+
+    face_size : the level's face size (px in its base frame)
+    iterations : iterations run
+    residual : RMS of the projected-out error at the start of the level's last iteration
+        (grey levels in [0, 1])
+    update_px : size (RMS over points, image pixels) of the last update
+    converged : the update fell below the tolerance before the iteration limit
+    """
+
+    face_size: float
+    iterations: int
+    residual: float
+    update_px: float
+    converged: bool
+
+
+@dataclass
+class FitResult:
+    """The result of fitting one image.
+
+    Attributes
+    ----------
+    points : (n_points, 2) float64, fitted landmarks, x then y, image pixels
+    shape_params : (n_shape_modes,) float64, in standard deviations
+    pose : (4,) float64, similarity q = (a, b, tx, ty) from the model frame to the image
+    iterations : total iterations over all levels
+    residual : RMS of the projected-out error image at the finest level (grey levels in
+        [0, 1]) at the returned shape
+    relative_residual : ``residual`` over the RMS contrast of the warped image (its RMS
+        about its own mean): about 0.1-0.2 on a well-fitted face, near 1 where there is
+        no face (the appearance model explains nothing), whatever the image's contrast
+    converged : the finest level's update fell below the tolerance
+    appearance_params : (n,) float64, grey appearance parameters (sd) of the finest level
+    levels : per-level information, coarse to fine
+    """
+
+    points: np.ndarray
+    shape_params: np.ndarray
+    pose: np.ndarray
+    iterations: int
+    residual: float
+    relative_residual: float
+    converged: bool
+    appearance_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    levels: list[LevelInfo] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------ precomputation pieces
+
+
+def extend_image(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Fill the pixels outside ``mask`` with the value of the nearest pixel inside it.
+
+    Used on the mean appearance before differentiating, so the gradient at the mesh
+    boundary is not dominated by the step to the (arbitrary) fill value.
+
+    image : (h, w) float; mask : (h, w) bool -> (h, w) float32
+    """
+    img = np.asarray(image, dtype=_F32)
+    if mask.all() or not mask.any():
+        return img.copy()
+    # label each masked pixel individually, then every pixel gets its nearest one's label
+    _, labels = cv2.distanceTransformWithLabels(
+        (~mask).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    lut = np.zeros(int(labels.max()) + 1, dtype=_F32)
+    lut[labels[mask]] = img[mask]
+    return lut[labels]
+
+
+def warp_jacobian(base: BaseFrame, basis: np.ndarray) -> np.ndarray:
+    """Warp Jacobian ``dW/dp`` at every masked base-frame pixel (paper eq. 34).
+
+    The warp moves pixel ``x`` by ``sum_k bary_k(x) d_{v_k}`` when the mesh vertices move
+    by ``d``, so ``dW/dp_j(x) = sum_k bary_k(x) basis_j[v_k]``.
+
+    basis : (n_params, n_points, 2) vertex displacements per parameter (base-frame pixels)
+    returns : (m, n_params, 2) float64
+    """
+    B = np.asarray(basis, dtype=np.float64)
+    pv = base.pixel_vertices  # (m, 3)
+    return np.einsum("mk,pmkd->mpd", base.bary, B[:, pv])
+
+
+def steepest_descent_images(
+    base: BaseFrame, A0: np.ndarray, basis: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Steepest-descent images ``SD = grad(A0) . dW/dp`` (before projecting out).
+
+    A0 : (m,) mean appearance at the masked pixels. The gradient is taken by central
+    differences of ``A0`` extended beyond the mask (:func:`extend_image`).
+    returns : SD (m, n_params) float64 and the gradient (m, 2) float64 (d/dx, d/dy)
+    """
+    img = extend_image(base.to_image(np.asarray(A0, dtype=_F32)), base.mask)
+    gy, gx = np.gradient(img.astype(np.float64))
+    grad = np.stack([base.from_image(gx), base.from_image(gy)], 1)
+    dW_dp = warp_jacobian(base, basis)
+    SD = np.einsum("md,mpd->mp", grad, dW_dp)
+    return SD, grad
+
+
+@dataclass
+class WarpComposer:
+    """Vectorised composition of a piecewise-affine warp with an inverted increment.
+
+    The new warp's vertex ``i`` is ``W(b_i - d_i; p)``: the base vertex ``b_i`` moved by the
+    inverted increment (to first order ``W(x; dp)^-1`` moves it by ``-d_i``) and sent
+    through the current warp (Matthews & Baker sec. 4.1.4). The current warp is piecewise
+    affine, so the result depends on the triangle used; Matthews & Baker average the
+    affine maps of all triangles holding the vertex (``method="average"``). That average
+    is poor where a vertex's triangles map very differently: the inner-lip triangles are
+    slivers in the mean shape (a closed mouth) and become large when the mouth opens, so
+    their stretch dominates the average, the composed shape leaves the model, and the fit
+    can drift. ``method="containing"`` (the default) evaluates the warp exactly: it uses the
+    triangle that contains ``b_i - d_i`` (the one where its barycentric coordinates are
+    most inside, which extrapolates sensibly off the mesh boundary). For an affine current
+    warp both are the same and exact.
+
+    For a triangle ``t`` holding vertex ``i`` at corner ``c``, the barycentric coordinates
+    of ``b_i - d_i`` are ``e_c - G_t d_i`` with ``G_t`` (3, 2) the constant derivative of the
+    base triangle's barycentric coordinates, so every vertex-triangle pair is one small
+    batched product, without a Python loop.
+
+    Attributes
+    ----------
+    triangles : (T, 3) int
+    G : (T, 3, 2) float64, d bary / d base position per triangle
+    average : (n_points, T) float64, row i averages over vertex i's triangles
+    ring_tri, ring_corner : (n_points, D) int, each vertex's triangles (padded) and its
+        corner in them; ring_valid (n_points, D) bool marks the real entries
+    """
+
+    triangles: np.ndarray
+    G: np.ndarray
+    average: np.ndarray
+    ring_tri: np.ndarray
+    ring_corner: np.ndarray
+    ring_valid: np.ndarray
+    method: str = "containing"
+
+    @classmethod
+    def build(
+        cls, base_points: np.ndarray, triangles: np.ndarray, method: str = "containing"
+    ) -> WarpComposer:
+        if method not in ("containing", "average"):
+            raise ValueError(f"unknown composition method {method!r}")
+        b = np.asarray(base_points, dtype=np.float64)
+        tri = np.asarray(triangles, dtype=np.intp)
+        T, n = len(tri), len(b)
+        M = np.ones((T, 3, 3))
+        M[:, :2, :] = b[tri].transpose(0, 2, 1)  # columns are the vertices, homogeneous
+        G = np.linalg.inv(M)[:, :, :2]
+        avg = np.zeros((n, T))
+        for k in range(3):
+            avg[tri[:, k], np.arange(T)] = 1.0
+        deg = avg.sum(1).astype(int)
+        lonely = deg == 0  # points outside the mesh: use the mean of all triangles
+        avg[lonely] = 1.0
+        avg /= avg.sum(1, keepdims=True)
+        D = max(1, int(deg.max(initial=1)))
+        ring_tri = np.zeros((n, D), np.intp)
+        ring_corner = np.zeros((n, D), np.intp)
+        ring_valid = np.zeros((n, D), bool)
+        fill = np.zeros(n, int)
+        for t in range(T):
+            for c in range(3):
+                i = tri[t, c]
+                ring_tri[i, fill[i]], ring_corner[i, fill[i]] = t, c
+                ring_valid[i, fill[i]] = True
+                fill[i] += 1
+        return cls(tri, G, avg, ring_tri, ring_corner, ring_valid, method)
+
+    def __post_init__(self) -> None:
+        n, D = self.ring_tri.shape
+        G = self.G[self.ring_tri]  # (n, D, 3, 2)
+        self._Gx = np.ascontiguousarray(G[..., 0])
+        self._Gy = np.ascontiguousarray(G[..., 1])
+        onehot = np.zeros((n, D, 3))
+        onehot[np.arange(n)[:, None], np.arange(D)[None], self.ring_corner] = 1.0
+        onehot[~self.ring_valid] = -1e30  # padding never wins the "most inside" vote
+        self._onehot = onehot
+        self._ring_vertices = self.triangles[self.ring_tri]  # (n, D, 3)
+        self._lonely = ~self.ring_valid.any(1)
+        self._any_lonely = bool(self._lonely.any())
+        self._rows = np.arange(n)
+
+    def jacobians(self, points: np.ndarray) -> np.ndarray:
+        """(n_points, 2, 2) the averaged linear part of the warp at each vertex."""
+        X = points[self.triangles]  # (T, 3, 2)
+        J = np.matmul(X.transpose(0, 2, 1), self.G)  # (T, 2, 2)
+        return (self.average @ J.reshape(len(J), 4)).reshape(-1, 2, 2)
+
+    def compose_inverse(self, points: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """The vertices of ``W(x; p) o W(x; dp)^-1``.
+
+        points : (n, 2) current shape (the warp's image vertices)
+        delta : (n, 2) base-frame vertex displacements of the increment ``W(x; dp)``
+        """
+        delta = np.asarray(delta, dtype=np.float64)
+        if self.method == "average":
+            return points - np.einsum("nij,nj->ni", self.jacobians(points), delta)
+        # barycentric coordinates of b_i - d_i in each of vertex i's triangles: (n, D, 3)
+        beta = self._onehot - self._Gx * delta[:, 0, None, None]
+        beta -= self._Gy * delta[:, 1, None, None]
+        inside = np.minimum(np.minimum(beta[..., 0], beta[..., 1]), beta[..., 2])
+        best = inside.argmax(1)
+        b = beta[self._rows, best]  # (n, 3)
+        corners = points[self._ring_vertices[self._rows, best]]  # (n, 3, 2)
+        out = np.einsum("nk,nkd->nd", b, corners)
+        if self._any_lonely:
+            J = self.jacobians(points)[self._lonely]
+            out[self._lonely] = points[self._lonely] - np.einsum(
+                "nij,nj->ni", J, delta[self._lonely]
+            )
+        return out
+
+    def compose(self, points: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """The vertices of ``W(x; p) o W(x; dp)`` (to first order in dp, as above)."""
+        return self.compose_inverse(points, -np.asarray(delta))
+
+
+# ------------------------------------------------------------------ one level
+
+
+class ProjectOutLevel:
+    """The project-out inverse compositional algorithm at one resolution.
+
+    Everything constant is computed here once; :meth:`run` does the iterations.
+
+    Attributes (paper notation)
+    ---------------------------
+    A0 : (m,) float32 mean grey appearance at the level's masked base-frame pixels
+    basis : (4 + k, n_points, 2) the orthonormal vertex basis [similarity; shape modes]
+    dW_dp : (m, 4 + k, 2) warp Jacobian
+    SD : (m, 4 + k) float64 steepest-descent images, appearance projected out
+    H, H_inv : (4 + k, 4 + k) Gauss-Newton Hessian and its inverse
+    R : (4 + k, m) float32, ``H_inv SD^T``
+    Q : (k_a + 2, m) float32 orthonormal appearance basis projected out (the model's
+        modes, then ``A0`` and a constant image for gain and bias)
+
+    Shapes inside the iterations are flat vectors ``v`` (2n,) in level-image pixels, and
+    the state is ``(p, q)``: ``p`` (k,) shape parameters in model-frame units (not sd),
+    ``q`` the similarity from the model frame to the level image. Both the vertices and the
+    per-pixel sampling positions of ``N(s0 + S p; q)`` are one product of the vector
+    ``w = [1 + a, b, (1 + a) p, b p, tx, ty]`` with a constant matrix (a rotation of a
+    linear shape is linear in ``(1 + a) * shape`` and ``b * rotated shape``).
+    """
+
+    def __init__(
+        self,
+        model: AAM,
+        level: FitLevel,
+        clamp_sd: float | None = 3.5,
+        update: str = "containing",
+    ):
+        if update not in ("containing", "average", "parameters"):
+            raise ValueError(f"unknown warp update {update!r}")
+        self.update = update
+        self.face_size = float(level.face_size)
+        self.clamp_sd = clamp_sd
+        base = level.base
+        self.base = base
+        app = level.appearance
+        self.app_sd = app.sd.astype(np.float64)
+        shape = model.shape
+        n = shape.n_points
+        m = base.n_pixels
+        self.n_points = n
+        s0 = shape.mean.astype(np.float64)
+        self.s0 = s0 - s0.mean(0)  # centred model-frame mean (n, 2)
+        S = shape.components.astype(np.float64)  # (k, 2n) orthonormal
+        self.S = S
+        self.sd = shape.sd.astype(np.float64)
+        self.k = len(S)
+
+        # ---- the increment's orthonormal vertex basis (paper sec. 4.2, eq. 42)
+        sim = shape.similarity_basis()
+        self.basis = np.concatenate([sim, S]).reshape(-1, n, 2)
+        self.n_params = len(self.basis)
+        self._basis_flat = self.basis.reshape(self.n_params, 2 * n)
+
+        # ---- template, its gradient, the Jacobian, steepest descent, project-out
+        A0 = app.mean.reshape(-1).astype(np.float64)
+        self.A0 = A0.astype(_F32)
+        SD, self.grad = steepest_descent_images(base, A0, self.basis)
+        self.dW_dp = warp_jacobian(base, self.basis)
+        A = app.basis()
+        extra = orthonormalise(np.stack([A0, np.ones_like(A0)]), against=A)
+        Q = np.concatenate([A, extra]) if len(A) else extra
+        self.Q = Q.astype(_F32)
+        self.SD_raw = SD
+        self.SD = SD - Q.T @ (Q @ SD)
+        self.H = self.SD.T @ self.SD
+        self.H_inv = np.linalg.inv(self.H)
+        self.R = (self.H_inv @ self.SD.T).astype(_F32)  # (P, m)
+        # the same for the similarity alone (first iterations from a rough start)
+        SD_q = self.SD[:, :4]
+        R_q = np.zeros_like(self.R)
+        R_q[:4] = np.linalg.solve(SD_q.T @ SD_q, SD_q.T)
+        self.R_pose = R_q
+        self._A_rows = A.astype(_F32)  # the model's appearance modes only
+
+        # ---- linear maps of the state (see the class docstring)
+        def rot90(rows: np.ndarray) -> np.ndarray:  # (x, y) -> (-y, x) per point
+            r = rows.reshape(len(rows), -1, 2)
+            return np.stack([-r[..., 1], r[..., 0]], -1).reshape(len(rows), -1)
+
+        s0f = self.s0.reshape(1, -1)
+        ex = np.tile([1.0, 0.0], n)[None]
+        ey = np.tile([0.0, 1.0], n)[None]
+        den = float(np.sum(self.s0**2))
+        # v -> [1 + a, b, tx, ty, S v, rot90(S) v]  (least-squares similarity, closed form)
+        self._M_proj = np.concatenate([s0f / den, rot90(s0f) / den, ex / n, ey / n, S, rot90(S)])
+        # w -> v
+        self._M_points = np.concatenate([s0f, rot90(s0f), S, rot90(S), ex, ey])
+        # w -> per-pixel sampling positions (2, m): barycentric interpolation of the above
+        W = np.zeros((m, n))
+        rows = np.repeat(np.arange(m), 3)
+        np.add.at(W, (rows, base.pixel_vertices.reshape(-1)), base.bary.reshape(-1))
+        Mp = self._M_points.reshape(len(self._M_points), n, 2)
+        self._M_pixels = np.einsum("mn,rnd->rdm", W, Mp).reshape(len(Mp), 2 * m).astype(_F32)
+        # v -> the averaged 2x2 warp Jacobian at each vertex, for the composition
+        self.composer = WarpComposer.build(
+            base.base_points,
+            model.template.triangles,
+            "average" if update == "average" else "containing",
+        )
+        # base-frame similarity increments in model-frame terms (for update="parameters")
+        bp = base.base_points - base.base_points.mean(0)
+        self.model_scale = float(np.sum(bp * self.s0) / den)  # base = scale * model + c
+        self._sim_norm = float(np.sqrt(den)) * self.model_scale
+        self._sqrt_n = float(np.sqrt(n))
+        self._w = np.zeros(len(self._M_points))
+
+        # ---- residual statistics of the training data (in-sample, from the PCA): the
+        # variance the appearance model leaves out, and the appearance's own contrast
+        n_train = max(2, len(model.training_shape_params))
+        segs = app.segments
+        left = sum(max(sg.pca.total_variance - float(sg.pca.variances.sum()), 0.0) for sg in segs)
+        total = sum(sg.pca.total_variance for sg in segs)
+        self.train_rms = float(np.sqrt(left * (n_train - 1) / n_train / m))
+        contrast = float(np.sqrt(np.var(A0) + total * (n_train - 1) / n_train / m))
+        self.train_relative = self.train_rms / max(contrast, 1e-12)
+
+        # ---- work buffers (no allocation per iteration for the m-sized arrays)
+        self._maps = np.empty((2, m), _F32)
+        self._mx, self._my = self._maps[0:1], self._maps[1:2]
+        self._warped = np.empty((1, m), _F32)
+        self._err = np.empty(m, _F32)
+
+    # ---------------------------------------------------------------- model <-> shape
+    def _state(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project a flat shape (2n,) onto the model: ``(p, q)`` (p clamped)."""
+        y = self._M_proj @ v
+        ca, cb = y[0], y[1]
+        q = np.array([ca - 1.0, cb, y[2], y[3]])
+        k = self.k
+        p = (ca * y[4 : 4 + k] + cb * y[4 + k :]) / (ca * ca + cb * cb)
+        if self.clamp_sd is not None and k:
+            lim = self.clamp_sd * self.sd
+            np.clip(p, -lim, lim, out=p)
+        return p, q
+
+    def _weights(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        w, k = self._w, self.k
+        ca, cb = 1.0 + q[0], q[1]
+        w[0], w[1] = ca, cb
+        np.multiply(p, ca, out=w[2 : 2 + k])
+        np.multiply(p, cb, out=w[2 + k : 2 + 2 * k])
+        w[-2], w[-1] = q[2], q[3]
+        return w
+
+    def params_from_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project (n, 2) points onto the model: (p in model-frame units (k,), q (4,)).
+
+        Similarity by least squares (the closed form of ``fit_similarity`` for the
+        centred mean), expression by projection of the pose-normalised shape, clamped to
+        +-clamp_sd standard deviations.
+        """
+        return self._state(np.asarray(points, dtype=np.float64).reshape(-1))
+
+    def points_from_params(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(n, 2) the shape ``N(s0 + S p; q)``."""
+        return (self._weights(p, q) @ self._M_points).reshape(-1, 2)
+
+    # ---------------------------------------------------------------- iterations
+    def warp(self, image: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Sample the level image at the masked base-frame pixels for (p, q): (m,) float32.
+
+        Equivalent to ``base.warp(image, points_from_params(p, q))`` (bilinear, border 0),
+        with the per-pixel positions from one precomputed product instead of a gather.
+        """
+        w = self._weights(p, q).astype(_F32)
+        np.dot(w, self._M_pixels, out=self._maps.reshape(-1))
+        cv2.remap(
+            image,
+            self._mx,
+            self._my,
+            cv2.INTER_LINEAR,
+            dst=self._warped,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
+        )
+        return self._warped.reshape(-1)
+
+    def run(
+        self,
+        image: np.ndarray,
+        points: np.ndarray,
+        n_iterations: int,
+        tol: float = 0.0,
+        pose_iterations: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, LevelInfo]:
+        """Fit the level image (float32 grey) from ``points`` (level-image coordinates).
+
+        ``tol`` is the update size (RMS over points, level-image pixels) below which the
+        iterations stop; the first ``pose_iterations`` (part of ``n_iterations``) update
+        the similarity only, which keeps the expression from absorbing a misplaced start.
+        Returns (points, p in model-frame units, q, info).
+
+        Per iteration (paper Fig. 10): warp ``I(W(x; p))``, error ``I(W) - A0``,
+        ``dp = R e``, vertices of ``W(x; p) o W(x; dp)^-1``, back onto the model.
+        """
+        n = self.n_points
+        p, q = self._state(np.asarray(points, dtype=np.float64).reshape(-1))
+        v = self._weights(p, q) @ self._M_points
+        err = self._err
+        it, upd, converged = 0, np.inf, False
+        while it < n_iterations:
+            it += 1
+            np.subtract(self.warp(image, p, q), self.A0, out=err)
+            R = self.R_pose if it <= pose_iterations else self.R
+            dp = (R @ err).astype(np.float64)
+            if self.update == "parameters":
+                p, q = self._update_parameters(p, q, dp)
+            else:
+                delta = (dp @ self._basis_flat).reshape(n, 2)
+                composed = self.composer.compose_inverse(v.reshape(n, 2), delta).reshape(-1)
+                p, q = self._state(composed)
+            new = self._weights(p, q) @ self._M_points
+            d = new - v
+            upd = float(np.sqrt((d @ d) / n))
+            v = new
+            if upd < tol and it > pose_iterations:
+                converged = True
+                break
+        residual = self.residual(err) if n_iterations > 0 else float("nan")
+        info = LevelInfo(self.face_size, it if n_iterations > 0 else 0, residual, upd, converged)
+        return v.reshape(n, 2), p, q, info
+
+    def _update_parameters(
+        self, p: np.ndarray, q: np.ndarray, dp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``N(q) o N(dq)^-1`` exactly for the similarity, ``p - dp_s`` for the shape (the
+        first-order composition of the shape warps, M&B sec. 4.1.4, and menpofit's)."""
+        sc = self._sim_norm
+        z_inc = complex(1.0 + dp[0] / sc, dp[1] / sc)
+        t_inc = complex(dp[2], dp[3]) / (self._sqrt_n * self.model_scale)
+        z_inv = 1.0 / z_inc
+        t_inv = -z_inv * t_inc
+        z_q = complex(1.0 + q[0], q[1])
+        z = z_q * z_inv
+        t = z_q * t_inv + complex(q[2], q[3])
+        q = np.array([z.real - 1.0, z.imag, t.real, t.imag])
+        p = p - dp[4:] / self.model_scale
+        if self.clamp_sd is not None and self.k:
+            lim = self.clamp_sd * self.sd
+            np.clip(p, -lim, lim, out=p)
+        return p, q
+
+    def residual(self, err: np.ndarray) -> float:
+        """RMS of the error image with the appearance subspace projected out."""
+        c = self.Q @ err
+        e2 = float(err @ err) - float(c @ c)
+        return float(np.sqrt(max(e2, 0.0) / len(err)))
+
+    def contrast(self, err: np.ndarray) -> float:
+        """RMS about its mean of the warped image ``A0 + err``."""
+        w = err + self.A0
+        w -= w.mean()
+        return float(np.sqrt(float(w @ w) / len(w)))
+
+    def appearance_params(self, err: np.ndarray) -> np.ndarray:
+        """Grey appearance parameters (sd) of ``A0 + err``."""
+        if not len(self._A_rows):
+            return np.zeros(0)
+        return (self._A_rows @ err).astype(np.float64) / self.app_sd
+
+
+# ------------------------------------------------------------------ multi-resolution
+
+
+class ProjectOutFitter:
+    """Coarse-to-fine project-out inverse compositional fitter over a model's fit levels.
+
+    Parameters
+    ----------
+    model : AAM
+    n_iterations : iterations per level, an int for every level or one per level (coarse
+        to fine); the defaults suit fitting from a rough start (a detector box)
+    levels : indices into ``model.fit_levels`` to use (coarse to fine); all by default
+    tol : stop a level when its update (RMS over points) is below this many of the level's
+        pixels (a level's pixels are its base frame's, about the level image's)
+    pose_iterations : the first iterations at the coarsest level that update only the
+        similarity (pose), so that a start from a detector box or a perturbed shape does
+        not drive the expression parameters to their limits; 0 while tracking
+    clamp_sd : clamp shape parameters to +-clamp_sd standard deviations (None: no clamp)
+
+    The fitter is cheap to call and not thread-safe (it keeps work buffers); make one per
+    thread.
+    """
+
+    def __init__(
+        self,
+        model: AAM,
+        n_iterations: int | Sequence[int] = 30,
+        levels: Sequence[int] | None = None,
+        tol: float = 0.01,
+        clamp_sd: float | None = 3.5,
+        pose_iterations: int = 5,
+    ):
+        if not model.fit_levels:
+            raise ValueError("the model has no fit levels")
+        idx = list(range(len(model.fit_levels))) if levels is None else list(levels)
+        self.model = model
+        self.level_indices = idx
+        self.levels = [ProjectOutLevel(model, model.fit_levels[i], clamp_sd) for i in idx]
+        self.n_iterations = self._iterations(n_iterations)
+        self.tol = float(tol)
+        self.pose_iterations = int(pose_iterations)
+        self.shape = model.shape
+
+    def _iterations(self, n: int | Sequence[int]) -> tuple[int, ...]:
+        if isinstance(n, int | np.integer):
+            return (int(n),) * len(self.levels)
+        n = tuple(int(v) for v in n)
+        if len(n) != len(self.levels):
+            raise ValueError(f"n_iterations needs {len(self.levels)} values, got {len(n)}")
+        return n
+
+    @property
+    def residual_stats(self) -> list[dict[str, float]]:
+        """Per level: the face size, the training data's RMS residual and relative
+        residual (in-sample estimates from the variance the appearance model leaves out;
+        residuals on new frames of the same person are typically 2-4 times larger)."""
+        return [
+            {
+                "face_size": lv.face_size,
+                "train_rms": lv.train_rms,
+                "train_relative": lv.train_relative,
+            }
+            for lv in self.levels
+        ]
+
+    def fit(
+        self,
+        image: np.ndarray,
+        initial_points: np.ndarray,
+        n_iterations: int | Sequence[int] | None = None,
+        tol: float | None = None,
+        pose_iterations: int | None = None,
+    ) -> FitResult:
+        """Fit the model to ``image`` from ``initial_points``.
+
+        image : (h, w) grey (uint8, or float32 in [0, 1]) or (h, w, 3) uint8 RGB
+        initial_points : (n_points, 2) float64, image pixels
+        n_iterations, tol, pose_iterations : override the fitter's settings for this call
+        """
+        iters = self.n_iterations if n_iterations is None else self._iterations(n_iterations)
+        tol = self.tol if tol is None else float(tol)
+        n_pose = self.pose_iterations if pose_iterations is None else int(pose_iterations)
+        pts = np.asarray(initial_points, dtype=np.float64)
+        if pts.shape != (self.shape.n_points, 2):
+            raise ValueError(f"initial_points must be ({self.shape.n_points}, 2), got {pts.shape}")
+        img = np.asarray(image)
+        crop, origin = _face_crop(img, pts)
+        if crop is None:
+            return self._failed(pts)
+        pts = pts - origin
+        infos: list[LevelInfo] = []
+        total = 0
+        lv = self.levels[-1]
+        for lv, n_it in zip(self.levels, iters):
+            small, f = level_image(crop, face_size(pts), lv.face_size)
+            if small.shape[0] < 2 or small.shape[1] < 2:
+                return self._failed(pts + origin)
+            pl = scale_points(pts, f)
+            pl, p, q, info = lv.run(small, pl, n_it, tol, n_pose if lv is self.levels[0] else 0)
+            info.update_px /= f
+            pts = pl if f == 1.0 else (pl + 0.5) / f - 0.5
+            infos.append(info)
+            total += info.iterations
+        # the error image at the returned shape (one more warp at the finest level)
+        err = lv._err
+        np.subtract(lv.warp(small, p, q), lv.A0, out=err)
+        residual = lv.residual(err)
+        pts = pts + origin
+        shape_params, pose = self.shape.project(pts)
+        last = infos[-1]
+        return FitResult(
+            points=pts,
+            shape_params=shape_params,
+            pose=pose,
+            iterations=total,
+            residual=residual,
+            relative_residual=residual / max(lv.contrast(err), 1e-12),
+            converged=last.converged,
+            appearance_params=lv.appearance_params(err),
+            levels=infos,
+        )
+
+    def _failed(self, pts: np.ndarray) -> FitResult:
+        shape_params, pose = self.shape.project(pts)
+        return FitResult(pts.copy(), shape_params, pose, 0, float("inf"), float("inf"), False)
+
+
+def _face_crop(image: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """The grey float32 square around ``pts`` the fit can reach, and its origin (x, y).
+
+    Only this region is converted and anti-aliased: a margin of a quarter of the face size
+    round the shape's bounding box (a fit moves far less within one image). The region is square so
+    that :func:`level_image`'s one scale factor is exact in x and y (for a w x h image it
+    resizes to round(w f) x round(h f), whose two true factors differ by up to 0.5 / h f;
+    at a 64 px level that is a few tenths of a pixel of systematic error across the face).
+    Parts of the square beyond the image are 0, the value the warp samples outside an
+    image anyway.
+    """
+    h, w = image.shape[:2]
+    fs = face_size(pts)
+    if not np.isfinite(fs) or fs <= 0:
+        return None, np.zeros(2)
+    lo, hi = pts.min(0), pts.max(0)
+    side = int(np.ceil(float((hi - lo).max()) + 0.5 * fs + 8.0))
+    x0, y0 = (np.floor((lo + hi) / 2 - side / 2)).astype(int)
+    x1, y1 = x0 + side, y0 + side
+    cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+        return None, np.zeros(2)
+    sub = image[cy0:cy1, cx0:cx1]
+    if sub.ndim == 3:
+        grey = to_grey(sub)
+    elif sub.dtype == np.uint8:
+        grey = np.multiply(sub, _F32(1.0 / 255.0), dtype=_F32)
+    else:
+        grey = np.ascontiguousarray(sub, dtype=_F32)
+    if grey.shape != (side, side):
+        full = np.zeros((side, side), _F32)
+        full[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = grey
+        grey = full
+    return grey, np.array([x0, y0], dtype=np.float64)

@@ -1,0 +1,290 @@
+"""Project-out inverse compositional fitting on synthetic faces with known shapes."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from studio.core.builder import build_aam
+from studio.core.detect import ModelSearch, detect_faces, initial_shape_from_box
+from studio.core.fitter import (
+    ProjectOutFitter,
+    WarpComposer,
+    extend_image,
+    steepest_descent_images,
+    warp_jacobian,
+)
+from studio.core.model import level_image, scale_points, to_grey
+from studio.core.shape import apply_similarity, similarity_from_pose
+from studio.core.synthetic import make_training_set
+from studio.core.template import face_size
+from studio.core.warp import BaseFrame, barycentric
+
+# Square images: the builder's level_image resizes a w x h image to round(w f) x round(h f),
+# whose x and y factors differ slightly unless w == h (reported; the fitter crops squares).
+SHAPE = (320, 320)
+
+
+@pytest.fixture(scope="module")
+def synth():
+    images, shapes, params, face = make_training_set(20, seed=0, image_shape=SHAPE)
+    model = build_aam(images, shapes, face.template)
+    return model, face
+
+
+def _folded(model, pts):
+    """Does the mesh fold over (a triangle flipped relative to the mean shape)?"""
+    t = model.template.triangles
+
+    def area(p):
+        a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+        return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+
+    return bool(np.any(np.sign(area(pts)) != np.sign(area(model.shape.mean))))
+
+
+def _test_faces(model, face, n, seed):
+    """n new faces with known shapes inside the model's range (|p| < 2.5 sd) whose mesh
+    does not fold (the synthetic modes can push the lower lip through the jaw line, which
+    no piecewise-affine warp of the model can represent)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        p = rng.normal(0, 0.6, len(face.mode_names))
+        p[0] = abs(p[0])
+        scale = 160 * (1 + 0.05 * rng.normal())
+        centre = (160 + 6 * rng.normal(), 160 + 6 * rng.normal())
+        pts = face.shape(p, scale, 3 * rng.normal(), centre)
+        if np.abs(model.shape.project(pts)[0]).max() > 2.5 or _folded(model, pts):
+            continue
+        out.append((face.render(pts, SHAPE), pts))
+    return out
+
+
+def _perturb(rng, pts):
+    """5% of the face size in translation and in scale, 5 degrees of rotation."""
+    fs, c = face_size(pts), pts.mean(0)
+    ang = np.radians(5.0 * rng.choice([-1, 1]))
+    sc = 1 + 0.05 * rng.choice([-1, 1])
+    d = rng.normal(size=2)
+    d *= 0.05 * fs / np.linalg.norm(d)
+    R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    return (pts - c) @ R.T * sc + c + d
+
+
+def test_recovers_shape_from_perturbed_start(synth):
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    rng = np.random.default_rng(1)
+    errors = []
+    for img, true in _test_faces(model, face, 40, seed=7):
+        start = _perturb(rng, true)
+        assert np.linalg.norm(start - true, axis=1).mean() > 5.0  # a real perturbation
+        r = fitter.fit(img, start)
+        errors.append(np.linalg.norm(r.points - true, axis=1).mean())
+    errors = np.asarray(errors)
+    assert (errors < 0.5).mean() >= 0.95, np.round(np.sort(errors), 2)
+    assert np.median(errors) < 0.2
+
+
+def test_result_is_consistent_plain_data(synth):
+    model, face = synth
+    fitter = ProjectOutFitter(model, n_iterations=(20, 20))
+    ((img, true),) = _test_faces(model, face, 1, seed=3)
+    r = fitter.fit(img, true + [3.0, -2.0])
+    assert r.points.shape == (68, 2) and r.pose.shape == (4,)
+    assert r.shape_params.shape == (model.n_shape_modes,)
+    # points, pose and shape parameters describe the same shape
+    np.testing.assert_allclose(model.shape_instance(r.shape_params, r.pose), r.points, atol=1e-6)
+    assert r.iterations == sum(lv.iterations for lv in r.levels)
+    assert [lv.face_size for lv in r.levels] == [32.0, 64.0]
+    assert r.converged and r.levels[-1].update_px < 0.05
+    assert 0 < r.residual < 0.05 and 0 < r.relative_residual < 0.3
+    assert r.appearance_params.shape == (model.fit_levels[-1].appearance.n_modes,)
+    # grey and RGB input agree
+    r2 = fitter.fit(to_grey(img), true + [3.0, -2.0])
+    np.testing.assert_allclose(r2.points, r.points, atol=1e-3)
+
+
+def test_no_face_has_high_relative_residual(synth):
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.normal(0.5, 0.2, SHAPE).astype(np.float32), (0, 0), 2)
+    flat = np.full(SHAPE, 0.3, np.float32) + rng.normal(0, 0.01, SHAPE).astype(np.float32)
+    start = face.shape(None, 160, 0, (160, 160))
+    for img in (noise, flat):
+        r = fitter.fit(np.clip(img, 0, 1), start)
+        assert r.relative_residual > 0.6
+
+
+def test_level_warp_matches_base_frame_warp(synth):
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    ((img, true),) = _test_faces(model, face, 1, seed=5)
+    grey = to_grey(img)
+    for lv in fitter.levels:
+        small, f = level_image(grey, face_size(true), lv.face_size)
+        pts = scale_points(true, f)
+        p, q = lv.params_from_points(pts)
+        proj = lv.points_from_params(p, q)
+        # the level's projection is the shape model's (p in model units vs sd)
+        sp, sq = model.shape.project(pts)
+        np.testing.assert_allclose(p / lv.sd, sp, atol=1e-8)
+        np.testing.assert_allclose(proj, model.shape.instance(sp, sq), atol=1e-8)
+        np.testing.assert_allclose(lv.warp(small, p, q), lv.base.warp(small, proj), atol=1e-4)
+
+
+def test_extend_image_fills_from_nearest_inside():
+    img = np.zeros((5, 6), np.float32)
+    mask = np.zeros((5, 6), bool)
+    mask[1:4, 2:4] = True
+    img[1:4, 2] = [1, 2, 3]
+    img[1:4, 3] = [4, 5, 6]
+    ext = extend_image(img, mask)
+    np.testing.assert_array_equal(ext[mask], img[mask])
+    assert ext[2, 0] == 2 and ext[2, 5] == 5 and ext[0, 2] == 1 and ext[4, 3] == 6
+
+
+def _smooth(xy):
+    x, y = xy[..., 0], xy[..., 1]
+    return np.sin(0.21 * x + 0.3) * np.cos(0.17 * y - 0.4) + 0.01 * x
+
+
+def test_steepest_descent_matches_finite_differences(synth):
+    """SD_j(x) = d/dt A0(W(x; t e_j)) at t = 0, with the warp evaluated exactly (the
+    displaced mesh's piecewise-affine map) and A0 a smooth known function."""
+    model, _ = synth
+    fitter = ProjectOutFitter(model)
+    lv = fitter.levels[-1]
+    base = lv.base
+    xy = base.pixels[:, ::-1].astype(np.float64)  # (x, y) of the masked pixels
+    A0 = _smooth(xy)
+    SD, grad = steepest_descent_images(base, A0, lv.basis)
+    interior = cv2.erode(base.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    inner = base.from_image(interior)
+    eps = 1e-4
+    for j in range(lv.n_params):
+        # the displaced mesh's warp (BaseFrame.sample_coords in float64: it rounds to f32)
+        Pp = (base.base_points + eps * lv.basis[j])[base.pixel_vertices]
+        Pm = (base.base_points - eps * lv.basis[j])[base.pixel_vertices]
+        plus = np.einsum("mk,mkd->md", base.bary, Pp)
+        minus = np.einsum("mk,mkd->md", base.bary, Pm)
+        fd = (_smooth(plus) - _smooth(minus)) / (2 * eps)
+        # central-difference gradient of a smooth image: a few % error at most
+        err = np.abs(SD[inner, j] - fd[inner]).max() / np.abs(fd[inner]).max()
+        assert err < 0.03, (j, err)
+    # project-out: SD is orthogonal to the appearance basis (incl. gain and bias), and R
+    # is its left inverse
+    assert np.abs(lv.Q.astype(np.float64) @ lv.SD).max() < 1e-3 * np.abs(lv.SD).max()
+    np.testing.assert_allclose(lv.R @ lv.SD, np.eye(lv.n_params), atol=1e-3)
+    np.testing.assert_allclose(lv.H, lv.SD.T @ lv.SD)
+
+
+def test_warp_jacobian_is_barycentric_interpolation():
+    pts = np.array([[1.0, 1.0], [9.0, 1.0], [1.0, 9.0], [9.0, 9.0]])
+    base = BaseFrame.build(pts, np.array([[0, 1, 2], [1, 3, 2]]), (11, 11))
+    rng = np.random.default_rng(0)
+    basis = rng.normal(size=(3, 4, 2))
+    J = warp_jacobian(base, basis)
+    for j in range(3):
+        moved = base.sample_coords(pts + basis[j]).astype(np.float64)
+        still = base.sample_coords(pts).astype(np.float64)
+        np.testing.assert_allclose(J[:, j], moved - still, atol=1e-4)  # the warp is linear
+
+
+def test_projected_out_error_is_linear_in_small_updates(synth):
+    """The IC linearisation: for an image equal to A0 seen through W(x; dp), the
+    fitter's first step recovers dp (project-out Jacobian vs the real warp)."""
+    model, _ = synth
+    fitter = ProjectOutFitter(model)
+    lv = fitter.levels[-1]
+    base = lv.base
+    A0img = cv2.GaussianBlur(extend_image(base.to_image(lv.A0), base.mask), (0, 0), 1.0)
+    A0 = base.from_image(A0img).astype(np.float64)
+    SD, _ = steepest_descent_images(base, A0, lv.basis)
+    Q = lv.Q.astype(np.float64)
+    SDp = SD - Q.T @ (Q @ SD)
+    R = np.linalg.solve(SDp.T @ SDp, SDp.T)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        dp = rng.normal(0, 0.05, lv.n_params)
+        moved = base.base_points + np.tensordot(dp, lv.basis, 1)
+        xy = base.sample_coords(moved)
+        warped = cv2.remap(A0img, xy[:, 0][None], xy[:, 1][None], cv2.INTER_LINEAR).ravel()
+        est = R @ (warped - A0)
+        assert np.linalg.norm(est - dp) < 0.15 * np.linalg.norm(dp)
+
+
+def test_composition_with_inverse_increment():
+    rng = np.random.default_rng(0)
+    base_pts = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0], [5.0, 4.0]])
+    tri = np.array([[0, 1, 4], [1, 3, 4], [3, 2, 4], [2, 0, 4]])
+    comp = WarpComposer.build(base_pts, tri)
+    # an affine current warp: the composition is exact, s - A d
+    A = np.array([[1.3, 0.2], [-0.1, 0.9]])
+    s = base_pts @ A.T + [3.0, -1.0]
+    d = rng.normal(0, 0.3, base_pts.shape)
+    np.testing.assert_allclose(comp.compose_inverse(s, d), s - d @ A.T, atol=1e-12)
+    # W(x; dp) o W(x; dp)^-1 = identity to second order in dp
+    errs = []
+    for scale in (0.2, 0.1):
+        dd = d * scale / 0.3
+        warp_dp = base_pts + dd  # the increment's own vertices
+        errs.append(np.abs(comp.compose_inverse(warp_dp, dd) - base_pts).max())
+    assert errs[0] < 0.05 and errs[1] < errs[0] / 3.0  # quadratic
+    # a piecewise (non-affine) warp, "containing": each vertex is the current warp
+    # evaluated exactly at b_i - d_i (the triangle that holds that point)
+    s = base_pts + rng.normal(0, 1.0, base_pts.shape)
+    d = np.array([[0.1, 0.2], [-0.2, 0.1], [0.3, -0.1], [-0.1, -0.3], [0.4, 0.3]])
+    got = comp.compose_inverse(s, d)
+    for i in range(len(base_pts)):
+        y = base_pts[i] - d[i]
+        best = max(tri, key=lambda t: barycentric(y[None], base_pts[t]).min())
+        bc = barycentric(y[None], base_pts[best])[0]
+        np.testing.assert_allclose(got[i], bc @ s[best], atol=1e-12)
+    # "average" (Matthews & Baker): the mean over the vertex's triangles of their maps
+    avg = WarpComposer.build(base_pts, tri, method="average").compose_inverse(s, d)
+    for i in range(len(base_pts)):
+        y = base_pts[i] - d[i]
+        ring = [t for t in tri if i in t]
+        want = np.mean([barycentric(y[None], base_pts[t])[0] @ s[t] for t in ring], 0)
+        np.testing.assert_allclose(avg[i], want, atol=1e-12)
+
+
+def test_fit_is_similarity_equivariant(synth):
+    """Fitting a rotated, scaled, shifted copy of an image gives the transformed shape."""
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    ((img, true),) = _test_faces(model, face, 1, seed=9)
+    q = similarity_from_pose(0.9, 8.0, 20.0, -10.0)
+    M = np.array([[1 + q[0], -q[1], q[2]], [q[1], 1 + q[0], q[3]]])
+    img2 = cv2.warpAffine(img, M, SHAPE[::-1], flags=cv2.INTER_LINEAR, borderValue=(40, 40, 40))
+    true2 = apply_similarity(q, true)
+    r = fitter.fit(img2, true2 + [2.0, 2.0])
+    assert np.linalg.norm(r.points - true2, axis=1).mean() < 0.6
+
+
+def test_model_search_detector_finds_synthetic_face(synth):
+    model, face = synth
+    ((img, true),) = _test_faces(model, face, 1, seed=11)
+    boxes = detect_faces(img, method="model", model=model)
+    assert boxes.shape == (1, 4)
+    start = initial_shape_from_box(model, boxes[0], method="model")
+    assert np.linalg.norm(start.mean(0) - true.mean(0)) < 0.1 * face_size(true)
+    assert abs(face_size(start) / face_size(true) - 1) < 0.15
+    r = ProjectOutFitter(model).fit(img, start)
+    assert np.linalg.norm(r.points - true, axis=1).mean() < 0.5
+    box, score = ModelSearch(model).search(img)
+    assert score > 0.6
+
+
+def test_initial_shape_from_box_uses_calibration(synth):
+    model, _ = synth
+    pts = initial_shape_from_box(model, (100, 50, 200, 200), method="haar")
+    from studio.core.detect import BOX_CALIBRATION
+
+    dx, dy, size = BOX_CALIBRATION["haar"]
+    np.testing.assert_allclose(pts.mean(0), [200 + dx * 200, 150 + dy * 200], atol=1e-9)
+    assert face_size(pts) == pytest.approx(size * 200)
