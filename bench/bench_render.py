@@ -196,6 +196,8 @@ def main(argv: list[str] | None = None) -> None:
             f"13.3 ms/frame), {100 * worst / 0.040:.0f}% of the live p95 budget (40 ms)"
         )
     ctx.release()
+    if hasattr(os, "getloadavg"):
+        print(f"\nload average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

@@ -17,8 +17,15 @@ Per frame, ``render_composited`` uploads the part of the frame under the face's 
 box into the colour target, uploads the vertex positions and boundary segments (a few KB),
 draws the mesh once (the feathering is computed per fragment from the boundary segments,
 the blending is fixed-function) and reads the bounding box back; the rest of the output is
-a copy of the input frame. Colour matching adds one mesh draw into a depth-only target that
-sums the band statistics with atomics, and a read of that small buffer (OpenGL 4.3).
+a copy of the input frame. Colour matching adds a second upload of that region (into a
+texture the statistics pass samples), one mesh draw into the depth buffer alone that sums
+the band statistics with integer atomics (OpenGL 4.3), and a read of that 16 KB buffer;
+the gain and offset are computed on the CPU (:func:`render_cpu.colour_transfer`, the
+oracle's own formula) and the composite draw reuses the resolved depths (depth test
+EQUAL). (Computing the gain on the GPU, to spare the CPU the wait, was tried: no faster
+on llvmpipe.)
+
+A context belongs to the thread that created it: make and use a renderer in one thread.
 
 The conventions (pixel centres at integers, top-left rule, lowest-numbered triangle wins,
 bilinear sampling with clamp-to-edge, feather = smoothstep of the distance to the mesh
@@ -143,9 +150,12 @@ class FaceDrawer:
             self.frame_tex.write(frame)                # (h, w, 3) uint8
             self.drawer.set_points(dst_points)
             self.drawer.draw_frame(fbo, self.frame_tex, flip_y=True)
+            gain, offset = (1, 1, 1), (0, 0, 0)
             stats = self.drawer.band_statistics(self.frame_tex, (w, h), band_px)  # optional
+            if stats is not None:
+                gain, offset = colour_transfer("meanstd", *stats)
             self.drawer.draw_face(fbo, (w, h), "composite", feather_px, gain, offset,
-                                  flip_y=True)
+                                  flip_y=True)            # depth "less" on the widget's buffer
     """
 
     def __init__(self, ctx: moderngl.Context):
