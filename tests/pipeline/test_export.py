@@ -282,3 +282,60 @@ def test_export_set_makes_every_condition_and_a_manifest(data):
         rec = json.loads(Path(e["record"]).read_text())
         assert rec["settings"]["manipulation"]["shape_gain"] == c.factors["shape_gain"]
         assert (rec["target_model"] is None) == (c.target is None)
+
+
+# ---------------------------------------------------------------------------- CLI
+def test_cli_options_make_the_settings():
+    import argparse
+
+    from studio.cli import export as cli
+
+    ap = argparse.ArgumentParser()
+    cli.add_export_arguments(ap)
+    args = ap.parse_args(
+        "v.mp4 -m A.npz --track t.csv -o o.mp4 --shape-gain 1.5 --appearance-gain 0.5 "
+        "--pose-gain 0 --target B.npz --transfer map --smooth 1.5,0.2 --delay 2 "
+        "--ramp 0,1,2,0.5 --background plain --background-colour 1,2,3 --renderer cpu".split()
+    )
+    s = cli.settings_from_args(args)
+    m = s.manipulation
+    assert (m.shape_gain, m.appearance_gain, m.pose_gain) == (1.5, 0.5, 0.0)
+    assert (m.transfer_target, m.transfer_mode, m.delay_frames) == ("B", "map", 2)
+    assert (m.smoothing.min_cutoff, m.smoothing.beta) == (1.5, 0.2)
+    assert (m.ramp.from_gain, m.ramp.to_gain, m.ramp.duration_s, m.ramp.start_s) == (
+        0.0,
+        1.0,
+        2.0,
+        0.5,
+    )
+    assert s.background == "plain" and s.background_colour == (1, 2, 3)
+    args = ap.parse_args("v.mp4 -m A.npz --track t.csv -o o.mp4 --transfer map".split())
+    with pytest.raises(E.ExportError, match="needs --target"):
+        cli.settings_from_args(args)
+
+
+def test_cli_export_runs(data, capsys):
+    from studio.cli import export as cli
+
+    d, _ = data
+    argv = [
+        "export",
+        str(d / "src.mp4"),
+        "-m",
+        str(d / "A.npz"),
+        "--track",
+        str(d / "track.npy"),
+        "-o",
+        str(d / "cli.mp4"),
+        "--shape-gain",
+        "0.5",
+        "--renderer",
+        "cpu",
+    ]
+    assert cli.main(argv) == 0
+    assert probe(d / "cli.mp4").n_frames == N
+    rec = json.loads((d / "cli.json").read_text())
+    assert rec["settings"]["manipulation"]["shape_gain"] == 0.5
+    assert "wrote" in capsys.readouterr().out
+    assert cli.main(argv[:-4] + ["--target", str(d / "missing.npz")]) == 2
+    assert "missing.npz" in capsys.readouterr().err

@@ -1,0 +1,266 @@
+"""``studio export`` and ``studio export-set``: stimulus export from the command line.
+
+Thin over :mod:`studio.pipeline.export`::
+
+    studio export clip.mp4 -m person.model.npz --track clip.track.csv -o stim.mp4 \\
+        --shape-gain 1.5 --appearance-gain 1.5 [--pose-gain 0.5] \\
+        [--target other.model.npz --transfer copy|map] [--smooth 1.0,0.01] [--delay 3] \\
+        [--renderer gl|cpu] [--background composite|plain]
+    studio export-set conditions.json [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _floats(text: str, n: int | tuple[int, ...], what: str) -> list[float]:
+    counts = (n,) if isinstance(n, int) else n
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: expected numbers, got {text!r}") from None
+    if len(vals) not in counts:
+        want = " or ".join(str(c) for c in counts)
+        raise argparse.ArgumentTypeError(f"{what}: expected {want} comma-separated numbers")
+    return vals
+
+
+def _smooth(text: str) -> list[float]:
+    return _floats(text, (1, 2, 3), "--smooth MIN_CUTOFF[,BETA[,D_CUTOFF]]")
+
+
+def _ramp(text: str) -> list[float]:
+    return _floats(text, (3, 4), "--ramp FROM,TO,DURATION[,START]")
+
+
+def _colour(text: str) -> list[int]:
+    return [int(v) for v in _floats(text, 3, "--background-colour R,G,B")]
+
+
+def add_export_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``studio export``."""
+    p.add_argument("video", type=Path, help="the source video")
+    p.add_argument("-m", "--model", type=Path, required=True, help="the person's model file")
+    p.add_argument("--track", type=Path, required=True, help="the track of the video (CSV)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="the stimulus (.mp4)")
+    g = p.add_argument_group("manipulation")
+    g.add_argument(
+        "--settings",
+        type=Path,
+        help="a JSON file of settings (a settings record's "
+        "'settings', or manipulation fields); the options below override it",
+    )
+    g.add_argument("--shape-gain", type=float, help="alpha: 0 mean, 1 as tracked, 2 doubled")
+    g.add_argument("--appearance-gain", type=float, help="beta, the same for appearance")
+    g.add_argument("--pose-gain", type=float, help="head movement about the median pose")
+    g.add_argument("--limit-sd", type=float, help="clamp each mode to +-this many sd (3)")
+    g.add_argument(
+        "--joint-limit",
+        action="store_true",
+        default=None,
+        help="also limit the parameter vector's Mahalanobis length",
+    )
+    g.add_argument("--target", type=Path, help="carry the behaviour onto this person's model")
+    g.add_argument(
+        "--transfer",
+        choices=("copy", "map"),
+        help="copy (mean substitution) or map (basis alignment); default copy",
+    )
+    g.add_argument(
+        "--smooth",
+        type=_smooth,
+        metavar="MIN_CUTOFF,BETA",
+        help="one-euro smoothing of the tracked parameters",
+    )
+    g.add_argument("--delay", type=int, metavar="N", help="delay the face by N frames")
+    g.add_argument(
+        "--ramp",
+        type=_ramp,
+        metavar="FROM,TO,DURATION[,START]",
+        help="ramp the gains from FROM to TO over DURATION s from START s",
+    )
+    r = p.add_argument_group("rendering")
+    r.add_argument("--renderer", choices=("gl", "cpu"), default="gl")
+    r.add_argument("--background", choices=("composite", "plain"))
+    r.add_argument("--background-colour", type=_colour, metavar="R,G,B")
+    r.add_argument("--feather", type=float, metavar="PX", help="feathered edge width (px)")
+    r.add_argument("--colour-match", choices=("none", "mean", "meanstd"))
+    r.add_argument("--crf", type=int, help="H.264 quality (18)")
+    r.add_argument("--preset", help="x264 speed preset")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+
+
+def settings_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`~studio.pipeline.export.ExportSettings` the options describe."""
+    from studio.pipeline.export import ExportError, ExportSettings
+
+    base: dict[str, Any] = {}
+    if args.settings is not None:
+        try:
+            base = json.loads(Path(args.settings).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ExportError("no such settings file", args.settings) from None
+        except json.JSONDecodeError as e:
+            raise ExportError(f"not valid JSON: {e.msg}", args.settings, e.lineno) from None
+        if "format" in base and "settings" in base:  # a whole settings record
+            base = base["settings"]
+    try:
+        s = ExportSettings.from_dict(base)
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"bad settings: {e}", args.settings) from None
+    m: dict[str, Any] = {}
+    for opt, name in (
+        ("shape_gain", "shape_gain"),
+        ("appearance_gain", "appearance_gain"),
+        ("pose_gain", "pose_gain"),
+        ("limit_sd", "limit_sd"),
+        ("joint_limit", "joint_limit"),
+        ("delay", "delay_frames"),
+        ("transfer", "transfer_mode"),
+    ):
+        v = getattr(args, opt)
+        if v is not None:
+            m[name] = v
+    if args.smooth is not None:
+        keys = ("min_cutoff", "beta", "d_cutoff")
+        m["smoothing"] = dict(zip(keys, args.smooth))
+    if args.ramp is not None:
+        keys = ("from_gain", "to_gain", "duration_s", "start_s")
+        m["ramp"] = dict(zip(keys, args.ramp))
+    if args.target is not None:
+        m["transfer_target"] = Path(args.target).stem
+    elif args.transfer is not None:
+        raise ExportError("--transfer needs --target (the model to carry the face onto)")
+    r: dict[str, Any] = {}
+    for opt, name in (
+        ("background", "background"),
+        ("background_colour", "background_colour"),
+        ("feather", "feather_px"),
+        ("colour_match", "colour_match"),
+        ("crf", "crf"),
+        ("preset", "preset"),
+    ):
+        v = getattr(args, opt)
+        if v is not None:
+            r[name] = v
+    try:
+        return s.replace(**r, **m)
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"bad settings: {e}") from None
+
+
+class _Progress:
+    def __init__(self, quiet: bool, what: str):
+        self.quiet = quiet
+        self.what = what
+        self.last = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.quiet or total <= 0:
+            return
+        pct = int(100 * done / total)
+        if pct != self.last and (pct % 5 == 0 or done == total):
+            self.last = pct
+            end = "\n" if done == total else ""
+            print(f"\r{self.what}: {done}/{total} ({pct}%)", end=end, file=sys.stderr, flush=True)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Run ``studio export``; returns the exit status."""
+    from studio.pipeline.export import export_video
+
+    settings = settings_from_args(args)
+    res = export_video(
+        args.video,
+        args.model,
+        args.track,
+        args.output,
+        settings,
+        target_model=args.target,
+        renderer=args.renderer,
+        progress=_Progress(args.quiet, "export"),
+    )
+    if not args.quiet:
+        print(
+            f"wrote {res.path} ({res.n_frames} frames at {res.fps:g} fps, {res.renderer} "
+            f"renderer, {res.speed:.1f}x real time); settings {res.record_path.name}, "
+            f"parameters {res.params_path.name}"
+        )
+        if res.failed_frames:
+            k = len(res.failed_frames)
+            print(
+                f"{k} frame(s) without a track were passed through unmodified: "
+                f"{res.failed_frames[:10]}{' ...' if k > 10 else ''}"
+            )
+        for note in res.notes:
+            print(f"note: {note}")
+    return 0
+
+
+def add_export_set_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``studio export-set``."""
+    p.add_argument("set", type=Path, help="the export set (JSON: inputs and conditions)")
+    p.add_argument("--workers", type=int, default=2, help="processes (2)")
+    p.add_argument("--renderer", choices=("gl", "cpu"), help="override the set's renderer")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def run_export_set(args: argparse.Namespace) -> int:
+    """Run ``studio export-set``; returns 0 when every condition was made, else 1."""
+    from studio.pipeline.export import export_set, iter_manifest
+
+    manifest = export_set(
+        args.set,
+        workers=args.workers,
+        progress=_Progress(args.quiet, "conditions"),
+        renderer=args.renderer,
+    )
+    entries = list(iter_manifest(manifest))
+    bad = [e for e in entries if e.get("status") != "ok"]
+    if not args.quiet:
+        print(f"{len(entries) - len(bad)} of {len(entries)} conditions made; manifest {manifest}")
+    for e in bad:
+        print(
+            f"condition {e['index']} {e['factors']}: {e.get('error', e.get('status'))}",
+            file=sys.stderr,
+        )
+    return 1 if bad else 0
+
+
+def register(subparsers: Any) -> None:
+    """Add ``export`` and ``export-set`` to a ``studio`` argparse subparsers object."""
+    p = subparsers.add_parser(
+        "export", help="export a stimulus video", description=run_export.__doc__
+    )
+    add_export_arguments(p)
+    p.set_defaults(func=run_export)
+    p = subparsers.add_parser(
+        "export-set",
+        help="export a condition matrix of stimuli",
+        description=run_export_set.__doc__,
+    )
+    add_export_set_arguments(p)
+    p.set_defaults(func=run_export_set)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry point (``python -m studio.cli.export export ...``)."""
+    from studio.errors import StudioError
+
+    ap = argparse.ArgumentParser(prog="studio")
+    register(ap.add_subparsers(dest="command", required=True))
+    args = ap.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except StudioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
