@@ -280,25 +280,17 @@ def _signed_area(pts: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 
 def _delaunay(pts: np.ndarray) -> np.ndarray:
-    """Delaunay triangulation returning point indices (OpenCV Subdiv2D, no scipy needed)."""
-    import cv2
+    """Delaunay triangulation returning point indices, covering the whole convex hull.
 
-    lo = pts.min(0) - 10.0
-    hi = pts.max(0) + 10.0
-    scale = 1000.0 / max(1e-9, float((hi - lo).max()))
-    q = (pts - lo) * scale
-    sub = cv2.Subdiv2D(
-        (0, 0, int(np.ceil((hi - lo).max() * scale)) + 2, int(np.ceil((hi - lo).max() * scale)) + 2)
-    )
-    for x, y in q:
-        sub.insert((float(x), float(y)))
-    tris = sub.getTriangleList().reshape(-1, 3, 2)
-    out = []
-    for t in tris:
-        d = np.linalg.norm(q[None, :, :] - t[:, None, :], axis=2)
-        idx = d.argmin(1)
-        if np.all(d[np.arange(3), idx] < 1e-3) and len(set(idx.tolist())) == 3:
-            out.append(idx)
-    if not out:
+    (OpenCV's Subdiv2D was used first; it drops hull triangles next to its virtual outer
+    vertices, so scipy's Qhull-based triangulation is used instead.)
+    """
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
+        tri = Delaunay(np.asarray(pts, dtype=np.float64)).simplices
+    except (QhullError, ValueError) as e:
+        raise TemplateError(f"Delaunay triangulation failed (collinear points?): {e}") from None
+    if len(tri) == 0:
         raise TemplateError("Delaunay triangulation produced no triangles (collinear points?)")
-    return np.asarray(out, dtype=np.int32)
+    return np.asarray(tri, dtype=np.int32)
