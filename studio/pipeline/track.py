@@ -1,0 +1,755 @@
+"""Track a face through a video: per-frame AAM fits, lost-frame detection, re-acquisition.
+
+:class:`Tracker` is the per-frame logic, shared by :func:`track_video` (files) and the live
+session (cameras): each frame is fitted from the last good fit with a short schedule of
+iterations; a fit that looks wrong is retried (a full schedule from the last fit, then from
+the face detector) and, if nothing plausible comes of it, the frame is *lost*: it gets no
+points (NaN, success 0) and the following frames are re-initialised from the detector
+instead of drifting from a bad shape. A video with no face, or one the face leaves and
+re-enters, is tracked to its end with one row per frame.
+
+A fit is rejected (the reasons are recorded per frame) when
+
+- its relative residual (the projected-out error over the warped image's own contrast) is
+  above ``max_relative_residual`` (default 0.45). Measured on real talking-head video,
+  good fits have 0.1-0.2 and fits to background 0.8-0.95; contrast-relative, so it does
+  not depend on lighting;
+- its residual is above ``lost_factor`` (2.5) times the median residual of the last good
+  frames, and no retry does better (a fit that jumped to a wrong local minimum). Until the
+  track has a history, the limit is ``lost_factor * expected_factor`` times the training
+  residual the fitter reports for its finest level (an in-sample figure; new frames of the
+  same person have 2-4 times it, hence ``expected_factor`` 4);
+- its shape is implausible: the Mahalanobis distance of the shape parameters beyond the
+  chi-square 99.99% point, a face size more than 30% away from the previous frame's, or
+  more than a quarter of the points outside the image.
+
+Residuals between ``recovery_factor`` (1.6) and ``lost_factor`` times the median trigger
+the retries but are kept if nothing better is found.
+
+Files: :func:`write_track_csv` writes an OpenFace-style CSV, one row per frame (``frame,
+timestamp, success, residual, x_0..x_{n-1}, y_0..y_{n-1}, pose_scale, pose_rotation_deg,
+pose_tx, pose_ty, p_0..p_{k-1}, a_0..a_{m-1}``; 0-based pixels; empty fields where a frame
+has no fit), and a JSON sidecar ``<name>.csv.json`` with the track's metadata;
+:func:`read_track_csv` reads it back.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+import studio
+from studio.core.detect import ModelSearch, detect_faces, initial_shape_from_box, resolve_method
+from studio.core.fitter import FitResult, ProjectOutFitter
+from studio.core.model import AAM
+from studio.core.shape import pose_from_similarity, similarity_from_pose
+from studio.core.template import face_size
+from studio.errors import StudioError
+from studio.io.atomic import atomic_path, write_json_atomic
+
+__all__ = [
+    "Track",
+    "TrackFileError",
+    "TrackStep",
+    "Tracker",
+    "read_track_csv",
+    "track_to_document",
+    "track_video",
+    "write_track_csv",
+]
+
+TRACK_FORMAT = "studio-track"
+TRACK_VERSION = 1
+
+
+class TrackFileError(StudioError):
+    """A track CSV (or its sidecar) is damaged or not a track file."""
+
+
+# ============================================================================ per frame
+
+
+@dataclass
+class TrackStep:
+    """The tracker's result for one frame.
+
+    points : (n_points, 2) float64, NaN when lost
+    success : a plausible fit was found
+    residual, relative_residual : of the accepted fit (of the best attempt when lost; NaN
+        when nothing was attempted, e.g. no face detected)
+    shape_params : (k,) sd; pose : (4,) similarity q; appearance_params : (m,) grey
+        fit-level appearance parameters (sd); all NaN when lost
+    fit_ms : time spent on this frame (fitting and detection), milliseconds
+    reinitialised : the fit started from the detector (or the given initial points)
+    reason : why the frame is lost ("" when not)
+    """
+
+    points: np.ndarray
+    success: bool
+    residual: float
+    relative_residual: float
+    shape_params: np.ndarray
+    pose: np.ndarray
+    appearance_params: np.ndarray
+    fit_ms: float
+    reinitialised: bool = False
+    reason: str = ""
+
+    @property
+    def lost(self) -> bool:
+        return not self.success
+
+
+def _chi2_limit(k: int, z: float = 3.719) -> float:
+    """Chi-square quantile for ``k`` degrees of freedom at the normal quantile ``z``
+    (Wilson-Hilferty; z = 3.719 is the 99.99% point)."""
+    if k <= 0:
+        return math.inf
+    a = 2.0 / (9.0 * k)
+    return k * (1.0 - a + z * math.sqrt(a)) ** 3
+
+
+class Tracker:
+    """Frame-to-frame tracking with lost-frame detection (see the module docstring).
+
+    Parameters
+    ----------
+    model : AAM
+    init_points : (n_points, 2) landmarks of the face in the first frame; when None the
+        detector finds it
+    detector : "auto" (dlib when importable, else OpenCV's Haar cascade, then a search for
+        the model's own appearance when they find nothing), "haar", "dlib" or "model"
+    n_iterations : iterations per fit level (coarse to fine) from the previous frame's fit
+    init_iterations : iterations per level from a detection (or ``init_points``)
+    max_relative_residual, recovery_factor, lost_factor, expected_factor : see the module
+        docstring
+    redetect_every : while lost, the detector runs on every frame at first and then at
+        least every this many frames (it is the expensive part of a face-less stretch)
+    min_face : smallest face (pixels) the detector looks for
+
+    ``step(image)`` takes (h, w) grey uint8 or (h, w, 3) RGB uint8 frames in order.
+    """
+
+    def __init__(
+        self,
+        model: AAM,
+        init_points: np.ndarray | None = None,
+        detector: str = "auto",
+        *,
+        n_iterations: Sequence[int] | int = (3, 5),
+        init_iterations: Sequence[int] | int = 30,
+        max_relative_residual: float = 0.45,
+        recovery_factor: float = 1.6,
+        lost_factor: float = 2.5,
+        expected_factor: float = 4.0,
+        redetect_every: int = 5,
+        min_face: float = 40.0,
+        history: int = 60,
+    ):
+        self.model = model
+        self.detector = detector if detector == "auto" else resolve_method(detector)
+        self.fitter = ProjectOutFitter(model, n_iterations=n_iterations, pose_iterations=0)
+        self.init_iterations = self.fitter._iterations(init_iterations)
+        self.max_relative_residual = float(max_relative_residual)
+        self.recovery_factor = float(recovery_factor)
+        self.lost_factor = float(lost_factor)
+        self.redetect_every = max(1, int(redetect_every))
+        self.min_face = float(min_face)
+        self.train_rms = self.fitter.residual_stats[-1]["train_rms"]
+        self.expected_factor = float(expected_factor)
+        self._chi2 = _chi2_limit(model.n_shape_modes)
+        self._search: ModelSearch | None = None
+        self._history: deque[float] = deque(maxlen=int(history))
+        self._init = None if init_points is None else np.asarray(init_points, np.float64)
+        self.reset(self._init)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, init_points: np.ndarray | None = None) -> None:
+        """Forget the previous fit (the next frame starts from ``init_points`` or the
+        detector). The residual history is kept: it describes the model and the video."""
+        self._prev: np.ndarray | None = None
+        self._pending_init = None if init_points is None else np.asarray(init_points, np.float64)
+        self._lost_run = 0
+        self._wait = 0
+
+    @property
+    def residual_limit(self) -> float:
+        """Current residual above which a fit is rejected."""
+        return self.lost_factor * self._typical_residual()
+
+    def _typical_residual(self) -> float:
+        if len(self._history) >= 5:
+            return float(np.median(self._history))
+        return self.expected_factor * self.train_rms
+
+    # ------------------------------------------------------------------ one frame
+    def step(self, image: np.ndarray) -> TrackStep:
+        t0 = time.perf_counter()
+        img = np.asarray(image)
+        grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+        best: FitResult | None = None
+        reason = "no face detected"
+        reinit = False
+        typical = self._typical_residual()
+        if self._pending_init is not None:
+            start, self._pending_init = self._pending_init, None
+            best, reason = self._try([start], grey, self.init_iterations, 5, typical)
+            reinit = True
+        elif self._prev is not None:
+            r = self.fitter.fit(grey, self._prev)
+            why = self._reject(r, grey.shape, self._prev, typical)
+            if not why and r.residual <= self.recovery_factor * typical:
+                best, reason = r, ""
+            else:
+                # retry: a full schedule from the last fit, then from detections
+                kept = None if why else r
+                cand, reason2 = self._try([self._prev], grey, self.init_iterations, 0, typical)
+                cand = _better(kept, cand)
+                if cand is None or cand.residual > self.recovery_factor * typical:
+                    det, reason3 = self._try_detection(grey, typical)
+                    new = _better(cand, det)
+                    reinit = det is not None and new is det
+                    cand = new
+                    reason2 = reason2 or reason3
+                best = cand
+                reason = "" if best is not None else (why or reason2)
+        elif self._wait <= 0:
+            best, reason = self._try_detection(grey, typical)
+            reinit = True
+        else:
+            self._wait -= 1
+            return self._finish(None, "lost (detector waiting)", False, t0, attempted=False)
+        return self._finish(best, reason, reinit, t0)
+
+    def _finish(
+        self,
+        r: FitResult | None,
+        reason: str,
+        reinit: bool,
+        t0: float,
+        attempted: bool = True,
+    ) -> TrackStep:
+        n, k = self.model.shape.n_points, self.model.n_shape_modes
+        m = self.model.fit_levels[-1].appearance.n_modes
+        if r is not None and not reason:
+            self._prev = r.points
+            self._history.append(r.residual)
+            self._lost_run = 0
+            return TrackStep(
+                r.points,
+                True,
+                r.residual,
+                r.relative_residual,
+                r.shape_params,
+                r.pose,
+                r.appearance_params,
+                1e3 * (time.perf_counter() - t0),
+                reinit,
+            )
+        self._prev = None
+        if attempted:  # back off: detect on every frame at first, then every few frames
+            self._lost_run += 1
+            self._wait = min(self._lost_run // 3, self.redetect_every - 1)
+        nan = float("nan")
+        return TrackStep(
+            np.full((n, 2), np.nan),
+            False,
+            nan if r is None else r.residual,
+            nan if r is None else r.relative_residual,
+            np.full(k, np.nan),
+            np.full(4, np.nan),
+            np.full(m, np.nan),
+            1e3 * (time.perf_counter() - t0),
+            reinit,
+            reason or "lost",
+        )
+
+    def _reject(self, r: FitResult, shape: tuple, prev: np.ndarray | None, typical: float) -> str:
+        """Why the fit is not plausible ("" when it is)."""
+        if not (np.all(np.isfinite(r.points)) and math.isfinite(r.residual)):
+            return "fit failed"
+        if r.relative_residual > self.max_relative_residual:
+            return f"no face (relative residual {r.relative_residual:.2f})"
+        if r.residual > self.lost_factor * typical:
+            return f"residual {r.residual:.4f} above {self.lost_factor * typical:.4f}"
+        if float(np.sum(r.shape_params**2)) > self._chi2:
+            return "implausible shape"
+        h, w = shape[:2]
+        x, y = r.points[:, 0], r.points[:, 1]
+        outside = (x < 0) | (y < 0) | (x > w - 1) | (y > h - 1)
+        if outside.mean() > 0.25:
+            return "face left the frame"
+        if prev is not None:
+            ratio = face_size(r.points) / max(face_size(prev), 1e-9)
+            if not 1 / 1.3 <= ratio <= 1.3:
+                return "scale jump"
+        return ""
+
+    def _try(
+        self,
+        starts: list[np.ndarray],
+        grey: np.ndarray,
+        iterations: tuple[int, ...],
+        pose_iterations: int,
+        typical: float,
+        prev: np.ndarray | None = None,
+    ) -> tuple[FitResult | None, str]:
+        """Fit from each start; the best plausible fit (lowest residual) and, if none,
+        the first reason."""
+        best, first = None, ""
+        for s in starts:
+            r = self.fitter.fit(grey, s, n_iterations=iterations, pose_iterations=pose_iterations)
+            why = self._reject(r, grey.shape, prev, typical)
+            if why:
+                first = first or why
+                continue
+            best = _better(best, r)
+            if best.residual <= self.recovery_factor * typical:
+                break  # good enough
+        return best, ("" if best is not None else first or "no face detected")
+
+    def _try_detection(self, grey: np.ndarray, typical: float) -> tuple[FitResult | None, str]:
+        method = self.detector
+        starts: list[np.ndarray] = []
+        if method != "model":
+            use = resolve_method(method)
+            boxes = detect_faces(grey, use, min_size=self.min_face)
+            starts = [initial_shape_from_box(self.model, b, use) for b in boxes[:3]]
+        best, why = (
+            self._try(starts, grey, self.init_iterations, 5, typical) if starts else (None, "")
+        )
+        if best is None and (method in ("model", "auto")):
+            if self._search is None:
+                self._search = ModelSearch(self.model)
+            hit = self._search.search(grey, min_size=self.min_face)
+            if hit is not None:
+                start = initial_shape_from_box(self.model, hit[0], "model")
+                best, why = self._try([start], grey, self.init_iterations, 5, typical)
+        return best, ("" if best is not None else why or "no face detected")
+
+
+def _better(a: FitResult | None, b: FitResult | None) -> FitResult | None:
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return a if a.residual <= b.residual else b
+
+
+# ============================================================================ whole videos
+
+
+@dataclass
+class Track:
+    """Per-frame fits of a video. First axis: frames, in order from ``frame_index[0]``.
+
+    Attributes
+    ----------
+    points : (n_frames, n_points, 2) float64, x then y, 0-based pixels; NaN where lost
+    success : (n_frames,) bool
+    residual : (n_frames,) float64, RMS projected-out error (grey levels in [0, 1]) of the
+        frame's fit (of its best attempt when lost; NaN when nothing was attempted)
+    shape_params : (n_frames, n_shape_modes) float64, sd; NaN where lost
+    pose : (n_frames, 4) float64, similarity q = (a, b, tx, ty); NaN where lost
+    appearance_params : (n_frames, m) float64 grey appearance parameters (sd) of the
+        model's finest fit level (not the colour model's), or None
+    timestamps : (n_frames,) float64, seconds
+    fit_ms : (n_frames,) float64, fitting (and detection) time per frame
+    frame_index : (n_frames,) int64
+    meta : dict of JSON-able data: video, fps, size, truncation, cancellation, model,
+        settings, timing
+    """
+
+    points: np.ndarray
+    success: np.ndarray
+    residual: np.ndarray
+    shape_params: np.ndarray
+    pose: np.ndarray
+    appearance_params: np.ndarray | None
+    timestamps: np.ndarray
+    fit_ms: np.ndarray
+    frame_index: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.points)
+
+    @property
+    def n_points(self) -> int:
+        return self.points.shape[1]
+
+    @property
+    def truncated(self) -> bool:
+        """The video ended early (damaged or cut off): the track is partial."""
+        return bool(self.meta.get("truncated", False))
+
+    @property
+    def complete(self) -> bool:
+        """Every frame of the requested range was tracked (not truncated or cancelled)."""
+        return bool(self.meta.get("complete", True))
+
+
+def track_video(
+    video_path: str | Path,
+    model: AAM,
+    init_points: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    *,
+    start: int = 0,
+    stop: int | None = None,
+    detector: str = "auto",
+    appearance: bool = True,
+    **tracker_options: Any,
+) -> Track:
+    """Track ``model``'s face through a video file.
+
+    Parameters
+    ----------
+    video_path : any file :class:`studio.io.video.VideoReader` opens
+    init_points : (n_points, 2) landmarks in frame ``start``; when None the detector
+        finds the face
+    progress : called as ``progress(frames_done, frames_total)``
+    cancel : polled between frames; when it returns True the partial track is returned
+        with ``meta["cancelled"] = True`` and ``complete`` False
+    start, stop : frame range (``stop`` None: to the end)
+    detector : see :class:`Tracker`
+    appearance : keep the grey fit-level appearance parameters per frame
+    tracker_options : passed to :class:`Tracker` (iterations, thresholds)
+
+    Returns
+    -------
+    Track, one row per decoded frame. A truncated or damaged file gives the frames before
+    the damage, ``truncated`` True and the reader's problem in ``meta["problem"]``.
+
+    Raises
+    ------
+    studio.errors.VideoError
+        The file cannot be opened as a video.
+    """
+    from studio.io.video import VideoReader
+
+    path = Path(video_path)
+    t_start = time.perf_counter()
+    tracker = Tracker(model, init_points=init_points, detector=detector, **tracker_options)
+    n, k = model.shape.n_points, model.n_shape_modes
+    m = model.fit_levels[-1].appearance.n_modes
+    with VideoReader(path) as reader:
+        start = max(0, int(start))
+        end = reader.n_frames if stop is None else min(int(stop), reader.n_frames)
+        total = max(0, end - start)
+        P = np.full((total, n, 2), np.nan)
+        S = np.zeros(total, bool)
+        R = np.full(total, np.nan)
+        SP = np.full((total, k), np.nan)
+        Q = np.full((total, 4), np.nan)
+        A = np.full((total, m), np.nan) if appearance else None
+        T = np.zeros(total)
+        F = np.zeros(total)
+        I = np.zeros(total, np.int64)
+        reasons: dict[str, int] = {}
+        done, cancelled, reinits = 0, False, 0
+        for idx, ts, grey in reader.frames(start, end, grey=True, on_error="stop"):
+            if cancel is not None and cancel():
+                cancelled = True
+                break
+            st = tracker.step(grey)
+            i = done
+            I[i], T[i], F[i], S[i], R[i] = idx, ts, st.fit_ms, st.success, st.residual
+            if st.success:
+                P[i], SP[i], Q[i] = st.points, st.shape_params, st.pose
+                if A is not None:
+                    A[i] = st.appearance_params
+            else:
+                reasons[st.reason] = reasons.get(st.reason, 0) + 1
+            reinits += st.reinitialised
+            done += 1
+            if progress is not None and (done % 8 == 0 or done == total):
+                progress(done, total)
+        truncated_at, problem = reader.truncated_at, reader.problem
+        info = {"fps": reader.fps, "width": reader.width, "height": reader.height}
+        video_frames = reader.n_frames
+    # the reader counts only decodable frames; damage inside the requested range makes
+    # the track partial
+    truncated = (
+        truncated_at is not None and (stop is None or truncated_at < int(stop)) and not cancelled
+    )
+    elapsed = time.perf_counter() - t_start
+    meta = {
+        "format": TRACK_FORMAT,
+        "version": TRACK_VERSION,
+        "studio_version": studio.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "video": str(path),
+        **info,
+        "video_frames": video_frames,
+        "start": start,
+        "stop": end,
+        "truncated": bool(truncated),
+        "truncated_at": truncated_at,
+        "problem": problem,
+        "cancelled": cancelled,
+        "complete": done == total and not truncated,
+        "n_success": int(S[:done].sum()),
+        "n_reinitialised": int(reinits),
+        "lost_reasons": reasons,
+        "seconds": round(elapsed, 3),
+        "fps_end_to_end": round(done / elapsed, 1) if elapsed > 0 else None,
+        "model": _model_info(model),
+        "settings": {
+            "detector": detector,
+            "init_points": init_points is not None,
+            **{k2: _jsonable(v) for k2, v in tracker_options.items()},
+        },
+        "appearance": "grey fit level" if appearance else None,
+    }
+    return Track(
+        points=P[:done],
+        success=S[:done],
+        residual=R[:done],
+        shape_params=SP[:done],
+        pose=Q[:done],
+        appearance_params=None if A is None else A[:done],
+        timestamps=T[:done],
+        fit_ms=F[:done],
+        frame_index=I[:done],
+        meta=meta,
+    )
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+def _model_info(model: AAM) -> dict:
+    return {
+        "person": model.meta.get("person", ""),
+        "template": model.template.name,
+        "template_fingerprint": model.template.fingerprint(),
+        "n_points": model.shape.n_points,
+        "n_shape_modes": model.n_shape_modes,
+        "n_fit_appearance_modes": model.fit_levels[-1].appearance.n_modes,
+        "fit_levels": [lv.face_size for lv in model.fit_levels],
+    }
+
+
+def track_to_document(track: Track, model_name: str):
+    """The document's :class:`studio.document.Track` for a pipeline track.
+
+    The document's appearance parameters are the colour model's; the pipeline track holds
+    grey fit-level ones, so the document track gets none (n_frames, 0) and consumers
+    project the colour appearance per frame. Frames without a fit have an infinite
+    residual there.
+    """
+    from studio.document import Track as DocTrack
+
+    n = track.n_frames
+    res = np.where(np.isfinite(track.residual) & track.success, track.residual, np.inf)
+    return DocTrack(
+        points=np.asarray(track.points, np.float64),
+        success=np.asarray(track.success, bool),
+        residual=res.astype(np.float64),
+        shape_params=np.nan_to_num(np.asarray(track.shape_params, np.float64)),
+        appearance_params=np.zeros((n, 0)),
+        pose=np.nan_to_num(np.asarray(track.pose, np.float64)),
+        model=model_name,
+    )
+
+
+# ============================================================================ CSV files
+
+_FIXED = ["frame", "timestamp", "success", "residual"]
+_POSE = ["pose_scale", "pose_rotation_deg", "pose_tx", "pose_ty"]
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def write_track_csv(path: str | Path, track: Track, model: AAM | None = None) -> Path:
+    """Write ``track`` as an OpenFace-style CSV (see the module docstring), atomically,
+    with its metadata in ``<path>.json``. ``model`` (optional) checks the point count and
+    adds its description to the metadata. Returns the path."""
+    path = Path(path)
+    n, k = track.n_points, track.shape_params.shape[1]
+    if model is not None and model.shape.n_points != n:
+        raise TrackFileError(
+            f"the track has {n} points but the model has {model.shape.n_points}", path
+        )
+    A = track.appearance_params
+    m = 0 if A is None else A.shape[1]
+    header = (
+        _FIXED
+        + [f"x_{i}" for i in range(n)]
+        + [f"y_{i}" for i in range(n)]
+        + _POSE
+        + [f"p_{i}" for i in range(k)]
+        + [f"a_{i}" for i in range(m)]
+    )
+    pose = np.full((track.n_frames, 4), np.nan)
+    for i in np.flatnonzero(np.all(np.isfinite(track.pose), axis=1)):
+        d = pose_from_similarity(track.pose[i])
+        pose[i] = d["scale"], d["rotation_deg"], d["tx"], d["ty"]
+    fmts = ["%.4f"] * (2 * n) + ["%.7f", "%.5f", "%.4f", "%.4f"] + ["%.5f"] * k + ["%.5f"] * m
+    body = np.concatenate(
+        [
+            track.points[:, :, 0],
+            track.points[:, :, 1],
+            pose,
+            track.shape_params,
+            np.zeros((track.n_frames, 0)) if A is None else A,
+        ],
+        axis=1,
+    )
+    cols = [np.char.mod(f, c) for f, c in zip(fmts, body.T)]
+    for c, v in zip(cols, body.T):
+        c[~np.isfinite(v)] = ""
+    lines = [",".join(header)]
+    for j in range(track.n_frames):
+        res = track.residual[j]
+        fixed = (
+            f"{int(track.frame_index[j])},{track.timestamps[j]:.6f},{int(track.success[j])},"
+            + ("" if not math.isfinite(res) else f"{res:.6f}")
+        )
+        lines.append(fixed + "," + ",".join(c[j] for c in cols) if cols else fixed)
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    meta = dict(track.meta)
+    meta.update({"format": TRACK_FORMAT, "version": TRACK_VERSION, "csv": path.name})
+    if model is not None:
+        meta["model"] = _model_info(model)
+    write_json_atomic(_sidecar(path), _json_clean(meta))
+    return path
+
+
+def _json_clean(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def read_track_csv(path: str | Path) -> Track:
+    """Read a track CSV written by :func:`write_track_csv` (and its sidecar, when present).
+
+    Raises
+    ------
+    TrackFileError
+        Missing file, not a track CSV, or a damaged row (naming the line and the problem).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise TrackFileError("no such track file", path) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise TrackFileError(f"cannot read the track file ({e})", path) from None
+    rows = list(csv.reader(text.splitlines()))
+    if not rows or [c.strip() for c in rows[0][:4]] != _FIXED:
+        raise TrackFileError(
+            "not a track CSV (the first line must start with frame,timestamp,success,residual)",
+            path,
+            1,
+        )
+    header = [c.strip() for c in rows[0]]
+    n = sum(1 for c in header if c.startswith("x_"))
+    k = sum(1 for c in header if c.startswith("p_"))
+    m = sum(1 for c in header if c.startswith("a_"))
+    want = (
+        _FIXED
+        + [f"x_{i}" for i in range(n)]
+        + [f"y_{i}" for i in range(n)]
+        + _POSE
+        + [f"p_{i}" for i in range(k)]
+        + [f"a_{i}" for i in range(m)]
+    )
+    if header != want:
+        bad = next((i for i, (a, b) in enumerate(zip(header, want)) if a != b), len(want))
+        got = header[bad] if bad < len(header) else "(end of line)"
+        exp = want[bad] if bad < len(want) else "(end of line)"
+        raise TrackFileError(
+            f"unexpected column {bad + 1} in the header: {got!r} where {exp!r} belongs",
+            path,
+            1,
+        )
+    body = [(i + 2, r) for i, r in enumerate(rows[1:]) if r and any(c.strip() for c in r)]
+    N = len(body)
+    data = np.full((N, len(want)), np.nan)
+    for j, (line, r) in enumerate(body):
+        if len(r) != len(want):
+            raise TrackFileError(f"has {len(r)} fields, the header has {len(want)}", path, line)
+        for c, tok in enumerate(r):
+            tok = tok.strip()
+            if not tok:
+                if c < 3:
+                    raise TrackFileError(f"empty {want[c]!r}", path, line)
+                continue
+            try:
+                data[j, c] = float(tok)
+            except ValueError:
+                raise TrackFileError(
+                    f"{want[c]!r} is not a number: {tok[:20]!r}", path, line
+                ) from None
+        if data[j, 2] not in (0.0, 1.0):
+            raise TrackFileError(f"success must be 0 or 1, not {r[2].strip()!r}", path, line)
+        if data[j, 0] != int(data[j, 0]) or data[j, 0] < 0:
+            raise TrackFileError(f"frame must be a whole number >= 0: {r[0]!r}", path, line)
+        if j and data[j, 0] <= data[j - 1, 0]:
+            raise TrackFileError(
+                f"frame {int(data[j, 0])} does not follow frame {int(data[j - 1, 0])}",
+                path,
+                line,
+            )
+    o = 4
+    xs, ys = data[:, o : o + n], data[:, o + n : o + 2 * n]
+    o += 2 * n
+    pose_cols = data[:, o : o + 4]
+    o += 4
+    sp = data[:, o : o + k]
+    a = data[:, o + k : o + k + m] if m else None
+    pose = np.full((N, 4), np.nan)
+    for j in np.flatnonzero(np.all(np.isfinite(pose_cols), axis=1)):
+        pose[j] = similarity_from_pose(*pose_cols[j])
+    meta: dict = {}
+    side = _sidecar(path)
+    if side.exists():
+        try:
+            meta = json.loads(side.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise TrackFileError(f"damaged track metadata ({e})", side) from None
+        if not isinstance(meta, dict) or meta.get("format") != TRACK_FORMAT:
+            raise TrackFileError("not a track metadata file", side)
+    return Track(
+        points=np.stack([xs, ys], axis=2),
+        success=data[:, 2].astype(bool),
+        residual=data[:, 3],
+        shape_params=sp,
+        pose=pose,
+        appearance_params=a,
+        timestamps=data[:, 1],
+        fit_ms=np.full(N, np.nan),
+        frame_index=data[:, 0].astype(np.int64),
+        meta=meta,
+    )
