@@ -1,0 +1,971 @@
+"""Tracking preview: track a clip, play it back with the fitted mesh, and see the face
+re-rendered (gain 1) and manipulated (the document's current settings) side by side.
+
+The panel keeps no state of its own: the clip, the frame, the track and the manipulation
+are the document's. It redraws in ``_on_<thing>_changed`` and coalesces every redraw into
+one per event-loop iteration (a zero-interval single-shot timer), so a slider drag in the
+Parameters panel costs one render per value however many events it emits.
+
+The preview computes a frame exactly as the export does (:mod:`studio.pipeline.export`):
+shape parameters and pose projected from the tracked points, the reference pose for the
+pose gain from the tracked poses, the manipulation by
+:func:`studio.core.manipulate.manipulate_frame`, the output model's texture and shape
+rendered with feathered compositing into the frame. Everything that does not change when a
+gain changes (the projected parameters of every frame, the temporally filtered parameters,
+the copy/map transfer for a model pair) is computed once and cached, so a gain change costs
+one ``manipulate_frame`` (well under a millisecond) and one render.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QPointF, Qt, QTimer
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QHBoxLayout,
+    QLabel,
+    QProgressBar,
+    QPushButton,
+    QSizePolicy,
+    QSlider,
+    QSpinBox,
+    QSplitter,
+    QStyle,
+    QVBoxLayout,
+    QWidget,
+)
+
+from studio.core import manipulate as M
+from studio.document import Track as DocTrack
+from studio.errors import StudioError
+
+FEATHER_PX = 4.0
+"""The preview's feather width (the export default)."""
+
+LOST_BRUSH = (220, 50, 50, 110)
+MESH_PEN_OK = (80, 230, 120, 200)
+MESH_PEN_LOST = (240, 70, 70, 220)
+
+
+# ============================================================================ the tracking job
+
+
+def colour_appearance(
+    video_path: str,
+    model: Any,
+    points: np.ndarray,
+    success: np.ndarray,
+    progress: Any = None,
+    cancel: Any = None,
+) -> np.ndarray:
+    """(n_frames, n_appearance_modes) colour appearance parameters (sd) of every frame under
+    its tracked points (:meth:`AAM.project_appearance`, what the export computes); zeros
+    where the fit failed. Raises :class:`studio.errors.Cancelled` when ``cancel()``."""
+    from studio.errors import Cancelled
+    from studio.io.video import VideoReader
+
+    n = len(points)
+    out = np.zeros((n, model.n_appearance_modes))
+    ok = np.asarray(success, bool) & np.all(np.isfinite(points.reshape(n, -1)), axis=1)
+    with VideoReader(video_path) as video:
+        for i, _, frame in video.frames(0, n):
+            if cancel is not None and cancel():
+                raise Cancelled()
+            if ok[i]:
+                out[i] = model.project_appearance(frame, points[i])
+            if progress is not None:
+                progress(i + 1, n)
+    return out
+
+
+def track_clip_job(
+    video_path: str,
+    model: Any,
+    model_name: str,
+    progress: Any = None,
+    cancel: Any = None,
+) -> DocTrack:
+    """Worker-thread job: track ``video_path`` with ``model`` and return the document's
+    :class:`~studio.document.Track` (converted by
+    :func:`studio.pipeline.track.track_to_document`), with the colour appearance
+    parameters of every frame filled in, so the preview's smoothing and delay act on the
+    appearance exactly as the export's do. Progress runs over both passes (2 x frames)."""
+    from studio.errors import Cancelled
+    from studio.pipeline.track import track_to_document, track_video
+
+    n_total = [0]
+
+    def first(done: int, total: int) -> None:
+        n_total[0] = total
+        if progress is not None:
+            progress(done, 2 * total)
+
+    result = track_video(video_path, model, progress=first, cancel=cancel)
+    if result.meta.get("cancelled"):
+        raise Cancelled()
+    track = track_to_document(result, model_name)
+    n = track.n_frames
+
+    def second(done: int, total: int) -> None:
+        if progress is not None:
+            progress(n + done, 2 * n)
+
+    lam = colour_appearance(video_path, model, track.points, track.success, second, cancel)
+    return DocTrack(
+        points=track.points,
+        success=track.success,
+        residual=track.residual,
+        shape_params=track.shape_params,
+        appearance_params=lam,
+        pose=track.pose,
+        model=model_name,
+    )
+
+
+# ============================================================================ the preview engine
+
+
+@dataclass
+class TrackInputs:
+    """The source model's parameters of every frame of one track (what the export feeds
+    the manipulation), computed once per track.
+
+    ok : (n_frames,) bool, frames with a usable fit
+    shape_params : (n_frames, n_shape_modes) sd (zeros where not ok)
+    pose : (n_frames, 4) similarity (zeros where not ok)
+    appearance_params : (n_frames, n_appearance_modes) sd, or None when the track does not
+        carry the model's colour appearance parameters (they are then projected per frame)
+    reference : (4,) reference pose for the pose gain, or None when no frame is ok
+    """
+
+    ok: np.ndarray
+    shape_params: np.ndarray
+    pose: np.ndarray
+    appearance_params: np.ndarray | None
+    reference: np.ndarray | None
+
+
+def track_inputs(track: DocTrack, model: Any) -> TrackInputs:
+    """Project a track's points onto ``model`` (as :func:`studio.pipeline.export.export_video`
+    does) and take its reference pose the same way."""
+    pts = np.asarray(track.points, dtype=np.float64)
+    n = len(pts)
+    ok = np.asarray(track.success, dtype=bool) & np.all(np.isfinite(pts.reshape(n, -1)), axis=1)
+    P = np.zeros((n, model.n_shape_modes))
+    Q = np.zeros((n, 4))
+    for i in np.flatnonzero(ok):
+        P[i], Q[i] = model.shape.project(pts[i])
+    ref = None
+    if ok.any():
+        idx = np.flatnonzero(ok)[:: max(1, int(ok.sum()) // 200)]
+        ref = M.reference_pose(Q[idx])
+    lam = None
+    A = np.asarray(track.appearance_params, dtype=np.float64)
+    if A.ndim == 2 and A.shape == (n, model.n_appearance_modes) and np.all(np.isfinite(A[ok])):
+        lam = A
+    return TrackInputs(ok, P, Q, lam, ref)
+
+
+def temporal_inputs(
+    inputs: TrackInputs, model: Any, smoothing: Any, delay_frames: int, fps: float
+) -> TrackInputs:
+    """The inputs after the manipulation's one-euro smoothing and delay, over the whole
+    track: what :meth:`studio.core.manipulate.ManipulationPipeline.step` feeds
+    ``manipulate_frame`` when it is run from frame 0 (lost frames are not stepped).
+
+    Without appearance parameters in the track only shape and pose are filtered.
+    """
+    if smoothing is None and not delay_frames:
+        return inputs
+    P, Q = inputs.shape_params.copy(), inputs.pose.copy()
+    L = None if inputs.appearance_params is None else inputs.appearance_params.copy()
+    filters = (
+        None
+        if smoothing is None
+        else [
+            M.OneEuroFilter(smoothing.min_cutoff, smoothing.beta, smoothing.d_cutoff)
+            for _ in range(3)
+        ]
+    )
+    delay = M.Delay(int(delay_frames))
+    ok = np.flatnonzero(inputs.ok)
+    if len(ok) == 0:
+        return inputs
+    ref = inputs.reference if inputs.reference is not None else inputs.pose[ok[0]]
+    face_px = max(1e-6, math.exp(M.pose_to_log(ref)[0]) * model.face_size)
+
+    def units(q: np.ndarray) -> np.ndarray:
+        v = M.pose_to_log(q)
+        v[2:] /= face_px
+        return v
+
+    def from_units(v: np.ndarray) -> np.ndarray:
+        v = v.copy()
+        v[2:] *= face_px
+        return M.pose_from_log(v)
+
+    for i in ok:
+        t = i / float(fps)
+        p = P[i]
+        lam = None if L is None else L[i]
+        q = Q[i]
+        if filters is not None:
+            p = filters[0](p, t)
+            if lam is not None:
+                lam = filters[1](lam, t)
+            q = from_units(filters[2](units(q), t))
+        p, lam = delay.push(int(i), (p, lam))
+        P[i], Q[i] = p, q
+        if L is not None:
+            L[i] = lam
+    return TrackInputs(inputs.ok, P, Q, L, inputs.reference)
+
+
+class PreviewEngine:
+    """Computes the re-rendered and the manipulated image of a frame; no widgets.
+
+    Caches (all small): the :class:`TrackInputs` of the last tracks, their temporally
+    filtered version for the current smoothing/delay, the manipulation state (output model,
+    copy model or map transfer, fold guards) per model pair and mode, one renderer per
+    frame size. ``renders`` counts renders (for tests and the fps display).
+    """
+
+    def __init__(self, ctx: Any):
+        self.ctx = ctx
+        self._inputs: OrderedDict[int, tuple[DocTrack, Any, TrackInputs]] = OrderedDict()
+        self._temporal: tuple[tuple, TrackInputs] | None = None
+        self._states: OrderedDict[tuple, tuple[tuple, M.ManipulationState]] = OrderedDict()
+        self._renderers: dict[tuple[int, int], Any] = {}
+        self._mesh_of: dict[tuple[int, int], int] = {}
+        self._core: tuple[Any, M.Manipulation] | None = None
+        self.renders = 0
+
+    # ------------------------------------------------------------------ caches
+    def inputs(self, track: DocTrack, model: Any) -> TrackInputs:
+        key = id(track)
+        hit = self._inputs.get(key)
+        if hit is not None and hit[0] is track and hit[1] is model:
+            self._inputs.move_to_end(key)
+            return hit[2]
+        ti = track_inputs(track, model)
+        self._inputs[key] = (track, model, ti)
+        while len(self._inputs) > 4:
+            self._inputs.popitem(last=False)
+        return ti
+
+    def filtered(self, track: DocTrack, model: Any, manip: Any, fps: float) -> TrackInputs:
+        base = self.inputs(track, model)
+        sm, d = manip.smoothing, manip.delay_frames
+        if sm is None and not d:
+            return base
+        key = (id(track), id(model), sm, d, float(fps))
+        if self._temporal is not None and self._temporal[0] == key:
+            return self._temporal[1]
+        out = temporal_inputs(base, model, sm, d, fps)
+        self._temporal = (key, out)
+        return out
+
+    def core_settings(self, manip: Any) -> M.Manipulation:
+        """The core's Manipulation for the document's (converted once per change)."""
+        if self._core is None or self._core[0] is not manip:
+            self._core = (manip, M.Manipulation.coerce(manip))
+        return self._core[1]
+
+    def state(self, model: Any, manip: Any, target: Any) -> M.ManipulationState:
+        """The prepared manipulation state for ``model`` and the settings' transfer: built
+        once per (model, target, mode); a map's transfer matrix is computed only then."""
+        has_target = manip.transfer_target is not None
+        key = (
+            id(model),
+            manip.transfer_target if has_target else None,
+            id(target) if has_target else None,
+            manip.transfer_mode if has_target else None,
+        )
+        hit = self._states.get(key)
+        if hit is not None and hit[0][0] is model and (not has_target or hit[0][1] is target):
+            self._states.move_to_end(key)
+            return hit[1]
+        settings = M.Manipulation(
+            transfer_target=manip.transfer_target if has_target else None,
+            transfer_mode=manip.transfer_mode,
+        )
+        st = M.prepare(model, settings, target if has_target else None)
+        self._states[key] = ((model, target), st)
+        while len(self._states) > 6:
+            self._states.popitem(last=False)
+        return st
+
+    def renderer(self, width: int, height: int) -> Any:
+        key = (int(width), int(height))
+        r = self._renderers.get(key)
+        if r is None:
+            for old in self._renderers.values():  # one frame size at a time
+                old.release()
+            self._renderers.clear()
+            self._mesh_of.clear()
+            r = self.ctx.renderer(*key)
+            self._renderers[key] = r
+        return r
+
+    def release(self) -> None:
+        for r in self._renderers.values():
+            try:
+                r.release()
+            except Exception:  # noqa: BLE001 - shutting down
+                pass
+        self._renderers.clear()
+        self._mesh_of.clear()
+
+    # ------------------------------------------------------------------ rendering
+    def _draw(self, out_model: Any, p, lam, q, frame: np.ndarray) -> np.ndarray:
+        h, w = frame.shape[:2]
+        r = self.renderer(w, h)
+        if self._mesh_of.get((w, h)) != id(out_model):
+            r.set_mesh(out_model.base.base_points, out_model.template.triangles)
+            self._mesh_of[(w, h)] = id(out_model)
+        r.set_texture(out_model.appearance_image(lam), out_model.base.mask)
+        dst = out_model.shape_instance(p, q)
+        self.renders += 1
+        return r.render_composited(dst, frame, feather_px=FEATHER_PX)
+
+    def frame_params(
+        self, ti: TrackInputs, model: Any, track: DocTrack, i: int, frame: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lam = (
+            ti.appearance_params[i]
+            if ti.appearance_params is not None
+            else model.project_appearance(frame, track.points[i])
+        )
+        return ti.shape_params[i], lam, ti.pose[i]
+
+    def rerendered(
+        self, model: Any, track: DocTrack, i: int, frame: np.ndarray, limit_sd: float = 3.0
+    ) -> np.ndarray | None:
+        """Frame ``i`` with the tracked face re-rendered at gain 1 (None for a lost frame)."""
+        ti = self.inputs(track, model)
+        if not ti.ok[i]:
+            return None
+        st = self.state(model, M.Manipulation(), None)
+        st.reference_pose = ti.reference
+        st.time_s = 0.0
+        p, lam, q = self.frame_params(ti, model, track, i, frame)
+        settings = M.Manipulation(limit_sd=limit_sd)
+        p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, settings, st)
+        return self._draw(st.output_model, p2, lam2, q2, frame)
+
+    def manipulated(
+        self,
+        model: Any,
+        track: DocTrack,
+        i: int,
+        frame: np.ndarray,
+        manip: Any,
+        target: Any,
+        fps: float,
+    ) -> np.ndarray | None:
+        """Frame ``i`` manipulated with the document's settings ``manip`` (None when lost)."""
+        ti = self.filtered(track, model, manip, fps)
+        if not ti.ok[i]:
+            return None
+        st = self.state(model, manip, target)
+        st.reference_pose = ti.reference
+        st.time_s = i / float(fps)
+        p, lam, q = self.frame_params(ti, model, track, i, frame)
+        p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, self.core_settings(manip), st)
+        return self._draw(st.output_model, p2, lam2, q2, frame)
+
+
+# ============================================================================ widgets
+
+
+class ImageView(pg.GraphicsLayoutWidget):
+    """A titled, aspect-locked image (pyqtgraph ImageItem, row-major RGB) with an overlay
+    text for messages ("Lost frame", "Track the clip ...")."""
+
+    def __init__(self, title: str, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.setBackground((30, 30, 30))
+        self.ci.layout.setContentsMargins(2, 2, 2, 2)
+        self.title = self.addLabel(title, row=0, col=0, color=(230, 230, 230), size="11pt")
+        self.view: pg.ViewBox = self.addViewBox(row=1, col=0, lockAspect=True, invertY=True)
+        self.view.setMenuEnabled(False)
+        self.image_item = pg.ImageItem(axisOrder="row-major")
+        self.view.addItem(self.image_item)
+        self.message = pg.TextItem(
+            "", color=(255, 220, 140), anchor=(0.5, 0.0), fill=pg.mkBrush(0, 0, 0, 170)
+        )
+        self.message.setZValue(10)
+        self.view.addItem(self.message)
+        self._size: tuple[int, int] | None = None
+        self.setMinimumSize(200, 180)
+
+    @property
+    def image(self) -> np.ndarray | None:
+        return self.image_item.image
+
+    def set_image(self, image: np.ndarray | None, message: str = "") -> None:
+        if image is None:
+            self.image_item.clear()
+        else:
+            self.image_item.setImage(image, autoLevels=False, levels=(0, 255))
+            size = (image.shape[1], image.shape[0])
+            if size != self._size:
+                self._size = size
+                self.view.setRange(xRange=(0, size[0]), yRange=(0, size[1]), padding=0.02)
+        self.set_message(message)
+
+    def set_message(self, message: str) -> None:
+        self.message.setText(message)
+        if message:
+            if self._size is None:
+                self.view.setRange(xRange=(0, 1), yRange=(0, 1), padding=0)
+                self.message.setPos(0.5, 0.3)
+            else:
+                self.message.setPos(self._size[0] / 2, 2)
+        self.message.setVisible(bool(message))
+
+
+class TrackingPanel(QWidget):
+    """Track the current clip, play it back with the fitted mesh, compare the original,
+    the re-rendered (gain 1) and the manipulated face, and see the per-frame residual.
+
+    Attributes for tests and the main window: ``track_button``, ``cancel_button``,
+    ``play_button``, ``frame_slider``, ``original_view``, ``rerendered_view``,
+    ``manipulated_view`` (each an :class:`ImageView` with ``.image``), ``residual_plot``,
+    ``lost_bars``, ``fps_label``, ``engine`` (the :class:`PreviewEngine`).
+    """
+
+    title = "Tracking"
+    dock_area = "centre"
+    shortcut = "Ctrl+3"
+
+    def __init__(self, ctx: Any, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.ctx = ctx
+        self.doc = ctx.document
+        self.engine = PreviewEngine(ctx)
+        self._job = None
+        self._dirty: set[str] = set()
+        self._frame: np.ndarray | None = None
+        self._frame_key: tuple | None = None
+        self._shown_times: deque[float] = deque(maxlen=25)
+        self._last_error = ""
+
+        self._render_timer = QTimer(self)
+        self._render_timer.setSingleShot(True)
+        self._render_timer.setInterval(0)
+        self._render_timer.timeout.connect(self.render_now)
+        self._play_timer = QTimer(self)
+        self._play_timer.setTimerType(Qt.TimerType.PreciseTimer)
+        self._play_timer.timeout.connect(self._on_play_tick)
+
+        self._build()
+        for name in (
+            "current_clip_changed",
+            "current_frame_changed",
+            "tracks_changed",
+            "manipulation_changed",
+            "clips_changed",
+            "models_changed",
+            "model_loaded",
+            "current_model_changed",
+            "template_changed",
+        ):
+            self.doc.connect(name, getattr(self, f"_on_{name}"))
+        ctx.jobs.finished.connect(self._on_job_ended)
+        ctx.jobs.failed.connect(self._on_job_ended)
+        self.destroyed.connect(self.engine.release)
+        self._schedule("frame", "plot", "controls")
+
+    # ------------------------------------------------------------------ layout
+    def _build(self) -> None:
+        style = self.style()
+        top = QHBoxLayout()
+        self.track_button = QPushButton("Track clip")
+        self.track_button.setToolTip(
+            "Fit the current model to every frame of the current clip (runs in the "
+            "background; the result replaces the clip's track, undoable)"
+        )
+        self.track_button.clicked.connect(self.start_tracking)
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setEnabled(False)
+        self.cancel_button.clicked.connect(self.cancel_tracking)
+        self.progress = QProgressBar()
+        self.progress.setMaximumWidth(240)
+        self.progress.setTextVisible(True)
+        self.progress.setFormat("tracking %p%")
+        self.progress.setVisible(False)
+        self.info_label = QLabel()
+        self.info_label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.mesh_check = QCheckBox("Mesh")
+        self.mesh_check.setChecked(True)
+        self.mesh_check.setToolTip("Draw the fitted mesh on the original frame")
+        self.mesh_check.toggled.connect(lambda _: self._schedule("overlay"))
+        top.addWidget(self.track_button)
+        top.addWidget(self.cancel_button)
+        top.addWidget(self.progress)
+        top.addSpacing(12)
+        top.addWidget(self.info_label, 1)
+        top.addWidget(self.mesh_check)
+
+        self.original_view = ImageView("Original")
+        self.rerendered_view = ImageView("Re-rendered (gain 1)")
+        self.manipulated_view = ImageView("Manipulated")
+        self.rerendered_view.view.setXLink(self.original_view.view)
+        self.rerendered_view.view.setYLink(self.original_view.view)
+        self.manipulated_view.view.setXLink(self.original_view.view)
+        self.manipulated_view.view.setYLink(self.original_view.view)
+        self.mesh_item = pg.PlotCurveItem(pen=pg.mkPen(MESH_PEN_OK, width=1))
+        self.mesh_item.setZValue(5)
+        self.original_view.view.addItem(self.mesh_item)
+        views = QWidget()
+        vl = QHBoxLayout(views)
+        vl.setContentsMargins(0, 0, 0, 0)
+        vl.setSpacing(4)
+        for v in (self.original_view, self.rerendered_view, self.manipulated_view):
+            vl.addWidget(v, 1)
+
+        play = QHBoxLayout()
+        self._icon_play = style.standardIcon(QStyle.StandardPixmap.SP_MediaPlay)
+        self._icon_pause = style.standardIcon(QStyle.StandardPixmap.SP_MediaPause)
+        self.play_button = QPushButton(self._icon_play, "Play")
+        self.play_button.setCheckable(True)
+        self.play_button.setToolTip("Play the clip at its frame rate (Space)")
+        self.play_button.setShortcut(Qt.Key.Key_Space)
+        self.play_button.toggled.connect(self._on_play_toggled)
+        self.frame_slider = QSlider(Qt.Orientation.Horizontal)
+        self.frame_slider.setMinimum(0)
+        self.frame_slider.valueChanged.connect(self._on_slider_moved)
+        self.frame_spin = QSpinBox()
+        self.frame_spin.setMinimum(0)
+        self.frame_spin.setToolTip("Frame number (0-based)")
+        self.frame_spin.valueChanged.connect(self._on_slider_moved)
+        self.frame_total = QLabel("/ 0")
+        self.fps_label = QLabel()
+        self.fps_label.setMinimumWidth(190)
+        self.fps_label.setToolTip(
+            "Frames actually shown per second while playing, and the clip's frame rate"
+        )
+        play.addWidget(self.play_button)
+        play.addWidget(self.frame_slider, 1)
+        play.addWidget(self.frame_spin)
+        play.addWidget(self.frame_total)
+        play.addSpacing(8)
+        play.addWidget(self.fps_label)
+
+        self.residual_plot = pg.PlotWidget()
+        self.residual_plot.setBackground((30, 30, 30))
+        self.residual_plot.setMenuEnabled(False)
+        self.residual_plot.setMouseEnabled(x=True, y=False)
+        self.residual_plot.setLabel("left", "residual")
+        self.residual_plot.getAxis("left").enableAutoSIPrefix(False)
+        self.residual_plot.setLabel("bottom", "frame")
+        self.residual_plot.showGrid(x=True, y=True, alpha=0.15)
+        self.residual_plot.setToolTip(
+            "Fitting error per frame; red bars are lost frames (the fit failed). "
+            "Click to go to a frame."
+        )
+        self.residual_plot.addLegend(offset=(-10, 5))
+        self.lost_bars = pg.BarGraphItem(
+            x=[],
+            height=[],
+            width=1.0,
+            brush=pg.mkBrush(LOST_BRUSH),
+            pen=pg.mkPen(None),
+            name="lost frame",
+        )
+        self.residual_plot.addItem(self.lost_bars)
+        self.residual_curve = self.residual_plot.plot(
+            [], [], pen=pg.mkPen((120, 180, 255), width=1.5), name="residual"
+        )
+        self.frame_line = pg.InfiniteLine(angle=90, pen=pg.mkPen((255, 220, 0), width=1))
+        self.residual_plot.addItem(self.frame_line)
+        self.residual_plot.scene().sigMouseClicked.connect(self._on_plot_clicked)
+        self.residual_plot.setMinimumHeight(110)
+
+        upper = QWidget()
+        ul = QVBoxLayout(upper)
+        ul.setContentsMargins(0, 0, 0, 0)
+        ul.addWidget(views, 1)
+        ul.addLayout(play)
+        splitter = QSplitter(Qt.Orientation.Vertical)
+        splitter.addWidget(upper)
+        splitter.addWidget(self.residual_plot)
+        splitter.setStretchFactor(0, 4)
+        splitter.setStretchFactor(1, 1)
+        splitter.setSizes([520, 160])
+
+        lay = QVBoxLayout(self)
+        lay.addLayout(top)
+        lay.addWidget(splitter, 1)
+        self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
+
+    # ------------------------------------------------------------------ document -> view
+    def _schedule(self, *what: str) -> None:
+        self._dirty.update(what)
+        if not self._render_timer.isActive():
+            self._render_timer.start()
+
+    def _on_current_clip_changed(self, event) -> None:
+        self.set_playing(False)
+        self._schedule("frame", "plot", "controls")
+
+    def _on_current_frame_changed(self, event) -> None:
+        self._schedule("frame")
+
+    def _on_tracks_changed(self, event) -> None:
+        if event.clip_id == self.doc.current_clip_id:
+            self._schedule("frame", "plot", "controls")
+
+    def _on_manipulation_changed(self, event) -> None:
+        self._schedule("manip")
+
+    def _on_clips_changed(self, event) -> None:
+        self._schedule("frame", "plot", "controls")
+
+    def _on_models_changed(self, event) -> None:
+        self._schedule("frame", "controls")
+
+    def _on_model_loaded(self, event) -> None:
+        self._schedule("frame")
+
+    def _on_current_model_changed(self, event) -> None:
+        self._schedule("controls")
+
+    def _on_template_changed(self, event) -> None:
+        self._schedule("frame", "plot", "controls")
+
+    # ------------------------------------------------------------------ helpers
+    def current_track(self) -> DocTrack | None:
+        cid = self.doc.current_clip_id
+        return None if cid is None else self.doc.tracks.get(cid)
+
+    def _track_model(self, track: DocTrack | None) -> Any:
+        """The model that made ``track`` (its name in the document), else the current one."""
+        if track is None:
+            return None
+        name = track.model if track.model in self.doc.models else self.doc.current_model
+        return self.ctx.model(name) if name else None
+
+    def _read_frame(self) -> np.ndarray | None:
+        clip = self.doc.current_clip
+        if clip is None:
+            return None
+        key = (clip.id, clip.path, self.doc.current_frame)
+        if key != self._frame_key:
+            self._frame = self.ctx.video(clip.id).read(self.doc.current_frame)
+            self._frame_key = key
+        return self._frame
+
+    # ------------------------------------------------------------------ rendering
+    def render_now(self) -> None:
+        """Redraw whatever changed since the last call (the zero-timer's slot)."""
+        self._render_timer.stop()
+        dirty, self._dirty = self._dirty, set()
+        if "controls" in dirty:
+            self._update_controls()
+        if "plot" in dirty:
+            self._update_plot()
+        if dirty & {"frame", "manip", "overlay"}:
+            try:
+                self._update_views(dirty)
+                self._last_error = ""
+            except (StudioError, ValueError, KeyError) as e:
+                msg = str(e)
+                for v in (self.rerendered_view, self.manipulated_view):
+                    v.set_message("")
+                self.manipulated_view.set_image(None, _wrap_text(msg))
+                if msg != self._last_error:
+                    self._last_error = msg
+                    self.ctx.status(f"Preview: {msg}")
+        if "frame" in dirty:
+            self.frame_line.setValue(self.doc.current_frame)
+            self._sync_frame_widgets()
+
+    def _sync_frame_widgets(self) -> None:
+        for w in (self.frame_slider, self.frame_spin):
+            if w.value() != self.doc.current_frame:
+                w.blockSignals(True)
+                w.setValue(self.doc.current_frame)
+                w.blockSignals(False)
+
+    def _update_views(self, dirty: set[str]) -> None:
+        clip = self.doc.current_clip
+        if clip is None:
+            self._frame_key = None
+            self.original_view.set_image(None, "No clip.\nAdd a video in the Labelling panel.")
+            self.rerendered_view.set_image(None)
+            self.manipulated_view.set_image(None)
+            self.mesh_item.setData([], [])
+            return
+        i = self.doc.current_frame
+        frame = self._read_frame()
+        track = self.current_track()
+        if "frame" in dirty:
+            self.original_view.set_image(frame)
+            if self._play_timer.isActive():
+                self._shown_times.append(time.perf_counter())
+                self._update_fps_label()
+        if dirty & {"frame", "overlay"}:
+            self._update_mesh(track, i)
+        if track is None or i >= track.n_frames:
+            msg = "Not tracked yet.\nPress “Track clip”." if track is None else "Beyond the track"
+            self.rerendered_view.set_image(frame, msg)
+            self.manipulated_view.set_image(frame, msg)
+            return
+        model = self._track_model(track)
+        if model is None:
+            msg = f"The model “{track.model}”\nis not in the session."
+            self.rerendered_view.set_image(frame, msg)
+            self.manipulated_view.set_image(frame, msg)
+            return
+        lost = not bool(track.success[i])
+        m = self.doc.manipulation
+        if "frame" in dirty:
+            img = self.engine.rerendered(model, track, i, frame, m.limit_sd)
+            self.rerendered_view.set_image(
+                frame if img is None else img, "Lost frame\n(shown unmodified)" if lost else ""
+            )
+        target = None
+        if m.transfer_target is not None:
+            if m.transfer_target not in self.doc.models:
+                raise KeyError(f"the transfer target “{m.transfer_target}” is not in the session")
+            target = self.ctx.model(m.transfer_target)
+        img = self.engine.manipulated(model, track, i, frame, m, target, clip.fps)
+        self.manipulated_view.set_image(
+            frame if img is None else img, "Lost frame\n(shown unmodified)" if lost else ""
+        )
+
+    def _update_mesh(self, track: DocTrack | None, i: int) -> None:
+        if track is None or not self.mesh_check.isChecked() or i >= track.n_frames:
+            self.mesh_item.setData([], [])
+            return
+        pts = track.points[i]
+        if not np.all(np.isfinite(pts)):
+            self.mesh_item.setData([], [])
+            return
+        edges = self.doc.template.edges()
+        xy = pts[edges.reshape(-1)]
+        connect = np.zeros(len(xy), dtype=bool)
+        connect[0::2] = True
+        colour = MESH_PEN_OK if track.success[i] else MESH_PEN_LOST
+        self.mesh_item.setPen(pg.mkPen(colour, width=1))
+        self.mesh_item.setData(xy[:, 0], xy[:, 1], connect=connect)
+
+    def _update_plot(self) -> None:
+        track = self.current_track()
+        if track is None:
+            self.residual_curve.setData([], [])
+            self.lost_bars.setOpts(x=[], height=[])
+            return
+        r = np.asarray(track.residual, dtype=np.float64)
+        x = np.arange(len(r))
+        finite = np.isfinite(r) & np.asarray(track.success, bool)
+        shown = np.where(finite, r, np.nan)
+        self.residual_curve.setData(x, shown, connect="finite")
+        top = float(np.nanmax(shown)) * 1.1 if finite.any() else 1.0
+        top = top if top > 0 else 1.0
+        lost = np.flatnonzero(~np.asarray(track.success, bool))
+        self.lost_bars.setOpts(x=lost, height=np.full(len(lost), top), width=1.0)
+        self.residual_plot.setYRange(0, top, padding=0)
+        self.residual_plot.setXRange(-0.5, max(1, len(r)) - 0.5, padding=0.01)
+
+    def _update_controls(self) -> None:
+        clip = self.doc.current_clip
+        n = 0 if clip is None else clip.n_frames
+        if clip is not None and n == 0:
+            try:
+                n = len(self.ctx.video(clip.id))
+            except StudioError:
+                n = 0
+        for w in (self.frame_slider, self.frame_spin):
+            w.blockSignals(True)
+            w.setMaximum(max(0, n - 1))
+            w.setValue(self.doc.current_frame)
+            w.blockSignals(False)
+        self.frame_total.setText(f"/ {max(0, n - 1)}")
+        self.frame_slider.setEnabled(n > 0)
+        self.play_button.setEnabled(n > 1)
+        track = self.current_track()
+        parts = []
+        if clip is None:
+            parts.append("No clip")
+        else:
+            parts.append(f"Clip <b>{clip.id}</b>")
+            if track is not None:
+                n_lost = int((~np.asarray(track.success, bool)).sum())
+                parts.append(
+                    f"tracked with <b>{track.model or '?'}</b>: {track.n_frames} frames, "
+                    f"{n_lost} lost"
+                )
+            else:
+                parts.append("not tracked")
+        model = self.doc.current_model
+        parts.append(f"model for tracking: <b>{model}</b>" if model else "no model chosen")
+        self.info_label.setText(" · ".join(parts))
+        running = self._job is not None and self._job.is_running
+        self.track_button.setEnabled(clip is not None and model is not None and not running)
+        self.track_button.setToolTip(
+            "Choose a clip and a model first"
+            if clip is None or model is None
+            else "Fit the current model to every frame of the current clip (runs in the "
+            "background; the result replaces the clip's track; undoable)"
+        )
+        self._update_fps_label()
+
+    def _update_fps_label(self) -> None:
+        clip = self.doc.current_clip
+        fps = "" if clip is None else f"clip {clip.fps:g} fps"
+        t = self._shown_times
+        if self._play_timer.isActive() and len(t) >= 3 and t[-1] > t[0]:
+            shown = (len(t) - 1) / (t[-1] - t[0])
+            self.fps_label.setText(f"showing {shown:.1f} fps · {fps}")
+        else:
+            self.fps_label.setText(fps)
+
+    # ------------------------------------------------------------------ view -> document
+    def _on_slider_moved(self, value: int) -> None:
+        if self.doc.current_clip_id is not None:
+            self.doc.set_current_frame(int(value))
+        self._sync_frame_widgets()
+
+    def _on_plot_clicked(self, event) -> None:
+        vb = self.residual_plot.getPlotItem().vb
+        pos = event.scenePos()
+        if not vb.sceneBoundingRect().contains(pos):
+            return
+        x = vb.mapSceneToView(pos).x()
+        self.jump_to(int(round(x)))
+
+    def jump_to(self, frame_index: int) -> None:
+        if self.doc.current_clip_id is not None:
+            self.doc.set_current_frame(max(0, frame_index))
+
+    def plot_point_to_widget(self, frame_index: float, value: float = 0.0) -> QPointF:
+        """Where frame ``frame_index`` (at residual ``value``) is in the plot widget's
+        viewport coordinates (for tests that click it)."""
+        vb = self.residual_plot.getPlotItem().vb
+        scene = vb.mapViewToScene(QPointF(frame_index, value))
+        return self.residual_plot.mapFromScene(scene)
+
+    # ------------------------------------------------------------------ playback
+    def set_playing(self, playing: bool) -> None:
+        if self.play_button.isChecked() != playing:
+            self.play_button.setChecked(playing)  # -> _on_play_toggled
+
+    def _on_play_toggled(self, playing: bool) -> None:
+        clip = self.doc.current_clip
+        if playing and clip is not None:
+            self._shown_times.clear()
+            self._play_timer.setInterval(max(1, int(round(1000.0 / clip.fps))))
+            self._play_timer.start()
+            self.play_button.setIcon(self._icon_pause)
+            self.play_button.setText("Pause")
+        else:
+            self._play_timer.stop()
+            self.play_button.setIcon(self._icon_play)
+            self.play_button.setText("Play")
+            if playing:
+                self.play_button.blockSignals(True)
+                self.play_button.setChecked(False)
+                self.play_button.blockSignals(False)
+        self._update_fps_label()
+
+    def _on_play_tick(self) -> None:
+        clip = self.doc.current_clip
+        if clip is None:
+            self.set_playing(False)
+            return
+        n = self.frame_slider.maximum() + 1
+        nxt = self.doc.current_frame + 1
+        self.doc.set_current_frame(0 if nxt >= n else nxt)
+
+    # ------------------------------------------------------------------ tracking job
+    def start_tracking(self) -> None:
+        clip = self.doc.current_clip
+        name = self.doc.current_model
+        if clip is None or name is None:
+            self.ctx.status("Choose a clip and a model to track it with")
+            return
+        if self._job is not None and self._job.is_running:
+            return
+        try:
+            model = self.ctx.model(name)
+        except StudioError as e:
+            self.ctx.report_error("Cannot load the model", e)
+            return
+        clip_id = clip.id
+        self.set_playing(False)
+        self.progress.setRange(0, max(1, clip.n_frames))
+        self.progress.setValue(0)
+        self.progress.setVisible(True)
+        self._job = self.ctx.jobs.start(
+            f"Track {clip_id}",
+            track_clip_job,
+            video_path=str(clip.path),
+            model=model,
+            model_name=name,
+            on_done=lambda track: self._on_tracked(clip_id, track),
+            on_error=lambda e: self.ctx.report_error(f"Tracking {clip_id} failed", e),
+        )
+        self.ctx.jobs.progress.connect(self._on_job_progress)
+        self.cancel_button.setEnabled(True)
+        self.track_button.setEnabled(False)
+        self.ctx.status(f"Tracking {clip_id} with {name} ...", 3000)
+
+    def cancel_tracking(self) -> None:
+        if self._job is not None:
+            self._job.cancel()
+            self.cancel_button.setEnabled(False)
+            self.ctx.status("Cancelling tracking ...", 3000)
+
+    def _on_tracked(self, clip_id: str, track: DocTrack) -> None:
+        if clip_id not in self.doc.clip_ids:
+            return
+        self.doc.set_track(clip_id, track)
+        n_lost = int((~track.success).sum())
+        self.ctx.status(f"Tracked {clip_id}: {track.n_frames} frames, {n_lost} lost")
+
+    def _on_job_progress(self, name: str, done: int, total: int) -> None:
+        if self._job is not None and name == self._job.name and self._job.is_running:
+            self.progress.setRange(0, max(1, total))
+            self.progress.setValue(done)
+
+    def _on_job_ended(self, name: str, *args: Any) -> None:
+        if self._job is None or self._job.is_running:
+            return
+        if self._job.cancelled:
+            self.ctx.status("Tracking cancelled; the clip's track is unchanged")
+        self._job = None
+        try:
+            self.ctx.jobs.progress.disconnect(self._on_job_progress)
+        except (RuntimeError, TypeError):
+            pass
+        self.progress.setVisible(False)
+        self.cancel_button.setEnabled(False)
+        self._schedule("controls")
+
+    @property
+    def job(self) -> Any:
+        """The running tracking job's handle, or None."""
+        return self._job
+
+
+def _wrap_text(text: str, width: int = 38) -> str:
+    words, lines, cur = text.split(), [], ""
+    for w in words:
+        if cur and len(cur) + 1 + len(w) > width:
+            lines.append(cur)
+            cur = w
+        else:
+            cur = f"{cur} {w}".strip()
+    if cur:
+        lines.append(cur)
+    return "\n".join(lines)

@@ -1,0 +1,224 @@
+"""Tracking preview panel: bound both ways to the document, live manipulated preview,
+residual plot (click to jump, lost frames marked), playback, the Track clip job."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+from PySide6.QtCore import QPoint, Qt
+
+from studio.io.video import VideoReader
+from studio.qt.panels.tracking import TrackingPanel
+from tests.qt.preview_data import LOST_FRAME, N_FRAMES, make_preview_data, studio_context
+
+
+@pytest.fixture(scope="module")
+def preview_data(tmp_path_factory):
+    return make_preview_data(tmp_path_factory.mktemp("preview"))
+
+
+@pytest.fixture
+def panel_ctx(qtbot, preview_data):
+    yield from studio_context(preview_data)
+
+
+@pytest.fixture
+def panel(qtbot, panel_ctx):
+    p = TrackingPanel(panel_ctx)
+    qtbot.addWidget(p)
+    p.resize(1100, 650)
+    p.show()
+    qtbot.waitExposed(p)
+    p.render_now()
+    return p
+
+
+def test_views_follow_the_document_and_the_slider_moves_it(panel, panel_ctx, preview_data):
+    doc = panel_ctx.document
+    assert panel.frame_slider.maximum() == N_FRAMES - 1
+    doc.set_current_frame(4)
+    panel.render_now()
+    assert panel.frame_slider.value() == 4 and panel.frame_spin.value() == 4
+    with VideoReader(preview_data.clip_path) as video:
+        expected = video.read(4)
+    np.testing.assert_array_equal(panel.original_view.image, expected)
+
+    panel.frame_slider.setValue(9)  # the user drags the frame slider
+    assert doc.current_frame == 9
+    panel.frame_spin.setValue(2)
+    assert doc.current_frame == 2
+    panel.render_now()
+    assert panel.frame_slider.value() == 2
+
+
+def test_mesh_overlay_is_the_tracked_points(panel, panel_ctx):
+    doc = panel_ctx.document
+    doc.set_current_frame(3)
+    panel.render_now()
+    x, y = panel.mesh_item.getData()
+    edges = doc.template.edges()
+    pts = doc.tracks["clip"].points[3]
+    np.testing.assert_allclose(x, pts[edges.reshape(-1), 0])
+    np.testing.assert_allclose(y, pts[edges.reshape(-1), 1])
+    panel.mesh_check.setChecked(False)
+    panel.render_now()
+    x, _ = panel.mesh_item.getData()
+    assert x is None or len(x) == 0
+
+
+def test_manipulated_preview_follows_the_gain(panel, panel_ctx):
+    doc = panel_ctx.document
+    doc.set_current_frame(2)
+    panel.render_now()
+    rerendered = panel.rerendered_view.image.copy()
+    original = panel.original_view.image.copy()
+    # gain 1, no transfer: the manipulated view is exactly the re-rendered one
+    np.testing.assert_array_equal(panel.manipulated_view.image, rerendered)
+    assert np.abs(rerendered.astype(int) - original).max() > 0  # it is a re-rendering
+
+    doc.set_manipulation(shape_gain=2.5)
+    panel.render_now()
+    changed = panel.manipulated_view.image.copy()
+    assert np.abs(changed.astype(int) - rerendered).sum() > 1000
+    np.testing.assert_array_equal(panel.rerendered_view.image, rerendered)  # gain 1 stays
+
+    doc.undo()
+    panel.render_now()
+    np.testing.assert_array_equal(panel.manipulated_view.image, rerendered)
+
+
+def test_transfer_to_another_identity_changes_the_preview(panel, panel_ctx):
+    doc = panel_ctx.document
+    panel.render_now()
+    own = panel.manipulated_view.image.copy()
+    doc.set_manipulation(transfer_target="B", transfer_mode="map")
+    panel.render_now()
+    mapped = panel.manipulated_view.image.copy()
+    assert np.abs(mapped.astype(int) - own).sum() > 1000
+    doc.set_manipulation(transfer_mode="copy")
+    panel.render_now()
+    assert np.abs(panel.manipulated_view.image.astype(int) - own).sum() > 1000
+    # the map's transfer is prepared once per model pair and reused
+    states = dict(panel.engine._states)
+    doc.set_manipulation(transfer_mode="map")
+    doc.set_manipulation(shape_gain=1.5)
+    panel.render_now()
+    assert {k: v[1] for k, v in panel.engine._states.items()}.items() >= {
+        k: v[1] for k, v in states.items()
+    }.items()
+
+
+def test_changes_are_coalesced_into_one_render_per_event_loop_pass(panel, panel_ctx, qtbot):
+    doc = panel_ctx.document
+    panel.render_now()
+    before = panel.engine.renders
+    for g in np.linspace(1.1, 2.0, 10):  # ten changes before the event loop runs
+        doc.set_manipulation(shape_gain=float(g))
+    qtbot.waitUntil(lambda: not panel._render_timer.isActive())
+    assert panel.engine.renders == before + 1  # only the manipulated view re-rendered
+
+
+def test_lost_frame_is_marked_and_shown_unmodified(panel, panel_ctx):
+    doc = panel_ctx.document
+    x = np.asarray(panel.lost_bars.opts["x"])
+    np.testing.assert_array_equal(x, [LOST_FRAME])
+    doc.set_current_frame(LOST_FRAME)
+    doc.set_manipulation(shape_gain=2.0)
+    panel.render_now()
+    np.testing.assert_array_equal(panel.manipulated_view.image, panel.original_view.image)
+    assert "Lost frame" in panel.manipulated_view.message.toPlainText()
+    assert panel.manipulated_view.message.isVisible()
+    doc.set_current_frame(LOST_FRAME - 1)
+    panel.render_now()
+    assert not panel.manipulated_view.message.isVisible()
+
+
+def test_clicking_the_residual_plot_jumps_to_that_frame(panel, panel_ctx, qtbot):
+    doc = panel_ctx.document
+    assert doc.current_frame == 0
+    pos = panel.plot_point_to_widget(5.2, 0.01)
+    qtbot.mouseClick(
+        panel.residual_plot.viewport(),
+        Qt.MouseButton.LeftButton,
+        pos=QPoint(int(pos.x()), int(pos.y())),
+    )
+    assert doc.current_frame == 5
+    panel.render_now()
+    assert panel.frame_line.value() == 5
+
+
+def test_playback_advances_at_the_clip_rate_and_pauses(panel, panel_ctx, qtbot):
+    doc = panel_ctx.document
+    panel.play_button.click()
+    assert panel._play_timer.interval() == 40  # 25 fps
+    qtbot.waitUntil(lambda: doc.current_frame >= 4, timeout=5000)
+    assert "showing" in panel.fps_label.text()
+    panel.play_button.click()
+    assert not panel._play_timer.isActive()
+    stopped = doc.current_frame
+    qtbot.wait(100)
+    assert doc.current_frame == stopped
+
+
+def test_no_clip_and_untracked_clip_say_what_to_do(qtbot, panel_ctx):
+    doc = panel_ctx.document
+    doc.set_track("clip", None)
+    p = TrackingPanel(panel_ctx)
+    qtbot.addWidget(p)
+    p.render_now()
+    assert "Track clip" in p.manipulated_view.message.toPlainText()
+    assert p.track_button.isEnabled()
+    doc.set_current_clip(None)
+    p.render_now()
+    assert "No clip" in p.original_view.message.toPlainText()
+    assert not p.track_button.isEnabled()
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("studio.pipeline.track") is None,
+    reason="studio.pipeline.track not there yet",
+)
+def test_track_clip_runs_in_the_background_and_is_undoable(panel, panel_ctx, qtbot, preview_data):
+    doc = panel_ctx.document
+    doc.set_track("clip", None)
+    doc.undo_stack.clear()
+    panel.render_now()
+    panel.track_button.click()
+    assert panel.job is not None and panel.cancel_button.isEnabled()
+    qtbot.waitUntil(lambda: panel.job is None, timeout=60000)
+    assert panel_ctx.errors == []
+    track = doc.tracks["clip"]
+    assert track.n_frames == N_FRAMES and track.model == "A"
+    assert track.success.sum() >= N_FRAMES - 2
+    # fitted to the exact landmarks the clip was made from
+    ok = track.success
+    err = np.linalg.norm(track.points[ok] - preview_data.points[ok], axis=-1)
+    assert np.median(err) < 1.0
+    # the colour appearance parameters are filled in (what the export projects)
+    model = preview_data.model
+    assert track.appearance_params.shape == (N_FRAMES, model.n_appearance_modes)
+    i = int(np.flatnonzero(ok)[0])
+    with VideoReader(preview_data.clip_path) as video:
+        frame = video.read(i)
+    np.testing.assert_allclose(
+        track.appearance_params[i], model.project_appearance(frame, track.points[i])
+    )
+    assert not panel.cancel_button.isEnabled() and panel.track_button.isEnabled()
+    doc.undo()
+    assert "clip" not in doc.tracks
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("studio.pipeline.track") is None,
+    reason="studio.pipeline.track not there yet",
+)
+def test_track_clip_can_be_cancelled(panel, panel_ctx, qtbot):
+    doc = panel_ctx.document
+    doc.set_track("clip", None)
+    panel.track_button.click()
+    panel.cancel_button.click()
+    qtbot.waitUntil(lambda: panel.job is None, timeout=60000)
+    assert "clip" not in doc.tracks
+    assert panel_ctx.errors == []
