@@ -1,0 +1,89 @@
+"""The ``studio`` command: subcommands for batch work, or the GUI when none is given.
+
+    studio build TRAIN_DIR -o MODEL ...       build a model from labelled images
+    studio fit -m MODEL IN_DIR -o OUT_DIR     fit a model to images from starting shapes
+    studio track VIDEO -m MODEL -o TRACK.csv  track a face through a video
+    studio export ... / export-set ...        stimulus export
+    studio [--demo] [--project FILE]          the studio window
+
+Every subcommand is a module of this package (``SUBCOMMANDS``, a fixed list, so startup
+does not depend on what else is installed) providing either ``add_parser(subparsers)``
+(returning its parser) and ``run(args) -> int``, or ``register(subparsers)`` which sets
+``func`` on its parsers. Modules import their heavy dependencies inside ``run`` so that
+``studio --help`` is quick. Errors a user can cause (:class:`studio.errors.StudioError`)
+print ``studio: error: <message>`` and exit with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+import studio
+from studio.errors import Cancelled, StudioError
+
+#: Subcommand modules (``studio.cli.<name>``), in the order ``--help`` lists them.
+SUBCOMMANDS: tuple[str, ...] = ("build", "fit", "track", "export", "live")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="studio",
+        description="Stimulus Studio: person-specific Active Appearance Models, tracking, "
+        "manipulation and re-rendering of faces. Without a subcommand the studio window "
+        "opens.",
+    )
+    parser.add_argument("--version", action="version", version=f"studio {studio.__version__}")
+    parser.add_argument("--demo", action="store_true", help="open the window on the demo session")
+    parser.add_argument("--project", metavar="FILE", help="open the window on this project")
+    parser.add_argument("--screenshot", metavar="PNG", help=argparse.SUPPRESS)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        mod = importlib.import_module(f"studio.cli.{name}")
+        if hasattr(mod, "register"):
+            mod.register(sub)
+        else:
+            p = mod.add_parser(sub)
+            p.set_defaults(func=mod.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``studio`` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(None if argv is None else list(argv))
+    if args.command is None:
+        return _gui(args)
+    try:
+        return int(args.func(args) or 0)
+    except StudioError as e:
+        print(f"studio: error: {e}", file=sys.stderr)
+        return 2
+    except (Cancelled, KeyboardInterrupt):
+        print("\nstudio: interrupted", file=sys.stderr)
+        return 130
+
+
+def _gui(args: argparse.Namespace) -> int:
+    try:
+        app = importlib.import_module("studio.qt.app")
+    except ModuleNotFoundError as e:
+        missing = e.name or ""
+        if missing == "studio.qt.app" or missing.startswith(("PySide6", "pyqtgraph")):
+            what = "the studio window is not available in this installation"
+            print(
+                f"studio: error: {what} ({e}); the subcommands work: studio --help", file=sys.stderr
+            )
+            return 2
+        raise
+    try:
+        return int(app.main(args) or 0)
+    except StudioError as e:
+        print(f"studio: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""``studio track``: track a face through a video into a CSV.
+
+    studio track VIDEO -m MODEL [--init PTS] -o TRACK.csv [--detector auto|haar|dlib|model]
+
+The first frame starts from ``--init`` (landmarks of the face in the first frame) or the
+face detector; lost frames are re-detected. Writes an OpenFace-style CSV, one row per frame
+(see :mod:`studio.pipeline.track`), and its metadata beside it (``TRACK.csv.json``).
+Exit status 1 (after writing the partial track) when the video is truncated or damaged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "track", help="track a face through a video", description=__doc__.split("\n\n", 1)[0]
+    )
+    p.add_argument("video", type=Path, metavar="VIDEO")
+    p.add_argument("-m", "--model", type=Path, required=True, help="the model file")
+    p.add_argument(
+        "--init", type=Path, metavar="PTS", help="landmarks of the face in the first frame"
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="TRACK.csv")
+    p.add_argument(
+        "--detector",
+        default="auto",
+        choices=("auto", "haar", "dlib", "model"),
+        help="face detector for the first and lost frames (default auto)",
+    )
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from studio.cli.progress import ProgressLine
+    from studio.io.landmarks import read_landmarks
+    from studio.io.model_file import load_model
+    from studio.pipeline.track import track_video, write_track_csv
+
+    model = load_model(args.model)
+    init = None if args.init is None else read_landmarks(args.init, model.template)
+    bar = ProgressLine("tracking", "frames")
+    try:
+        track = track_video(
+            args.video, model, init_points=init, progress=bar, detector=args.detector
+        )
+    finally:
+        bar.close()
+    write_track_csv(args.output, track, model)
+    n, ok = track.n_frames, int(track.success.sum())
+    fps = track.meta.get("fps_end_to_end")
+    print(f"tracked {n} frames ({ok} found, {n - ok} lost) at {fps} frames/s -> {args.output}")
+    if track.truncated:
+        print(
+            f"studio: warning: {args.video}: {track.meta.get('problem')}; the track is partial",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
