@@ -1246,7 +1246,13 @@ class LiveSession:
 
     @property
     def running(self) -> bool:
+        """A :meth:`start`-ed session thread is still running."""
         return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def started(self) -> bool:
+        """:meth:`start` was called (the thread then closes the session when it ends)."""
+        return self._thread is not None
 
     # ---------------------------------------------------------------- the loop
     def start(
@@ -1564,10 +1570,13 @@ class VirtualCameraSink:
         self.fps = float(fps)
         self.device = device
         self._cam = None
+        self.failed = False
         if device is not None and not Path(device).exists():
             raise VirtualCameraUnavailable(f"no virtual camera device {device} (load v4l2loopback)")
 
-    def _open(self, width: int, height: int) -> None:
+    def open(self, width: int, height: int) -> None:
+        """Open the virtual camera for frames of this size (done at the first frame
+        otherwise). Raises VirtualCameraUnavailable."""
         import pyvirtualcam
 
         try:
@@ -1575,6 +1584,7 @@ class VirtualCameraSink:
                 width, height, self.fps, device=self.device, fmt=pyvirtualcam.PixelFormat.RGB
             )
         except Exception as e:  # noqa: BLE001 - pyvirtualcam raises RuntimeError and others
+            self.failed = True
             raise VirtualCameraUnavailable(
                 f"cannot open a virtual camera ({e}); is v4l2loopback loaded? see docs/live.md"
             ) from None
@@ -1582,9 +1592,11 @@ class VirtualCameraSink:
     def __call__(self, frame: ParticipantFrame) -> None:
         if not isinstance(frame, ParticipantFrame):
             raise TypeError("the virtual camera takes only ParticipantFrames")
+        if self.failed:
+            return
         h, w = frame.image.shape[:2]
         if self._cam is None:
-            self._open(w, h)
+            self.open(w, h)
         self._cam.send(np.ascontiguousarray(frame.image))
 
     @property

@@ -247,7 +247,12 @@ def _mesh_edges(triangles: np.ndarray) -> np.ndarray:
 
 class ControlWindow(QWidget):
     """The experimenter's window: preview with the tracking overlay, the participant's
-    output, latency and fps, condition buttons (hotkeys 1-9), gain sliders, target, status."""
+    output, latency and fps, condition buttons (hotkeys 1-9), gain sliders, target, status.
+
+    Closing it emits :attr:`closed` (the live windows then stop the session and close the
+    participant's window too)."""
+
+    closed = Signal()
 
     def __init__(self, session: LiveSession, parent: QWidget | None = None):
         super().__init__(parent, Qt.WindowType.Window)
@@ -440,6 +445,10 @@ class ControlWindow(QWidget):
         if dest.condition and dest.condition != "manual":
             self._mark_condition(dest.condition)
 
+    def closeEvent(self, event) -> None:  # noqa: N802 (Qt's name)
+        super().closeEvent(event)
+        self.closed.emit()
+
     @Slot(object)
     def session_finished(self, summary: LiveSummary) -> None:
         self.set_status("session ended. " + summary.format().replace("\n", "; "))
@@ -450,6 +459,7 @@ class LiveWindows(QObject):
     """The two live windows, their relays and the session; :meth:`close` ends it all."""
 
     finished = Signal(object)
+    closed = Signal()
 
     def __init__(
         self,
@@ -470,12 +480,14 @@ class LiveWindows(QObject):
         session.monitor_sinks.append(self.monitor_relay.push)
         self.finished.connect(self.control.session_finished)
         self.control.stop_button.clicked.connect(self.stop)
+        self.control.closed.connect(self.close)
         self.control.screen_box.currentIndexChanged.connect(
             lambda i: self.participant.show_on_screen(i, self._fullscreen)
         )
         self._fullscreen = fullscreen
         self._screen = participant_screen
         self.summary: LiveSummary | None = None
+        self._closed = False
 
     def show(self) -> None:
         self.control.show()
@@ -502,11 +514,16 @@ class LiveWindows(QObject):
         self.session.join(timeout)
 
     def close(self) -> None:
+        """Stop the session and close both windows (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
         self.stop()
-        if not self.session.running:
-            self.session.close()
+        if not self.session.started:
+            self.session.close()  # never started: close it here (a started one closes itself)
         self.participant.close()
         self.control.close()
+        self.closed.emit()
 
 
 def open_live_windows(

@@ -3,6 +3,7 @@ pacing and drops. A generated talking-face clip stands in for the camera."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -252,6 +253,7 @@ def test_apply_condition_takes_effect_at_the_next_frame(synthetic_model, clip, t
 def _check_blind(got, mons, source):
     assert len(got) == len(mons) > 0
     camera = {f.index: f.rgb for f in source.handed}
+    digests = {hashlib.sha1(f.tobytes()).digest() for f in camera.values()}
     for pf, m in zip(got, mons):
         assert isinstance(pf, ParticipantFrame) and m.output is pf
         assert not pf.image.flags.writeable
@@ -260,8 +262,7 @@ def _check_blind(got, mons, source):
         assert pf.image.shape == raw.shape
         assert not resembles(pf.image, raw), pf.frame_index
         # and no other camera frame either (a stale buffer would be as bad)
-        for other in camera.values():
-            assert not np.array_equal(pf.image, other)
+        assert hashlib.sha1(pf.image.tobytes()).digest() not in digests
 
 
 def test_participant_never_sees_the_camera_when_tracking_is_lost(synthetic_model, synthetic_set):
@@ -475,9 +476,7 @@ def test_target_cross_fade_blends_two_renderings(synthetic_model, target_model, 
     sched = Schedule.from_json(
         [{"t": 0.2, "set": {"target": "other", "transfer": "map"}, "transition_s": 0.4}]
     )
-    s = _session(
-        synthetic_model, frames, pts, target_model=target_model, schedule=sched, renderer="cpu"
-    )
+    s = _session(synthetic_model, frames, pts, target_model=target_model, schedule=sched)
     assert ("other", "map") in s._identities  # prepared before the session runs
     got, mons, _ = _run(s, max_frames=16)
     fades = [m.settings.fade for m in mons]
@@ -526,7 +525,7 @@ def test_gl_and_cpu_renderings_agree(synthetic_model, clip):
 
 def test_threaded_start_and_stop(synthetic_model, clip):
     frames, pts = clip
-    s = _session(synthetic_model, frames, pts, renderer="cpu")
+    s = _session(synthetic_model, frames, pts)
     done = []
     s.start(on_finished=done.append)
     assert s.join(30.0)
@@ -543,3 +542,66 @@ def test_virtual_camera_is_skipped_cleanly_without_pyvirtualcam():
     else:  # pragma: no cover - a machine with pyvirtualcam
         with pytest.raises(VirtualCameraUnavailable, match="device"):
             VirtualCameraSink(device="/dev/does-not-exist")
+
+
+# ======================================================================== real tracker, CLI
+
+
+def test_real_tracker_loses_faceless_frames_and_recovers(synthetic_model, synthetic_set):
+    face = synthetic_set[3]
+    no_face = {8, 9, 10, 20}
+    frames, pts = talking_clip(face, 24, no_face)
+    src = ListSource(frames)
+    s = LiveSession(src, synthetic_model, init_points=pts[0], detector="model", renderer="gl")
+    got, mons, summary = _run(s)
+    lost = {m.frame_index for m in mons if m.lost}
+    assert no_face <= lost
+    # the tracker may wait a frame or two before it runs the detector again after a
+    # faceless stretch; after that the face is re-acquired
+    assert lost - no_face <= {11, 12, 21, 22}
+    for m in mons:
+        if not m.lost:  # re-acquired after the face came back
+            assert np.abs(m.points - pts[m.frame_index]).max() < 3.0
+    _check_blind(got, mons, src)
+
+
+def test_cli_live_without_display(synthetic_model, clip, clip_file, tmp_path, capsys):
+    from studio.cli.main import main
+    from studio.io.landmarks import write_landmarks
+    from studio.io.model_file import save_model
+
+    frames, pts = clip
+    model_path = save_model(tmp_path / "person.model.npz", synthetic_model)
+    init = tmp_path / "frame0.pts"
+    write_landmarks(init, pts[0])
+    log = tmp_path / "cli.csv"
+    argv = ["live", "--source", str(clip_file), "-m", str(model_path), "--init", str(init)]
+    argv += ["--no-display", "--log", str(log), "--max-frames", "10", "--shape-gain", "1.3"]
+    argv += ["--detector", "model", "--virtual-camera"]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    assert "latency p50 / p95 / p99" in out
+    n = int(out.split("frames rendered: ")[1].split()[0])
+    rows = read_log(log)
+    assert 1 <= n <= 10 and len(rows) == n  # (a paced 50 fps file may drop some)
+    assert {r["shape_gain"] for r in rows} == {"1.3"} and rows[0]["lost"] == "0"
+    try:
+        import pyvirtualcam  # noqa: F401
+    except ImportError:
+        assert "virtual camera skipped" in err and "pyvirtualcam" in err
+    assert (
+        main(
+            [
+                "live",
+                "--source",
+                str(clip_file),
+                "-m",
+                str(model_path),
+                "--no-display",
+                "--transfer",
+                "map",
+            ]
+        )
+        == 2
+    )
+    assert "--transfer needs --target" in capsys.readouterr().err
