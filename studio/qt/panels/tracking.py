@@ -360,6 +360,29 @@ class PreviewEngine:
         p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, settings, st)
         return self._draw(st.output_model, p2, lam2, q2, frame)
 
+    def manipulated_params(
+        self,
+        model: Any,
+        track: DocTrack,
+        i: int,
+        frame: np.ndarray,
+        manip: Any,
+        target: Any,
+        fps: float,
+    ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(output_model, shape_params, appearance_params, pose)`` of frame ``i`` with the
+        document's settings ``manip`` (what the export writes to ``OUT.params.csv``), or
+        None for a lost frame."""
+        ti = self.filtered(track, model, manip, fps)
+        if not ti.ok[i]:
+            return None
+        st = self.state(model, manip, target)
+        st.reference_pose = ti.reference
+        st.time_s = i / float(fps)
+        p, lam, q = self.frame_params(ti, model, track, i, frame)
+        p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, self.core_settings(manip), st)
+        return st.output_model, p2, lam2, q2
+
     def manipulated(
         self,
         model: Any,
@@ -371,15 +394,8 @@ class PreviewEngine:
         fps: float,
     ) -> np.ndarray | None:
         """Frame ``i`` manipulated with the document's settings ``manip`` (None when lost)."""
-        ti = self.filtered(track, model, manip, fps)
-        if not ti.ok[i]:
-            return None
-        st = self.state(model, manip, target)
-        st.reference_pose = ti.reference
-        st.time_s = i / float(fps)
-        p, lam, q = self.frame_params(ti, model, track, i, frame)
-        p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, self.core_settings(manip), st)
-        return self._draw(st.output_model, p2, lam2, q2, frame)
+        out = self.manipulated_params(model, track, i, frame, manip, target, fps)
+        return None if out is None else self._draw(*out, frame)
 
 
 # ============================================================================ widgets

@@ -1,0 +1,820 @@
+"""Export: write the stimulus (the current clip re-rendered with the document's
+manipulation) or a stimulus set (a condition matrix of gains x targets), in the background.
+
+Both run through ``ctx.jobs`` (a worker thread; an export set further fans out to worker
+processes), with a progress bar and a Cancel button; the window stays usable. After an
+export the settings record (``OUT.json``) is shown read-only, with a button that opens the
+folder.
+
+The panel keeps no session state: the clip, the track, the models and the manipulation are
+the document's, read when the export starts. The output path, renderer and background are
+the form's (export options, not part of the session).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PySide6.QtCore import Qt, QUrl
+from PySide6.QtGui import QColor, QDesktopServices, QFontDatabase
+from PySide6.QtWidgets import (
+    QColorDialog,
+    QComboBox,
+    QFileDialog,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QListWidget,
+    QListWidgetItem,
+    QMessageBox,
+    QPlainTextEdit,
+    QProgressBar,
+    QPushButton,
+    QSpinBox,
+    QVBoxLayout,
+    QWidget,
+)
+
+from studio.errors import StudioError
+from studio.qt.panels.parameters import manipulation_summary
+
+SET_FORMAT = "studio-export-set"
+GAIN_FACTORS = {
+    "shape and appearance": ("shape_gain", "appearance_gain"),
+    "shape only": ("shape_gain",),
+    "appearance only": ("appearance_gain",),
+}
+
+
+# ============================================================================ jobs (worker side)
+
+
+def export_stimulus_job(
+    video: str,
+    model: Any,
+    track_points: np.ndarray,
+    out_path: str,
+    settings: dict,
+    target_model: Any,
+    renderer: str,
+    progress: Any = None,
+    cancel: Any = None,
+) -> Any:
+    """Worker-thread job: :func:`studio.pipeline.export.export_video`; returns its result."""
+    from studio.pipeline.export import ExportSettings, export_video
+
+    return export_video(
+        video,
+        model,
+        track_points,
+        out_path,
+        ExportSettings.from_dict(settings),
+        target_model=target_model,
+        renderer=renderer,
+        progress=progress,
+        cancel=cancel,
+    )
+
+
+def export_set_job(
+    set_path: str, workers: int, renderer: str | None, progress: Any = None, cancel: Any = None
+) -> Path:
+    """Worker-thread job: :func:`studio.pipeline.export.export_set`; returns the manifest."""
+    from studio.pipeline.export import export_set
+
+    return export_set(
+        set_path, workers=workers, progress=progress, cancel=cancel, renderer=renderer
+    )
+
+
+def track_points_for_export(track: Any) -> np.ndarray:
+    """(n_frames, n_points, 2) points with NaN rows where the track's fit failed (the form
+    :func:`studio.pipeline.export.export_video` reads lost frames from)."""
+    pts = np.array(track.points, dtype=np.float64)
+    pts[~np.asarray(track.success, bool)] = np.nan
+    return pts
+
+
+def parse_gains(text: str) -> list[float]:
+    """``"0.5, 1, 1.5"`` (commas, semicolons or spaces) -> [0.5, 1.0, 1.5]; ValueError
+    naming the bad item."""
+    items = [t for t in text.replace(";", ",").replace(" ", ",").split(",") if t.strip()]
+    out = []
+    for t in items:
+        try:
+            out.append(float(t))
+        except ValueError:
+            raise ValueError(f"“{t.strip()}” is not a number") from None
+    return out
+
+
+# ============================================================================ the panel
+
+
+class ExportPanel(QWidget):
+    """Export the stimulus or a stimulus set.
+
+    Widgets for tests: ``out_edit``, ``renderer_combo`` (data "gl"/"cpu"),
+    ``background_combo`` (data "composite"/"plain"), ``summary_label``, ``export_button``,
+    ``cancel_button``, ``progress``; ``set_path_edit``, ``gains_edit``, ``gain_factor_combo``,
+    ``targets_list``, ``set_dir_edit``, ``name_edit``, ``set_export_button``,
+    ``set_cancel_button``, ``set_progress``; ``record_view`` (the OUT.json text),
+    ``open_folder_button``. ``last_result`` is the last :class:`ExportResult` (or manifest
+    path for a set).
+    """
+
+    title = "Export"
+    dock_area = "right"
+    shortcut = "Ctrl+5"
+
+    def __init__(self, ctx: Any, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.ctx = ctx
+        self.doc = ctx.document
+        self._job = None
+        self._set_job = None
+        self._colour = (128, 128, 128)
+        self._folder: Path | None = None
+        self._out_auto = True
+        self.last_result: Any = None
+        self.open_url = QDesktopServices.openUrl  # replaceable in tests
+        self._build()
+        for name in (
+            "manipulation_changed",
+            "current_clip_changed",
+            "tracks_changed",
+            "models_changed",
+            "current_model_changed",
+            "clips_changed",
+            "path_changed",
+        ):
+            self.doc.connect(name, getattr(self, f"_on_{name}"))
+        ctx.jobs.progress.connect(self._on_job_progress)
+        ctx.jobs.finished.connect(self._on_job_ended)
+        ctx.jobs.failed.connect(self._on_job_ended)
+        self._refresh()
+
+    # ------------------------------------------------------------------ layout
+    def _build(self) -> None:
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(4, 4, 4, 4)
+
+        # --- one stimulus
+        box = QGroupBox("Stimulus")
+        form = QFormLayout(box)
+        self.source_label = QLabel()
+        self.source_label.setWordWrap(True)
+        form.addRow(self.source_label)
+        row = QHBoxLayout()
+        self.out_edit = QLineEdit()
+        self.out_edit.setPlaceholderText("output video (.mp4, .mov, .mkv)")
+        self.out_edit.textEdited.connect(self._on_out_edited)
+        browse = QPushButton("Browse…")
+        browse.clicked.connect(self._browse_out)
+        row.addWidget(self.out_edit, 1)
+        row.addWidget(browse)
+        form.addRow("Save as", row)
+        self.renderer_combo = QComboBox()
+        self.renderer_combo.addItem("OpenGL (fast; CPU if unavailable)", "gl")
+        self.renderer_combo.addItem("CPU (reference)", "cpu")
+        form.addRow("Renderer", self.renderer_combo)
+        row = QHBoxLayout()
+        self.background_combo = QComboBox()
+        self.background_combo.addItem("The video (face composited in)", "composite")
+        self.background_combo.addItem("Plain colour (face only)", "plain")
+        self.background_combo.currentIndexChanged.connect(self._on_background_changed)
+        self.colour_button = QPushButton()
+        self.colour_button.setToolTip("The plain background colour")
+        self.colour_button.setFixedWidth(36)
+        self.colour_button.clicked.connect(self._choose_colour)
+        row.addWidget(self.background_combo, 1)
+        row.addWidget(self.colour_button)
+        form.addRow("Background", row)
+        self.summary_label = QLabel()
+        self.summary_label.setWordWrap(True)
+        self.summary_label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.summary_label.setToolTip("The current manipulation (set in the Parameters panel)")
+        form.addRow("Settings", self.summary_label)
+        row = QHBoxLayout()
+        self.export_button = QPushButton("Export stimulus")
+        self.export_button.clicked.connect(self.start_export)
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setEnabled(False)
+        self.cancel_button.clicked.connect(self.cancel_export)
+        self.progress = QProgressBar()
+        self.progress.setFormat("%v / %m frames")
+        self.progress.setVisible(False)
+        row.addWidget(self.export_button)
+        row.addWidget(self.cancel_button)
+        row.addWidget(self.progress, 1)
+        form.addRow(row)
+        lay.addWidget(box)
+
+        # --- a stimulus set
+        box = QGroupBox("Stimulus set (conditions: gains × targets)")
+        form = QFormLayout(box)
+        row = QHBoxLayout()
+        self.set_path_edit = QLineEdit()
+        self.set_path_edit.setPlaceholderText("SET.json (written when you export the set)")
+        open_b = QPushButton("Open…")
+        open_b.setToolTip("Load the gains, targets and names of an existing SET.json")
+        open_b.clicked.connect(self._browse_set)
+        save_b = QPushButton("Save")
+        save_b.setToolTip("Write the set file without exporting")
+        save_b.clicked.connect(self._save_set_clicked)
+        row.addWidget(self.set_path_edit, 1)
+        row.addWidget(open_b)
+        row.addWidget(save_b)
+        form.addRow("Set file", row)
+        self.gains_edit = QLineEdit("0.5, 1, 1.5, 2")
+        self.gains_edit.setToolTip("One stimulus per gain (and per target), e.g. 0, 0.5, 1, 1.5")
+        self.gains_edit.textChanged.connect(self._update_set_count)
+        self.gain_factor_combo = QComboBox()
+        for label in GAIN_FACTORS:
+            self.gain_factor_combo.addItem(label)
+        self.gain_factor_combo.currentTextChanged.connect(self._on_gain_factor_changed)
+        row = QHBoxLayout()
+        row.addWidget(self.gains_edit, 1)
+        row.addWidget(QLabel("on"))
+        row.addWidget(self.gain_factor_combo)
+        form.addRow("Gains", row)
+        self.targets_list = QListWidget()
+        self.targets_list.setToolTip("Tick the identities to render each gain onto")
+        self.targets_list.setMaximumHeight(90)
+        self.targets_list.itemChanged.connect(self._update_set_count)
+        form.addRow("Targets", self.targets_list)
+        row = QHBoxLayout()
+        self.set_dir_edit = QLineEdit()
+        self.set_dir_edit.setPlaceholderText("folder for the stimuli")
+        browse = QPushButton("Browse…")
+        browse.clicked.connect(self._browse_set_dir)
+        row.addWidget(self.set_dir_edit, 1)
+        row.addWidget(browse)
+        form.addRow("Folder", row)
+        self.name_edit = QLineEdit("{video}_{target}_g{shape_gain}")
+        self.name_edit.setToolTip(
+            "File name of each stimulus: {video}, {target}, {index} and the factors "
+            "{shape_gain} / {appearance_gain}"
+        )
+        form.addRow("Names", self.name_edit)
+        self.workers_spin = QSpinBox()
+        self.workers_spin.setRange(1, 16)
+        self.workers_spin.setValue(2)
+        self.workers_spin.setToolTip("Stimuli exported at the same time (worker processes)")
+        form.addRow("In parallel", self.workers_spin)
+        row = QHBoxLayout()
+        self.set_export_button = QPushButton("Export set")
+        self.set_export_button.clicked.connect(self.start_set_export)
+        self.set_cancel_button = QPushButton("Cancel")
+        self.set_cancel_button.setEnabled(False)
+        self.set_cancel_button.clicked.connect(self.cancel_set_export)
+        self.set_progress = QProgressBar()
+        self.set_progress.setFormat("%v / %m stimuli")
+        self.set_progress.setVisible(False)
+        self.set_count_label = QLabel()
+        row.addWidget(self.set_export_button)
+        row.addWidget(self.set_cancel_button)
+        row.addWidget(self.set_progress, 1)
+        row.addWidget(self.set_count_label)
+        form.addRow(row)
+        lay.addWidget(box)
+
+        # --- the last record
+        box = QGroupBox("Settings record of the last export")
+        vl = QVBoxLayout(box)
+        self.record_label = QLabel("Nothing exported yet.")
+        self.record_label.setWordWrap(True)
+        self.record_view = QPlainTextEdit()
+        self.record_view.setReadOnly(True)
+        self.record_view.setFont(QFontDatabase.systemFont(QFontDatabase.SystemFont.FixedFont))
+        self.record_view.setLineWrapMode(QPlainTextEdit.LineWrapMode.NoWrap)
+        self.record_view.setPlaceholderText(
+            "After an export, its OUT.json (every setting, file hashes, versions) appears here."
+        )
+        self.open_folder_button = QPushButton("Open folder")
+        self.open_folder_button.setEnabled(False)
+        self.open_folder_button.clicked.connect(self.open_folder)
+        vl.addWidget(self.record_label)
+        vl.addWidget(self.record_view, 1)
+        row = QHBoxLayout()
+        row.addStretch(1)
+        row.addWidget(self.open_folder_button)
+        vl.addLayout(row)
+        lay.addWidget(box, 1)
+        self._show_colour()
+        self._on_background_changed()
+
+    # ------------------------------------------------------------------ document -> view
+    def _on_manipulation_changed(self, event) -> None:
+        self._show_summary()
+
+    def _on_current_clip_changed(self, event) -> None:
+        self._refresh()
+
+    def _on_tracks_changed(self, event) -> None:
+        self._refresh()
+
+    def _on_models_changed(self, event) -> None:
+        self._refresh()
+
+    def _on_current_model_changed(self, event) -> None:
+        self._refresh()
+
+    def _on_clips_changed(self, event) -> None:
+        self._refresh()
+
+    def _on_path_changed(self, event) -> None:
+        self._refresh()
+
+    def _source(self) -> tuple[Any, Any, str | None]:
+        """(clip, track, model name) of what would be exported."""
+        clip = self.doc.current_clip
+        track = None if clip is None else self.doc.tracks.get(clip.id)
+        name = None
+        if track is not None:
+            name = track.model if track.model in self.doc.models else self.doc.current_model
+        return clip, track, name
+
+    def _refresh(self) -> None:
+        clip, track, name = self._source()
+        if clip is None:
+            text = "<i>No clip: add one in the Labelling panel.</i>"
+        elif track is None:
+            text = f"Clip <b>{clip.id}</b> is not tracked yet (Tracking panel)."
+        else:
+            n_lost = int((~np.asarray(track.success, bool)).sum())
+            text = (
+                f"Clip <b>{clip.id}</b>: {track.n_frames} frames at {clip.fps:g} fps, tracked "
+                f"with <b>{name}</b>"
+                + (f"; {n_lost} lost frames are written unmodified" if n_lost else "")
+            )
+        self.source_label.setText(text)
+        if self._out_auto:
+            self.out_edit.setText("" if clip is None else str(self._default_out(clip)))
+        ready = clip is not None and track is not None and name is not None
+        running = self._job is not None and self._job.is_running
+        self.export_button.setEnabled(ready and not running)
+        set_running = self._set_job is not None and self._set_job.is_running
+        self.set_export_button.setEnabled(ready and not set_running)
+        self._refresh_targets(name)
+        if not self.set_dir_edit.text() and clip is not None:
+            self.set_dir_edit.setText(str(self._stimuli_dir(clip)))
+        self._show_summary()
+
+    def _stimuli_dir(self, clip: Any) -> Path:
+        base = self.doc.path.parent if self.doc.path is not None else clip.path.parent
+        return base / "stimuli"
+
+    def _default_out(self, clip: Any) -> Path:
+        return self._stimuli_dir(clip) / f"{clip.id}_stimulus.mp4"
+
+    def _refresh_targets(self, source: str | None) -> None:
+        checked = {
+            self.targets_list.item(i).data(Qt.ItemDataRole.UserRole)
+            for i in range(self.targets_list.count())
+            if self.targets_list.item(i).checkState() == Qt.CheckState.Checked
+        }
+        first = self.targets_list.count() == 0
+        self.targets_list.blockSignals(True)
+        self.targets_list.clear()
+        names = [None] + [n for n in self.doc.models if n != source]
+        for n in names:
+            label = f"none: the tracked person ({source or '?'})" if n is None else n
+            item = QListWidgetItem(label)
+            item.setData(Qt.ItemDataRole.UserRole, n)
+            item.setFlags(item.flags() | Qt.ItemFlag.ItemIsUserCheckable)
+            on = (n is None) if first else (n in checked)
+            item.setCheckState(Qt.CheckState.Checked if on else Qt.CheckState.Unchecked)
+            self.targets_list.addItem(item)
+        self.targets_list.blockSignals(False)
+        self._update_set_count()
+
+    def _show_summary(self) -> None:
+        m = self.doc.manipulation
+        text = manipulation_summary(m)
+        self.summary_label.setText(text)
+
+    def _update_set_count(self, *_: Any) -> None:
+        try:
+            n = len(parse_gains(self.gains_edit.text())) * max(1, len(self.checked_targets()))
+            self.set_count_label.setText(f"= {n} stimuli")
+            self.set_count_label.setStyleSheet("")
+        except ValueError as e:
+            self.set_count_label.setText(str(e))
+            self.set_count_label.setStyleSheet("color: #b00;")
+
+    def checked_targets(self) -> list[str | None]:
+        """The ticked targets, None standing for the tracked person."""
+        return [
+            self.targets_list.item(i).data(Qt.ItemDataRole.UserRole)
+            for i in range(self.targets_list.count())
+            if self.targets_list.item(i).checkState() == Qt.CheckState.Checked
+        ]
+
+    def set_target_checked(self, name: str | None, on: bool = True) -> None:
+        for i in range(self.targets_list.count()):
+            item = self.targets_list.item(i)
+            if item.data(Qt.ItemDataRole.UserRole) == name:
+                item.setCheckState(Qt.CheckState.Checked if on else Qt.CheckState.Unchecked)
+
+    # ------------------------------------------------------------------ form
+    def _on_out_edited(self, text: str) -> None:
+        self._out_auto = not text.strip()
+
+    def set_output_path(self, path: str | Path) -> None:
+        self.out_edit.setText(str(path))
+        self._out_auto = False
+
+    def _browse_out(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(
+            self, "Save the stimulus as", self.out_edit.text(), "Videos (*.mp4 *.mov *.mkv)"
+        )
+        if path:
+            self.set_output_path(path)
+
+    def _browse_set(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(
+            self, "Open a stimulus set", self.set_path_edit.text(), "Stimulus sets (*.json)"
+        )
+        if path:
+            self.load_set(path)
+
+    def _browse_set_dir(self) -> None:
+        path = QFileDialog.getExistingDirectory(
+            self, "Folder for the stimuli", self.set_dir_edit.text()
+        )
+        if path:
+            self.set_dir_edit.setText(path)
+
+    def _on_gain_factor_changed(self, label: str) -> None:
+        # keep the default names valid: they name the factor the gains set
+        defaults = {f"{{video}}_{{target}}_g{{{fs[0]}}}" for fs in GAIN_FACTORS.values()}
+        if self.name_edit.text().strip() in defaults:
+            self.name_edit.setText(f"{{video}}_{{target}}_g{{{GAIN_FACTORS[label][0]}}}")
+
+    def _on_background_changed(self, *_: Any) -> None:
+        self.colour_button.setEnabled(self.background_combo.currentData() == "plain")
+
+    def _choose_colour(self) -> None:
+        c = QColorDialog.getColor(QColor(*self._colour), self, "Background colour")
+        if c.isValid():
+            self._colour = (c.red(), c.green(), c.blue())
+            self._show_colour()
+
+    def _show_colour(self) -> None:
+        r, g, b = self._colour
+        self.colour_button.setStyleSheet(f"background-color: rgb({r}, {g}, {b});")
+
+    def export_settings(self) -> dict:
+        """The export settings of the form and the document's manipulation, as the dict
+        :class:`studio.pipeline.export.ExportSettings` reads."""
+        return {
+            "manipulation": self.doc.manipulation.to_dict(),
+            "background": self.background_combo.currentData(),
+            "background_colour": list(self._colour),
+        }
+
+    # ------------------------------------------------------------------ one stimulus
+    def _model_arg(self, name: str) -> Any:
+        """A model file for the record (with its sha256) when it exists, else the loaded
+        model."""
+        ref = self.doc.models[name]
+        return str(ref.path) if ref.path.exists() else self.ctx.model(name)
+
+    def start_export(self) -> None:
+        clip, track, name = self._source()
+        if clip is None or track is None or name is None:
+            self.ctx.status("Track a clip first (Tracking panel)")
+            return
+        if self._job is not None and self._job.is_running:
+            return
+        out = Path(self.out_edit.text().strip() or self._default_out(clip)).expanduser()
+        if out.suffix.lower() not in (".mp4", ".m4v", ".mov", ".mkv"):
+            out = out.with_suffix(".mp4")
+        m = self.doc.manipulation
+        try:
+            target = None
+            if m.transfer_target is not None:
+                if m.transfer_target not in self.doc.models:
+                    raise StudioError(
+                        f"the transfer target “{m.transfer_target}” is not in the session"
+                    )
+                target = self._model_arg(m.transfer_target)
+            model = self._model_arg(name)
+        except (StudioError, OSError) as e:
+            self.ctx.report_error("Cannot export", e)
+            return
+        if out.exists() and self.ctx.show_dialogs:
+            answer = QMessageBox.question(
+                self, "Replace the stimulus?", f"{out} exists. Replace it?"
+            )
+            if answer != QMessageBox.StandardButton.Yes:
+                return
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.set_output_path(out)
+        self.progress.setRange(0, max(1, track.n_frames))
+        self.progress.setValue(0)
+        self.progress.setVisible(True)
+        self._job = self.ctx.jobs.start(
+            f"Export {out.name}",
+            export_stimulus_job,
+            video=str(clip.path),
+            model=model,
+            track_points=track_points_for_export(track),
+            out_path=str(out),
+            settings=self.export_settings(),
+            target_model=target,
+            renderer=self.renderer_combo.currentData(),
+            on_done=self._on_exported,
+            on_error=lambda e: self.ctx.report_error("Export failed", e),
+        )
+        self.export_button.setEnabled(False)
+        self.cancel_button.setEnabled(True)
+        self.ctx.status(f"Exporting {out.name} ...", 3000)
+
+    def cancel_export(self) -> None:
+        if self._job is not None:
+            self._job.cancel()
+            self.cancel_button.setEnabled(False)
+
+    def _on_exported(self, result: Any) -> None:
+        self.last_result = result
+        notes = "".join(f"<br>Note: {n}" for n in getattr(result, "notes", []))
+        lost = len(result.failed_frames)
+        self.record_label.setText(
+            f"<b>{result.path.name}</b>: {result.n_frames} frames, renderer {result.renderer}, "
+            f"{result.seconds:.1f} s ({result.speed:.1f}× real time)"
+            + (f"; {lost} lost frames written unmodified" if lost else "")
+            + notes
+        )
+        self._show_record(result.record_path)
+        self.ctx.status(f"Exported {result.path}")
+
+    def _show_record(self, path: Path) -> None:
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+            text = json.dumps(json.loads(text), indent=2, ensure_ascii=False)
+        except (OSError, ValueError) as e:
+            text = f"(cannot read {path}: {e})"
+        self.record_view.setPlainText(text)
+        self._folder = Path(path).parent
+        self.open_folder_button.setEnabled(True)
+        self.open_folder_button.setToolTip(str(self._folder))
+
+    def open_folder(self) -> None:
+        if self._folder is not None:
+            self.open_url(QUrl.fromLocalFile(str(self._folder)))
+
+    # ------------------------------------------------------------------ a stimulus set
+    def set_dict(self) -> dict:
+        """The SET.json the form describes (paths absolute), for
+        :func:`studio.pipeline.export.export_set`. Raises StudioError when something is
+        missing."""
+        clip, track, name = self._source()
+        if clip is None or track is None or name is None:
+            raise StudioError("track a clip first (Tracking panel)")
+        gains = parse_gains(self.gains_edit.text())
+        if not gains:
+            raise StudioError("give at least one gain")
+        targets = self.checked_targets() or [None]
+        model_file = self.doc.models[name].path
+        if not model_file.exists():
+            raise StudioError("save the model to a file first (Model panel)", model_file)
+        factors = GAIN_FACTORS[self.gain_factor_combo.currentText()]
+        cells = []
+        for t in targets:
+            tpath = None
+            if t is not None:
+                tpath = self.doc.models[t].path
+                if not tpath.exists():
+                    raise StudioError("the target model has no file yet", tpath)
+            for g in gains:
+                cell: dict[str, Any] = {f: g for f in factors}
+                cell["target"] = None if tpath is None else str(tpath)
+                cells.append(cell)
+        settings = self.export_settings()
+        manip = dict(settings.pop("manipulation"))
+        manip.pop("transfer_target", None)
+        for f in factors:
+            manip.pop(f, None)
+        return {
+            "format": SET_FORMAT,
+            "version": 1,
+            "video": str(clip.path),
+            "model": str(model_file),
+            "track": None,  # filled in by save_set (a track file beside the set)
+            "output_dir": self.set_dir_edit.text().strip() or str(self._stimuli_dir(clip)),
+            "renderer": self.renderer_combo.currentData(),
+            "settings": {**settings, **manip},
+            "conditions": cells,
+            "name": self.name_edit.text().strip() or None,
+        }
+
+    def save_set(self, path: str | Path | None = None) -> Path:
+        """Write the set file (and the clip's track beside it, as the set refers to
+        files); returns its path."""
+        from studio.io.atomic import write_json_atomic
+
+        d = self.set_dict()
+        clip, track, _ = self._source()
+        if path is None:
+            text = self.set_path_edit.text().strip()
+            path = Path(text) if text else Path(d["output_dir"]) / f"{clip.id}_set.json"
+        path = Path(path).expanduser()
+        if path.suffix.lower() != ".json":
+            path = path.with_suffix(".json")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        d["track"] = str(
+            write_track_file(track, path.with_name(f"{path.stem}.track.csv"), clip.fps)
+        )
+        write_json_atomic(path, d)
+        self.set_path_edit.setText(str(path))
+        return path
+
+    def _save_set_clicked(self) -> None:
+        try:
+            path = self.save_set()
+        except (StudioError, ValueError, OSError) as e:
+            self.ctx.report_error("Cannot save the stimulus set", e)
+            return
+        self.ctx.status(f"Saved {path}")
+
+    def load_set(self, path: str | Path) -> None:
+        """Fill the form from a SET.json (gains, targets, folder, names, renderer)."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            self.ctx.report_error("Cannot open the stimulus set", StudioError(str(e), path))
+            return
+        if d.get("format") != SET_FORMAT:
+            self.ctx.report_error(
+                "Cannot open the stimulus set", StudioError("not a stimulus set file", path)
+            )
+            return
+        conds = d.get("conditions", {})
+        cells = (
+            [dict(zip(conds, c)) for c in _product(conds)]
+            if isinstance(conds, dict)
+            else [dict(c) for c in conds]
+        )
+        gains: list[float] = []
+        targets: list[str | None] = []
+        factor = "shape and appearance"
+        for c in cells:
+            g = c.get("shape_gain", c.get("appearance_gain"))
+            if g is not None and float(g) not in gains:
+                gains.append(float(g))
+            t = c.get("target")
+            stem = None if t is None else Path(t).stem
+            if stem not in targets:
+                targets.append(stem)
+            if "shape_gain" in c and "appearance_gain" not in c:
+                factor = "shape only"
+            elif "appearance_gain" in c and "shape_gain" not in c:
+                factor = "appearance only"
+        self.gains_edit.setText(", ".join(f"{g:g}" for g in gains))
+        self.gain_factor_combo.setCurrentText(factor)
+        by_stem = {ref.path.stem: n for n, ref in self.doc.models.items()}
+        for i in range(self.targets_list.count()):
+            item = self.targets_list.item(i)
+            n = item.data(Qt.ItemDataRole.UserRole)
+            stem = None if n is None else self.doc.models[n].path.stem
+            on = stem in targets or (n is not None and n in targets)
+            item.setCheckState(Qt.CheckState.Checked if on else Qt.CheckState.Unchecked)
+        missing = [t for t in targets if t is not None and t not in by_stem]
+        if d.get("output_dir"):
+            out = Path(d["output_dir"])
+            self.set_dir_edit.setText(str(out if out.is_absolute() else path.parent / out))
+        if d.get("name"):
+            self.name_edit.setText(d["name"])
+        r = self.renderer_combo.findData(d.get("renderer", "gl"))
+        if r >= 0:
+            self.renderer_combo.setCurrentIndex(r)
+        self.set_path_edit.setText(str(path))
+        if missing:
+            self.ctx.status(f"Targets not in the session: {', '.join(missing)}")
+
+    def start_set_export(self) -> None:
+        if self._set_job is not None and self._set_job.is_running:
+            return
+        try:
+            path = self.save_set()
+        except (StudioError, ValueError, OSError) as e:
+            self.ctx.report_error("Cannot export the stimulus set", e)
+            return
+        n = len(json.loads(path.read_text(encoding="utf-8"))["conditions"])
+        self.set_progress.setRange(0, max(1, n))
+        self.set_progress.setValue(0)
+        self.set_progress.setVisible(True)
+        self._set_job = self.ctx.jobs.start(
+            f"Export set {path.name}",
+            export_set_job,
+            set_path=str(path),
+            workers=self.workers_spin.value(),
+            renderer=self.renderer_combo.currentData(),
+            on_done=self._on_set_exported,
+            on_error=lambda e: self.ctx.report_error("Export of the set failed", e),
+        )
+        self.set_export_button.setEnabled(False)
+        self.set_cancel_button.setEnabled(True)
+        self.ctx.status(f"Exporting the set {path.name} ({n} stimuli) ...", 3000)
+
+    def cancel_set_export(self) -> None:
+        if self._set_job is not None:
+            self._set_job.cancel()
+            self.set_cancel_button.setEnabled(False)
+            self.ctx.status("Cancelling: stimuli already started will finish", 5000)
+
+    def _on_set_exported(self, manifest: Path) -> None:
+        self.last_result = manifest
+        try:
+            d = json.loads(Path(manifest).read_text(encoding="utf-8"))
+            conds = d.get("conditions", [])
+        except (OSError, ValueError):
+            conds = []
+        ok = sum(1 for c in conds if c.get("status") == "ok")
+        bad = [c for c in conds if c.get("status") == "error"]
+        text = f"<b>{Path(manifest).name}</b>: {ok} of {len(conds)} stimuli written"
+        if bad:
+            text += "<br>Failed: " + "; ".join(
+                f"{Path(c.get('output', '?')).name}: {c.get('error', '')}" for c in bad[:3]
+            )
+        self.record_label.setText(text)
+        first = next((c for c in conds if c.get("status") == "ok"), None)
+        if first is not None and first.get("record"):
+            self._show_record(Path(first["record"]))
+            self.record_label.setText(
+                text + f"<br>Showing the record of {Path(first['path']).name}"
+            )
+        self._folder = Path(manifest).parent
+        self.open_folder_button.setEnabled(True)
+        self.ctx.status(f"Exported the set: {ok} of {len(conds)} stimuli")
+
+    # ------------------------------------------------------------------ job signals
+    def _on_job_progress(self, name: str, done: int, total: int) -> None:
+        for job, bar in ((self._job, self.progress), (self._set_job, self.set_progress)):
+            if job is not None and job.is_running and name == job.name:
+                bar.setRange(0, max(1, total))
+                bar.setValue(done)
+
+    def _on_job_ended(self, name: str, *args: Any) -> None:
+        if self._job is not None and not self._job.is_running:
+            if self._job.cancelled:
+                self.ctx.status("Export cancelled; no file was written")
+            self._job = None
+            self.progress.setVisible(False)
+            self.cancel_button.setEnabled(False)
+        if self._set_job is not None and not self._set_job.is_running:
+            if self._set_job.cancelled:
+                self.ctx.status("Export of the set cancelled (the manifest lists what was done)")
+            self._set_job = None
+            self.set_progress.setVisible(False)
+            self.set_cancel_button.setEnabled(False)
+        self._refresh()
+
+    @property
+    def job(self) -> Any:
+        return self._job
+
+    @property
+    def set_job(self) -> Any:
+        return self._set_job
+
+
+def _product(conds: dict) -> list[tuple]:
+    import itertools
+
+    values = [v if isinstance(v, list) else [v] for v in conds.values()]
+    return list(itertools.product(*values))
+
+
+def write_track_file(track: Any, path: Path, fps: float) -> Path:
+    """Write the document's track as the tracker's CSV (what an export set refers to).
+
+    The document's Track holds no timestamps or frame numbers and colour (not grey
+    fit-level) appearance parameters, so this builds the pipeline's Track from it: frame
+    ``i`` at ``i / fps``, lost frames as NaN rows, no appearance columns."""
+    from studio.pipeline import track as pipeline_track
+
+    n = track.n_frames
+    ok = np.asarray(track.success, bool)
+    nan_rows = np.where(ok[:, None], 1.0, np.nan)
+    t = pipeline_track.Track(
+        points=track_points_for_export(track),
+        success=ok.copy(),
+        residual=np.where(ok, track.residual, np.nan),
+        shape_params=np.asarray(track.shape_params) * nan_rows,
+        pose=np.asarray(track.pose) * nan_rows,
+        appearance_params=None,
+        timestamps=np.arange(n) / float(fps),
+        fit_ms=np.zeros(n),
+        frame_index=np.arange(n, dtype=np.int64),
+        meta={"model": track.model, "source": "studio session"},
+    )
+    return pipeline_track.write_track_csv(path, t)
