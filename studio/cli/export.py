@@ -1,6 +1,7 @@
 """``studio export`` and ``studio export-set``: stimulus export from the command line.
 
-Thin over :mod:`studio.pipeline.export`::
+Thin over :mod:`studio.pipeline.export`; registered in :mod:`studio.cli.main` through
+:func:`register` (both subcommands live here)::
 
     studio export clip.mp4 -m person.model.npz --track clip.track.csv -o stim.mp4 \\
         --shape-gain 1.5 --appearance-gain 1.5 [--pose-gain 0.5] \\
@@ -154,37 +155,27 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         raise ExportError(f"bad settings: {e}") from None
 
 
-class _Progress:
-    def __init__(self, quiet: bool, what: str):
-        self.quiet = quiet
-        self.what = what
-        self.last = -1
-
-    def __call__(self, done: int, total: int) -> None:
-        if self.quiet or total <= 0:
-            return
-        pct = int(100 * done / total)
-        if pct != self.last and (pct % 5 == 0 or done == total):
-            self.last = pct
-            end = "\n" if done == total else ""
-            print(f"\r{self.what}: {done}/{total} ({pct}%)", end=end, file=sys.stderr, flush=True)
-
-
 def run_export(args: argparse.Namespace) -> int:
     """Run ``studio export``; returns the exit status."""
+    from studio.cli.progress import ProgressLine
     from studio.pipeline.export import export_video
 
     settings = settings_from_args(args)
-    res = export_video(
-        args.video,
-        args.model,
-        args.track,
-        args.output,
-        settings,
-        target_model=args.target,
-        renderer=args.renderer,
-        progress=_Progress(args.quiet, "export"),
-    )
+    bar = ProgressLine("export", "frames")
+    bar.enabled = bar.enabled and not args.quiet
+    try:
+        res = export_video(
+            args.video,
+            args.model,
+            args.track,
+            args.output,
+            settings,
+            target_model=args.target,
+            renderer=args.renderer,
+            progress=bar,
+        )
+    finally:
+        bar.close()
     if not args.quiet:
         print(
             f"wrote {res.path} ({res.n_frames} frames at {res.fps:g} fps, {res.renderer} "
@@ -212,14 +203,15 @@ def add_export_set_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_export_set(args: argparse.Namespace) -> int:
     """Run ``studio export-set``; returns 0 when every condition was made, else 1."""
+    from studio.cli.progress import ProgressLine
     from studio.pipeline.export import export_set, iter_manifest
 
-    manifest = export_set(
-        args.set,
-        workers=args.workers,
-        progress=_Progress(args.quiet, "conditions"),
-        renderer=args.renderer,
-    )
+    bar = ProgressLine("conditions")
+    bar.enabled = bar.enabled and not args.quiet
+    try:
+        manifest = export_set(args.set, workers=args.workers, progress=bar, renderer=args.renderer)
+    finally:
+        bar.close()
     entries = list(iter_manifest(manifest))
     bad = [e for e in entries if e.get("status") != "ok"]
     if not args.quiet:
@@ -246,21 +238,3 @@ def register(subparsers: Any) -> None:
     )
     add_export_set_arguments(p)
     p.set_defaults(func=run_export_set)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (``python -m studio.cli.export export ...``)."""
-    from studio.errors import StudioError
-
-    ap = argparse.ArgumentParser(prog="studio")
-    register(ap.add_subparsers(dest="command", required=True))
-    args = ap.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except StudioError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

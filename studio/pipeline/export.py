@@ -240,13 +240,23 @@ def _track_points(track: Any, n_frames: int, n_points: int) -> _TrackPoints:
 
 
 def _points_of_track(track: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A ``studio.pipeline.track.Track`` as points indexed by video frame (its rows start at
+    ``frame_index[0]``, which need not be 0) and where it has a fit."""
     pts = np.asarray(track.points, dtype=np.float64)
     ok = np.all(np.isfinite(pts.reshape(len(pts), -1)), axis=1)
-    for name in ("ok", "valid", "tracked", "converged_mask"):
-        if hasattr(track, name):
-            ok &= np.asarray(getattr(track, name), dtype=bool).reshape(-1)[: len(pts)]
-            break
-    return pts, ok
+    success = getattr(track, "success", None)
+    if success is not None:
+        ok &= np.asarray(success, dtype=bool).reshape(-1)[: len(pts)]
+    index = getattr(track, "frame_index", None)
+    if index is None:
+        return pts, ok
+    index = np.asarray(index, dtype=np.int64).reshape(-1)
+    n = int(index.max()) + 1 if len(index) else 0
+    full = np.full((n, *pts.shape[1:]), np.nan)
+    full_ok = np.zeros(n, dtype=bool)
+    full[index] = pts
+    full_ok[index] = ok
+    return full, full_ok
 
 
 def _sha256(path: Path | None) -> str | None:
@@ -459,6 +469,54 @@ class _Texturer:
         return np.clip(tex, 0.0, 1.0, out=tex)
 
 
+def x264_asm_flags() -> str | None:
+    """The x264 CPU flags to encode with, for output that is the same on every run.
+
+    Measured on an AMD EPYC (Zen 4) with the FFmpeg that PyAV ships: with x264's own CPU
+    detection, which selects its AVX-512 code, encoding the same frames twice gives
+    different streams (even with one thread); with the flags capped at AVX2 every run is
+    identical, and as fast. Returns the highest of ``AVX2``, ``AVX``, ``SSE4.2``,
+    ``SSSE3``, ``SSE2`` this x86-64 Linux CPU has, or None elsewhere (x264 then detects;
+    other platforms were not seen to vary).
+    """
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            line = next((ln for ln in f if ln.startswith("flags")), "")
+    except OSError:
+        return None
+    flags = set(line.split(":", 1)[-1].split())
+    for name, need in (
+        ("AVX2", {"avx2", "fma", "bmi1", "bmi2", "avx"}),
+        ("AVX", {"avx", "sse4_2"}),
+        ("SSE4.2", {"sse4_2"}),
+        ("SSSE3", {"ssse3"}),
+        ("SSE2", {"sse2"}),
+    ):
+        if need <= flags:
+            return name
+    return None
+
+
+def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str]):
+    """A :class:`VideoWriter` whose x264 runs with :func:`x264_asm_flags` (set on its codec
+    context before the first frame opens it), so the same inputs give the same file."""
+    from studio.io.video import VideoWriter
+
+    w = VideoWriter(path, rate, size[0], size[1], crf=s.crf, audio_from=audio_from, preset=s.preset)
+    asm = x264_asm_flags()
+    stream = getattr(w, "_stream", None)
+    cc = getattr(stream, "codec_context", None)
+    if asm is not None and cc is not None and not cc.is_open:
+        opts = dict(cc.options)
+        opts["x264-params"] = f"asm={asm}"
+        cc.options = opts
+        return w, asm
+    notes.append("the encoder's CPU flags could not be pinned: re-exports may differ slightly")
+    return w, None
+
+
 # ============================================================================ rendering
 
 
@@ -630,7 +688,7 @@ def export_video(
 def _export_video(
     video, model, track, out_path, settings, target_model, renderer, progress, cancel, record
 ) -> ExportResult:
-    from studio.io.video import VideoReader, VideoWriter
+    from studio.io.video import VideoReader
 
     t0 = time.perf_counter()
     s = ExportSettings.coerce(settings)
@@ -668,6 +726,7 @@ def _export_video(
             )
         pipe = ManipulationPipeline(src, m, tgt, fps=float(rate), reference=ref)
         out_model = pipe.output_model
+        n_values = 4 + out_model.n_shape_modes + out_model.n_appearance_modes
         project = _Projector(src)
         texturer = _Texturer(out_model)
         render = _make_renderer(renderer, out_model, size, notes)
@@ -676,14 +735,8 @@ def _export_video(
         stop = threading.Event()
         q_in: queue.Queue = queue.Queue(maxsize=6)
         q_out: queue.Queue = queue.Queue(maxsize=6)
-        writer = VideoWriter(
-            out_path,
-            rate,
-            size[0],
-            size[1],
-            crf=s.crf,
-            audio_from=video if reader.has_audio else None,
-            preset=s.preset,
+        writer, x264_asm = _open_writer(
+            out_path, rate, size, s, video if reader.has_audio else None, notes
         )
 
         def decode() -> None:
@@ -744,7 +797,7 @@ def _export_video(
                 else:
                     image = frame
                     failed.append(i)
-                    rows.append([str(i), "0"])
+                    rows.append([str(i), "0"] + [""] * n_values)
                 if not _put(q_out, image, stop):
                     break
                 done += 1
@@ -804,6 +857,9 @@ def _export_video(
                 "rate": f"{rate.numerator}/{rate.denominator}",
                 "size": list(size),
                 "audio": bool(reader.has_audio),
+                "crf": s.crf,
+                "preset": s.preset,
+                "x264_asm": x264_asm,
             },
             "source": {
                 "path": str(video.resolve()),

@@ -17,6 +17,7 @@ from studio.io.model_file import load_model, save_model
 from studio.io.synthvideo import synth_frame, write_test_audio
 from studio.io.video import VideoReader, VideoWriter, file_sha256, probe
 from studio.pipeline import export as E
+from studio.pipeline.track import Track, read_track_csv, write_track_csv
 
 W, H, N, FPS = 224, 192, 16, 25
 FAILED = 5  # tracking "failed" on this frame
@@ -72,13 +73,34 @@ def data(tmp_path_factory):
     track = np.array(pts)
     track[FAILED] = np.nan
     np.save(d / "track.npy", track)
+    write_track_csv(d / "track.csv", _as_track(a, track), a)
     return d, track
+
+
+def _as_track(model, points, first=0):
+    ok = np.all(np.isfinite(points.reshape(len(points), -1)), axis=1)
+    k = len(points)
+    sp = np.full((k, model.n_shape_modes), np.nan)
+    pose = np.full((k, 4), np.nan)
+    for i in np.flatnonzero(ok):
+        sp[i], pose[i] = model.shape.project(points[i])
+    return Track(
+        points=points,
+        success=ok,
+        residual=np.where(ok, 0.01, np.nan),
+        shape_params=sp,
+        pose=pose,
+        appearance_params=None,
+        timestamps=(first + np.arange(k)) / FPS,
+        fit_ms=np.zeros(k),
+        frame_index=first + np.arange(k),
+    )
 
 
 def _export(data, name, settings=None, **kw):
     d, _ = data
     kw.setdefault("renderer", "cpu")
-    track = kw.pop("track", d / "track.npy")
+    track = kw.pop("track", d / "track.csv")
     return E.export_video(d / "src.mp4", d / "A.npz", track, d / name, settings, **kw)
 
 
@@ -167,7 +189,7 @@ def test_settings_record_and_params(data, exported):
     assert body[FAILED][1] == "0" and all(r[1] == "1" for i, r in enumerate(body) if i != FAILED)
     # the recorded shape parameters are the gain times the tracked ones (inside the limits)
     model = load_model(d / "A.npz")
-    p, _ = model.shape.project(data[1][0])
+    p, _ = model.shape.project(read_track_csv(d / "track.csv").points[0])
     got = np.array([float(v) for v in body[0][6:11]])
     assert np.allclose(got, np.clip(2.0 * p, -3, 3), atol=1e-9)
 
@@ -227,6 +249,22 @@ def test_track_must_fit_the_model(data):
         _export(data, "bad.mp4", None, track=track[:, :60])
 
 
+def test_track_objects_arrays_and_partial_tracks(data):
+    """A Track whose rows start at frame 3 (and end early): the frames it lacks are passed
+    through; an array track gives the same video as the CSV."""
+    d, track = data
+    model = load_model(d / "A.npz")
+    part = _as_track(model, track[3:12], first=3)
+    res = _export(data, "partial.mp4", None, track=part, record=False)
+    assert res.failed_frames == [0, 1, 2, FAILED, *range(12, N)]
+    a = _export(data, "from_csv.mp4", None, record=False)
+    np.save(d / "csv_points.npy", read_track_csv(d / "track.csv").points)
+    b = _export(data, "from_npy.mp4", None, track=d / "csv_points.npy", record=False)
+    assert not a.record_path.exists()
+    for x, y in zip(_frames(a.path), _frames(b.path)):
+        assert np.array_equal(x, y)
+
+
 @pytest.mark.gl
 def test_gl_renderer_agrees_with_cpu(data, exported):
     try:
@@ -242,8 +280,12 @@ def test_gl_renderer_agrees_with_cpu(data, exported):
         renderer="gl",
     )
     assert res.renderer == "gl"
-    for x, y in zip(_frames(res.path), _frames(exported.path)):
+    gl = _frames(res.path)
+    for x, y in zip(gl, _frames(exported.path)):
         assert np.abs(x.astype(int) - y).mean() < 0.5
+    # a GL export reproduces exactly too
+    again = _frames(E.reproduce(res.record_path).path)
+    assert all(np.array_equal(x, y) for x, y in zip(gl, again))
 
 
 # ---------------------------------------------------------------------------- export sets
@@ -254,7 +296,7 @@ def test_export_set_makes_every_condition_and_a_manifest(data):
         "version": 1,
         "video": "src.mp4",
         "model": "A.npz",
-        "track": "track.npy",
+        "track": "track.csv",
         "output_dir": "set_out",
         "renderer": "cpu",
         "settings": {"transfer_mode": "map", "crf": 20},
@@ -315,7 +357,7 @@ def test_cli_options_make_the_settings():
 
 
 def test_cli_export_runs(data, capsys):
-    from studio.cli import export as cli
+    from studio.cli.main import main
 
     d, _ = data
     argv = [
@@ -332,10 +374,10 @@ def test_cli_export_runs(data, capsys):
         "--renderer",
         "cpu",
     ]
-    assert cli.main(argv) == 0
+    assert main(argv) == 0
     assert probe(d / "cli.mp4").n_frames == N
     rec = json.loads((d / "cli.json").read_text())
     assert rec["settings"]["manipulation"]["shape_gain"] == 0.5
     assert "wrote" in capsys.readouterr().out
-    assert cli.main(argv[:-4] + ["--target", str(d / "missing.npz")]) == 2
+    assert main(argv[:-4] + ["--target", str(d / "missing.npz")]) == 2
     assert "missing.npz" in capsys.readouterr().err
