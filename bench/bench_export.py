@@ -91,7 +91,10 @@ def stage_times(src: Path, model_path: Path, track_path: Path, preset: str, rend
             r.close()
         with tempfile.TemporaryDirectory() as d:
             t = time.perf_counter()
-            with VideoWriter(Path(d) / "enc.mp4", 25, w, h, preset=preset) as wr:
+            wr, _ = E._open_writer(
+                Path(d) / "enc.mp4", 25, (w, h), s.replace(preset=preset), None, []
+            )
+            with wr:
                 for i in range(n):
                     wr.write(rendered[i % len(rendered)])
             out["encode"] = (time.perf_counter() - t) / n
@@ -108,6 +111,7 @@ def main() -> None:
     renderers = [r.strip() for r in args.renderers.split(",") if r.strip()]
     info = E.machine_info()
     print("machine:", json.dumps(info))
+    print(f"x264 CPU flags: {E.x264_asm_flags()}; load average at start: {_load()}")
     with tempfile.TemporaryDirectory() as td:
         d = Path(td)
         t = time.perf_counter()
@@ -129,6 +133,16 @@ def main() -> None:
                 f"{res.speed:4.2f}x real time ({res.n_frames / res.seconds:5.1f} fps)"
                 + (f"  notes: {res.notes}" if res.notes else "")
             )
+    print(f"load average at the end: {_load()} (other jobs on the 2 cores slow every figure)")
+
+
+def _load() -> str:
+    import os
+
+    try:
+        return " ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "n/a"
 
 
 if __name__ == "__main__":
