@@ -837,13 +837,39 @@ class SessionLog:
             self._f.flush()
             self._n = 0
 
-    def close(self) -> None:
+    @property
+    def record_path(self) -> Path:
+        """The session record beside the log: ``PATH.json``."""
+        return self.path.with_name(self.path.name + ".json")
+
+    def close(self, record: Mapping[str, Any] | None = None) -> None:
+        """Finish the log; with ``record``, also write it (JSON) to :attr:`record_path`."""
         if self._f.closed:
             return
         self._f.flush()
         os.fsync(self._f.fileno())
         self._f.close()
         os.replace(self.part, self.path)
+        if record is not None:
+            from studio.io.atomic import write_json_atomic
+
+            write_json_atomic(self.record_path, _jsonable(dict(record)))
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)
 
 
 def read_log(path: str | Path) -> list[dict[str, str]]:
@@ -1079,6 +1105,7 @@ class LiveSession:
                 )
             self.settings.set_schedule(schedule)
         self._check_target(self.settings.values.target)
+        self._initial_values = self.settings.values
         if schedule is not None and schedule.conditions:
             self.conditions = dict(schedule.conditions)
         else:
@@ -1105,6 +1132,7 @@ class LiveSession:
         # the manipulation states of every identity the session may show (the copy model
         # and the map are computed here, not mid-session)
         self._reference_pose: np.ndarray | None = None
+        self._identity_lock = threading.Lock()
         self._identities: dict[tuple[str | None, str | None], _Identity] = {}
         for key in self._identity_keys():
             self._identity(key)
@@ -1155,6 +1183,13 @@ class LiveSession:
 
     def _identity(self, key: tuple[str | None, str | None]) -> _Identity:
         ident = self._identities.get(key)
+        if ident is not None:
+            return ident
+        with self._identity_lock:  # the GUI thread may prepare one while frames run
+            return self._make_identity(key)
+
+    def _make_identity(self, key: tuple[str | None, str | None]) -> _Identity:
+        ident = self._identities.get(key)
         if ident is None:
             target, mode = key
             if target is None:
@@ -1167,7 +1202,7 @@ class LiveSession:
                     self._transfer_cache = state.transfer
             state.reference_pose = self._reference_pose
             ident = _Identity(key, state)
-            self._identities[key] = ident
+            self._identities = {**self._identities, key: ident}  # readers see old or new
         return ident
 
     def _renderer_for(self, ident: _Identity) -> _Renderer:
@@ -1509,6 +1544,47 @@ class LiveSession:
             notes=list(self.notes),
         )
 
+    def record(self) -> dict[str, Any]:
+        """What the session was, for the record beside the log (``LOG.csv.json``): the
+        source, the models, the initial settings, conditions and schedule, the renderer,
+        the summary."""
+        import platform
+
+        import studio
+
+        def model_info(m: AAM) -> dict[str, Any]:
+            return {
+                "person": m.meta.get("person", ""),
+                "template": m.template.name,
+                "n_shape_modes": m.n_shape_modes,
+                "n_appearance_modes": m.n_appearance_modes,
+            }
+
+        src = self.source
+        return {
+            "format": "studio-live-session",
+            "version": 1,
+            "studio_version": studio.__version__,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "source": str(getattr(src, "source", type(src).__name__)),
+            "source_fps": getattr(src, "fps", None),
+            "clock": self._clock,
+            "model": model_info(self.model),
+            "targets": {k: model_info(m) for k, m in self.targets.items()},
+            "initial_settings": self._initial_values.to_dict(),
+            "conditions": {
+                c.name: {"set": c.changes, "transition_s": c.transition_s}
+                for c in self.conditions.values()
+            },
+            "schedule": None if self.schedule is None else self.schedule.to_json(),
+            "background": list(self.background),
+            "feather_px": self.feather_px,
+            "limit_sd": self.limit_sd,
+            "renderer": self.renderer_info,
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "summary": dataclasses.asdict(self.summary()),
+        }
+
     def _release_renderers(self) -> None:
         for ident in self._identities.values():
             if ident.renderer is not None:
@@ -1529,7 +1605,7 @@ class LiveSession:
         finally:
             try:
                 if self.log is not None:
-                    self.log.close()
+                    self.log.close(self.record())
             finally:
                 self._release_renderers()
                 if self._gl_ctx is not None:

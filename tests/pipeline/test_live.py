@@ -605,3 +605,16 @@ def test_cli_live_without_display(synthetic_model, clip, clip_file, tmp_path, ca
         == 2
     )
     assert "--transfer needs --target" in capsys.readouterr().err
+
+
+def test_session_record_beside_the_log(synthetic_model, clip, tmp_path):
+    frames, pts = clip
+    log = tmp_path / "rec.csv"
+    sched = Schedule.from_json([{"t": 0.1, "set": {"shape_gain": 1.2}, "name": "up"}])
+    s = _session(synthetic_model, frames, pts, log_path=log, schedule=sched, lost={3})
+    _run(s, max_frames=5)
+    rec = json.loads((tmp_path / "rec.csv.json").read_text())
+    assert rec["format"] == "studio-live-session" and rec["model"]["person"] == "synthetic"
+    assert rec["summary"]["frames"] == 5 and rec["summary"]["lost"] == 1
+    assert rec["schedule"]["timeline"][0]["set"] == {"shape_gain": 1.2}
+    assert rec["initial_settings"]["shape_gain"] == 1.0 and "up" in rec["conditions"]
