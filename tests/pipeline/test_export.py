@@ -381,3 +381,15 @@ def test_cli_export_runs(data, capsys):
     assert "wrote" in capsys.readouterr().out
     assert main(argv[:-4] + ["--target", str(d / "missing.npz")]) == 2
     assert "missing.npz" in capsys.readouterr().err
+
+
+def test_gl_falls_back_to_cpu_with_a_note(data, monkeypatch):
+    import studio.render.gl as gl
+
+    def no_gl(*a, **k):
+        raise gl.GLUnavailable("no EGL here")
+
+    monkeypatch.setattr(gl, "GLRenderer", no_gl)
+    res = _export(data, "fallback.mp4", None, renderer="gl", record=False)
+    assert res.renderer == "cpu"
+    assert any("OpenGL unavailable" in n for n in res.notes)
