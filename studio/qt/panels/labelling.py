@@ -1,0 +1,1585 @@
+"""The labelling panel: place the template's landmarks on the frames of a clip.
+
+Layout: a header (clip, person, frame, what to do next), the canvas (the frame with the
+landmarks and the mesh; zoom with the wheel, pan by dragging the background), a side column
+(the template guide with the next point, the suggestions that save clicking), and the frame
+strip (thumbnails of the clip, labelled and suggested frames marked; click or drag to go to
+a frame).
+
+Mouse and keys on the canvas
+----------------------------
+click            place the next point (highlighted in the guide, predicted as a ring)
+click a point    select it (Shift: add to the selection)
+drag a point     move it (or the whole selection); one undo step per drag
+Shift-drag       select the points in a rectangle (Ctrl+Shift: add to the selection)
+wheel / drag     zoom / pan; F fits the frame
+Enter            place the next point at its predicted position
+Delete           un-place the selected points
+Left / Right     previous / next frame (Shift: 10 frames)
+PageUp/PageDown  previous / next labelled or suggested frame
+Ctrl+A, Esc      select all / none
+
+Every change goes through the document (``set_point``, ``move_points`` in a stroke,
+``set_landmarks``), so it is undoable and every other view follows. The panel keeps only
+view helpers: the thumbnails, the suggested frames, and an interim model cache.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QPointF, QRectF, QSize, Qt, QTimer, Signal
+from PySide6.QtGui import QColor, QImage, QKeySequence, QPainter, QPen, QPixmap, QShortcut
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QDialog,
+    QDialogButtonBox,
+    QFileDialog,
+    QFormLayout,
+    QHBoxLayout,
+    QLabel,
+    QLineEdit,
+    QMessageBox,
+    QPushButton,
+    QSizePolicy,
+    QSpinBox,
+    QSplitter,
+    QToolButton,
+    QVBoxLayout,
+    QWidget,
+)
+
+from studio.document.commands import SetLandmarks
+from studio.errors import LandmarkFileError, StudioError
+
+# colours (RGB) used on the canvas, the guide and the strip
+C_POINT = (255, 214, 10)  # placed point
+C_SELECTED = (255, 59, 48)
+C_NEXT = (255, 45, 185)  # the next point to place
+C_MESH = (80, 200, 255, 110)
+C_COMPLETE = (52, 199, 89)
+C_PARTIAL = (255, 159, 10)
+C_SUGGESTED = (90, 170, 255)
+HIT_PX = 9.0  # a click within this many screen pixels of a point hits it
+
+
+def pretty_name(name: str) -> str:
+    """``"right_eye_3"`` -> ``"right eye 3"``."""
+    return re.sub(r"[_\s]+", " ", name).strip()
+
+
+# ====================================================================== Qt-free helpers
+def training_frames(doc, person: str | None = None, clip_id: str | None = None) -> list[tuple]:
+    """Complete labelled frames usable for a model: ``[(clip_id, frame, path, points)]``,
+    those of ``clip_id`` when given, else of every clip of ``person`` (all clips if None)."""
+    out = []
+    for clip in doc.clips:
+        if clip_id is not None and clip.id != clip_id:
+            continue
+        if clip_id is None and person is not None and clip.person != person:
+            continue
+        for f in doc.labelled_frames(clip.id):
+            if doc.is_complete(clip.id, f):
+                out.append((clip.id, f, clip.path, np.asarray(doc.get_landmarks(clip.id, f))))
+    return out
+
+
+def nearest_labelled(doc, clip_id: str, frame: int, complete: bool = True) -> int | None:
+    """The labelled frame of ``clip_id`` nearest ``frame`` in time (not ``frame`` itself)."""
+    frames = [
+        f
+        for f in doc.labelled_frames(clip_id)
+        if f != frame and (not complete or doc.is_complete(clip_id, f))
+    ]
+    if not frames:
+        return None
+    return min(frames, key=lambda f: (abs(f - frame), f))
+
+
+_TRAILING_NUMBER = re.compile(r"(\d+)$")
+
+
+def landmark_file_frame(path: Path) -> int | None:
+    """The frame a landmark file labels: the number its name ends with (``clip_000012.pts``
+    -> 12), or None."""
+    stem = path.name.split(".")[0]
+    m = _TRAILING_NUMBER.search(stem)
+    return int(m.group(1)) if m else None
+
+
+def read_landmark_files(folder: str | Path, template) -> dict[int, np.ndarray]:
+    """Landmark files of a folder (every registered format), keyed by frame number.
+
+    Raises LandmarkFileError for a bad file, a file without a frame number in its name, or
+    two files for one frame."""
+    from studio.io.landmarks import landmark_formats, read_landmarks
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise LandmarkFileError("not a folder", folder)
+    exts = {e.lower() for e in landmark_formats()}
+    frames: dict[int, np.ndarray] = {}
+    names: dict[int, str] = {}
+    for p in sorted(folder.iterdir()):
+        if not p.is_file() or p.suffix.lower() not in exts:
+            continue
+        f = landmark_file_frame(p)
+        if f is None:
+            raise LandmarkFileError(
+                "the file name does not end with a frame number (e.g. clip_000012.pts)", p
+            )
+        if f in frames:
+            raise LandmarkFileError(f"{names[f]} and {p.name} both label frame {f}", folder)
+        frames[f] = read_landmarks(p, template)
+        names[f] = p.name
+    return frames
+
+
+def import_landmark_files(doc, clip_id: str, folder: str | Path) -> list[int]:
+    """Import a folder of landmark files into a clip as one undo step; returns the frames."""
+    folder = Path(folder)
+    frames = read_landmark_files(folder, doc.template)
+    if not frames:
+        raise LandmarkFileError("no landmark files (.pts, .ljson, .csv) in this folder", folder)
+    clip = doc.clip(clip_id)
+    beyond = [f for f in frames if clip.n_frames and f >= clip.n_frames]
+    if beyond:
+        raise LandmarkFileError(
+            f"frames {sorted(beyond)[:5]} are beyond the clip's {clip.n_frames} frames", folder
+        )
+    doc.import_landmarks(clip_id, frames, replace=True, text=f"Import landmarks from {folder.name}")
+    return sorted(frames)
+
+
+def export_landmark_files(
+    doc,
+    clip_id: str,
+    folder: str | Path,
+    ext: str = ".pts",
+    images: Callable[[int], np.ndarray] | None = None,
+) -> list[Path]:
+    """Write ``<clip>_<frame:06d><ext>`` for every labelled frame of a clip (and, with
+    ``images(frame) -> RGB``, the frame as ``.png`` beside it: a labelled-image folder that
+    menpo and :func:`studio.io.landmarks.read_landmark_folder` read)."""
+    from studio.io.atomic import atomic_path
+    from studio.io.landmarks import write_landmark_folder
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    frames = doc.labelled_frames(clip_id)
+    stems = {f"{clip_id}_{f:06d}": doc.get_landmarks(clip_id, f) for f in frames}
+    written = write_landmark_folder(folder, stems, doc.template, ext=ext)
+    if images is not None:
+        import cv2
+
+        for f in frames:
+            png = folder / f"{clip_id}_{f:06d}.png"
+            with atomic_path(png, suffix=".png") as tmp:
+                if not cv2.imwrite(str(tmp), cv2.cvtColor(images(f), cv2.COLOR_RGB2BGR)):
+                    raise StudioError("cannot write the image", png)
+            written.append(png)
+    return written
+
+
+def predict_point(
+    points: np.ndarray, index: int, reference: np.ndarray | None
+) -> np.ndarray | None:
+    """Where point ``index`` probably goes, from the placed points (finite rows of
+    ``points``) and a reference shape (a labelled frame or the template's typical shape):
+    the similarity that best maps the reference's placed points onto them, applied to the
+    reference's point ``index``. Needs 2 placed points (1 when the reference is a frame of
+    the same clip: its position is then used as is)."""
+    from studio.core.shape import apply_similarity, fit_similarity
+
+    if reference is None or not np.all(np.isfinite(reference[index])):
+        return None
+    placed = np.flatnonzero(np.all(np.isfinite(points), axis=1) & np.all(np.isfinite(reference), 1))
+    placed = placed[placed != index]
+    if len(placed) < 2:
+        return None
+    q = fit_similarity(reference[placed], points[placed])
+    return apply_similarity(q, reference[index : index + 1])[0]
+
+
+# ====================================================================== the canvas
+class _Scatter(pg.ScatterPlotItem):
+    """Points that leave clicks to the view (pyqtgraph's own accept clicks on a spot)."""
+
+    def mouseClickEvent(self, ev) -> None:  # noqa: N802 - pyqtgraph API
+        ev.ignore()
+
+
+class _View(pg.ViewBox):
+    """A ViewBox whose left button labels (through the canvas) instead of only panning."""
+
+    def __init__(self, canvas: LandmarkCanvas):
+        super().__init__(invertY=True, lockAspect=True, enableMenu=False)
+        self._canvas = canvas
+        self._mode: str | None = None  # "move", "select", "pan"
+
+    def mouseClickEvent(self, ev) -> None:  # noqa: N802 - pyqtgraph API
+        if ev.button() == Qt.MouseButton.LeftButton:
+            ev.accept()
+            # (a quick second click is a click too: labellers click fast)
+            xy = self.mapSceneToView(ev.scenePos())
+            self._canvas.click((xy.x(), xy.y()), ev.modifiers())
+        else:
+            super().mouseClickEvent(ev)
+
+    def mouseDragEvent(self, ev, axis=None) -> None:  # noqa: N802 - pyqtgraph API
+        if ev.button() != Qt.MouseButton.LeftButton:
+            super().mouseDragEvent(ev, axis)
+            return
+        if ev.isStart():
+            p = self.mapSceneToView(ev.buttonDownScenePos())
+            start = (p.x(), p.y())
+            if ev.modifiers() & Qt.KeyboardModifier.ShiftModifier:
+                self._mode = "select"
+                self._canvas.begin_rubber_band(start)
+            elif self._canvas.press(start):
+                self._mode = "move"
+            else:
+                self._mode = "pan"
+        xy = self.mapSceneToView(ev.scenePos())
+        if self._mode == "move":
+            ev.accept()
+            self._canvas.drag((xy.x(), xy.y()))
+            if ev.isFinish():
+                self._canvas.release()
+                self._mode = None
+        elif self._mode == "select":
+            ev.accept()
+            self._canvas.update_rubber_band((xy.x(), xy.y()))
+            if ev.isFinish():
+                self._canvas.end_rubber_band(ev.modifiers())
+                self._mode = None
+        else:
+            super().mouseDragEvent(ev, axis)
+            if ev.isFinish():
+                self._mode = None
+
+
+class LandmarkCanvas(pg.GraphicsView):
+    """The frame with its landmarks; a view of the panel's document (no state of its own
+    beyond the drag in progress and the point under the mouse)."""
+
+    def __init__(self, panel: LabellingPanel):
+        super().__init__(background=(30, 30, 34))
+        self.panel = panel
+        self.doc = panel.doc
+        self.view = _View(self)
+        self.setCentralItem(self.view)
+        self.image = pg.ImageItem(axisOrder="row-major")
+        self.view.addItem(self.image)
+        self.mesh = pg.PlotCurveItem(pen=pg.mkPen(C_MESH, width=1), connect="pairs", antialias=True)
+        self.view.addItem(self.mesh)
+        self.points = _Scatter(pxMode=True, antialias=True, hoverable=False)
+        self.view.addItem(self.points)
+        self.ghost = _Scatter(
+            pxMode=True,
+            antialias=True,
+            size=16,
+            symbol="o",
+            pen=pg.mkPen(C_NEXT, width=2),
+            brush=pg.mkBrush(0, 0, 0, 0),
+        )
+        self.view.addItem(self.ghost)
+        self.label = pg.TextItem(
+            "", color=(255, 255, 255), fill=pg.mkBrush(0, 0, 0, 170), anchor=(0, 1.2)
+        )
+        self.label.setZValue(10)
+        self.view.addItem(self.label)
+        self.message = pg.TextItem("", color=(230, 230, 230), anchor=(0.5, 0.5))
+        self.view.addItem(self.message)
+        self.band = pg.QtWidgets.QGraphicsRectItem()
+        self.band.setPen(pg.mkPen((255, 255, 255), width=1, style=Qt.PenStyle.DashLine))
+        self.band.setBrush(pg.mkBrush(255, 255, 255, 30))
+        self.band.setVisible(False)
+        self.view.addItem(self.band)
+        for item in (self.image, self.mesh, self.points, self.ghost, self.label, self.message):
+            item.setAcceptedMouseButtons(Qt.MouseButton.NoButton)  # the view handles clicks
+        self.show_mesh = True
+        self.show_names = False
+        self.hover: int | None = None
+        self._drag: dict[str, Any] | None = None
+        self._band_start: tuple[float, float] | None = None
+        self._image_size: tuple[int, int] | None = None
+        self.scene().sigMouseMoved.connect(self._on_mouse_moved)
+        self._names: list[pg.TextItem] = []
+        self.setMinimumSize(320, 240)
+
+    def mouseDoubleClickEvent(self, ev) -> None:  # noqa: N802
+        # Qt turns a quick second click into a double click, which pyqtgraph's ViewBox
+        # swallows; labellers click fast, so it is a press like any other.
+        self.mousePressEvent(ev)
+
+    # ------------------------------------------------------------------ state
+    def current(self) -> tuple[str | None, int]:
+        return self.doc.current_clip_id, self.doc.current_frame
+
+    def frame_points(self) -> np.ndarray | None:
+        cid, f = self.current()
+        if cid is None:
+            return None
+        return self.doc.get_landmarks(cid, f)
+
+    # ------------------------------------------------------------------ drawing
+    def set_image(self, rgb: np.ndarray | None, message: str = "") -> None:
+        if rgb is None:
+            self.image.clear()
+            self._image_size = None
+        else:
+            h, w = rgb.shape[:2]
+            self.image.setImage(rgb, autoLevels=False, levels=(0, 255))
+            self.image.setRect(QRectF(-0.5, -0.5, w, h))  # pixel centres at integers
+            if self._image_size != (w, h):
+                self._image_size = (w, h)
+                self.fit()
+        self.message.setText(message)
+        if message:
+            r = self.view.viewRect()
+            self.message.setPos(r.center())
+
+    def fit(self) -> None:
+        if self._image_size is not None:
+            w, h = self._image_size
+            self.view.setRange(QRectF(-0.5, -0.5, w, h), padding=0.02)
+
+    def redraw(self) -> None:
+        pts = self.frame_points()
+        tmpl = self.doc.template
+        sel = set(self.doc.selection)
+        if pts is None:
+            self.points.clear()
+            self.mesh.setData([], [])
+        else:
+            placed = np.flatnonzero(np.all(np.isfinite(pts), axis=1))
+            spots = []
+            for i in placed:
+                s = i in sel
+                hov = i == self.hover
+                spots.append(
+                    {
+                        "pos": (pts[i, 0], pts[i, 1]),
+                        "size": 11 if (s or hov) else 8,
+                        "brush": pg.mkBrush(C_SELECTED if s else C_POINT),
+                        "pen": pg.mkPen((255, 255, 255) if hov else (0, 0, 0), width=1.5),
+                        "data": int(i),
+                    }
+                )
+            self.points.setData(spots)
+            if self.show_mesh:
+                e = tmpl.edges()
+                ok = np.all(np.isfinite(pts[e[:, 0]]), 1) & np.all(np.isfinite(pts[e[:, 1]]), 1)
+                seg = pts[e[ok]].reshape(-1, 2)
+                self.mesh.setData(seg[:, 0], seg[:, 1], connect="pairs")
+            else:
+                self.mesh.setData([], [])
+        self._draw_names(pts)
+        self._draw_next(pts)
+        self._draw_hover(pts)
+
+    def _draw_names(self, pts: np.ndarray | None) -> None:
+        for t in self._names:
+            self.view.removeItem(t)
+        self._names = []
+        if not self.show_names or pts is None:
+            return
+        names = self.doc.template.point_names
+        for i in np.flatnonzero(np.all(np.isfinite(pts), axis=1)):
+            t = pg.TextItem(str(i), color=(255, 255, 255, 200), anchor=(-0.2, 0.5))
+            t.setAcceptedMouseButtons(Qt.MouseButton.NoButton)
+            t.setPos(pts[i, 0], pts[i, 1])
+            t.setToolTip(pretty_name(names[i]))
+            self.view.addItem(t)
+            self._names.append(t)
+
+    def _draw_next(self, pts: np.ndarray | None) -> None:
+        nxt = self.panel.next_point()
+        guess = self.panel.predicted_next()
+        if nxt is None or guess is None:
+            self.ghost.clear()
+        else:
+            self.ghost.setData([guess[0]], [guess[1]])
+
+    def _draw_hover(self, pts: np.ndarray | None) -> None:
+        i = self.hover
+        if pts is None or i is None or not np.all(np.isfinite(pts[i])):
+            self.label.setText("")
+            return
+        self.label.setText(f"{i}  {pretty_name(self.doc.template.point_names[i])}")
+        self.label.setPos(pts[i, 0], pts[i, 1])
+
+    # ------------------------------------------------------------------ hit testing
+    def point_at(self, xy: tuple[float, float]) -> int | None:
+        """The placed point within HIT_PX screen pixels of view position ``xy``."""
+        pts = self.frame_points()
+        if pts is None:
+            return None
+        pw, ph = self.view.viewPixelSize()
+        pw, ph = max(pw, 1e-9), max(ph, 1e-9)
+        d = np.hypot((pts[:, 0] - xy[0]) / pw, (pts[:, 1] - xy[1]) / ph)
+        d[~np.isfinite(d)] = np.inf
+        i = int(np.argmin(d)) if len(d) else -1
+        return i if i >= 0 and d[i] <= HIT_PX else None
+
+    def _on_mouse_moved(self, scene_pos: QPointF) -> None:
+        if self._drag is not None:
+            return
+        p = self.view.mapSceneToView(scene_pos)
+        i = self.point_at((p.x(), p.y()))
+        if i != self.hover:
+            self.hover = i
+            self.viewport().setCursor(
+                Qt.CursorShape.PointingHandCursor if i is not None else Qt.CursorShape.CrossCursor
+            )
+            self.redraw()
+
+    # ------------------------------------------------------------------ interaction
+    def click(self, xy: tuple[float, float], modifiers=Qt.KeyboardModifier.NoModifier) -> None:
+        """A left click at view position ``xy``: select the point there, else place the
+        next point there."""
+        cid, f = self.current()
+        if cid is None:
+            return
+        hit = self.point_at(xy)
+        shift = bool(modifiers & Qt.KeyboardModifier.ShiftModifier)
+        if hit is not None:
+            sel = set(self.doc.selection)
+            if shift:
+                sel ^= {hit}
+            else:
+                sel = {hit}
+            self.doc.set_selection(sel)
+            return
+        if not self.panel.place_next(xy) and not shift:
+            self.doc.clear_selection()
+
+    def press(self, xy: tuple[float, float]) -> bool:
+        """Start dragging the point at ``xy`` (and the selection, if it is selected);
+        False when there is no point there."""
+        cid, f = self.current()
+        hit = self.point_at(xy)
+        if cid is None or hit is None:
+            return False
+        pts = self.frame_points()
+        sel = self.doc.selection
+        idx = list(sel) if hit in sel and len(sel) > 1 else [hit]
+        if hit not in sel:
+            self.doc.set_selection([hit])
+        text = f"Move point {hit}" if len(idx) == 1 else f"Move {len(idx)} points"
+        self._drag = {
+            "clip": cid,
+            "frame": f,
+            "idx": idx,
+            "start": np.array(pts[idx], float),
+            "origin": np.array(xy, float),
+        }
+        self.doc.begin_stroke(text)
+        return True
+
+    def drag(self, xy: tuple[float, float]) -> None:
+        d = self._drag
+        if d is None:
+            return
+        new = d["start"] + (np.array(xy, float) - d["origin"])
+        if len(d["idx"]) == 1:
+            self.doc.move_point(d["clip"], d["frame"], d["idx"][0], new[0])
+        else:
+            self.doc.move_points(d["clip"], d["frame"], d["idx"], new)
+
+    def release(self) -> None:
+        if self._drag is not None:
+            self._drag = None
+            self.doc.end_stroke()
+
+    def begin_rubber_band(self, xy: tuple[float, float]) -> None:
+        self._band_start = xy
+        self.band.setRect(QRectF(xy[0], xy[1], 0, 0))
+        self.band.setVisible(True)
+
+    def update_rubber_band(self, xy: tuple[float, float]) -> None:
+        if self._band_start is None:
+            return
+        x0, y0 = self._band_start
+        self.band.setRect(QRectF(QPointF(x0, y0), QPointF(*xy)).normalized())
+
+    def end_rubber_band(self, modifiers=Qt.KeyboardModifier.NoModifier) -> None:
+        r = self.band.rect()
+        self.band.setVisible(False)
+        self._band_start = None
+        pts = self.frame_points()
+        if pts is None:
+            return
+        inside = [
+            int(i)
+            for i in np.flatnonzero(np.all(np.isfinite(pts), 1))
+            if r.contains(QPointF(pts[i, 0], pts[i, 1]))
+        ]
+        keep = modifiers & Qt.KeyboardModifier.ControlModifier  # Ctrl+Shift adds
+        self.doc.set_selection((set(self.doc.selection) if keep else set()) | set(inside))
+
+
+# ====================================================================== the template guide
+class TemplateGuide(QWidget):
+    """The template's typical shape with the next point to place highlighted; click a point
+    to make it the one the next click places."""
+
+    point_clicked = Signal(int)
+
+    def __init__(self, panel: LabellingPanel):
+        super().__init__()
+        self.panel = panel
+        self.setMinimumSize(150, 150)
+        self.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Expanding)
+        self.setMouseTracking(True)
+        self.setToolTip("The template. Click a point to place (or re-place) that point next.")
+
+    def sizeHint(self) -> QSize:  # noqa: N802
+        return QSize(200, 210)
+
+    def _layout(self) -> tuple[np.ndarray, float] | None:
+        ref = self.panel.doc.template.reference_points
+        if ref is None:
+            return None
+        lo, hi = ref.min(0), ref.max(0)
+        span = max(hi - lo)
+        m = 12
+        s = min((self.width() - 2 * m) / span, (self.height() - 2 * m) / span)
+        off = np.array([self.width(), self.height()]) / 2 - (lo + hi) / 2 * s
+        return ref * s + off, s
+
+    def paintEvent(self, _ev) -> None:  # noqa: N802
+        p = QPainter(self)
+        p.setRenderHint(QPainter.RenderHint.Antialiasing)
+        p.fillRect(self.rect(), QColor(38, 38, 42))
+        lay = self._layout()
+        doc = self.panel.doc
+        if lay is None:
+            p.setPen(QColor(200, 200, 200))
+            p.drawText(self.rect(), Qt.AlignmentFlag.AlignCenter, "(no typical shape)")
+            return
+        xy, _ = lay
+        p.setPen(QPen(QColor(90, 140, 170), 1))
+        for a, b in doc.template.edges():
+            p.drawLine(QPointF(*xy[a]), QPointF(*xy[b]))
+        pts = self.panel.canvas.frame_points()
+        placed = np.zeros(doc.n_points, bool) if pts is None else np.all(np.isfinite(pts), axis=1)
+        nxt = self.panel.next_point()
+        sel = set(doc.selection)
+        for i, (x, y) in enumerate(xy):
+            if i == nxt:
+                continue
+            c = (
+                QColor(*C_SELECTED)
+                if i in sel
+                else QColor(*C_COMPLETE)
+                if placed[i]
+                else QColor(150, 150, 150)
+            )
+            p.setPen(Qt.PenStyle.NoPen)
+            p.setBrush(c)
+            p.drawEllipse(QPointF(x, y), 2.6, 2.6)
+        if nxt is not None:
+            p.setPen(QPen(QColor(*C_NEXT), 2))
+            p.setBrush(QColor(*C_NEXT))
+            p.drawEllipse(QPointF(*xy[nxt]), 4.5, 4.5)
+            p.setBrush(Qt.BrushStyle.NoBrush)
+            p.drawEllipse(QPointF(*xy[nxt]), 9, 9)
+
+    def mousePressEvent(self, ev) -> None:  # noqa: N802
+        lay = self._layout()
+        if lay is None:
+            return
+        xy, _ = lay
+        pos = np.array([ev.position().x(), ev.position().y()])
+        d = np.hypot(*(xy - pos).T)
+        i = int(np.argmin(d))
+        if d[i] < 10:
+            self.point_clicked.emit(i)
+
+    def mouseMoveEvent(self, ev) -> None:  # noqa: N802
+        lay = self._layout()
+        if lay is None:
+            return
+        xy, _ = lay
+        pos = np.array([ev.position().x(), ev.position().y()])
+        d = np.hypot(*(xy - pos).T)
+        i = int(np.argmin(d))
+        names = self.panel.doc.template.point_names
+        self.setToolTip(
+            f"{i}  {pretty_name(names[i])}" if d[i] < 10 else "Click a point to place it next."
+        )
+
+
+# ====================================================================== the frame strip
+class FrameStrip(QWidget):
+    """Thumbnails of a clip with the labelled and suggested frames marked. Click or drag
+    to go to a frame."""
+
+    THUMB_H = 60
+    MARK_H = 20
+
+    def __init__(self, panel: LabellingPanel):
+        super().__init__()
+        self.panel = panel
+        self.thumbs: list[tuple[int, QPixmap]] = []
+        self.setFixedHeight(self.THUMB_H + self.MARK_H + 6)
+        self.setMouseTracking(True)
+        self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        self.setToolTip(
+            "Click or drag to go to a frame. Green: labelled; orange: partly "
+            "labelled; blue: suggested."
+        )
+
+    def n_frames(self) -> int:
+        clip = self.panel.doc.current_clip
+        return 0 if clip is None else max(clip.n_frames, 1)
+
+    def frame_at(self, x: float) -> int:
+        n = self.n_frames()
+        if n <= 1:
+            return 0
+        return int(round(min(max(x / max(self.width() - 1, 1), 0.0), 1.0) * (n - 1)))
+
+    def x_of(self, frame: int) -> float:
+        n = self.n_frames()
+        return 0.0 if n <= 1 else frame / (n - 1) * (self.width() - 1)
+
+    def set_thumbnails(self, indices: np.ndarray, images: np.ndarray) -> None:
+        self.thumbs = []
+        for i, img in zip(indices, images):
+            img = np.ascontiguousarray(img)
+            h, w = img.shape[:2]
+            q = QImage(img.data, w, h, 3 * w, QImage.Format.Format_RGB888).copy()
+            self.thumbs.append((int(i), QPixmap.fromImage(q)))
+        self.update()
+
+    def paintEvent(self, _ev) -> None:  # noqa: N802
+        p = QPainter(self)
+        p.fillRect(self.rect(), QColor(28, 28, 30))
+        doc = self.panel.doc
+        cid = doc.current_clip_id
+        if cid is None:
+            return
+        n = self.n_frames()
+        w = self.width()
+        if self.thumbs:
+            tw0, th0 = self.thumbs[0][1].width(), self.thumbs[0][1].height()
+            th = self.THUMB_H
+            tw = max(8, int(round(tw0 * th / max(th0, 1))))
+            cells = max(1, int(round(w / tw)))
+            cw = w / cells
+            for c in range(cells):
+                f = (c + 0.5) / cells * (n - 1)
+                k = min(range(len(self.thumbs)), key=lambda j: abs(self.thumbs[j][0] - f))
+                sw = min(tw0, tw0 * cw / tw)  # crop the sides rather than stretch
+                p.drawPixmap(
+                    QRectF(c * cw, 2, cw - 1, th),
+                    self.thumbs[k][1],
+                    QRectF((tw0 - sw) / 2, 0, sw, th0),
+                )
+        y0 = self.THUMB_H + 4
+        p.fillRect(QRectF(0, y0, w, self.MARK_H), QColor(45, 45, 50))
+        for f in self.panel.suggested():
+            x = self.x_of(f)
+            p.fillRect(QRectF(x - 2, y0 + 1, 5, self.MARK_H - 2), QColor(*C_SUGGESTED))
+        for f in doc.labelled_frames(cid):
+            x = self.x_of(f)
+            c = C_COMPLETE if doc.is_complete(cid, f) else C_PARTIAL
+            p.fillRect(QRectF(x - 2, y0 + 4, 5, self.MARK_H - 8), QColor(*c))
+        x = self.x_of(doc.current_frame)
+        p.setPen(QPen(QColor(255, 59, 48), 2))
+        p.drawLine(QPointF(x, 0), QPointF(x, self.height()))
+
+    def mousePressEvent(self, ev) -> None:  # noqa: N802
+        if ev.button() == Qt.MouseButton.LeftButton:
+            self.panel.go_to(self.frame_at(ev.position().x()))
+
+    def mouseMoveEvent(self, ev) -> None:  # noqa: N802
+        f = self.frame_at(ev.position().x())
+        self.setToolTip(f"frame {f}")
+        if ev.buttons() & Qt.MouseButton.LeftButton:
+            self.panel.go_to(f)
+
+
+# ====================================================================== suggest dialog
+class SuggestDialog(QDialog):
+    def __init__(self, parent, n_default: int, face_possible: bool):
+        super().__init__(parent)
+        self.setWindowTitle("Suggest frames to label")
+        form = QFormLayout(self)
+        intro = QLabel(
+            "Picks frames that differ in appearance (mouth shapes, blinks, head turns), "
+            "so a few labelled frames cover the clip. Frames already labelled count as "
+            "covered."
+        )
+        intro.setWordWrap(True)
+        form.addRow(intro)
+        self.n = QSpinBox()
+        self.n.setRange(1, 200)
+        self.n.setValue(n_default)
+        form.addRow("Number of frames:", self.n)
+        self.method = QComboBox()
+        self.method.addItem("Representative (k-means)", "kmeans")
+        self.method.addItem("Most different first (farthest point)", "farthest")
+        form.addRow("Method:", self.method)
+        self.face = QCheckBox("Compare the face region only")
+        self.face.setEnabled(face_possible)
+        self.face.setChecked(face_possible)
+        if not face_possible:
+            self.face.setToolTip("Label a frame first to know where the face is.")
+        form.addRow(self.face)
+        bb = QDialogButtonBox(
+            QDialogButtonBox.StandardButton.Ok | QDialogButtonBox.StandardButton.Cancel
+        )
+        bb.accepted.connect(self.accept)
+        bb.rejected.connect(self.reject)
+        form.addRow(bb)
+
+
+# ====================================================================== jobs (worker side)
+def _thumbnail_job(path, n, progress=None, cancel=None):
+    from studio.io.video import VideoReader
+
+    with VideoReader(path) as v:
+        return v.thumbnails(n, size=160)
+
+
+def _read_frame(path, frame):
+    from studio.io.video import VideoReader
+
+    with VideoReader(path) as v:
+        return v.read(frame)
+
+
+def _autolandmark_job(image, progress=None, cancel=None):
+    from studio.pipeline.autolandmark import detect_landmarks
+
+    return detect_landmarks(image)
+
+
+def _fit_job(items, template, image, init, cache, key, base_size=96.0, progress=None, cancel=None):
+    """Build (or reuse) the interim model from ``items`` and fit it to ``image``."""
+    from studio.core.builder import build_aam
+    from studio.core.fitter import ProjectOutFitter
+
+    model = cache.get(key)
+    if model is None:
+        images, shapes, readers = [], [], {}
+        from studio.io.video import VideoReader
+
+        try:
+            for k, (_cid, f, path, pts) in enumerate(items):
+                if cancel is not None and cancel():
+                    from studio.errors import Cancelled
+
+                    raise Cancelled()
+                r = readers.get(path) or readers.setdefault(path, VideoReader(path))
+                images.append(r.read(f))
+                shapes.append(pts)
+                if progress is not None:
+                    progress(k + 1, 2 * len(items))
+        finally:
+            for r in readers.values():
+                r.close()
+        model = build_aam(
+            images,
+            shapes,
+            template,
+            shape_variance=0.98,
+            appearance_variance=0.98,
+            base_size=base_size,
+            fit_sizes=(32.0, 64.0),
+            cancel=cancel,
+        )
+    fit = ProjectOutFitter(model).fit(image, init)
+    return model, fit
+
+
+# ====================================================================== the panel
+class LabellingPanel(QWidget):
+    """Label the frames of a clip (see the module docstring)."""
+
+    title = "Labelling"
+    dock_area = "centre"
+    shortcut = "Ctrl+1"
+
+    def __init__(self, ctx, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.ctx = ctx
+        self.doc = ctx.document
+        self._suggested: dict[str, list[int]] = {}
+        self._active: int | None = None  # a point chosen in the guide to place next
+        self._interim: dict[Any, Any] = {}  # interim models for "fit from nearest"
+        self._thumb_job = None
+        self._busy: set[str] = set()
+        self._build_ui()
+        for name in (
+            "template_changed",
+            "clips_changed",
+            "landmarks_changed",
+            "labelled_frames_changed",
+            "current_clip_changed",
+            "current_frame_changed",
+            "selection_changed",
+        ):
+            self.doc.connect(name, getattr(self, f"_on_{name}"))
+        self._reload_clips()
+        self._on_current_clip_changed(None)
+
+    # ------------------------------------------------------------------ UI
+    def _build_ui(self) -> None:
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        outer.setSpacing(4)
+
+        head = QHBoxLayout()
+        head.addWidget(QLabel("Clip:"))
+        self.clip_box = QComboBox()
+        self.clip_box.setMinimumContentsLength(14)
+        self.clip_box.setToolTip("The clip being labelled")
+        self.clip_box.currentIndexChanged.connect(self._clip_box_changed)
+        head.addWidget(self.clip_box)
+        head.addWidget(QLabel("Person:"))
+        self.person = QLineEdit()
+        self.person.setPlaceholderText("who is in the clip")
+        self.person.setMaximumWidth(150)
+        self.person.editingFinished.connect(self._person_edited)
+        head.addWidget(self.person)
+        head.addSpacing(10)
+        self.prev_btn = QToolButton(text="\u25c0")
+        self.prev_btn.setToolTip("Previous frame (Left)")
+        self.prev_btn.clicked.connect(lambda: self.step(-1))
+        head.addWidget(self.prev_btn)
+        head.addWidget(QLabel("Frame"))
+        self.frame_spin = QSpinBox()
+        self.frame_spin.setKeyboardTracking(False)
+        self.frame_spin.valueChanged.connect(self._frame_spin_changed)
+        head.addWidget(self.frame_spin)
+        self.n_label = QLabel("/ 0")
+        head.addWidget(self.n_label)
+        self.next_btn = QToolButton(text="\u25b6")
+        self.next_btn.setToolTip("Next frame (Right)")
+        self.next_btn.clicked.connect(lambda: self.step(1))
+        head.addWidget(self.next_btn)
+        head.addSpacing(10)
+        self.state_label = QLabel("")
+        self.state_label.setTextFormat(Qt.TextFormat.RichText)
+        head.addWidget(self.state_label, 1)
+        outer.addLayout(head)
+
+        split = QSplitter(Qt.Orientation.Horizontal)
+        self.canvas = LandmarkCanvas(self)
+        split.addWidget(self.canvas)
+        side = QWidget()
+        sv = QVBoxLayout(side)
+        sv.setContentsMargins(4, 0, 0, 0)
+        self.next_label = QLabel("")
+        self.next_label.setWordWrap(True)
+        self.next_label.setTextFormat(Qt.TextFormat.RichText)
+        sv.addWidget(self.next_label)
+        self.guide = TemplateGuide(self)
+        self.guide.point_clicked.connect(self.set_active_point)
+        sv.addWidget(self.guide, 1)
+
+        sv.addWidget(_heading("Start from a suggestion"))
+        self.auto_btn = QPushButton("Auto-landmark (68 points)")
+        self.auto_btn.setToolTip(
+            "Find the face and place the 68 iBUG points with dlib's predictor; then correct."
+        )
+        self.auto_btn.clicked.connect(self.auto_landmark)
+        sv.addWidget(self.auto_btn)
+        self.licence = QLabel("")
+        self.licence.setWordWrap(True)
+        self.licence.setStyleSheet("color: #a0a0a0; font-size: 10px;")
+        sv.addWidget(self.licence)
+        self.fit_btn = QPushButton("Fit from nearest labelled frame")
+        self.fit_btn.setToolTip(
+            "Build a quick model from the labelled frames and fit it to this frame, starting "
+            "from the nearest labelled frame's points (needs 3 labelled frames)."
+        )
+        self.fit_btn.clicked.connect(self.fit_from_nearest)
+        sv.addWidget(self.fit_btn)
+        self.copy_btn = QPushButton("Copy nearest labelled frame")
+        self.copy_btn.setToolTip("Start from the points of the nearest labelled frame.")
+        self.copy_btn.clicked.connect(self.copy_nearest)
+        sv.addWidget(self.copy_btn)
+
+        sv.addWidget(_heading("Frames"))
+        row = QHBoxLayout()
+        self.suggest_btn = QPushButton("Suggest frames\u2026")
+        self.suggest_btn.setToolTip("Suggest frames that together cover the clip's appearance")
+        self.suggest_btn.clicked.connect(self.suggest_dialog)
+        row.addWidget(self.suggest_btn)
+        self.clear_btn = QPushButton("Remove labels")
+        self.clear_btn.setToolTip("Remove this frame's landmarks (undoable)")
+        self.clear_btn.clicked.connect(self.remove_labels)
+        row.addWidget(self.clear_btn)
+        sv.addLayout(row)
+        row = QHBoxLayout()
+        self.prev_lab = QPushButton("\u21e4 Previous")
+        self.prev_lab.setToolTip("Previous labelled or suggested frame (PageUp)")
+        self.prev_lab.clicked.connect(lambda: self.jump(-1))
+        self.next_lab = QPushButton("Next \u21e5")
+        self.next_lab.setToolTip("Next labelled or suggested frame (PageDown)")
+        self.next_lab.clicked.connect(lambda: self.jump(1))
+        row.addWidget(self.prev_lab)
+        row.addWidget(self.next_lab)
+        sv.addLayout(row)
+        self.count_label = QLabel("")
+        self.count_label.setWordWrap(True)
+        sv.addWidget(self.count_label)
+        row = QHBoxLayout()
+        self.mesh_box = QCheckBox("Mesh")
+        self.mesh_box.setChecked(True)
+        self.mesh_box.toggled.connect(self._toggle_mesh)
+        self.names_box = QCheckBox("Numbers")
+        self.names_box.toggled.connect(self._toggle_names)
+        row.addWidget(self.mesh_box)
+        row.addWidget(self.names_box)
+        row.addStretch(1)
+        sv.addLayout(row)
+        hint = QLabel(
+            "Click: place next point \u00b7 drag a point: move \u00b7 Shift-drag: select "
+            "\u00b7 Enter: accept the ring \u00b7 Del: un-place \u00b7 wheel: zoom "
+            "\u00b7 F: fit \u00b7 \u2190 \u2192 PgUp PgDn: frames"
+        )
+        hint.setWordWrap(True)
+        hint.setStyleSheet("color: #9a9a9a; font-size: 10px;")
+        sv.addWidget(hint)
+        side.setMinimumWidth(200)
+        side.setMaximumWidth(280)
+        split.addWidget(side)
+        split.setStretchFactor(0, 1)
+        split.setStretchFactor(1, 0)
+        split.setCollapsible(0, False)
+        outer.addWidget(split, 1)
+
+        self.strip = FrameStrip(self)
+        outer.addWidget(self.strip)
+
+        def key(seq, fn):
+            sc = QShortcut(QKeySequence(seq), self)
+            sc.setContext(Qt.ShortcutContext.WidgetWithChildrenShortcut)
+            sc.activated.connect(fn)
+            return sc
+
+        key(Qt.Key.Key_Left, lambda: self.step(-1))
+        key(Qt.Key.Key_Right, lambda: self.step(1))
+        key("Shift+Left", lambda: self.step(-10))
+        key("Shift+Right", lambda: self.step(10))
+        key(Qt.Key.Key_PageUp, lambda: self.jump(-1))
+        key(Qt.Key.Key_PageDown, lambda: self.jump(1))
+        key(Qt.Key.Key_Home, lambda: self.go_to(0))
+        key(Qt.Key.Key_End, lambda: self.go_to(10**9))
+        key(Qt.Key.Key_Delete, self.unplace_selected)
+        key(Qt.Key.Key_Backspace, self.unplace_selected)
+        key(Qt.Key.Key_Return, self.accept_prediction)
+        key(Qt.Key.Key_Enter, self.accept_prediction)
+        key("Ctrl+A", self._select_all)
+        key(Qt.Key.Key_Escape, self.doc.clear_selection)
+        key(Qt.Key.Key_F, self.canvas.fit)
+
+    # ------------------------------------------------------------------ reading the document
+    def suggested(self) -> list[int]:
+        cid = self.doc.current_clip_id
+        return [] if cid is None else self._suggested.get(cid, [])
+
+    def set_suggested(self, clip_id: str, frames: list[int]) -> None:
+        self._suggested[clip_id] = sorted(set(int(f) for f in frames))
+        self.strip.update()
+        self._update_state()
+
+    def next_point(self) -> int | None:
+        """The point the next click places: the one chosen in the guide, else the first
+        point of the frame not placed yet (None when every point is placed)."""
+        if self.doc.current_clip_id is None:
+            return None
+        if self._active is not None:
+            return self._active
+        pts = self.canvas.frame_points()
+        if pts is None:
+            return 0
+        missing = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
+        return int(missing[0]) if len(missing) else None
+
+    def predicted_next(self) -> np.ndarray | None:
+        """Where the next point probably goes (see :func:`predict_point`)."""
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        nxt = self.next_point()
+        if cid is None or nxt is None:
+            return None
+        pts = self.canvas.frame_points()
+        if pts is None:
+            pts = np.full((self.doc.n_points, 2), np.nan)
+        near = nearest_labelled(self.doc, cid, f, complete=False)
+        if near is not None:
+            ref = np.asarray(self.doc.get_landmarks(cid, near))
+            guess = predict_point(pts, nxt, ref)
+            if (
+                guess is None
+                and np.all(np.isfinite(ref[nxt]))
+                and (np.isfinite(pts).all(1).sum() < 2)
+            ):
+                guess = ref[nxt].copy()  # same clip: its position is a good first guess
+            if guess is not None:
+                return guess
+        return predict_point(pts, nxt, self.doc.template.reference_points)
+
+    # ------------------------------------------------------------------ actions
+    def go_to(self, frame: int) -> None:
+        if self.doc.current_clip_id is not None:
+            self.doc.set_current_frame(int(frame))
+
+    def step(self, delta: int) -> None:
+        self.go_to(max(0, self.doc.current_frame + int(delta)))
+
+    def jump(self, direction: int) -> None:
+        """To the previous (-1) / next (+1) labelled or suggested frame."""
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return
+        marks = sorted(set(self.doc.labelled_frames(cid)) | set(self.suggested()))
+        f = self.doc.current_frame
+        cand = [m for m in marks if (m > f if direction > 0 else m < f)]
+        if cand:
+            self.go_to(cand[0] if direction > 0 else cand[-1])
+
+    def set_active_point(self, index: int | None) -> None:
+        self._active = index
+        self._refresh_points()
+
+    def place_next(self, xy) -> bool:
+        """Place the next point at ``xy``; False when every point is placed already."""
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        nxt = self.next_point()
+        if cid is None or nxt is None:
+            return False
+        self._active = None
+        self.doc.set_point(cid, f, nxt, np.asarray(xy, float))
+        return True
+
+    def accept_prediction(self) -> None:
+        g = self.predicted_next()
+        if g is not None:
+            self.place_next(g)
+
+    def unplace_selected(self) -> None:
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        pts = self.canvas.frame_points()
+        sel = self.doc.selection
+        if cid is None or pts is None or not sel:
+            return
+        new = np.array(pts)
+        new[list(sel)] = np.nan
+        cmd = SetLandmarks(cid, f, new)
+        cmd.text = f"Remove point {sel[0]}" if len(sel) == 1 else f"Remove {len(sel)} points"
+        self.doc.clear_selection()
+        self.doc.push(cmd)
+
+    def _select_all(self) -> None:
+        pts = self.canvas.frame_points()
+        if pts is not None:
+            self.doc.set_selection(np.flatnonzero(np.all(np.isfinite(pts), 1)).tolist())
+
+    def remove_labels(self) -> None:
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        if cid is not None and self.doc.is_labelled(cid, f):
+            self.doc.clear_selection()
+            self.doc.remove_labelled_frame(cid, f)
+            self.ctx.status(f"Removed the labels of frame {f} (Edit > Undo brings them back)")
+
+    def _set_suggestion(self, cid: str, f: int, points: np.ndarray, text: str) -> None:
+        cmd = SetLandmarks(cid, f, points)
+        cmd.text = text
+        self.doc.push(cmd)
+
+    def copy_nearest(self) -> None:
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        if cid is None:
+            return
+        near = nearest_labelled(self.doc, cid, f, complete=False)
+        if near is None:
+            self.ctx.status("No labelled frame to copy from yet")
+            return
+        self._set_suggestion(
+            cid, f, self.doc.get_landmarks(cid, near), f"Copy landmarks from frame {near}"
+        )
+        self.ctx.status(f"Copied the points of frame {near}; drag them into place")
+
+    def current_image(self) -> np.ndarray | None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return None
+        return self.ctx.video(cid).read(self.doc.current_frame)
+
+    def auto_landmark(self) -> None:
+        from studio.pipeline import autolandmark
+
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        if cid is None or "auto" in self._busy:
+            return
+        if not (autolandmark.available() and autolandmark.suits_template(self.doc.template)):
+            self.ctx.status("Auto-landmarking needs dlib and the iBUG-68 template")
+            return
+        try:
+            image = self.current_image()
+        except StudioError as e:
+            self.ctx.report_error("Cannot read the frame", e)
+            return
+        self._busy.add("auto")
+        self._update_actions()
+
+        def done(faces):
+            self._busy.discard("auto")
+            self._update_actions()
+            if not faces:
+                self.ctx.status(f"No face found in frame {f}; place the points by hand")
+                return
+            self._set_suggestion(cid, f, faces[0], f"Auto-landmark frame {f}")
+            self.ctx.status(
+                f"Placed 68 points on frame {f}; correct them by dragging. "
+                + autolandmark.LICENCE_NOTE
+            )
+
+        def failed(exc):
+            self._busy.discard("auto")
+            self._update_actions()
+            self.ctx.report_error("Auto-landmarking failed", exc)
+
+        self.ctx.jobs.start(
+            "Auto-landmark", _autolandmark_job, image=image, on_done=done, on_error=failed
+        )
+
+    def fit_from_nearest(self) -> None:
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        if cid is None or "fit" in self._busy:
+            return
+        clip = self.doc.clip(cid)
+        items = [
+            it for it in training_frames(self.doc, person=clip.person or None) if it[:2] != (cid, f)
+        ]
+        if len(items) < 3:
+            self.ctx.status("Label 3 frames completely first; then the fit can suggest the rest")
+            return
+        near = nearest_labelled(self.doc, cid, f)
+        if near is None:
+            self.ctx.status("No completely labelled frame in this clip to start from")
+            return
+        try:
+            image = self.current_image()
+        except StudioError as e:
+            self.ctx.report_error("Cannot read the frame", e)
+            return
+        init = np.asarray(self.doc.get_landmarks(cid, near))
+        key = (
+            self.doc.template.fingerprint(),
+            tuple((c, fr, hash(p.tobytes())) for c, fr, _, p in items),
+        )
+        self._busy.add("fit")
+        self._update_actions()
+
+        def done(result):
+            model, fit = result
+            self._interim = {key: model}
+            self._busy.discard("fit")
+            self._update_actions()
+            if not np.all(np.isfinite(fit.points)):
+                self.ctx.status("The fit failed; place the points by hand or copy them")
+                return
+            self._set_suggestion(cid, f, fit.points, f"Fit frame {f} from frame {near}")
+            quality = "" if fit.converged else " (not converged: check it carefully)"
+            self.ctx.status(f"Fitted frame {f} from frame {near}{quality}; correct as needed")
+
+        def failed(exc):
+            self._busy.discard("fit")
+            self._update_actions()
+            self.ctx.report_error("Fitting from the nearest labelled frame failed", exc)
+
+        self.ctx.jobs.start(
+            "Fit from nearest labelled frame",
+            _fit_job,
+            items=items,
+            template=self.doc.template,
+            image=image,
+            init=init,
+            cache=dict(self._interim),
+            key=key,
+            on_done=done,
+            on_error=failed,
+        )
+
+    def suggest_dialog(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return
+        labelled = self.doc.labelled_frames(cid)
+        dlg = SuggestDialog(self, max(3, 20 - len(labelled)), bool(labelled))
+        if dlg.exec() != QDialog.DialogCode.Accepted:
+            return
+        self.suggest_frames(dlg.n.value(), dlg.method.currentData(), dlg.face.isChecked())
+
+    def face_region(self, clip_id: str) -> tuple[float, float, float, float] | None:
+        """Bounding box of every labelled point of a clip, with a margin."""
+        pts = [
+            np.asarray(self.doc.get_landmarks(clip_id, f))
+            for f in self.doc.labelled_frames(clip_id)
+        ]
+        if not pts:
+            return None
+        allp = np.vstack(pts)
+        allp = allp[np.all(np.isfinite(allp), 1)]
+        if len(allp) < 2:
+            return None
+        lo, hi = allp.min(0), allp.max(0)
+        m = 0.15 * (hi - lo).max()
+        return (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)
+
+    def suggest_frames(self, n: int, method: str = "kmeans", face_only: bool = True):
+        """Start the suggestion job; returns the Job (its result lands in the strip)."""
+        from studio.pipeline.suggest import suggest_clip_frames
+
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return None
+        labelled = self.doc.labelled_frames(cid)
+
+        def done(frames):
+            self.set_suggested(cid, frames)
+            todo = [fr for fr in frames if not self.doc.is_labelled(cid, fr)]
+            if todo and self.doc.current_clip_id == cid:
+                self.go_to(todo[0])
+            self.ctx.status(
+                f"Suggested {len(frames)} frames (blue in the strip); PageDown goes to the next"
+            )
+
+        return self.ctx.jobs.start(
+            "Suggest frames",
+            suggest_clip_frames,
+            path=self.doc.clip(cid).path,
+            n=int(n),
+            labelled_frames=labelled,
+            region=self.face_region(cid) if face_only else None,
+            method=method,
+            on_done=done,
+            on_error=lambda e: self.ctx.report_error("Suggesting frames failed", e),
+        )
+
+    # import / export (the File menu calls these)
+    def import_landmarks_dialog(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            self.ctx.status("Import a video first: landmarks belong to a clip's frames")
+            return
+        folder = QFileDialog.getExistingDirectory(
+            self, f"Import landmarks into clip {cid} (a folder of .pts / .ljson files)"
+        )
+        if folder:
+            try:
+                frames = import_landmark_files(self.doc, cid, folder)
+            except StudioError as e:
+                self.ctx.report_error("Cannot import the landmarks", e)
+                return
+            self.ctx.status(f"Imported {len(frames)} labelled frames into {cid}")
+
+    def export_landmarks_dialog(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None or not self.doc.labelled_frames(cid):
+            self.ctx.status("No labelled frames to export in this clip")
+            return
+        folder = QFileDialog.getExistingDirectory(self, f"Export the landmarks of clip {cid}")
+        if not folder:
+            return
+        fmt, ok = _choose(self, "Export landmarks", "Format:", ["iBUG .pts", "menpo .ljson"])
+        if not ok:
+            return
+        ext = ".pts" if fmt.endswith(".pts") else ".ljson"
+        with_images = (
+            QMessageBox.question(
+                self,
+                "Export landmarks",
+                "Also write each labelled frame as a .png beside its landmark file?\n"
+                "(menpo and other tools read such labelled-image folders)",
+            )
+            == QMessageBox.StandardButton.Yes
+        )
+        path = self.doc.clip(cid).path
+        try:
+            written = export_landmark_files(
+                self.doc,
+                cid,
+                folder,
+                ext,
+                (lambda f: _read_frame(path, f)) if with_images else None,
+            )
+        except StudioError as e:
+            self.ctx.report_error("Cannot export the landmarks", e)
+            return
+        self.ctx.status(f"Wrote {len(written)} files to {folder}")
+
+    # ------------------------------------------------------------------ widget -> document
+    def _clip_box_changed(self, index: int) -> None:
+        cid = self.clip_box.itemData(index)
+        if cid is not None and cid != self.doc.current_clip_id:
+            self.doc.set_current_clip(cid)
+
+    def _person_edited(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return
+        text = self.person.text().strip()
+        if text != self.doc.clip(cid).person:
+            self.doc.update_clip(cid, person=text)
+
+    def _frame_spin_changed(self, value: int) -> None:
+        if self.doc.current_clip_id is not None and value != self.doc.current_frame:
+            self.doc.set_current_frame(value)
+
+    def _toggle_mesh(self, on: bool) -> None:
+        self.canvas.show_mesh = on
+        self.canvas.redraw()
+
+    def _toggle_names(self, on: bool) -> None:
+        self.canvas.show_names = on
+        self.canvas.redraw()
+
+    # ------------------------------------------------------------------ document -> widget
+    def _reload_clips(self) -> None:
+        self.clip_box.blockSignals(True)
+        self.clip_box.clear()
+        for c in self.doc.clips:
+            self.clip_box.addItem(f"{c.id}" + (f"  ({c.person})" if c.person else ""), c.id)
+        i = self.clip_box.findData(self.doc.current_clip_id)
+        self.clip_box.setCurrentIndex(i)
+        self.clip_box.blockSignals(False)
+
+    def _on_template_changed(self, _ev) -> None:
+        self._active = None
+        self._interim.clear()
+        self._refresh_points()
+        self._update_actions()
+
+    def _on_clips_changed(self, ev) -> None:
+        self._reload_clips()
+        if ev.clip_id == self.doc.current_clip_id:
+            self._update_header()
+            if ev.action == "changed":
+                self._load_image()
+                self._start_thumbnails()
+
+    def _on_landmarks_changed(self, ev) -> None:
+        if ev.clip_id == self.doc.current_clip_id:
+            if ev.frame_index == self.doc.current_frame:
+                self._refresh_points()
+            self.strip.update()
+            self._update_state()
+            self._update_actions()
+
+    def _on_labelled_frames_changed(self, ev) -> None:
+        if ev.clip_id == self.doc.current_clip_id:
+            self.strip.update()
+            self._update_state()
+            self._update_actions()
+
+    def _on_current_clip_changed(self, _ev) -> None:
+        self._reload_clips()
+        self._active = None
+        self._update_header()
+        self.strip.thumbs = []
+        self._start_thumbnails()
+        self._on_current_frame_changed(None)
+
+    def _on_current_frame_changed(self, _ev) -> None:
+        self._active = None
+        self.frame_spin.blockSignals(True)
+        self.frame_spin.setValue(self.doc.current_frame)
+        self.frame_spin.blockSignals(False)
+        self._load_image()
+        self._refresh_points()
+        self.strip.update()
+        self._update_state()
+        self._update_actions()
+
+    def _on_selection_changed(self, _ev) -> None:
+        self._refresh_points()
+
+    # ------------------------------------------------------------------ redraw helpers
+    def _update_header(self) -> None:
+        clip = self.doc.current_clip
+        has = clip is not None
+        for w in (self.person, self.frame_spin, self.prev_btn, self.next_btn, self.suggest_btn):
+            w.setEnabled(has)
+        self.person.blockSignals(True)
+        self.person.setText(clip.person if has else "")
+        self.person.blockSignals(False)
+        n = clip.n_frames if has else 0
+        self.frame_spin.blockSignals(True)
+        self.frame_spin.setRange(0, max(0, n - 1) if n else 10**9)
+        self.frame_spin.setValue(self.doc.current_frame)
+        self.frame_spin.blockSignals(False)
+        self.n_label.setText(f"/ {n - 1}" if n else "")
+
+    def _load_image(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            self.canvas.set_image(None, "Import a video (File > Import Video\u2026) to start")
+            return
+        try:
+            img = self.current_image()
+        except (StudioError, IndexError, OSError) as e:
+            self.canvas.set_image(None, f"Cannot show this frame:\n{e}")
+            return
+        self.canvas.set_image(img)
+
+    def _refresh_points(self) -> None:
+        self.canvas.redraw()
+        self.guide.update()
+        self._update_next_label()
+
+    def _update_next_label(self) -> None:
+        nxt = self.next_point()
+        cid = self.doc.current_clip_id
+        if cid is None:
+            self.next_label.setText("")
+            return
+        if nxt is None:
+            self.next_label.setText(
+                "<b>All points placed.</b><br>Drag to correct; click a point in the "
+                "template to re-place it."
+            )
+            return
+        name = pretty_name(self.doc.template.point_names[nxt])
+        col = "#{:02x}{:02x}{:02x}".format(*C_NEXT)
+        how = "Click (or Enter for the ring)" if self.predicted_next() is not None else "Click"
+        self.next_label.setText(
+            f"Next point: <b style='color:{col}'>{nxt} \u00b7 {name}</b><br>"
+            f"<span style='color:#a0a0a0'>{how} to place it.</span>"
+        )
+
+    def _update_state(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            self.state_label.setText("")
+            self.count_label.setText("")
+            return
+        f = self.doc.current_frame
+        pts = self.doc.get_landmarks(cid, f)
+        n = self.doc.n_points
+        if pts is None:
+            hint = "suggested: " if f in self.suggested() else ""
+            state = f"<span style='color:#a0a0a0'>{hint}not labelled</span>"
+        else:
+            k = int(np.all(np.isfinite(pts), 1).sum())
+            col = "#%02x%02x%02x" % (C_COMPLETE if k == n else C_PARTIAL)
+            state = f"<span style='color:{col}'>labelled {k}/{n} points</span>"
+        self.state_label.setText(state)
+        lab = self.doc.labelled_frames(cid)
+        complete = sum(self.doc.is_complete(cid, x) for x in lab)
+        sugg = [s for s in self.suggested() if s not in lab]
+        text = f"{complete} frames labelled" + (
+            f", {len(lab) - complete} partly" if len(lab) > complete else ""
+        )
+        if sugg:
+            text += f"; {len(sugg)} suggested still to do"
+        if complete < 3:
+            text += ". A model needs 3 or more (15-30 is typical)."
+        self.count_label.setText(text)
+
+    def _update_actions(self) -> None:
+        from studio.pipeline import autolandmark
+
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        has = cid is not None
+        suits = autolandmark.suits_template(self.doc.template)
+        avail = suits and autolandmark.available()
+        self.auto_btn.setVisible(suits)
+        self.licence.setVisible(suits)
+        self.auto_btn.setEnabled(has and avail and "auto" not in self._busy)
+        self.licence.setText(
+            autolandmark.LICENCE_NOTE
+            if avail
+            else "Install dlib-bin and face-recognition-models for the 68-point predictor."
+        )
+        n_train = 0
+        if has:
+            clip = self.doc.clip(cid)
+            n_train = len(
+                [
+                    it
+                    for it in training_frames(self.doc, person=clip.person or None)
+                    if it[:2] != (cid, f)
+                ]
+            )
+        near = nearest_labelled(self.doc, cid, f) if has else None
+        self.fit_btn.setEnabled(
+            has and n_train >= 3 and near is not None and "fit" not in self._busy
+        )
+        self.fit_btn.setText(
+            "Fit from nearest labelled frame"
+            if n_train >= 3 or not has
+            else f"Fit from nearest labelled frame ({n_train}/3 labelled)"
+        )
+        self.copy_btn.setEnabled(
+            has and nearest_labelled(self.doc, cid, f, complete=False) is not None
+        )
+        self.clear_btn.setEnabled(has and self.doc.is_labelled(cid, f))
+        self.prev_lab.setEnabled(has)
+        self.next_lab.setEnabled(has)
+
+    def _start_thumbnails(self) -> None:
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return
+        path = self.doc.clip(cid).path
+
+        def done(result):
+            if self.doc.current_clip_id == cid:
+                self.strip.set_thumbnails(*result)
+
+        self._thumb_job = self.ctx.jobs.start(
+            "Thumbnails",
+            _thumbnail_job,
+            path=path,
+            n=48,
+            on_done=done,
+            on_error=lambda e: self.ctx.status(f"No thumbnails for {cid}: {e}"),
+        )
+
+    def showEvent(self, ev) -> None:  # noqa: N802
+        super().showEvent(ev)
+        QTimer.singleShot(0, self.canvas.fit)
+
+
+def _heading(text: str) -> QLabel:
+    lab = QLabel(text)
+    lab.setStyleSheet("font-weight: bold; margin-top: 6px;")
+    return lab
+
+
+def _choose(parent, title, label, items) -> tuple[str, bool]:
+    from PySide6.QtWidgets import QInputDialog
+
+    return QInputDialog.getItem(parent, title, label, items, 0, False)
+
+
+__all__ = [
+    "FrameStrip",
+    "LabellingPanel",
+    "LandmarkCanvas",
+    "TemplateGuide",
+    "export_landmark_files",
+    "import_landmark_files",
+    "landmark_file_frame",
+    "nearest_labelled",
+    "predict_point",
+    "pretty_name",
+    "read_landmark_files",
+    "training_frames",
+]
