@@ -109,7 +109,8 @@ def detect_faces(
     method : "haar" (OpenCV), "dlib" (HOG, more accurate, needs dlib), "model" (search for
         ``model``'s mean appearance, needs ``model``) or "auto" (dlib when importable, else
         Haar)
-    min_size : smallest face width (pixels) to look for
+    min_size : smallest face width (pixels) to look for; a larger value is faster (the
+        image is shrunk accordingly)
 
     Returns
     -------
@@ -123,7 +124,11 @@ def detect_faces(
         return np.zeros((0, 4)) if hit is None else hit[0][None]
     grey = _grey_u8(image)
     h, w = grey.shape
-    f = min(1.0, _MAX_SIDE / max(h, w))
+    # shrink to at most 640 px, and further while the smallest face sought stays well
+    # above the detector's own smallest (dlib's HOG window is 80 px, Haar's 24 px): the
+    # detectors' cost grows with the pixel count
+    floor = 100.0 if method == "dlib" else 48.0
+    f = min(1.0, _MAX_SIDE / max(h, w), floor / max(min_size, 1.0))
     small = (
         grey
         if f == 1.0
@@ -131,7 +136,7 @@ def detect_faces(
     )
     if method == "dlib":
         det = _dlib_detector()
-        up = 1 if min_size * f < 80 else 0  # HOG's smallest face is about 80 px
+        up = 1 if min_size * f < 64 else 0  # HOG finds faces down to about 70 px
         rects = det(small, up)
         boxes = np.array(
             [[r.left(), r.top(), r.width(), r.height()] for r in rects], dtype=np.float64

@@ -564,7 +564,7 @@ class ProjectOutFitter:
     levels : indices into ``model.fit_levels`` to use (coarse to fine); all by default
     tol : stop a level when its update (RMS over points) is below this many of the level's
         pixels (a level's pixels are its base frame's, about the level image's)
-    pose_iterations : the first iterations at the coarsest level that update only the
+    pose_iterations : the first iterations at the coarsest level run that update only the
         similarity (pose), so that a start from a detector box or a perturbed shape does
         not drive the expression parameters to their limits; 0 while tracking
     clamp_sd : clamp shape parameters to +-clamp_sd standard deviations (None: no clamp)
@@ -643,12 +643,16 @@ class ProjectOutFitter:
         infos: list[LevelInfo] = []
         total = 0
         lv = self.levels[-1]
-        for lv, n_it in zip(self.levels, iters):
+        first = next((i for i, n_it in enumerate(iters) if n_it > 0), len(iters) - 1)
+        for i, (lv, n_it) in enumerate(zip(self.levels, iters)):
+            if n_it == 0 and i < len(iters) - 1:  # a skipped level costs nothing
+                infos.append(LevelInfo(lv.face_size, 0, float("nan"), float("nan"), False))
+                continue
             small, f = level_image(crop, face_size(pts), lv.face_size)
             if small.shape[0] < 2 or small.shape[1] < 2:
                 return self._failed(pts + origin)
             pl = scale_points(pts, f)
-            pl, p, q, info = lv.run(small, pl, n_it, tol, n_pose if lv is self.levels[0] else 0)
+            pl, p, q, info = lv.run(small, pl, n_it, tol, n_pose if i == first else 0)
             info.update_px /= f
             pts = pl if f == 1.0 else (pl + 0.5) / f - 0.5
             infos.append(info)
@@ -658,7 +662,16 @@ class ProjectOutFitter:
         np.subtract(lv.warp(small, p, q), lv.A0, out=err)
         residual = lv.residual(err)
         pts = pts + origin
-        shape_params, pose = self.shape.project(pts)
+        # the level's state in image terms (the same as self.shape.project(pts), cheaper)
+        shape_params = p / lv.sd if lv.k else np.zeros(0)
+        pose = np.array(
+            [
+                (1.0 + q[0]) / f - 1.0,
+                q[1] / f,
+                (q[2] + 0.5) / f - 0.5 + origin[0],
+                (q[3] + 0.5) / f - 0.5 + origin[1],
+            ]
+        )
         last = infos[-1]
         return FitResult(
             points=pts,

@@ -14,17 +14,23 @@ A fit is rejected (the reasons are recorded per frame) when
   above ``max_relative_residual`` (default 0.45). Measured on real talking-head video,
   good fits have 0.1-0.2 and fits to background 0.8-0.95; contrast-relative, so it does
   not depend on lighting;
-- its residual is above ``lost_factor`` (2.5) times the median residual of the last good
-  frames, and no retry does better (a fit that jumped to a wrong local minimum). Until the
-  track has a history, the limit is ``lost_factor * expected_factor`` times the training
-  residual the fitter reports for its finest level (an in-sample figure; new frames of the
-  same person have 2-4 times it, hence ``expected_factor`` 4);
+- its residual is above ``lost_factor`` (4) times the median residual of the last good
+  frames, and no retry (a full schedule from the last fit, then the detector) does better
+  (a fit that jumped to a wrong local minimum; a blink, which no training frame showed,
+  measured 3.5 times the median on a webcam video and is kept). This needs a history of 5
+  good frames; before that only the other tests apply, and retries are triggered above
+  ``recovery_factor * expected_factor`` times the training residual the fitter reports for
+  its finest level (an in-sample figure; new frames of the same person have 2-4 times it,
+  hence ``expected_factor`` 4);
 - its shape is implausible: the Mahalanobis distance of the shape parameters beyond the
   chi-square 99.99% point, a face size more than 30% away from the previous frame's, or
   more than a quarter of the points outside the image.
 
-Residuals between ``recovery_factor`` (1.6) and ``lost_factor`` times the median trigger
-the retries but are kept if nothing better is found.
+Residuals between ``recovery_factor`` (1.6) and ``lost_factor`` times the median trigger a
+retry with a full schedule from the last fit and, when that does not help, from the detector
+(at most every ``redetect_every`` frames: it costs far more than a fit); the best plausible
+fit is kept. This is what catches a fit that slid into a wrong local minimum (measured: 3
+times the median on a talking-head video, where the detector's restart recovered it).
 
 Files: :func:`write_track_csv` writes an OpenFace-style CSV, one row per frame (``frame,
 timestamp, success, residual, x_0..x_{n-1}, y_0..y_{n-1}, pose_scale, pose_rotation_deg,
@@ -135,7 +141,8 @@ class Tracker:
         docstring
     redetect_every : while lost, the detector runs on every frame at first and then at
         least every this many frames (it is the expensive part of a face-less stretch)
-    min_face : smallest face (pixels) the detector looks for
+    min_face : smallest face width (pixels) the detector looks for; dlib's detector has to
+        upsample the image (four times the work) below about 80
 
     ``step(image)`` takes (h, w) grey uint8 or (h, w, 3) RGB uint8 frames in order.
     """
@@ -150,10 +157,10 @@ class Tracker:
         init_iterations: Sequence[int] | int = 30,
         max_relative_residual: float = 0.45,
         recovery_factor: float = 1.6,
-        lost_factor: float = 2.5,
+        lost_factor: float = 4.0,
         expected_factor: float = 4.0,
         redetect_every: int = 5,
-        min_face: float = 40.0,
+        min_face: float = 80.0,
         history: int = 60,
     ):
         self.model = model
@@ -170,6 +177,10 @@ class Tracker:
         self._chi2 = _chi2_limit(model.n_shape_modes)
         self._search: ModelSearch | None = None
         self._history: deque[float] = deque(maxlen=int(history))
+        self._typical: float | None = None
+        self._since_typical = 0
+        self._frame = 0
+        self._last_detect = -(10**9)
         self._init = None if init_points is None else np.asarray(init_points, np.float64)
         self.reset(self._init)
 
@@ -188,13 +199,18 @@ class Tracker:
         return self.lost_factor * self._typical_residual()
 
     def _typical_residual(self) -> float:
-        if len(self._history) >= 5:
-            return float(np.median(self._history))
-        return self.expected_factor * self.train_rms
+        """The median residual of the recent good frames (updated every few frames)."""
+        if len(self._history) < 5:
+            return self.expected_factor * self.train_rms
+        if self._typical is None or self._since_typical >= 8:
+            self._typical = float(np.median(self._history))
+            self._since_typical = 0
+        return self._typical
 
     # ------------------------------------------------------------------ one frame
     def step(self, image: np.ndarray) -> TrackStep:
         t0 = time.perf_counter()
+        self._frame += 1
         img = np.asarray(image)
         grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
         best: FitResult | None = None
@@ -211,12 +227,17 @@ class Tracker:
             if not why and r.residual <= self.recovery_factor * typical:
                 best, reason = r, ""
             else:
-                # retry: a full schedule from the last fit, then from detections
+                # retry with a full schedule from the last fit, then (when the fit was
+                # rejected, or is still worse than usual and the detector has not been
+                # asked for a while) from the detector; keep the best plausible fit
                 kept = None if why else r
                 cand, reason2 = self._try([self._prev], grey, self.init_iterations, 0, typical)
                 cand = _better(kept, cand)
-                if cand is None or cand.residual > self.recovery_factor * typical:
-                    det, reason3 = self._try_detection(grey, typical)
+                still_bad = cand is None or cand.residual > self.recovery_factor * typical
+                due = self._frame - self._last_detect >= self.redetect_every
+                if still_bad and (why or due):
+                    self._last_detect = self._frame
+                    det, reason3 = self._try_detection(grey, typical, near=self._prev)
                     new = _better(cand, det)
                     reinit = det is not None and new is det
                     cand = new
@@ -244,6 +265,7 @@ class Tracker:
         if r is not None and not reason:
             self._prev = r.points
             self._history.append(r.residual)
+            self._since_typical += 1
             self._lost_run = 0
             return TrackStep(
                 r.points,
@@ -280,7 +302,8 @@ class Tracker:
             return "fit failed"
         if r.relative_residual > self.max_relative_residual:
             return f"no face (relative residual {r.relative_residual:.2f})"
-        if r.residual > self.lost_factor * typical:
+        if len(self._history) >= 5 and r.residual > self.lost_factor * typical:
+            # only against the track's own history: the training figure is a guess
             return f"residual {r.residual:.4f} above {self.lost_factor * typical:.4f}"
         if float(np.sum(r.shape_params**2)) > self._chi2:
             return "implausible shape"
@@ -318,12 +341,21 @@ class Tracker:
                 break  # good enough
         return best, ("" if best is not None else first or "no face detected")
 
-    def _try_detection(self, grey: np.ndarray, typical: float) -> tuple[FitResult | None, str]:
+    def _try_detection(
+        self, grey: np.ndarray, typical: float, near: np.ndarray | None = None
+    ) -> tuple[FitResult | None, str]:
+        """Fits from the detector's boxes (then from a search for the model's appearance).
+        ``near``: the last fit, when the face is expected at about its size (the detectors
+        then work on a smaller image and the search tries fewer sizes)."""
         method = self.detector
+        lo, hi = self.min_face, None
+        if near is not None:
+            fs = face_size(near)
+            lo, hi = max(self.min_face, 0.6 * fs), 1.7 * fs
         starts: list[np.ndarray] = []
         if method != "model":
             use = resolve_method(method)
-            boxes = detect_faces(grey, use, min_size=self.min_face)
+            boxes = detect_faces(grey, use, min_size=lo)
             starts = [initial_shape_from_box(self.model, b, use) for b in boxes[:3]]
         best, why = (
             self._try(starts, grey, self.init_iterations, 5, typical) if starts else (None, "")
@@ -331,7 +363,7 @@ class Tracker:
         if best is None and (method in ("model", "auto")):
             if self._search is None:
                 self._search = ModelSearch(self.model)
-            hit = self._search.search(grey, min_size=self.min_face)
+            hit = self._search.search(grey, min_size=lo, max_size=hi)
             if hit is not None:
                 start = initial_shape_from_box(self.model, hit[0], "model")
                 best, why = self._try([start], grey, self.init_iterations, 5, typical)
