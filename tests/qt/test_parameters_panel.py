@@ -160,6 +160,17 @@ def test_preview_updates_live_while_dragging(qtbot, panel, panel_ctx):
         slider.setSliderPosition(v)
         qtbot.waitUntil(lambda: not preview._render_timer.isActive())  # one event-loop pass
         images.append(preview.manipulated_view.image.copy())
+        doc = panel_ctx.document
+        out = preview.engine.manipulated_params(
+            panel_ctx.model("A"),
+            doc.tracks["clip"],
+            2,
+            preview.original_view.image,
+            doc.manipulation,
+            None,
+            25.0,
+        )
+        print("P", v, np.round(out[1], 3), type(preview.engine._renderers[(176, 144)]).__name__)
     slider.setSliderDown(False)
     for a, b in zip(images, images[1:]):
         assert np.abs(a.astype(int) - b).sum() > 100  # each step of the drag was shown

@@ -18,6 +18,7 @@ one ``manipulate_frame`` (well under a millisecond) and one render.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import OrderedDict, deque
@@ -228,6 +229,16 @@ def temporal_inputs(
     return TrackInputs(inputs.ok, P, Q, L, inputs.reference)
 
 
+def current(renderer: Any) -> contextlib.AbstractContextManager:
+    """Make a GL renderer's context current for a block (a no-op for the CPU renderer).
+
+    Several GL contexts live in the GUI thread (every panel that renders has its own
+    standalone context), and creating or releasing one changes which is current; a draw
+    or readback in the wrong one fails or returns stale pixels, so every use is wrapped."""
+    gl = getattr(renderer, "ctx", None)
+    return gl if gl is not None and hasattr(gl, "__enter__") else contextlib.nullcontext()
+
+
 class PreviewEngine:
     """Computes the re-rendered and the manipulated image of a frame; no widgets.
 
@@ -307,7 +318,8 @@ class PreviewEngine:
         r = self._renderers.get(key)
         if r is None:
             for old in self._renderers.values():  # one frame size at a time
-                old.release()
+                with current(old):
+                    old.release()
             self._renderers.clear()
             self._mesh_of.clear()
             r = self.ctx.renderer(*key)
@@ -317,7 +329,8 @@ class PreviewEngine:
     def release(self) -> None:
         for r in self._renderers.values():
             try:
-                r.release()
+                with current(r):
+                    r.release()
             except Exception:  # noqa: BLE001 - shutting down
                 pass
         self._renderers.clear()
@@ -327,13 +340,15 @@ class PreviewEngine:
     def _draw(self, out_model: Any, p, lam, q, frame: np.ndarray) -> np.ndarray:
         h, w = frame.shape[:2]
         r = self.renderer(w, h)
-        if self._mesh_of.get((w, h)) != id(out_model):
-            r.set_mesh(out_model.base.base_points, out_model.template.triangles)
-            self._mesh_of[(w, h)] = id(out_model)
-        r.set_texture(out_model.appearance_image(lam), out_model.base.mask)
+        tex = out_model.appearance_image(lam)
         dst = out_model.shape_instance(p, q)
-        self.renders += 1
-        return r.render_composited(dst, frame, feather_px=FEATHER_PX)
+        with current(r):
+            if self._mesh_of.get((w, h)) != id(out_model):
+                r.set_mesh(out_model.base.base_points, out_model.template.triangles)
+                self._mesh_of[(w, h)] = id(out_model)
+            r.set_texture(tex, out_model.base.mask)
+            self.renders += 1
+            return r.render_composited(dst, frame, feather_px=FEATHER_PX)
 
     def frame_params(
         self, ti: TrackInputs, model: Any, track: DocTrack, i: int, frame: np.ndarray
