@@ -13,7 +13,10 @@ Add a panel by importing it here and appending it to ``PANELS`` (in the order th
 should appear; the first centre panel is raised at start).
 """
 
+from studio.qt.panels.export import ExportPanel
 from studio.qt.panels.labelling import LabellingPanel
 from studio.qt.panels.model import ModelPanel
+from studio.qt.panels.parameters import ParametersPanel
+from studio.qt.panels.tracking import TrackingPanel
 
-PANELS: list[type] = [LabellingPanel, ModelPanel]
+PANELS: list[type] = [LabellingPanel, TrackingPanel, ModelPanel, ParametersPanel, ExportPanel]

@@ -537,12 +537,22 @@ class TemplateGuide(QWidget):
         super().__init__()
         self.panel = panel
         self.setMinimumSize(150, 150)
-        self.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Expanding)
+        self.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Preferred)
         self.setMouseTracking(True)
         self.setToolTip("The template. Click a point to place (or re-place) that point next.")
 
     def sizeHint(self) -> QSize:  # noqa: N802
-        return QSize(200, 210)
+        return QSize(220, 230)
+
+    def hasHeightForWidth(self) -> bool:  # noqa: N802
+        return True
+
+    def heightForWidth(self, w: int) -> int:  # noqa: N802
+        ref = self.panel.doc.template.reference_points
+        if ref is None:
+            return 150
+        span = ref.max(0) - ref.min(0)
+        return int(min(1.2 * w, max(120, (w - 24) * span[1] / max(span[0], 1e-6) + 24)))
 
     def _layout(self) -> tuple[np.ndarray, float] | None:
         ref = self.panel.doc.template.reference_points
@@ -887,7 +897,7 @@ class LabellingPanel(QWidget):
         sv.addWidget(self.next_label)
         self.guide = TemplateGuide(self)
         self.guide.point_clicked.connect(self.set_active_point)
-        sv.addWidget(self.guide, 1)
+        sv.addWidget(self.guide)
 
         sv.addWidget(_heading("Start from a suggestion"))
         self.auto_btn = QPushButton("Auto-landmark (68 points)")
@@ -954,6 +964,7 @@ class LabellingPanel(QWidget):
         hint.setWordWrap(True)
         hint.setStyleSheet("color: #9a9a9a; font-size: 10px;")
         sv.addWidget(hint)
+        sv.addStretch(1)
         side.setMinimumWidth(200)
         side.setMaximumWidth(280)
         split.addWidget(side)

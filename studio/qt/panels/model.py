@@ -191,7 +191,7 @@ class ModelPanel(QWidget):
 
     title = "Model"
     dock_area = "right"
-    shortcut = "Ctrl+3"
+    shortcut = "Ctrl+2"
 
     def __init__(self, ctx, parent: QWidget | None = None):
         super().__init__(parent)
@@ -257,7 +257,7 @@ class ModelPanel(QWidget):
         v.addWidget(self.summary)
 
         # the look
-        look = QGroupBox("Mean face and modes")
+        self.look_box = look = QGroupBox("Mean face and modes")
         lv = QVBoxLayout(look)
         self.view = QLabel()
         self.view.setFixedSize(VIEW_SIZE, VIEW_SIZE)
@@ -287,7 +287,7 @@ class ModelPanel(QWidget):
         lv.addWidget(self.sd_label)
         v.addWidget(look)
 
-        var = QGroupBox("Variance explained")
+        self.var_box = var = QGroupBox("Variance explained")
         gv = QVBoxLayout(var)
         row = QHBoxLayout()
         row.addWidget(QLabel("Component:"))
@@ -305,6 +305,9 @@ class ModelPanel(QWidget):
         self.plot.setMenuEnabled(False)
         self.plot.showGrid(y=True, alpha=0.2)
         gv.addWidget(self.plot)
+        cap = QLabel("Bars: the variance each mode explains. Line: the running total.")
+        cap.setStyleSheet("color: #909090; font-size: 10px;")
+        gv.addWidget(cap)
         self.table = QLabel("")
         self.table.setTextFormat(Qt.TextFormat.RichText)
         self.table.setWordWrap(True)
@@ -389,8 +392,11 @@ class ModelPanel(QWidget):
         people = [p for p in self.doc.people if any(c.person == p for c in self.doc.clips)]
         for p in people:
             self.person_box.addItem(p, p)
-        if any(not c.person for c in self.doc.clips) or not people:
+        if any(not c.person for c in self.doc.clips):
             self.person_box.addItem("(clips without a person)", "")
+        if not self.doc.clips:
+            self.person_box.addItem("(no clips yet)", None)
+        self.person_box.setEnabled(bool(self.doc.clips))
         clip = self.doc.current_clip
         want = keep if keep is not None else (clip.person if clip is not None else None)
         i = self.person_box.findData(want)
@@ -623,6 +629,8 @@ class ModelPanel(QWidget):
                 else f"<span style='color:#ff6b6b'>Cannot load the model: {self._load_error}</span>"
             )
             self.view.setText("No model")
+            self.look_box.setVisible(False)
+            self.var_box.setVisible(False)
             self.sd_label.setText("")
             self.table.setText("")
             self.plot.clear()
@@ -630,6 +638,8 @@ class ModelPanel(QWidget):
             self.comp_box.blockSignals(False)
             self._timer.stop()
             return
+        self.look_box.setVisible(True)
+        self.var_box.setVisible(True)
         self._modes = mode_list(model)
         self.mode_box.addItem("Mean face", None)
         for k, (label, _kind, _idx, frac) in enumerate(self._modes):
@@ -662,8 +672,9 @@ class ModelPanel(QWidget):
                 f"<td align=right>{_pct(seg.pca.retained)}</td></tr>"
             )
         self.table.setText(
-            "<table cellspacing=0 cellpadding=2><tr><th align=left>component</th>"
-            "<th>modes</th><th>variance retained</th></tr>" + "".join(rows) + "</table>"
+            "<table cellspacing=0 cellpadding=3><tr><th align=left>component</th>"
+            "<th align=right>&nbsp;&nbsp;modes</th><th align=right>&nbsp;&nbsp;variance "
+            "retained</th></tr>" + "".join(rows) + "</table>"
         )
         self._plot_variance()
         self._mode_changed()
