@@ -16,7 +16,7 @@ import numpy as np
 
 from studio.core.shape import apply_similarity, similarity_from_pose
 from studio.core.template import Template, delaunay_template
-from studio.core.warp import BaseFrame
+from studio.core.warp import BaseFrame, sample_points
 
 
 def face_layout() -> np.ndarray:
@@ -223,13 +223,7 @@ class SyntheticFace:
             out = np.full((h, w, 3), background, np.uint8)
         dst = BaseFrame.build(points, self.template.triangles, (h, w))
         xy = dst.sample_coords(self.texture_points)
-        vals = cv2.remap(
-            self.texture.astype(np.float32),
-            xy[:, 0].reshape(1, -1),
-            xy[:, 1].reshape(1, -1),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REFLECT,
-        ).reshape(-1, 3)
+        vals = sample_points(self.texture.astype(np.float32), xy, cv2.BORDER_REFLECT)
         vals = np.clip(vals * gain + bias, 0, 255)
         out[dst.pixels[:, 0], dst.pixels[:, 1]] = (vals + 0.5).astype(np.uint8)
         return out

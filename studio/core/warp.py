@@ -20,6 +20,38 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+REMAP_ROW = 1024
+"""cv2.remap's maps must stay under 32767 columns: scattered samples are laid out in rows."""
+
+
+def sample_points(
+    image: np.ndarray,
+    xy: np.ndarray,
+    border_mode: int = cv2.BORDER_CONSTANT,
+    border_value: float = 0.0,
+) -> np.ndarray:
+    """Bilinear samples of ``image`` at (m, 2) float32 positions ``xy``: (m,) or (m, C).
+
+    One ``cv2.remap`` over the positions laid out in rows of ``REMAP_ROW`` (a (1, m) map
+    fails once m reaches 32767, i.e. for faces above about 200 px).
+    """
+    m = len(xy)
+    if m <= REMAP_ROW:
+        mx = np.ascontiguousarray(xy[:, 0], dtype=np.float32).reshape(1, -1)
+        my = np.ascontiguousarray(xy[:, 1], dtype=np.float32).reshape(1, -1)
+    else:
+        rows = -(-m // REMAP_ROW)
+        grid = np.zeros((rows * REMAP_ROW, 2), np.float32)
+        grid[:m] = xy
+        mx = grid[:, 0].reshape(rows, REMAP_ROW)
+        my = grid[:, 1].reshape(rows, REMAP_ROW)
+    out = cv2.remap(
+        image, mx, my, cv2.INTER_LINEAR, borderMode=border_mode, borderValue=border_value
+    )
+    if out.ndim == 3:
+        return out.reshape(-1, out.shape[2])[:m]
+    return out.reshape(-1)[:m]
+
 
 def barycentric(points: np.ndarray, tri_vertices: np.ndarray) -> np.ndarray:
     """Barycentric coordinates of (m, 2) ``points`` in one triangle (3, 2): (m, 3)."""
@@ -115,13 +147,8 @@ class BaseFrame:
         converted to float32, bilinear, border pixels constant.
         """
         xy = self.sample_coords(points)
-        mx = xy[:, 0].reshape(1, -1)
-        my = xy[:, 1].reshape(1, -1)
         img = image if image.dtype == np.float32 else image.astype(np.float32)
-        out = cv2.remap(
-            img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border_value
-        )
-        return out.reshape(self.n_pixels, -1) if out.ndim == 3 else out.reshape(-1)
+        return sample_points(img, xy, border_value=border_value)
 
     def to_image(self, values: np.ndarray, fill: float = 0.0) -> np.ndarray:
         """(m,) or (m, C) masked-pixel values to a (h, w) or (h, w, C) base-frame image."""

@@ -53,6 +53,7 @@ from studio.core.manipulate import (
     reference_pose,
 )
 from studio.core.model import AAM
+from studio.core.warp import sample_points
 from studio.errors import Cancelled, StudioError
 from studio.io.atomic import atomic_path, write_json_atomic
 
@@ -366,7 +367,6 @@ class _Projector:
         self.face_size = model.face_size
 
     def __call__(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
-        import cv2
 
         from studio.core.model import level_image, scale_points
         from studio.core.template import face_size
@@ -390,19 +390,7 @@ class _Projector:
             small, f = level_image(img, fs, self.face_size)
             pts = scale_points(pts, f)
         xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
-        # remap's maps must stay under 32767 columns: lay the pixels out in rows of 1024
-        m = len(xy)
-        rows = -(-m // 1024)
-        grid = np.zeros((rows * 1024, 2), np.float32)
-        grid[:m] = xy
-        vals = cv2.remap(
-            small,
-            grid[:, 0].reshape(rows, 1024),
-            grid[:, 1].reshape(rows, 1024),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0.0,
-        ).reshape(rows * 1024, -1)[:m]
+        vals = sample_points(small, xy.astype(np.float32, copy=False))
         return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
 
 
