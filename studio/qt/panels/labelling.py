@@ -1413,10 +1413,10 @@ class LabellingPanel(QWidget):
         self.frame_spin.setValue(self.doc.current_frame)
         self.frame_spin.blockSignals(False)
         self._load_image()
+        self._update_actions()
         self._refresh_points()
         self.strip.update()
         self._update_state()
-        self._update_actions()
 
     def _on_selection_changed(self, _ev) -> None:
         self._refresh_points()
@@ -1469,9 +1469,15 @@ class LabellingPanel(QWidget):
         name = pretty_name(self.doc.template.point_names[nxt])
         col = "#{:02x}{:02x}{:02x}".format(*C_NEXT)
         how = "Click (or Enter for the ring)" if self.predicted_next() is not None else "Click"
+        tip = ""
+        if not self.doc.is_labelled(cid, self.doc.current_frame):
+            if self.fit_btn.isEnabled():
+                tip = "<br>Or let <i>Fit from nearest labelled frame</i> place them all."
+            elif self.auto_btn.isEnabled() and self.auto_btn.isVisible():
+                tip = "<br>Or let <i>Auto-landmark</i> place them all."
         self.next_label.setText(
             f"Next point: <b style='color:{col}'>{nxt} \u00b7 {name}</b><br>"
-            f"<span style='color:#a0a0a0'>{how} to place it.</span>"
+            f"<span style='color:#a0a0a0'>{how} to place it.{tip}</span>"
         )
 
     def _update_state(self) -> None:

@@ -51,6 +51,7 @@ VIEW_SIZE = 240
 SWEEP_STEPS = 48  # frames per +-3 sd cycle
 SWEEP_MS = 50
 SWEEP_SD = 3.0
+MAX_BASE_SIZE = 200
 BACKGROUND = (118, 118, 124)
 
 
@@ -285,6 +286,7 @@ class ModelPanel(QWidget):
         self.sd_label = QLabel("")
         self.sd_label.setAlignment(Qt.AlignmentFlag.AlignCenter)
         lv.addWidget(self.sd_label)
+        look_at = v.count()
         v.addWidget(look)
 
         self.var_box = var = QGroupBox("Variance explained")
@@ -332,7 +334,9 @@ class ModelPanel(QWidget):
         self.app_var = _percent(95, "Appearance variance kept by the appearance modes")
         form.addRow("Appearance variance:", self.app_var)
         self.base_size = QSpinBox()
-        self.base_size.setRange(48, 512)
+        # (above ~200 px the base frame has more than 32767 pixels, which the core's
+        # warp (one cv2.remap row) cannot sample yet)
+        self.base_size.setRange(48, MAX_BASE_SIZE)
         self.base_size.setSingleStep(16)
         self.base_size.setValue(128)
         self.base_size.setSuffix(" px")
@@ -367,7 +371,7 @@ class ModelPanel(QWidget):
         self.cancel_btn.clicked.connect(self.cancel_build)
         row.addWidget(self.cancel_btn)
         form.addRow(row)
-        v.addWidget(build)
+        v.insertWidget(look_at, build)  # building first: it is what a new user needs
         v.addStretch(1)
         self._segmented_toggled(False)
 
