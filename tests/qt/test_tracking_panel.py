@@ -10,7 +10,7 @@ import pytest
 from PySide6.QtCore import QPoint, Qt
 
 from studio.io.video import VideoReader
-from studio.qt.panels.tracking import TrackingPanel
+from studio.qt.panels.tracking import TrackingPanel, face_box
 from tests.qt.preview_data import LOST_FRAME, N_FRAMES, make_preview_data, studio_context
 
 
@@ -222,3 +222,18 @@ def test_track_clip_can_be_cancelled(panel, panel_ctx, qtbot):
     qtbot.waitUntil(lambda: panel.job is None, timeout=60000)
     assert "clip" not in doc.tracks
     assert panel_ctx.errors == []
+
+
+def test_zoom_to_face_frames_the_tracked_face(panel, panel_ctx):
+    track = panel_ctx.document.tracks["clip"]
+    bx0, bx1, by0, by1 = face_box(track.points, (176, 144))
+    assert bx1 - bx0 < 176 or by1 - by0 < 144  # the face is smaller than the frame
+    (x0, x1), (y0, y1) = panel.original_view.view.viewRange()
+    assert x0 <= bx0 and x1 >= bx1 and y0 <= by0 and y1 >= by1
+    assert (x1 - x0) < 176 or (y1 - y0) < 144  # zoomed in
+    np.testing.assert_allclose(  # the three views are linked
+        panel.manipulated_view.view.viewRange(), panel.original_view.view.viewRange()
+    )
+    panel.zoom_check.setChecked(False)
+    (x0, x1), (y0, y1) = panel.original_view.view.viewRange()
+    assert x0 <= 0 and x1 >= 176 and y0 <= 0 and y1 >= 144

@@ -14,6 +14,7 @@ the form's (export options, not part of the session).
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -174,6 +175,7 @@ class ExportPanel(QWidget):
         self.out_edit = QLineEdit()
         self.out_edit.setPlaceholderText("output video (.mp4, .mov, .mkv)")
         self.out_edit.textEdited.connect(self._on_out_edited)
+        self.out_edit.textChanged.connect(self.out_edit.setToolTip)
         browse = QPushButton("Browse…")
         browse.clicked.connect(self._browse_out)
         row.addWidget(self.out_edit, 1)
@@ -199,7 +201,7 @@ class ExportPanel(QWidget):
         self.summary_label.setWordWrap(True)
         self.summary_label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
         self.summary_label.setToolTip("The current manipulation (set in the Parameters panel)")
-        form.addRow("Settings", self.summary_label)
+        form.addRow("Manipulation", self.summary_label)
         row = QHBoxLayout()
         self.export_button = QPushButton("Export stimulus")
         self.export_button.clicked.connect(self.start_export)
@@ -245,7 +247,7 @@ class ExportPanel(QWidget):
         form.addRow("Gains", row)
         self.targets_list = QListWidget()
         self.targets_list.setToolTip("Tick the identities to render each gain onto")
-        self.targets_list.setMaximumHeight(90)
+        self.targets_list.setMaximumHeight(70)
         self.targets_list.itemChanged.connect(self._update_set_count)
         form.addRow("Targets", self.targets_list)
         row = QHBoxLayout()
@@ -267,6 +269,12 @@ class ExportPanel(QWidget):
         self.workers_spin.setValue(2)
         self.workers_spin.setToolTip("Stimuli exported at the same time (worker processes)")
         form.addRow("In parallel", self.workers_spin)
+        note = QLabel("Every other setting is the current one (Parameters panel and above).")
+        note.setWordWrap(True)
+        small = note.font()
+        small.setPointSizeF(small.pointSizeF() * 0.9)
+        note.setFont(small)
+        form.addRow(note)
         row = QHBoxLayout()
         self.set_export_button = QPushButton("Export set")
         self.set_export_button.clicked.connect(self.start_set_export)
@@ -351,7 +359,11 @@ class ExportPanel(QWidget):
             text = (
                 f"Clip <b>{clip.id}</b>: {track.n_frames} frames at {clip.fps:g} fps, tracked "
                 f"with <b>{name}</b>"
-                + (f"; {n_lost} lost frames are written unmodified" if n_lost else "")
+                + (
+                    f"; {n_lost} lost frame{'s are' if n_lost != 1 else ' is'} written unmodified"
+                    if n_lost
+                    else ""
+                )
             )
         self.source_label.setText(text)
         if self._out_auto:
@@ -549,7 +561,7 @@ class ExportPanel(QWidget):
         self.record_label.setText(
             f"<b>{result.path.name}</b>: {result.n_frames} frames, renderer {result.renderer}, "
             f"{result.seconds:.1f} s ({result.speed:.1f}× real time)"
-            + (f"; {lost} lost frames written unmodified" if lost else "")
+            + (f"; {lost} lost frame{'s' if lost != 1 else ''} written unmodified" if lost else "")
             + notes
         )
         self._show_record(result.record_path)
@@ -558,7 +570,7 @@ class ExportPanel(QWidget):
     def _show_record(self, path: Path) -> None:
         try:
             text = Path(path).read_text(encoding="utf-8")
-            text = json.dumps(json.loads(text), indent=2, ensure_ascii=False)
+            text = compact_json(json.loads(text))
         except (OSError, ValueError) as e:
             text = f"(cannot read {path}: {e})"
         self.record_view.setPlainText(text)
@@ -785,6 +797,17 @@ class ExportPanel(QWidget):
     @property
     def set_job(self) -> Any:
         return self._set_job
+
+
+def compact_json(obj: Any, indent: int = 2) -> str:
+    """JSON text with objects indented but short lists of numbers on one line
+    (``"size": [384, 384]``), for reading a settings record."""
+    text = json.dumps(obj, indent=indent, ensure_ascii=False)
+    return re.sub(
+        r"\[\s*((?:-?[\d.eE+-]+|null|true|false)(?:,\s*(?:-?[\d.eE+-]+|null|true|false))*)\s*\]",
+        lambda m: "[" + re.sub(r",\s*", ", ", m.group(1)) + "]",
+        text,
+    )
 
 
 def _product(conds: dict) -> list[tuple]:

@@ -256,6 +256,7 @@ class PreviewEngine:
         self._renderers: dict[tuple[int, int], Any] = {}
         self._mesh_of: dict[tuple[int, int], int] = {}
         self._core: tuple[Any, M.Manipulation] | None = None
+        self._projected: tuple[tuple, np.ndarray] | None = None
         self.renders = 0
 
     # ------------------------------------------------------------------ caches
@@ -353,11 +354,13 @@ class PreviewEngine:
     def frame_params(
         self, ti: TrackInputs, model: Any, track: DocTrack, i: int, frame: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        lam = (
-            ti.appearance_params[i]
-            if ti.appearance_params is not None
-            else model.project_appearance(frame, track.points[i])
-        )
+        if ti.appearance_params is not None:
+            lam = ti.appearance_params[i]
+        else:  # the re-rendered and the manipulated view need the same projection
+            key = (id(track), id(model), int(i), id(frame))
+            if self._projected is None or self._projected[0] != key:
+                self._projected = (key, model.project_appearance(frame, track.points[i]))
+            lam = self._projected[1]
         return ti.shape_params[i], lam, ti.pose[i]
 
     def rerendered(
@@ -435,13 +438,17 @@ class ImageView(pg.GraphicsLayoutWidget):
         self.message.setZValue(10)
         self.view.addItem(self.message)
         self._size: tuple[int, int] | None = None
+        self.auto_range = True  # False for views linked to another one (it frames them)
         self.setMinimumSize(200, 180)
 
     @property
     def image(self) -> np.ndarray | None:
         return self.image_item.image
 
-    def set_image(self, image: np.ndarray | None, message: str = "") -> None:
+    def set_image(self, image: np.ndarray | None, message: str = "") -> bool:
+        """Show ``image`` (H, W, 3) uint8 (None: nothing) and ``message`` over it; True when
+        the image size changed (the view was reset to the whole image)."""
+        resized = False
         if image is None:
             self.image_item.clear()
         else:
@@ -449,8 +456,11 @@ class ImageView(pg.GraphicsLayoutWidget):
             size = (image.shape[1], image.shape[0])
             if size != self._size:
                 self._size = size
-                self.view.setRange(xRange=(0, size[0]), yRange=(0, size[1]), padding=0.02)
+                resized = True
+                if self.auto_range:
+                    self.view.setRange(xRange=(0, size[0]), yRange=(0, size[1]), padding=0.02)
         self.set_message(message)
+        return resized
 
     def set_message(self, message: str) -> None:
         self.message.setText(message)
@@ -458,9 +468,23 @@ class ImageView(pg.GraphicsLayoutWidget):
             if self._size is None:
                 self.view.setRange(xRange=(0, 1), yRange=(0, 1), padding=0)
                 self.message.setPos(0.5, 0.3)
-            else:
-                self.message.setPos(self._size[0] / 2, 2)
+            else:  # top centre of what is visible (the view may be zoomed)
+                (x0, x1), (y0, y1) = self.view.viewRange()
+                self.message.setPos((x0 + x1) / 2, y0 + 0.03 * (y1 - y0))
         self.message.setVisible(bool(message))
+
+
+def face_box(points: np.ndarray, size: tuple[int, int], margin: float = 0.35) -> tuple | None:
+    """(x0, x1, y0, y1): the box around every finite point of a track (n_frames, n_points,
+    2), grown by ``margin`` of its size and kept inside the frame ``size`` (w, h)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        return None
+    (x0, y0), (x1, y1) = pts.min(0), pts.max(0)
+    m = margin * max(x1 - x0, y1 - y0)
+    w, h = size
+    return max(0.0, x0 - m), min(float(w), x1 + m), max(0.0, y0 - m), min(float(h), y1 + m)
 
 
 class TrackingPanel(QWidget):
@@ -539,20 +563,31 @@ class TrackingPanel(QWidget):
         self.mesh_check.setChecked(True)
         self.mesh_check.setToolTip("Draw the fitted mesh on the original frame")
         self.mesh_check.toggled.connect(lambda _: self._schedule("overlay"))
+        self.zoom_check = QCheckBox("Zoom to face")
+        self.zoom_check.setChecked(True)
+        self.zoom_check.setToolTip(
+            "Show the part of the frame the tracked face moves in (the mouse wheel zooms "
+            "all three views together)"
+        )
+        self.zoom_check.toggled.connect(lambda _: self.apply_zoom())
         top.addWidget(self.track_button)
         top.addWidget(self.cancel_button)
         top.addWidget(self.progress)
         top.addSpacing(12)
         top.addWidget(self.info_label, 1)
+        top.addWidget(self.zoom_check)
         top.addWidget(self.mesh_check)
 
         self.original_view = ImageView("Original")
         self.rerendered_view = ImageView("Re-rendered (gain 1)")
         self.manipulated_view = ImageView("Manipulated")
+        self.rerendered_view.auto_range = self.manipulated_view.auto_range = False
         self.rerendered_view.view.setXLink(self.original_view.view)
         self.rerendered_view.view.setYLink(self.original_view.view)
         self.manipulated_view.view.setXLink(self.original_view.view)
         self.manipulated_view.view.setYLink(self.original_view.view)
+        # a framing set while the dock was small is kept in its aspect: frame again on resize
+        self.original_view.view.sigResized.connect(lambda *_: self.apply_zoom())
         self.mesh_item = pg.PlotCurveItem(pen=pg.mkPen(MESH_PEN_OK, width=1))
         self.mesh_item.setZValue(5)
         self.original_view.view.addItem(self.mesh_item)
@@ -603,18 +638,12 @@ class TrackingPanel(QWidget):
             "Fitting error per frame; red bars are lost frames (the fit failed). "
             "Click to go to a frame."
         )
-        self.residual_plot.addLegend(offset=(-10, 5))
         self.lost_bars = pg.BarGraphItem(
-            x=[],
-            height=[],
-            width=1.0,
-            brush=pg.mkBrush(LOST_BRUSH),
-            pen=pg.mkPen(None),
-            name="lost frame",
+            x=[], height=[], width=1.0, brush=pg.mkBrush(LOST_BRUSH), pen=pg.mkPen(None)
         )
         self.residual_plot.addItem(self.lost_bars)
         self.residual_curve = self.residual_plot.plot(
-            [], [], pen=pg.mkPen((120, 180, 255), width=1.5), name="residual"
+            [], [], pen=pg.mkPen((120, 180, 255), width=1.5)
         )
         self.frame_line = pg.InfiniteLine(angle=90, pen=pg.mkPen((255, 220, 0), width=1))
         self.residual_plot.addItem(self.frame_line)
@@ -704,6 +733,7 @@ class TrackingPanel(QWidget):
             self._update_controls()
         if "plot" in dirty:
             self._update_plot()
+            self.apply_zoom()
         if dirty & {"frame", "manip", "overlay"}:
             try:
                 self._update_views(dirty)
@@ -740,7 +770,8 @@ class TrackingPanel(QWidget):
         frame = self._read_frame()
         track = self.current_track()
         if "frame" in dirty:
-            self.original_view.set_image(frame)
+            if self.original_view.set_image(frame):
+                self.apply_zoom()
             if self._play_timer.isActive():
                 self._shown_times.append(time.perf_counter())
                 self._update_fps_label()
@@ -774,6 +805,22 @@ class TrackingPanel(QWidget):
             frame if img is None else img, "Lost frame\n(shown unmodified)" if lost else ""
         )
 
+    def apply_zoom(self) -> None:
+        """Frame the three (linked) views on the tracked face, or on the whole frame."""
+        size = self.original_view._size
+        if size is None:
+            return
+        track = self.current_track()
+        box = (
+            face_box(track.points, size)
+            if track is not None and self.zoom_check.isChecked()
+            else None
+        )
+        x0, x1, y0, y1 = box if box is not None else (0, size[0], 0, size[1])
+        self.original_view.view.setRange(xRange=(x0, x1), yRange=(y0, y1), padding=0.02)
+        for v in (self.original_view, self.rerendered_view, self.manipulated_view):
+            v.set_message(v.message.toPlainText())
+
     def _update_mesh(self, track: DocTrack | None, i: int) -> None:
         if track is None or not self.mesh_check.isChecked() or i >= track.n_frames:
             self.mesh_item.setData([], [])
@@ -790,11 +837,27 @@ class TrackingPanel(QWidget):
         self.mesh_item.setPen(pg.mkPen(colour, width=1))
         self.mesh_item.setData(xy[:, 0], xy[:, 1], connect=connect)
 
+    def _plot_title(self, n_lost: int | None) -> None:
+        if n_lost is None:
+            text = "Fitting residual per frame: track the clip to see it"
+        else:
+            lost = (
+                "no lost frames"
+                if n_lost == 0
+                else (
+                    f"<span style='color:#e05050'>red: {n_lost} lost frame"
+                    f"{'s' if n_lost != 1 else ''}</span>"
+                )
+            )
+            text = f"Fitting residual per frame · {lost} · click to go to a frame"
+        self.residual_plot.setTitle(text, size="9pt", color="#cccccc")
+
     def _update_plot(self) -> None:
         track = self.current_track()
         if track is None:
             self.residual_curve.setData([], [])
             self.lost_bars.setOpts(x=[], height=[])
+            self._plot_title(None)
             return
         r = np.asarray(track.residual, dtype=np.float64)
         x = np.arange(len(r))
@@ -805,6 +868,7 @@ class TrackingPanel(QWidget):
         top = top if top > 0 else 1.0
         lost = np.flatnonzero(~np.asarray(track.success, bool))
         self.lost_bars.setOpts(x=lost, height=np.full(len(lost), top), width=1.0)
+        self._plot_title(len(lost))
         self.residual_plot.setYRange(0, top, padding=0)
         self.residual_plot.setXRange(-0.5, max(1, len(r)) - 0.5, padding=0.01)
 
