@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
+import platform
 import weakref
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -1062,6 +1063,36 @@ def _discard(container, tmp: Path) -> None:
         tmp.unlink()
 
 
+def x264_asm_flags() -> str | None:
+    """The x264 CPU flags to encode with, for output that is the same on every run.
+
+    Measured on an AMD EPYC (Zen 4) with the FFmpeg that PyAV ships: with x264's own CPU
+    detection, which selects its AVX-512 code, encoding the same frames twice gives
+    different streams (even with one thread); with the flags capped at AVX2 every run is
+    identical, and as fast. Returns the highest of ``AVX2``, ``AVX``, ``SSE4.2``,
+    ``SSSE3``, ``SSE2`` this x86-64 Linux CPU has, or None elsewhere (x264 then detects;
+    other platforms were not seen to vary).
+    """
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            line = next((ln for ln in f if ln.startswith("flags")), "")
+    except OSError:
+        return None
+    flags = set(line.split(":", 1)[-1].split())
+    for name, need in (
+        ("AVX2", {"avx2", "fma", "bmi1", "bmi2", "avx"}),
+        ("AVX", {"avx", "sse4_2"}),
+        ("SSE4.2", {"sse4_2"}),
+        ("SSSE3", {"ssse3"}),
+        ("SSE2", {"sse2"}),
+    ):
+        if need <= flags:
+            return name
+    return None
+
+
 class VideoWriter:
     """Write an H.264 video (libx264, yuv420p) at an exact frame rate, atomically.
 
@@ -1127,6 +1158,7 @@ class VideoWriter:
         *,
         audio_start: float = 0.0,
         preset: str = "medium",
+        reproducible: bool = True,
     ):
         self.path = Path(path)
         fmt = _OUTPUT_FORMATS.get(self.path.suffix.lower())
@@ -1151,9 +1183,11 @@ class VideoWriter:
         try:
             options = {"movflags": "+faststart"} if fmt in ("mp4", "mov") else {}
             self._container = av.open(str(self._tmp), mode="w", format=fmt, options=options)
-            stream = self._container.add_stream(
-                "libx264", rate=self.rate, options={"crf": str(int(crf)), "preset": preset}
-            )
+            x264_options = {"crf": str(int(crf)), "preset": preset}
+            self.x264_asm = x264_asm_flags() if reproducible else None
+            if self.x264_asm is not None:
+                x264_options["x264-params"] = f"asm={self.x264_asm}"
+            stream = self._container.add_stream("libx264", rate=self.rate, options=x264_options)
             stream.width, stream.height = self.output_size
             stream.pix_fmt = "yuv420p"
             cc = stream.codec_context

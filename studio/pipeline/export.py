@@ -457,52 +457,15 @@ class _Texturer:
         return np.clip(tex, 0.0, 1.0, out=tex)
 
 
-def x264_asm_flags() -> str | None:
-    """The x264 CPU flags to encode with, for output that is the same on every run.
-
-    Measured on an AMD EPYC (Zen 4) with the FFmpeg that PyAV ships: with x264's own CPU
-    detection, which selects its AVX-512 code, encoding the same frames twice gives
-    different streams (even with one thread); with the flags capped at AVX2 every run is
-    identical, and as fast. Returns the highest of ``AVX2``, ``AVX``, ``SSE4.2``,
-    ``SSSE3``, ``SSE2`` this x86-64 Linux CPU has, or None elsewhere (x264 then detects;
-    other platforms were not seen to vary).
-    """
-    if platform.machine().lower() not in ("x86_64", "amd64"):
-        return None
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            line = next((ln for ln in f if ln.startswith("flags")), "")
-    except OSError:
-        return None
-    flags = set(line.split(":", 1)[-1].split())
-    for name, need in (
-        ("AVX2", {"avx2", "fma", "bmi1", "bmi2", "avx"}),
-        ("AVX", {"avx", "sse4_2"}),
-        ("SSE4.2", {"sse4_2"}),
-        ("SSSE3", {"ssse3"}),
-        ("SSE2", {"sse2"}),
-    ):
-        if need <= flags:
-            return name
-    return None
-
-
 def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str]):
-    """A :class:`VideoWriter` whose x264 runs with :func:`x264_asm_flags` (set on its codec
-    context before the first frame opens it), so the same inputs give the same file."""
+    """A :class:`VideoWriter` with x264's CPU flags pinned (``reproducible``), so the same
+    inputs give the same file."""
     from studio.io.video import VideoWriter
 
     w = VideoWriter(path, rate, size[0], size[1], crf=s.crf, audio_from=audio_from, preset=s.preset)
-    asm = x264_asm_flags()
-    stream = getattr(w, "_stream", None)
-    cc = getattr(stream, "codec_context", None)
-    if asm is not None and cc is not None and not cc.is_open:
-        opts = dict(cc.options)
-        opts["x264-params"] = f"asm={asm}"
-        cc.options = opts
-        return w, asm
-    notes.append("the encoder's CPU flags could not be pinned: re-exports may differ slightly")
-    return w, None
+    if w.x264_asm is None:
+        notes.append("the encoder's CPU flags could not be pinned: re-exports may differ slightly")
+    return w, w.x264_asm
 
 
 # ============================================================================ rendering
