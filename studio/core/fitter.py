@@ -199,6 +199,7 @@ class WarpComposer:
     ring_tri: np.ndarray
     ring_corner: np.ndarray
     ring_valid: np.ndarray
+    base_points: np.ndarray
     method: str = "containing"
 
     @classmethod
@@ -231,21 +232,59 @@ class WarpComposer:
                 ring_tri[i, fill[i]], ring_corner[i, fill[i]] = t, c
                 ring_valid[i, fill[i]] = True
                 fill[i] += 1
-        return cls(tri, G, avg, ring_tri, ring_corner, ring_valid, method)
+        return cls(tri, G, avg, ring_tri, ring_corner, ring_valid, b, method)
 
     def __post_init__(self) -> None:
         n, D = self.ring_tri.shape
-        G = self.G[self.ring_tri]  # (n, D, 3, 2)
-        self._Gx = np.ascontiguousarray(G[..., 0])
-        self._Gy = np.ascontiguousarray(G[..., 1])
-        onehot = np.zeros((n, D, 3))
-        onehot[np.arange(n)[:, None], np.arange(D)[None], self.ring_corner] = 1.0
-        onehot[~self.ring_valid] = -1e30  # padding never wins the "most inside" vote
-        self._onehot = onehot
-        self._ring_vertices = self.triangles[self.ring_tri]  # (n, D, 3)
+        self._rows = np.arange(n)
         self._lonely = ~self.ring_valid.any(1)
         self._any_lonely = bool(self._lonely.any())
-        self._rows = np.arange(n)
+        # Which triangle holds b_i - d_i depends only on the direction of -d_i: each of
+        # vertex i's triangles covers an angular sector at b_i. The sectors (and, at the
+        # mesh boundary, the halves of the gap outside the mesh, given to the neighbouring
+        # triangles so the maps extrapolate) tile the circle; record their start angles.
+        two_pi = 2 * np.pi
+        starts = np.full((n, D), np.inf)
+        slot_of = np.zeros((n, D), np.intp)  # sector k of vertex i -> ring slot
+        self._origin = np.zeros(n)
+        b = self.base_points
+        for i in range(n):
+            arcs = []
+            for slot in np.flatnonzero(self.ring_valid[i]):
+                t, c = self.ring_tri[i, slot], self.ring_corner[i, slot]
+                others = [self.triangles[t, (c + 1) % 3], self.triangles[t, (c + 2) % 3]]
+                a = [np.arctan2(*(b[o] - b[i])[::-1]) for o in others]
+                width = (a[1] - a[0]) % two_pi
+                start = a[0] if width <= np.pi else a[1]
+                arcs.append((start % two_pi, min(width, two_pi - width), slot))
+            if not arcs:
+                continue
+            arcs.sort()
+            k = len(arcs)
+            bounds = []
+            for j, (st, wd, _) in enumerate(arcs):
+                prev_st, prev_wd, _ = arcs[j - 1]
+                gap = (st - (prev_st + prev_wd)) % two_pi if k > 1 else two_pi - wd
+                if gap > np.pi:  # overlap from rounding, not a real gap
+                    gap = 0.0
+                bounds.append(st - gap / 2)
+            origin = bounds[0]
+            self._origin[i] = origin
+            starts[i, :k] = [(x - origin) % two_pi for x in bounds]
+            starts[i, 0] = 0.0
+            slot_of[i, :k] = [a[2] for a in arcs]
+        # one sorted array for all vertices (row i offset by 8 i) so a single searchsorted
+        # finds every vertex's sector
+        self._offset = 8.0 * self._rows
+        padded = np.where(np.isfinite(starts), starts, 7.0)  # 2 pi < 7 < 8
+        self._starts_flat = (padded + self._offset[:, None]).reshape(-1)
+        self._slot_flat = slot_of.reshape(-1)
+        self._D = D
+        self._G_ring = self.G[self.ring_tri]  # (n, D, 3, 2)
+        onehot = np.zeros((n, D, 3))
+        onehot[self._rows[:, None], np.arange(D)[None], self.ring_corner] = 1.0
+        self._onehot = onehot
+        self._ring_vertices = self.triangles[self.ring_tri]  # (n, D, 3)
 
     def jacobians(self, points: np.ndarray) -> np.ndarray:
         """(n_points, 2, 2) the averaged linear part of the warp at each vertex."""
@@ -262,13 +301,16 @@ class WarpComposer:
         delta = np.asarray(delta, dtype=np.float64)
         if self.method == "average":
             return points - np.einsum("nij,nj->ni", self.jacobians(points), delta)
-        # barycentric coordinates of b_i - d_i in each of vertex i's triangles: (n, D, 3)
-        beta = self._onehot - self._Gx * delta[:, 0, None, None]
-        beta -= self._Gy * delta[:, 1, None, None]
-        inside = np.minimum(np.minimum(beta[..., 0], beta[..., 1]), beta[..., 2])
-        best = inside.argmax(1)
-        b = beta[self._rows, best]  # (n, 3)
-        corners = points[self._ring_vertices[self._rows, best]]  # (n, 3, 2)
+        # the sector holding the direction of -d_i, then the barycentric coordinates of
+        # b_i - d_i in that triangle: e_c - G_t d_i
+        ang = np.arctan2(-delta[:, 1], -delta[:, 0])
+        ang -= self._origin
+        ang %= 2 * np.pi
+        ang += self._offset
+        slot = self._slot_flat[np.searchsorted(self._starts_flat, ang, "right") - 1]
+        G = self._G_ring[self._rows, slot]  # (n, 3, 2)
+        b = self._onehot[self._rows, slot] - np.einsum("nkj,nj->nk", G, delta)
+        corners = points[self._ring_vertices[self._rows, slot]]  # (n, 3, 2)
         out = np.einsum("nk,nkd->nd", b, corners)
         if self._any_lonely:
             J = self.jacobians(points)[self._lonely]
@@ -335,6 +377,7 @@ class ProjectOutLevel:
         self.S = S
         self.sd = shape.sd.astype(np.float64)
         self.k = len(S)
+        self._lim = (clamp_sd if clamp_sd is not None else np.inf) * self.sd  # in model units
 
         # ---- the increment's orthonormal vertex basis (paper sec. 4.2, eq. 42)
         sim = shape.similarity_basis()
@@ -420,8 +463,8 @@ class ProjectOutLevel:
         k = self.k
         p = (ca * y[4 : 4 + k] + cb * y[4 + k :]) / (ca * ca + cb * cb)
         if self.clamp_sd is not None and k:
-            lim = self.clamp_sd * self.sd
-            np.clip(p, -lim, lim, out=p)
+            np.minimum(p, self._lim, out=p)
+            np.maximum(p, -self._lim, out=p)
         return p, q
 
     def _weights(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -527,8 +570,8 @@ class ProjectOutLevel:
         q = np.array([z.real - 1.0, z.imag, t.real, t.imag])
         p = p - dp[4:] / self.model_scale
         if self.clamp_sd is not None and self.k:
-            lim = self.clamp_sd * self.sd
-            np.clip(p, -lim, lim, out=p)
+            np.minimum(p, self._lim, out=p)
+            np.maximum(p, -self._lim, out=p)
         return p, q
 
     def residual(self, err: np.ndarray) -> float:
@@ -540,8 +583,9 @@ class ProjectOutLevel:
     def contrast(self, err: np.ndarray) -> float:
         """RMS about its mean of the warped image ``A0 + err``."""
         w = err + self.A0
-        w -= w.mean()
-        return float(np.sqrt(float(w @ w) / len(w)))
+        m = len(w)
+        mean = float(w.sum()) / m
+        return float(np.sqrt(max(float(w @ w) / m - mean * mean, 0.0)))
 
     def appearance_params(self, err: np.ndarray) -> np.ndarray:
         """Grey appearance parameters (sd) of ``A0 + err``."""

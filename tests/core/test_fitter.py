@@ -235,15 +235,28 @@ def test_composition_with_inverse_increment():
         errs.append(np.abs(comp.compose_inverse(warp_dp, dd) - base_pts).max())
     assert errs[0] < 0.05 and errs[1] < errs[0] / 3.0  # quadratic
     # a piecewise (non-affine) warp, "containing": each vertex is the current warp
-    # evaluated exactly at b_i - d_i (the triangle that holds that point)
+    # evaluated exactly at b_i - d_i (the triangle that holds that point); off the mesh
+    # (a corner vertex moved outwards) one of its triangles' maps extrapolates
     s = base_pts + rng.normal(0, 1.0, base_pts.shape)
-    d = np.array([[0.1, 0.2], [-0.2, 0.1], [0.3, -0.1], [-0.1, -0.3], [0.4, 0.3]])
+    d = np.array([[-0.1, -0.2], [0.2, -0.1], [-0.3, 0.1], [-0.1, -0.3], [0.4, 0.3]])
     got = comp.compose_inverse(s, d)
     for i in range(len(base_pts)):
         y = base_pts[i] - d[i]
-        best = max(tri, key=lambda t: barycentric(y[None], base_pts[t]).min())
-        bc = barycentric(y[None], base_pts[best])[0]
-        np.testing.assert_allclose(got[i], bc @ s[best], atol=1e-12)
+        ring = [t for t in tri if i in t]
+        maps = [barycentric(y[None], base_pts[t])[0] @ s[t] for t in ring]
+        inside = [t for t in ring if barycentric(y[None], base_pts[t]).min() >= 0]
+        if inside:
+            want = barycentric(y[None], base_pts[inside[0]])[0] @ s[inside[0]]
+            np.testing.assert_allclose(got[i], want, atol=1e-12)
+        else:
+            assert min(np.abs(got[i] - m).max() for m in maps) < 1e-12
+    assert (
+        sum(
+            any(barycentric((base_pts[i] - d[i])[None], base_pts[t]).min() >= 0 for t in tri)
+            for i in range(len(base_pts))
+        )
+        >= 3
+    )  # the check above covered inside points
     # "average" (Matthews & Baker): the mean over the vertex's triangles of their maps
     avg = WarpComposer.build(base_pts, tri, method="average").compose_inverse(s, d)
     for i in range(len(base_pts)):
