@@ -958,6 +958,87 @@ class _Identity:
     renderer: _Renderer | None = None
 
 
+# ============================================================================ BLAS threads
+
+
+def _openblas_controls() -> list[tuple[Callable[[], int], Callable[[int], None]]]:
+    """(get, set) thread-count functions of every OpenBLAS library loaded (Linux)."""
+    import ctypes
+    import re
+
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return []
+    out = []
+    for path in sorted(set(re.findall(r"(/\S*openblas\S*\.so[\w.\-]*)", maps))):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in (
+            "scipy_openblas_{}_num_threads64_",
+            "openblas_{}_num_threads64_",
+            "scipy_openblas_{}_num_threads",
+            "openblas_{}_num_threads",
+        ):
+            get, put = (
+                getattr(lib, name.format("get"), None),
+                getattr(lib, name.format("set"), None),
+            )
+            if get is not None and put is not None:
+                out.append((get, put))
+                break
+    return out
+
+
+class _BlasLimit:
+    """Process-wide cap on BLAS threads while live sessions run (reference counted).
+
+    OpenBLAS worker threads busy-wait after each call; on a two-core machine they starve
+    the capture thread and the GL driver's threads, and the live loop's p95 latency goes
+    from about 20 ms to 80 ms. The per-frame products are small, so one thread loses
+    nothing. Uses threadpoolctl when it is installed, else OpenBLAS's own functions.
+    """
+
+    _lock = threading.Lock()
+    _users = 0
+    _restore: Callable[[], None] | None = None
+
+    @classmethod
+    def acquire(cls, n: int) -> None:
+        with cls._lock:
+            cls._users += 1
+            if cls._users > 1:
+                return
+            try:
+                from threadpoolctl import threadpool_limits
+
+                lim = threadpool_limits(n, user_api="blas")
+                cls._restore = lim.restore_original_limits
+                return
+            except ImportError:
+                pass
+            controls = _openblas_controls()
+            before = [(put, int(get())) for get, put in controls]
+            for put, _ in before:
+                put(int(n))
+            cls._restore = lambda: [put(k) for put, k in before]
+
+    @classmethod
+    def release(cls) -> None:
+        with cls._lock:
+            cls._users = max(0, cls._users - 1)
+            if cls._users == 0 and cls._restore is not None:
+                cls._restore()
+                cls._restore = None
+
+
+def blas_threads() -> list[int]:
+    """Thread counts of the loaded OpenBLAS libraries (for tests and benchmarks)."""
+    return [int(get()) for get, _ in _openblas_controls()]
+
+
 # ============================================================================ sources
 
 
@@ -1053,6 +1134,8 @@ class LiveSession:
         Seconds :meth:`step` waits for a frame.
     detector : str
         Face detection method for (re-)initialising ("auto", "haar", "dlib", "model").
+    blas_threads : int or None
+        Cap on BLAS threads (process-wide) while the session runs; None leaves them.
     tracker : object, optional
         A tracker with ``step(image)`` (default :class:`studio.pipeline.track.Tracker`).
     participant_sinks, monitor_sinks : callables, optional
@@ -1083,6 +1166,7 @@ class LiveSession:
         pace: bool = True,
         frame_timeout: float = 2.0,
         detector: str = "auto",
+        blas_threads: int | None = 1,
         tracker: Any = None,
         participant_sinks: Iterable[Callable[[ParticipantFrame], None]] = (),
         monitor_sinks: Iterable[Callable[[MonitorFrame], None]] = (),
@@ -1185,6 +1269,8 @@ class LiveSession:
         self._thread: threading.Thread | None = None
         self._closed = False
         self._lock = threading.Lock()
+        self._blas_threads = blas_threads
+        self._blas_held = False
 
     # ---------------------------------------------------------------- identities
     def _check_target(self, target: str | None) -> None:
@@ -1385,6 +1471,9 @@ class LiveSession:
         return frame.capture_ts - self._t0
 
     def _process(self, frame: CapturedFrame) -> MonitorFrame:
+        if self._blas_threads is not None and not self._blas_held:
+            _BlasLimit.acquire(self._blas_threads)
+            self._blas_held = True
         rgb = frame.rgb
         h, w = rgb.shape[:2]
         if self._size != (w, h):
@@ -1633,6 +1722,9 @@ class LiveSession:
                 if self._gl_ctx is not None:
                     self._gl_ctx.release()
                     self._gl_ctx = None
+                if self._blas_held:
+                    self._blas_held = False
+                    _BlasLimit.release()
 
     def __enter__(self) -> LiveSession:
         return self

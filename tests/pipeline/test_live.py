@@ -635,3 +635,18 @@ def test_appearance_from_the_face_crop_equals_the_whole_frame(synthetic_model, c
     img = np.roll(frames[0], (-int(pts[0][:, 1].min()), -int(pts[0][:, 0].min())), axis=(0, 1))
     a = project_appearance_cropped(m, img, shifted)
     assert a.shape == (m.n_appearance_modes,) and np.all(np.isfinite(a))
+
+
+def test_blas_threads_are_capped_while_the_session_runs(synthetic_model, clip):
+    from studio.pipeline.live import blas_threads
+
+    before = blas_threads()
+    if not before:
+        pytest.skip("no OpenBLAS library loaded")
+    frames, pts = clip
+    s = _session(synthetic_model, frames[:3], pts)
+    during = []
+    s.monitor_sinks.append(lambda m: during.append(blas_threads()))
+    _run(s)
+    assert during and all(d == [1] * len(before) for d in during)
+    assert blas_threads() == before
