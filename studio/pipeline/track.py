@@ -443,6 +443,7 @@ def track_video(
     stop: int | None = None,
     detector: str = "auto",
     appearance: bool = True,
+    prefetch: int = 8,
     **tracker_options: Any,
 ) -> Track:
     """Track ``model``'s face through a video file.
@@ -458,6 +459,8 @@ def track_video(
     start, stop : frame range (``stop`` None: to the end)
     detector : see :class:`Tracker`
     appearance : keep the grey fit-level appearance parameters per frame
+    prefetch : decode up to this many frames ahead in a second thread (0: decode in this
+        thread); decoding and fitting then overlap on two cores
     tracker_options : passed to :class:`Tracker` (iterations, thresholds)
 
     Returns
@@ -492,23 +495,30 @@ def track_video(
         I = np.zeros(total, np.int64)
         reasons: dict[str, int] = {}
         done, cancelled, reinits = 0, False, 0
-        for idx, ts, grey in reader.frames(start, end, grey=True, on_error="stop"):
-            if cancel is not None and cancel():
-                cancelled = True
-                break
-            st = tracker.step(grey)
-            i = done
-            I[i], T[i], F[i], S[i], R[i] = idx, ts, st.fit_ms, st.success, st.residual
-            if st.success:
-                P[i], SP[i], Q[i] = st.points, st.shape_params, st.pose
-                if A is not None:
-                    A[i] = st.appearance_params
-            else:
-                reasons[st.reason] = reasons.get(st.reason, 0) + 1
-            reinits += st.reinitialised
-            done += 1
-            if progress is not None and (done % 8 == 0 or done == total):
-                progress(done, total)
+        frames = reader.frames(start, end, grey=True, on_error="stop")
+        if prefetch:
+            frames = _prefetched(frames, prefetch)
+        try:
+            for idx, ts, grey in frames:
+                if cancel is not None and cancel():
+                    cancelled = True
+                    break
+                st = tracker.step(grey)
+                i = done
+                I[i], T[i], F[i], S[i], R[i] = idx, ts, st.fit_ms, st.success, st.residual
+                if st.success:
+                    P[i], SP[i], Q[i] = st.points, st.shape_params, st.pose
+                    if A is not None:
+                        A[i] = st.appearance_params
+                else:
+                    reasons[st.reason] = reasons.get(st.reason, 0) + 1
+                reinits += st.reinitialised
+                done += 1
+                if progress is not None and (done % 8 == 0 or done == total):
+                    progress(done, total)
+        finally:
+            if prefetch:
+                frames.close()  # stops the decoding thread (at once when cancelled)
         truncated_at, problem = reader.truncated_at, reader.problem
         info = {"fps": reader.fps, "width": reader.width, "height": reader.height}
         video_frames = reader.n_frames
@@ -558,6 +568,69 @@ def track_video(
         frame_index=I[:done],
         meta=meta,
     )
+
+
+class _prefetched:
+    """Iterate ``source`` in a background thread, up to ``depth`` items ahead.
+
+    Exceptions from the source are re-raised in the consumer; :meth:`close` (or garbage
+    collection) stops the thread and closes the source.
+    """
+
+    _END = object()
+
+    def __init__(self, source, depth: int):
+        import queue
+        import threading
+
+        self._source = source
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="track-decode", daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        try:
+            for item in self._source:
+                if not self._put(item):
+                    break
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            self._put(("error", e))
+        finally:
+            self._put(self._END)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        item = self._queue.get()
+        if item is self._END:
+            self._queue.put(self._END)  # stay exhausted
+            raise StopIteration
+        if len(item) == 2 and item[0] == "error":
+            raise item[1]
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        close = getattr(self._source, "close", None)
+        if close is not None:
+            close()
+
+    def __del__(self) -> None:
+        self._stop.set()
 
 
 def _jsonable(v: Any) -> Any:

@@ -279,3 +279,32 @@ def test_track_to_document(synth):
     assert doc.appearance_params.shape == (track.n_frames, 0)
     assert np.isinf(doc.residual[2]) and not doc.success[2]
     np.testing.assert_allclose(doc.points[0], track.points[0])
+
+
+def test_prefetching_iterator_passes_items_errors_and_stops():
+    from studio.pipeline.track import _prefetched
+
+    it = _prefetched(iter([(i, 0.0, None) for i in range(50)]), 4)
+    assert [x[0] for x in it] == list(range(50))
+    it.close()
+
+    def broken():
+        yield (0, 0.0, None)
+        raise ValueError("boom")
+
+    it = _prefetched(broken(), 2)
+    assert next(it)[0] == 0
+    with pytest.raises(ValueError, match="boom"):
+        next(it)
+    it.close()
+
+    def endless():
+        i = 0
+        while True:
+            yield (i, 0.0, None)
+            i += 1
+
+    it = _prefetched(endless(), 3)
+    next(it)
+    it.close()  # returns: the thread stopped
+    assert not it._thread.is_alive()
