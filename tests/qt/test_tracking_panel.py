@@ -237,3 +237,11 @@ def test_zoom_to_face_frames_the_tracked_face(panel, panel_ctx):
     panel.zoom_check.setChecked(False)
     (x0, x1), (y0, y1) = panel.original_view.view.viewRange()
     assert x0 <= 0 and x1 >= 176 and y0 <= 0 and y1 >= 144
+
+
+def test_the_manipulated_view_names_the_settings(panel, panel_ctx):
+    doc = panel_ctx.document
+    assert panel.manipulated_view.title.text == "Manipulated (α 1, β 1)"
+    doc.set_manipulation(shape_gain=2.0, transfer_target="B", transfer_mode="map")
+    panel.render_now()
+    assert panel.manipulated_view.title.text == "Manipulated (α 2, β 1, map onto B)"

@@ -34,6 +34,7 @@ from PySide6.QtWidgets import (
     QPushButton,
     QRadioButton,
     QScrollArea,
+    QSizePolicy,
     QSlider,
     QSpinBox,
     QTabWidget,
@@ -434,6 +435,7 @@ class ParametersPanel(QWidget):
             g.setVerticalSpacing(2)
             self._mode_pages[kind] = g
             self.mode_tabs.addTab(page, kind.capitalize())
+        self.mode_tabs.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Maximum)
         vl.addWidget(self.mode_tabs)
         self._body.addWidget(self.modes_box)
         self._body.addStretch(1)

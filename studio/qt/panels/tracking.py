@@ -685,7 +685,7 @@ class TrackingPanel(QWidget):
             self._schedule("frame", "plot", "controls")
 
     def _on_manipulation_changed(self, event) -> None:
-        self._schedule("manip")
+        self._schedule("manip", "title")
 
     def _on_clips_changed(self, event) -> None:
         self._schedule("frame", "plot", "controls")
@@ -734,6 +734,8 @@ class TrackingPanel(QWidget):
         if "plot" in dirty:
             self._update_plot()
             self.apply_zoom()
+        if dirty & {"title", "controls"}:
+            self._update_title()
         if dirty & {"frame", "manip", "overlay"}:
             try:
                 self._update_views(dirty)
@@ -914,6 +916,21 @@ class TrackingPanel(QWidget):
             "background; the result replaces the clip's track; undoable)"
         )
         self._update_fps_label()
+
+    def _update_title(self) -> None:
+        m = self.doc.manipulation
+        parts = [f"α {m.shape_gain:g}", f"β {m.appearance_gain:g}"]
+        if m.pose_gain != 1.0:
+            parts.append(f"pose {m.pose_gain:g}")
+        if m.transfer_target is not None:
+            parts.append(f"{m.transfer_mode} onto {m.transfer_target}")
+        if any(len(getattr(m, f)) for f in type(m).ARRAY_FIELDS):
+            parts.append("per-mode")
+        if m.smoothing is not None or m.delay_frames or m.ramp is not None:
+            parts.append("over time")
+        self.manipulated_view.title.setText(
+            f"Manipulated ({', '.join(parts)})", color=(230, 230, 230), size="11pt"
+        )
 
     def _update_fps_label(self) -> None:
         clip = self.doc.current_clip
