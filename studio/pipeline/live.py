@@ -1430,13 +1430,40 @@ class LiveSession:
         self, max_frames: int | None = None, cancel: Callable[[], bool] | None = None
     ) -> LiveSummary:
         """Process frames until the source ends or fails, :meth:`stop`, ``cancel()`` or
-        ``max_frames`` rendered frames. Returns the summary (the session is not closed)."""
+        ``max_frames`` rendered frames. Returns the summary (the session is not closed).
+
+        When the source reports its frame size, the renderers are made and run once first
+        (:meth:`warm_up`), so the first frames are not late by the GL start-up."""
+        if self.frames == 0:
+            w, h = (
+                int(getattr(self.source, "width", 0) or 0),
+                int(getattr(self.source, "height", 0) or 0),
+            )
+            if w > 0 and h > 0:
+                self.warm_up((w, h))
         while not self._stop.is_set() and not (cancel is not None and cancel()):
             if max_frames is not None and self.frames >= max_frames:
                 break
             if self.step() is None and self.ended:
                 break
         return self.summary()
+
+    def warm_up(self, size: tuple[int, int]) -> None:
+        """Make the renderers for frames of ``size`` (width, height) and draw each face
+        once (GL context, shaders, textures), on the calling thread, which must be the one
+        that runs the frames. Nothing is sent to the sinks."""
+        if self._size != tuple(size):
+            self._release_renderers()
+            self._size = (int(size[0]), int(size[1]))
+        sf = self.settings.value_at(0.0)
+        zeros_p = np.zeros(self.model.n_shape_modes)
+        zeros_a = np.zeros(self.model.n_appearance_modes)
+        pose = self._default_pose()
+        for key in list(self._identities):
+            try:
+                self._draw(key, sf.values, zeros_p, zeros_a, pose)
+            except Exception as e:  # noqa: BLE001 - the frames will report it again
+                self._note_once(f"warm-up of the renderer failed ({type(e).__name__}: {e})")
 
     def step(self, timeout: float | None = None) -> MonitorFrame | None:
         """Process one frame: wait for the newest, track, manipulate, render, hand off.
