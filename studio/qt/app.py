@@ -143,12 +143,14 @@ def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
         window.resize(*SCREENSHOT_SIZE)
     window.show()
     ok = True
-    if opts.demo:
+    # after a crash, the unsaved work comes first (not offered for a screenshot)
+    recovered = shot is None and window.offer_recovery()
+    if recovered:
+        pass
+    elif opts.demo:
         ok = window.open_demo(wait=True)
     elif opts.project is not None:
         ok = window.open_project(opts.project, ask_save=False)
-    elif shot is None:
-        window.offer_recovery()
     if shot is None:
         try:
             return int(app.exec())

@@ -150,7 +150,6 @@ class WelcomePage(QWidget):
         self.recent_label = QLabel("<b>Recent projects:</b>")
         v.addWidget(self.recent_label)
         self.recent = QListWidget()
-        self.recent.setMaximumHeight(130)
         self.recent.itemActivated.connect(
             lambda it: window.open_project(Path(it.data(Qt.ItemDataRole.UserRole)))
         )
@@ -177,6 +176,8 @@ class WelcomePage(QWidget):
             it = QListWidgetItem(f"{project_display_name(Path(p))}   \u2014   {p}")
             it.setData(Qt.ItemDataRole.UserRole, p)
             self.recent.addItem(it)
+        rows = min(len(paths), 5)
+        self.recent.setFixedHeight(rows * self.recent.sizeHintForRow(0) + 8 if rows else 0)
         self.recent.setVisible(bool(paths))
         self.recent_label.setVisible(bool(paths))
 

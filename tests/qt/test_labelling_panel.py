@@ -76,6 +76,11 @@ def test_widgets_drive_the_document(window, labelling):
     QTest.keyClick(panel.canvas, Qt.Key.Key_Left, Qt.KeyboardModifier.ShiftModifier)
     assert doc.current_frame == 0
     panel.strip.resize(400, panel.strip.height())
+    panel.frame_spin.setFocus()
+    panel.frame_spin.selectAll()
+    QTest.keyClicks(panel.frame_spin, "12")
+    QTest.keyClick(panel.frame_spin, Qt.Key.Key_Return)  # commits; places no point
+    assert doc.current_frame == 12 and doc.labelled_frames(cid) == ()
     QTest.mouseClick(panel.strip, Qt.MouseButton.LeftButton, pos=panel.strip.rect().center())
     assert doc.current_frame == panel.strip.frame_at(panel.strip.rect().center().x())
     assert 15 <= doc.current_frame <= 25

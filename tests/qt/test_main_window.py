@@ -155,3 +155,16 @@ def test_errors_become_messages(window, tmp_path):
     assert window.import_video(tmp_path / "missing.mp4") is None
     assert window.errors[-1][0] == "Cannot import the video"
     assert window.document.clips == ()
+
+
+def test_the_first_run_page_opens_the_demo(window, stub_demo):
+    from PySide6.QtWidgets import QApplication
+
+    window.welcome.demo_btn.click()
+    assert window.ctx.jobs.wait_all(60)
+    QApplication.processEvents()
+    doc = window.document
+    assert doc.clip_ids == ("astronaut",) and doc.path.parent == stub_demo
+    assert doc.current_model == "astronaut" and not doc.dirty
+    assert window.welcome.isHidden() and window.errors == []
+    assert window.panels["Model"].model_box.currentData() == "astronaut"

@@ -976,9 +976,16 @@ class LabellingPanel(QWidget):
         self.strip = FrameStrip(self)
         outer.addWidget(self.strip)
 
-        def key(seq, fn):
-            sc = QShortcut(QKeySequence(seq), self)
-            sc.setContext(Qt.ShortcutContext.WidgetWithChildrenShortcut)
+        def key(seq, fn, on=None):
+            # frame keys work anywhere in the panel (a line edit or spin box keeps the keys
+            # it edits with); point keys only on the canvas, so Enter in the frame box
+            # commits the number instead of placing a point
+            sc = QShortcut(QKeySequence(seq), on or self)
+            sc.setContext(
+                Qt.ShortcutContext.WidgetShortcut
+                if on is not None
+                else Qt.ShortcutContext.WidgetWithChildrenShortcut
+            )
             sc.activated.connect(fn)
             return sc
 
@@ -990,13 +997,15 @@ class LabellingPanel(QWidget):
         key(Qt.Key.Key_PageDown, lambda: self.jump(1))
         key(Qt.Key.Key_Home, lambda: self.go_to(0))
         key(Qt.Key.Key_End, lambda: self.go_to(10**9))
-        key(Qt.Key.Key_Delete, self.unplace_selected)
-        key(Qt.Key.Key_Backspace, self.unplace_selected)
-        key(Qt.Key.Key_Return, self.accept_prediction)
-        key(Qt.Key.Key_Enter, self.accept_prediction)
-        key("Ctrl+A", self._select_all)
-        key(Qt.Key.Key_Escape, self.doc.clear_selection)
-        key(Qt.Key.Key_F, self.canvas.fit)
+        c = self.canvas
+        c.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        key(Qt.Key.Key_Delete, self.unplace_selected, c)
+        key(Qt.Key.Key_Backspace, self.unplace_selected, c)
+        key(Qt.Key.Key_Return, self.accept_prediction, c)
+        key(Qt.Key.Key_Enter, self.accept_prediction, c)
+        key("Ctrl+A", self._select_all, c)
+        key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
+        key(Qt.Key.Key_F, c.fit, c)
 
     # ------------------------------------------------------------------ reading the document
     def suggested(self) -> list[int]:
