@@ -18,6 +18,7 @@ Delete           un-place the selected points
 Left / Right     previous / next frame (Shift: 10 frames)
 PageUp/PageDown  previous / next labelled or suggested frame
 Ctrl+A, Esc      select all / none
+G / C            fit from / copy the nearest labelled frame
 
 Every change goes through the document (``set_point``, ``move_points`` in a stroke,
 ``set_landmarks``), so it is undoable and every other view follows. The panel keeps only
@@ -913,12 +914,12 @@ class LabellingPanel(QWidget):
         self.fit_btn = QPushButton("Fit from nearest labelled frame")
         self.fit_btn.setToolTip(
             "Build a quick model from the labelled frames and fit it to this frame, starting "
-            "from the nearest labelled frame's points (needs 3 labelled frames)."
+            "from the nearest labelled frame's points (needs 3 labelled frames). Key: G"
         )
         self.fit_btn.clicked.connect(self.fit_from_nearest)
         sv.addWidget(self.fit_btn)
         self.copy_btn = QPushButton("Copy nearest labelled frame")
-        self.copy_btn.setToolTip("Start from the points of the nearest labelled frame.")
+        self.copy_btn.setToolTip("Start from the points of the nearest labelled frame. Key: C")
         self.copy_btn.clicked.connect(self.copy_nearest)
         sv.addWidget(self.copy_btn)
 
@@ -959,7 +960,8 @@ class LabellingPanel(QWidget):
         hint = QLabel(
             "Click: place next point \u00b7 drag a point: move \u00b7 Shift-drag: select "
             "\u00b7 Enter: accept the ring \u00b7 Del: un-place \u00b7 wheel: zoom "
-            "\u00b7 F: fit \u00b7 \u2190 \u2192 PgUp PgDn: frames"
+            "\u00b7 F: fit view \u00b7 G / C: fit / copy nearest "
+            "\u00b7 \u2190 \u2192 PgUp PgDn: frames"
         )
         hint.setWordWrap(True)
         hint.setStyleSheet("color: #9a9a9a; font-size: 10px;")
@@ -1006,6 +1008,8 @@ class LabellingPanel(QWidget):
         key("Ctrl+A", self._select_all, c)
         key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
         key(Qt.Key.Key_F, c.fit, c)
+        key(Qt.Key.Key_G, self.fit_from_nearest, c)
+        key(Qt.Key.Key_C, self.copy_nearest, c)
 
     # ------------------------------------------------------------------ reading the document
     def suggested(self) -> list[int]:
