@@ -245,3 +245,23 @@ def test_the_manipulated_view_names_the_settings(panel, panel_ctx):
     doc.set_manipulation(shape_gain=2.0, transfer_target="B", transfer_mode="map")
     panel.render_now()
     assert panel.manipulated_view.title.text == "Manipulated (α 2, β 1, map onto B)"
+
+
+def test_track_clip_starts_from_the_labelled_first_frame(panel, panel_ctx, qtbot, monkeypatch):
+    import studio.pipeline.track as pipeline_track
+    from studio.errors import Cancelled
+
+    seen = {}
+
+    def fake_track_video(video_path, model, init_points=None, **kw):
+        seen["init"] = init_points
+        raise Cancelled()
+
+    monkeypatch.setattr(pipeline_track, "track_video", fake_track_video)
+    doc = panel_ctx.document
+    first = doc.tracks["clip"].points[0]
+    doc.set_landmarks("clip", 0, first)
+    panel.track_button.click()
+    qtbot.waitUntil(lambda: panel.job is None, timeout=10000)
+    np.testing.assert_array_equal(seen["init"], first)
+    assert doc.tracks["clip"].n_frames == N_FRAMES  # a cancelled job changes nothing

@@ -90,6 +90,7 @@ def track_clip_job(
     video_path: str,
     model: Any,
     model_name: str,
+    init_points: np.ndarray | None = None,
     progress: Any = None,
     cancel: Any = None,
 ) -> DocTrack:
@@ -97,7 +98,10 @@ def track_clip_job(
     :class:`~studio.document.Track` (converted by
     :func:`studio.pipeline.track.track_to_document`), with the colour appearance
     parameters of every frame filled in, so the preview's smoothing and delay act on the
-    appearance exactly as the export's do. Progress runs over both passes (2 x frames)."""
+    appearance exactly as the export's do. Progress runs over both passes (2 x frames).
+
+    ``init_points`` (n_points, 2): the face in frame 0 (e.g. its labelled landmarks); the
+    face detector finds it when None."""
     from studio.errors import Cancelled
     from studio.pipeline.track import track_to_document, track_video
 
@@ -108,7 +112,7 @@ def track_clip_job(
         if progress is not None:
             progress(done, 2 * total)
 
-    result = track_video(video_path, model, progress=first, cancel=cancel)
+    result = track_video(video_path, model, init_points=init_points, progress=first, cancel=cancel)
     if result.meta.get("cancelled"):
         raise Cancelled()
     track = track_to_document(result, model_name)
@@ -1014,6 +1018,7 @@ class TrackingPanel(QWidget):
             self.ctx.report_error("Cannot load the model", e)
             return
         clip_id = clip.id
+        init = self.doc.get_landmarks(clip_id, 0) if self.doc.is_complete(clip_id, 0) else None
         self.set_playing(False)
         self.progress.setRange(0, max(1, clip.n_frames))
         self.progress.setValue(0)
@@ -1024,6 +1029,7 @@ class TrackingPanel(QWidget):
             video_path=str(clip.path),
             model=model,
             model_name=name,
+            init_points=None if init is None else np.array(init),
             on_done=lambda track: self._on_tracked(clip_id, track),
             on_error=lambda e: self.ctx.report_error(f"Tracking {clip_id} failed", e),
         )
