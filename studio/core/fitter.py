@@ -343,6 +343,13 @@ class ProjectOutLevel:
     Q : (k_a + 2, m) float32 orthonormal appearance basis projected out (the model's
         modes, then ``A0`` and a constant image for gain and bias)
 
+    ``update`` chooses the warp update: ``"containing"`` (default) composes with the
+    inverted increment evaluating the current warp in the triangle that holds each moved
+    vertex, ``"average"`` is Matthews & Baker's average over the vertex's triangles, and
+    ``"parameters"`` composes the similarity exactly and subtracts the shape increment (the
+    first-order composition menpofit uses). On synthetic faces from 5% / 5 degree starts
+    they converge in 100%, 97.5% and 97.5% of 40 trials (see :class:`WarpComposer`).
+
     Shapes inside the iterations are flat vectors ``v`` (2n,) in level-image pixels, and
     the state is ``(p, q)``: ``p`` (k,) shape parameters in model-frame units (not sd),
     ``q`` the similarity from the model frame to the level image. Both the vertices and the
@@ -425,7 +432,7 @@ class ProjectOutLevel:
         np.add.at(W, (rows, base.pixel_vertices.reshape(-1)), base.bary.reshape(-1))
         Mp = self._M_points.reshape(len(self._M_points), n, 2)
         self._M_pixels = np.einsum("mn,rnd->rdm", W, Mp).reshape(len(Mp), 2 * m).astype(_F32)
-        # v -> the averaged 2x2 warp Jacobian at each vertex, for the composition
+        # the warp update: composition with the inverted increment
         self.composer = WarpComposer.build(
             base.base_points,
             model.template.triangles,
@@ -611,6 +618,7 @@ class ProjectOutFitter:
     pose_iterations : the first iterations at the coarsest level run that update only the
         similarity (pose), so that a start from a detector box or a perturbed shape does
         not drive the expression parameters to their limits; 0 while tracking
+    update : the warp update, see :class:`ProjectOutLevel`
     clamp_sd : clamp shape parameters to +-clamp_sd standard deviations (None: no clamp)
 
     The fitter is cheap to call and not thread-safe (it keeps work buffers); make one per
@@ -625,13 +633,14 @@ class ProjectOutFitter:
         tol: float = 0.01,
         clamp_sd: float | None = 3.5,
         pose_iterations: int = 5,
+        update: str = "containing",
     ):
         if not model.fit_levels:
             raise ValueError("the model has no fit levels")
         idx = list(range(len(model.fit_levels))) if levels is None else list(levels)
         self.model = model
         self.level_indices = idx
-        self.levels = [ProjectOutLevel(model, model.fit_levels[i], clamp_sd) for i in idx]
+        self.levels = [ProjectOutLevel(model, model.fit_levels[i], clamp_sd, update) for i in idx]
         self.n_iterations = self._iterations(n_iterations)
         self.tol = float(tol)
         self.pose_iterations = int(pose_iterations)

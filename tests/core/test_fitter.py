@@ -301,3 +301,23 @@ def test_initial_shape_from_box_uses_calibration(synth):
     dx, dy, size = BOX_CALIBRATION["haar"]
     np.testing.assert_allclose(pts.mean(0), [200 + dx * 200, 150 + dy * 200], atol=1e-9)
     assert face_size(pts) == pytest.approx(size * 200)
+
+
+@pytest.mark.parametrize("update", ["containing", "average", "parameters"])
+def test_warp_updates_converge(synth, update):
+    """The default update, Matthews & Baker's averaged composition and the first-order
+    parameter update all converge; on this set only the default gets every face."""
+    model, face = synth
+    fitter = ProjectOutFitter(model, update=update)
+    rng = np.random.default_rng(4)
+    errs = np.array(
+        [
+            np.linalg.norm(fitter.fit(img, _perturb(rng, true)).points - true, axis=1).mean()
+            for img, true in _test_faces(model, face, 6, seed=21)
+        ]
+    )
+    assert np.median(errs) < 0.2 and (errs < 0.5).sum() >= 5, np.round(errs, 2)
+    if update == "containing":
+        assert errs.max() < 0.5
+    with pytest.raises(ValueError, match="unknown warp update"):
+        ProjectOutFitter(model, update="sideways")
