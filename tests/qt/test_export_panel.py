@@ -232,3 +232,44 @@ def test_parse_gains():
     assert parse_gains("0.5, 1;2  3") == [0.5, 1.0, 2.0, 3.0]
     with pytest.raises(ValueError, match="x"):
         parse_gains("1, x")
+
+
+def test_preview_smoothing_and_delay_are_the_exports(qtbot, panel, panel_ctx, tmp_path):
+    from studio.document import Smoothing
+
+    doc = panel_ctx.document
+    doc.set_manipulation(
+        shape_gain=1.5, smoothing=Smoothing(min_cutoff=2.0, beta=0.1), delay_frames=2
+    )
+    out = tmp_path / "smooth.mp4"
+    panel.set_output_path(out)
+    panel.renderer_combo.setCurrentIndex(panel.renderer_combo.findData("cpu"))
+    panel.export_button.click()
+    qtbot.waitUntil(lambda: panel.job is None, timeout=60000)
+    rows = list(csv.reader(panel.last_result.params_path.open()))
+    header = rows[0]
+    preview = TrackingPanel(panel_ctx)
+    qtbot.addWidget(preview)
+    track = doc.tracks["clip"]
+    for i in (0, 3, LOST_FRAME + 1, N_FRAMES - 1):  # also just after the lost frame
+        doc.set_current_frame(i)
+        preview.render_now()
+        _, p, lam, q = preview.engine.manipulated_params(
+            panel_ctx.model("A"),
+            track,
+            i,
+            preview.original_view.image,
+            doc.manipulation,
+            None,
+            doc.current_clip.fps,
+        )
+        values = dict(zip(header, rows[1 + i]))
+        np.testing.assert_allclose(
+            [float(values[f"shape_{k}"]) for k in range(len(p))], p, atol=1e-6
+        )
+        np.testing.assert_allclose(
+            [float(values[f"pose_{k}"]) for k in ("a", "b", "tx", "ty")], q, atol=1e-6
+        )
+        np.testing.assert_allclose(
+            [float(values[f"appearance_{k}"]) for k in range(len(lam))], lam, atol=1e-4
+        )
