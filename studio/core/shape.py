@@ -250,4 +250,14 @@ def build_shape_model(
         # parameters as ``project`` computes them (least-squares pose, then projection)
         P = np.stack([model.project(x.reshape(-1, 2))[0] * model.sd for x in X])
         pca.variances = np.maximum(P.var(axis=0, ddof=1), 1e-12 * var[0])
+        # ... and the total of the same pose-normalised shapes, so retained <= 1
+        local = np.stack(
+            [
+                apply_similarity(
+                    invert_similarity(fit_similarity(mean, x.reshape(-1, 2))), x.reshape(-1, 2)
+                ).reshape(-1)
+                for x in X
+            ]
+        )
+        pca.total_variance = float(max(local.var(axis=0, ddof=1).sum(), pca.variances.sum()))
     return model
