@@ -4,7 +4,7 @@
     studio fit -m MODEL IN_DIR -o OUT_DIR     fit a model to images from starting shapes
     studio track VIDEO -m MODEL -o TRACK.csv  track a face through a video
     studio export ... / export-set ...        stimulus export
-    studio [--demo] [--project FILE]          the studio window
+    studio [--demo] [PROJECT]                 the studio window
 
 Every subcommand is a module of this package (``SUBCOMMANDS``, a fixed list, so startup
 does not depend on what else is installed) providing either ``add_parser(subparsers)``
@@ -50,10 +50,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _subcommand_names(parser: argparse.ArgumentParser) -> set[str]:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return set(action.choices)
+    return set()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``studio`` command; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(None if argv is None else list(argv))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `studio PROJECT`: a first argument that is no subcommand or option but a project file
+    if argv and not argv[0].startswith("-") and argv[0] not in _subcommand_names(parser):
+        argv = ["--project", *argv]
+    args = parser.parse_args(argv)
     if args.command is None:
         return _gui(args)
     try:

@@ -182,3 +182,23 @@ def test_gui_missing_prints_a_clear_message(monkeypatch, capsys):
 
 def test_registry_lists_the_subcommands():
     assert SUBCOMMANDS[:3] == ("build", "fit", "track")
+
+
+def test_a_project_path_opens_the_window(monkeypatch, tmp_path):
+    """`studio PROJECT` is `studio --project PROJECT`, not an unknown subcommand."""
+    import types
+
+    from studio.cli import main as cli_main
+
+    seen = {}
+    fake = types.SimpleNamespace(main=lambda args: seen.setdefault("project", args.project) and 0)
+    monkeypatch.setattr(
+        cli_main.importlib,
+        "import_module",
+        lambda name, _real=cli_main.importlib.import_module: (
+            fake if name == "studio.qt.app" else _real(name)
+        ),
+    )
+    project = tmp_path / "s.studio.json"
+    assert cli_main.main([str(project)]) == 0
+    assert seen["project"] == str(project)
