@@ -1464,6 +1464,16 @@ class LiveSession:
                 self._draw(key, sf.values, zeros_p, zeros_a, pose)
             except Exception as e:  # noqa: BLE001 - the frames will report it again
                 self._note_once(f"warm-up of the renderer failed ({type(e).__name__}: {e})")
+        # the face detector loads on first use (dlib's takes a quarter of a second): load it
+        # now rather than at the first lost frame
+        method = getattr(self.tracker, "detector", None)
+        if isinstance(method, str) and method != "model":
+            try:
+                from studio.core.detect import detect_faces
+
+                detect_faces(np.zeros((32, 32), np.uint8), method=method)  # type: ignore[arg-type]
+            except Exception:  # noqa: BLE001 - tracking will meet the same problem and say so
+                pass
 
     def step(self, timeout: float | None = None) -> MonitorFrame | None:
         """Process one frame: wait for the newest, track, manipulate, render, hand off.
