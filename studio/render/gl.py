@@ -481,8 +481,35 @@ def _stats_from_sums(raw: np.ndarray) -> tuple[np.ndarray, ...] | None:
     return mf, sf, mr, sr
 
 
+def _make_current(ctx) -> None:
+    """Make ``ctx`` the current context of this thread and leave it current.
+
+    (moderngl's ``with ctx:`` on an EGL standalone context makes *no* context current on
+    exit, so code after it that expects a current context fails; entering without exiting
+    is what a standalone context's creation does too.)"""
+    if ctx is not None and hasattr(ctx, "__enter__"):
+        ctx.__enter__()
+
+
+def _in_own_context(method):
+    """Run a GLRenderer method with the renderer's own context current. Several standalone
+    contexts may live in one thread (one per GUI panel); creating or releasing one changes
+    which is current, and a draw or readback in the wrong context fails or returns stale
+    pixels."""
+    import functools
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        _make_current(self.ctx)
+        return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class GLRenderer:
     """Offscreen face renderer with readback, for export and tests.
+
+    Every public method makes the renderer's own context current for its duration.
 
     Parameters
     ----------
@@ -515,13 +542,15 @@ class GLRenderer:
         self._own_ctx = ctx is None
         self.ctx = create_context() if ctx is None else ctx
         self.background = tuple(int(c) for c in background)
+        _make_current(self.ctx)
         self.drawer = FaceDrawer(self.ctx)
         size = (self.width, self.height)
         self._depth = self.ctx.depth_renderbuffer(size)
         # composited output: RGB8 colour texture holding the frame, blended into in place
         self._canvas = self.ctx.texture(size, 3)
         self._canvas_fbo = self.ctx.framebuffer([self._canvas], self._depth)
-        self._depth_fbo = self.ctx.framebuffer(depth_attachment=self._depth)  # clears depth only
+        # clears depth only
+        self._depth_fbo = self.ctx.framebuffer(depth_attachment=self._depth)
         self._reference: moderngl.Texture | None = None  # frame copy when the canvas is plain
         self._plain_fbos: dict[str, moderngl.Framebuffer] = {}
 
@@ -530,10 +559,12 @@ class GLRenderer:
         """The driver's GL_RENDERER string, e.g. ``"llvmpipe (LLVM 15.0.6, 256 bits)"``."""
         return str(self.ctx.info.get("GL_RENDERER", "unknown"))
 
+    @_in_own_context
     def set_mesh(self, tex_points: np.ndarray, triangles: np.ndarray) -> None:
         """Set the mesh (once per model): tex_points (n_points, 2), triangles (n, 3) int32."""
         self.drawer.set_mesh(tex_points, triangles)
 
+    @_in_own_context
     def set_texture(self, texture: np.ndarray, tex_mask: np.ndarray | None = None) -> None:
         """Upload the base-frame texture (once per appearance change)."""
         self.drawer.set_texture(texture, tex_mask)
@@ -546,6 +577,7 @@ class GLRenderer:
             )
         return f
 
+    @_in_own_context
     def render(
         self,
         dst_points: np.ndarray,
@@ -606,6 +638,7 @@ class GLRenderer:
             self._plain_fbos[key] = self.ctx.framebuffer([tex], self._depth)
         return self._plain_fbos[key]
 
+    @_in_own_context
     def band_statistics(
         self, dst_points: np.ndarray, frame: np.ndarray, band_px: float
     ) -> tuple[np.ndarray, ...] | None:
@@ -621,6 +654,7 @@ class GLRenderer:
             self._reference = self.ctx.texture((self.width, self.height), 3)
         return self._reference
 
+    @_in_own_context
     def render_composited(
         self,
         dst_points: np.ndarray,
@@ -712,6 +746,9 @@ class GLRenderer:
 
     def release(self) -> None:
         """Free the GL objects (and the context, when this renderer created it)."""
+        if self.ctx is None:
+            return
+        _make_current(self.ctx)
         self.drawer.release()
         objs = [self._canvas_fbo, self._depth_fbo, self._canvas, self._depth, self._reference]
         for fbo in self._plain_fbos.values():
@@ -722,6 +759,7 @@ class GLRenderer:
         self._plain_fbos = {}
         if self._own_ctx:
             self.ctx.release()
+        self.ctx = None
 
     def __enter__(self) -> GLRenderer:
         return self

@@ -237,3 +237,30 @@ def test_shaders_and_bad_meshes(renderer):
         renderer.render(dst[:-1])
     with pytest.raises(ValueError, match="NaN"):
         renderer.render(dst * np.nan)
+
+
+def test_two_renderers_in_one_thread_each_use_their_own_context():
+    """GUI panels each own a standalone context in the GUI thread: creating, using and
+    releasing one must not make another read back stale or wrong pixels."""
+    from studio.core.render_cpu import render_composited
+    from studio.render.gl import GLRenderer, GLUnavailable
+
+    try:
+        a = GLRenderer(W, H)
+    except GLUnavailable as e:
+        pytest.skip(f"no EGL OpenGL context: {e}")
+    tex, mask, tex_pts, tri, dst, frame = _scene(3)
+    a.set_mesh(tex_pts, tri)
+    a.set_texture(tex, mask)
+    b = GLRenderer(W, H)  # creating b makes b current
+    b.set_mesh(tex_pts, tri)
+    b.set_texture(np.ascontiguousarray(tex[::-1]), np.ascontiguousarray(mask[::-1]))
+    ref_a = render_composited(tex, tex_pts, tri, dst, frame, 4.0, tex_mask=mask)
+    got_a = a.render_composited(dst, frame, 4.0)  # a must draw in its own context
+    assert np.abs(got_a.astype(int) - ref_a).max() <= 2
+    got_b = b.render_composited(dst, frame, 4.0)
+    assert np.abs(got_b.astype(int) - got_a).max() > 10  # b really drew its own texture
+    b.release()
+    again = a.render_composited(dst, frame, 4.0)  # after b's release
+    np.testing.assert_array_equal(again, got_a)
+    a.release()
