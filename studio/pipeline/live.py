@@ -1076,6 +1076,18 @@ def open_source(source: Any, pace: bool = True) -> tuple[FrameSource, bool]:
 # ============================================================================ the session
 
 
+def _load_detector(method: Any) -> None:
+    """Load the face detector now (dlib's takes a quarter of a second on first use) rather
+    than at the first lost frame, mid-session."""
+    if isinstance(method, str) and method != "model":
+        try:
+            from studio.core.detect import detect_faces
+
+            detect_faces(np.zeros((32, 32), np.uint8), method=method)  # type: ignore[arg-type]
+        except Exception:  # noqa: BLE001 - tracking will meet the same problem and say so
+            pass
+
+
 def _load(model: AAM | str | Path) -> AAM:
     if isinstance(model, AAM):
         return model
@@ -1243,6 +1255,7 @@ class LiveSession:
         for key in self._identity_keys():
             self._identity(key)
 
+        _load_detector(getattr(self.tracker, "detector", None))
         self.source, self._own_source = open_source(source, pace)
         self._clock = clock
         self._fps = float(getattr(self.source, "fps", None) or 25.0)
@@ -1451,7 +1464,8 @@ class LiveSession:
     def warm_up(self, size: tuple[int, int]) -> None:
         """Make the renderers for frames of ``size`` (width, height) and draw each face
         once (GL context, shaders, textures), on the calling thread, which must be the one
-        that runs the frames. Nothing is sent to the sinks."""
+        that runs the frames. Nothing is sent to the sinks. (The face detector is loaded
+        when the session is made.)"""
         if self._size != tuple(size):
             self._release_renderers()
             self._size = (int(size[0]), int(size[1]))
@@ -1464,16 +1478,6 @@ class LiveSession:
                 self._draw(key, sf.values, zeros_p, zeros_a, pose)
             except Exception as e:  # noqa: BLE001 - the frames will report it again
                 self._note_once(f"warm-up of the renderer failed ({type(e).__name__}: {e})")
-        # the face detector loads on first use (dlib's takes a quarter of a second): load it
-        # now rather than at the first lost frame
-        method = getattr(self.tracker, "detector", None)
-        if isinstance(method, str) and method != "model":
-            try:
-                from studio.core.detect import detect_faces
-
-                detect_faces(np.zeros((32, 32), np.uint8), method=method)  # type: ignore[arg-type]
-            except Exception:  # noqa: BLE001 - tracking will meet the same problem and say so
-                pass
 
     def step(self, timeout: float | None = None) -> MonitorFrame | None:
         """Process one frame: wait for the newest, track, manipulate, render, hand off.
