@@ -261,7 +261,8 @@ def real_video(video: Path, workdir: Path, repeats: int) -> None:
     print(f"  model build from 20 dlib-labelled frames   {build_s:6.2f} s   ({model.summary()})")
     print(
         f"  tracking, end to end (decode + fit)         {n / best.meta['seconds']:6.0f} frames/s"
-        f"   (fit alone {np.mean(best.fit_ms):.2f} ms/frame; best of {repeats})"
+        f"   (fit alone: median {np.median(best.fit_ms):.2f} ms/frame, mean "
+        f"{np.mean(best.fit_ms):.2f} with the detector's start-up; best of {repeats})"
     )
     print(
         f"  frames tracked                              {int(best.success.sum())} of {n}"
@@ -333,8 +334,9 @@ def main() -> None:
         f"{runs})"
     )
     print(
-        f"    fit alone                           {np.mean(best.fit_ms):6.3f} ms/frame "
-        f"({1e3 / np.mean(best.fit_ms):.0f} frames/s), schedule 3 coarse + 5 fine iterations"
+        f"    fit alone                           {np.median(best.fit_ms):6.3f} ms/frame median "
+        f"({1e3 / np.median(best.fit_ms):.0f} frames/s), mean {np.mean(best.fit_ms):.3f} ms "
+        f"(with {best.meta['n_reinitialised']} detector restarts); 3 coarse + 5 fine iterations"
     )
     print(
         f"    accuracy                            mean {np.nanmean(err):.3f} px, p95 "

@@ -46,6 +46,8 @@ __all__ = [
     "available_methods",
     "detect_faces",
     "initial_shape_from_box",
+    "resolve_method",
+    "warm_up",
 ]
 
 Method = Literal["auto", "haar", "dlib", "model"]
@@ -61,6 +63,16 @@ BOX_CALIBRATION: dict[str, tuple[float, float, float]] = {
 DEFAULT_SIZE = 0.8
 
 _MAX_SIDE = 640  # generic detectors run on images shrunk to at most this many pixels
+
+
+def warm_up(method: str = "auto") -> None:
+    """Load the detector now (dlib's takes about half a second to construct), e.g. when a
+    live session starts, instead of on the first frame that needs it."""
+    method = resolve_method(method)
+    if method == "dlib":
+        _dlib_detector()
+    elif method == "haar":
+        _haar()
 
 
 def available_methods() -> tuple[str, ...]:

@@ -27,10 +27,11 @@ A fit is rejected (the reasons are recorded per frame) when
   more than a quarter of the points outside the image.
 
 Residuals between ``recovery_factor`` (1.6) and ``lost_factor`` times the median trigger a
-retry with a full schedule from the last fit and, when that does not help, from the detector
-(at most every ``redetect_every`` frames: it costs far more than a fit); the best plausible
-fit is kept. This is what catches a fit that slid into a wrong local minimum (measured: 3
-times the median on a talking-head video, where the detector's restart recovered it).
+retry with a full schedule from the last fit and, when the best is still above
+``redetect_factor`` (2.5) times the median, from the detector (at most every
+``redetect_every`` frames: it costs far more than a fit); the best plausible fit is kept.
+This is what catches a fit that slid into a wrong local minimum (measured: 3 times the
+median on a talking-head video, where the detector's restart recovered it).
 
 Files: :func:`write_track_csv` writes an OpenFace-style CSV, one row per frame (``frame,
 timestamp, success, residual, x_0..x_{n-1}, y_0..y_{n-1}, pose_scale, pose_rotation_deg,
@@ -137,8 +138,8 @@ class Tracker:
         the model's own appearance when they find nothing), "haar", "dlib" or "model"
     n_iterations : iterations per fit level (coarse to fine) from the previous frame's fit
     init_iterations : iterations per level from a detection (or ``init_points``)
-    max_relative_residual, recovery_factor, lost_factor, expected_factor : see the module
-        docstring
+    max_relative_residual, recovery_factor, redetect_factor, lost_factor, expected_factor :
+        see the module docstring
     redetect_every : while lost, the detector runs on every frame at first and then at
         least every this many frames (it is the expensive part of a face-less stretch)
     min_face : smallest face width (pixels) the detector looks for; dlib's detector has to
@@ -157,6 +158,7 @@ class Tracker:
         init_iterations: Sequence[int] | int = 30,
         max_relative_residual: float = 0.45,
         recovery_factor: float = 1.6,
+        redetect_factor: float = 2.5,
         lost_factor: float = 4.0,
         expected_factor: float = 4.0,
         redetect_every: int = 5,
@@ -169,6 +171,7 @@ class Tracker:
         self.init_iterations = self.fitter._iterations(init_iterations)
         self.max_relative_residual = float(max_relative_residual)
         self.recovery_factor = float(recovery_factor)
+        self.redetect_factor = float(redetect_factor)
         self.lost_factor = float(lost_factor)
         self.redetect_every = max(1, int(redetect_every))
         self.min_face = float(min_face)
@@ -233,9 +236,9 @@ class Tracker:
                 kept = None if why else r
                 cand, reason2 = self._try([self._prev], grey, self.init_iterations, 0, typical)
                 cand = _better(kept, cand)
-                still_bad = cand is None or cand.residual > self.recovery_factor * typical
+                bad = cand is None or cand.residual > self.redetect_factor * typical
                 due = self._frame - self._last_detect >= self.redetect_every
-                if still_bad and (why or due):
+                if bad and (why or due):
                     self._last_detect = self._frame
                     det, reason3 = self._try_detection(grey, typical, near=self._prev)
                     new = _better(cand, det)
