@@ -278,13 +278,17 @@ class WarpComposer:
         self._offset = 8.0 * self._rows
         padded = np.where(np.isfinite(starts), starts, 7.0)  # 2 pi < 7 < 8
         self._starts_flat = (padded + self._offset[:, None]).reshape(-1)
-        self._slot_flat = slot_of.reshape(-1)
-        self._D = D
+        # per (vertex, sector) entry: the sector's ring slot as a flat (vertex, slot) index
+        self._entry_flat = (self._rows[:, None] * D + slot_of).reshape(-1)
         self._G_ring = self.G[self.ring_tri]  # (n, D, 3, 2)
+        self._Gx_flat = np.ascontiguousarray(self._G_ring[..., 0].reshape(n * D, 3))
+        self._Gy_flat = np.ascontiguousarray(self._G_ring[..., 1].reshape(n * D, 3))
         onehot = np.zeros((n, D, 3))
         onehot[self._rows[:, None], np.arange(D)[None], self.ring_corner] = 1.0
         self._onehot = onehot
         self._ring_vertices = self.triangles[self.ring_tri]  # (n, D, 3)
+        self._onehot_flat = onehot.reshape(n * D, 3)
+        self._ringv_flat = self._ring_vertices.reshape(n * D, 3)
 
     def jacobians(self, points: np.ndarray) -> np.ndarray:
         """(n_points, 2, 2) the averaged linear part of the warp at each vertex."""
@@ -307,10 +311,10 @@ class WarpComposer:
         ang -= self._origin
         ang %= 2 * np.pi
         ang += self._offset
-        slot = self._slot_flat[np.searchsorted(self._starts_flat, ang, "right") - 1]
-        G = self._G_ring[self._rows, slot]  # (n, 3, 2)
-        b = self._onehot[self._rows, slot] - np.einsum("nkj,nj->nk", G, delta)
-        corners = points[self._ring_vertices[self._rows, slot]]  # (n, 3, 2)
+        e = self._entry_flat[np.searchsorted(self._starts_flat, ang, "right") - 1]
+        b = self._onehot_flat[e] - self._Gx_flat[e] * delta[:, :1]
+        b -= self._Gy_flat[e] * delta[:, 1:]
+        corners = points[self._ringv_flat[e]]  # (n, 3, 2)
         out = np.einsum("nk,nkd->nd", b, corners)
         if self._any_lonely:
             J = self.jacobians(points)[self._lonely]
@@ -503,8 +507,10 @@ class ProjectOutLevel:
         Equivalent to ``base.warp(image, points_from_params(p, q))`` (bilinear, border 0),
         with the per-pixel positions from one precomputed product instead of a gather.
         """
-        w = self._weights(p, q).astype(_F32)
-        np.dot(w, self._M_pixels, out=self._maps.reshape(-1))
+        return self._warp_w(image, self._weights(p, q))
+
+    def _warp_w(self, image: np.ndarray, w: np.ndarray) -> np.ndarray:
+        np.dot(w.astype(_F32), self._M_pixels, out=self._maps.reshape(-1))
         cv2.remap(
             image,
             self._mx,
@@ -536,12 +542,13 @@ class ProjectOutLevel:
         """
         n = self.n_points
         p, q = self._state(np.asarray(points, dtype=np.float64).reshape(-1))
-        v = self._weights(p, q) @ self._M_points
+        w = self._weights(p, q)
+        v = w @ self._M_points
         err = self._err
         it, upd, converged = 0, np.inf, False
         while it < n_iterations:
             it += 1
-            np.subtract(self.warp(image, p, q), self.A0, out=err)
+            np.subtract(self._warp_w(image, w), self.A0, out=err)
             R = self.R_pose if it <= pose_iterations else self.R
             dp = (R @ err).astype(np.float64)
             if self.update == "parameters":
@@ -550,7 +557,8 @@ class ProjectOutLevel:
                 delta = (dp @ self._basis_flat).reshape(n, 2)
                 composed = self.composer.compose_inverse(v.reshape(n, 2), delta).reshape(-1)
                 p, q = self._state(composed)
-            new = self._weights(p, q) @ self._M_points
+            w = self._weights(p, q)
+            new = w @ self._M_points
             d = new - v
             upd = float(np.sqrt((d @ d) / n))
             v = new

@@ -138,6 +138,9 @@ class Tracker:
         the model's own appearance when they find nothing), "haar", "dlib" or "model"
     n_iterations : iterations per fit level (coarse to fine) from the previous frame's fit
     init_iterations : iterations per level from a detection (or ``init_points``)
+    tol : frame-to-frame fits stop a level when its update is below this many of its
+        pixels (0.05: a tenth of an image pixel at the usual sizes; fits from a detection
+        use the fitter's finer default)
     max_relative_residual, recovery_factor, redetect_factor, lost_factor, expected_factor :
         see the module docstring
     redetect_every : while lost, the detector runs on every frame at first and then at
@@ -156,6 +159,7 @@ class Tracker:
         *,
         n_iterations: Sequence[int] | int = (3, 5),
         init_iterations: Sequence[int] | int = 30,
+        tol: float = 0.05,
         max_relative_residual: float = 0.45,
         recovery_factor: float = 1.6,
         redetect_factor: float = 2.5,
@@ -167,7 +171,7 @@ class Tracker:
     ):
         self.model = model
         self.detector = detector if detector == "auto" else resolve_method(detector)
-        self.fitter = ProjectOutFitter(model, n_iterations=n_iterations, pose_iterations=0)
+        self.fitter = ProjectOutFitter(model, n_iterations=n_iterations, pose_iterations=0, tol=tol)
         self.init_iterations = self.fitter._iterations(init_iterations)
         self.max_relative_residual = float(max_relative_residual)
         self.recovery_factor = float(recovery_factor)
@@ -334,7 +338,9 @@ class Tracker:
         the first reason."""
         best, first = None, ""
         for s in starts:
-            r = self.fitter.fit(grey, s, n_iterations=iterations, pose_iterations=pose_iterations)
+            r = self.fitter.fit(
+                grey, s, n_iterations=iterations, pose_iterations=pose_iterations, tol=0.01
+            )
             why = self._reject(r, grey.shape, prev, typical)
             if why:
                 first = first or why
