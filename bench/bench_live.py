@@ -297,6 +297,8 @@ def screenshots(path: Path, model, init, gain: float, out_dir: Path, after_frame
             f"screenshots at frame {session.frames}: " + ", ".join(str(v) for v in shots.values())
         )
         wins.close()
+        print("the same session, with both windows open (Xvfb):")
+        table([("webcam GL + windows", session.summary())])
         app.quit()
 
     QTimer.singleShot(500, grab)
