@@ -442,6 +442,7 @@ def test_pacing_and_drop_counting_with_a_paced_video(synthetic_model, clip, clip
     takes the newest frame, every skipped frame is counted, and frames never arrive early."""
     frames, pts = clip
     log = tmp_path / "paced.csv"
+    opened = time.perf_counter()  # the source opens inside, and paces from its first read
     s = _session(synthetic_model, frames, pts, source=clip_file, log_path=log)
     assert s.source.is_file and s.source.fps == 50
     s.monitor_sinks.append(lambda m: time.sleep(0.05))  # 2.5 frame periods per frame
@@ -455,9 +456,9 @@ def test_pacing_and_drop_counting_with_a_paced_video(synthetic_model, clip, clip
     assert summary.dropped > 0
     for k, r in enumerate(rows):  # dropped_so_far counts the gaps before each frame
         assert int(r["dropped_so_far"]) >= idx[k] - k
-    cap = [float(r["capture_ts"]) for r in rows]
-    for k in range(1, len(rows)):  # paced: frame i is released no earlier than i / fps
-        assert cap[k] - cap[0] >= (idx[k] - idx[0]) / 50.0 - 2e-3
+    # paced: frame i is released no earlier than i / fps after the source opened
+    for r in rows:
+        assert float(r["capture_ts"]) >= opened + int(r["frame"]) / 50.0
 
 
 def test_file_source_runs_to_the_end(synthetic_model, clip, clip_file):
