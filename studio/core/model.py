@@ -150,10 +150,10 @@ def level_image(
     f = level_face_size / max(face_size_in_image, 1e-6)
     if f >= 0.75:
         return image, 1.0
-    h, w = image.shape[:2]
-    nw, nh = max(1, int(round(w * f))), max(1, int(round(h * f)))
-    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    return small, nw / w
+    # fx = fy = f: OpenCV then maps both axes by exactly f (a dsize of rounded sizes would
+    # give x and y slightly different factors on non-square images)
+    small = cv2.resize(image, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+    return small, f
 
 
 def scale_points(points: np.ndarray, f: float) -> np.ndarray:
