@@ -23,6 +23,7 @@ import numpy as np
 
 from studio.core.builder import build_aam
 from studio.core.synthetic import SyntheticFace, make_training_set
+from studio.core.threads import limit_blas_threads
 from studio.io.model_file import save_model
 from studio.io.synthvideo import synth_frame, write_test_audio
 from studio.io.video import VideoReader, VideoWriter
@@ -59,7 +60,7 @@ def stage_times(src: Path, model_path: Path, track_path: Path, preset: str, rend
     model = load_model(model_path)
     track = np.load(track_path)
     out = {}
-    with E.limit_blas_threads(1):
+    with limit_blas_threads(1):
         t = time.perf_counter()
         with VideoReader(src) as r:
             frames = [img for _, _, img in r.frames()]

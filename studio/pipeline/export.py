@@ -26,7 +26,6 @@ work), so on two cores the three stages overlap.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import contextlib
 import csv
 import dataclasses
 import itertools
@@ -53,6 +52,7 @@ from studio.core.manipulate import (
     reference_pose,
 )
 from studio.core.model import AAM
+from studio.core.threads import limit_blas_threads
 from studio.core.warp import sample_points
 from studio.errors import Cancelled, StudioError
 from studio.io.atomic import atomic_path, write_json_atomic
@@ -297,56 +297,6 @@ def machine_info() -> dict[str, Any]:
 
 
 # ============================================================================ per-frame numerics
-
-
-@contextlib.contextmanager
-def limit_blas_threads(n: int = 1) -> Iterator[None]:
-    """Run the block with OpenBLAS limited to ``n`` threads (restored afterwards).
-
-    The export's matrix-vector products are small; OpenBLAS's own threads only compete
-    with the decode and encode threads for the two cores (measured: they made the whole
-    export twice as slow on a loaded machine). A no-op when numpy's OpenBLAS cannot be found.
-    """
-    fns = _openblas_thread_functions()
-    if fns is None:
-        yield
-        return
-    get, set_ = fns
-    old = int(get())
-    set_(int(n))
-    try:
-        yield
-    finally:
-        set_(old)
-
-
-_BLAS_FNS: Any = False
-
-
-def _openblas_thread_functions() -> tuple[Callable[[], int], Callable[[int], None]] | None:
-    global _BLAS_FNS
-    if _BLAS_FNS is not False:
-        return _BLAS_FNS
-    _BLAS_FNS = None
-    try:
-        import ctypes
-
-        with open("/proc/self/maps", encoding="utf-8") as f:
-            libs = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and "/" in ln})
-        for lib in libs:
-            dll = ctypes.CDLL(lib)
-            for suffix in ("64_", ""):
-                for prefix in ("scipy_openblas", "openblas"):
-                    g = getattr(dll, f"{prefix}_get_num_threads{suffix}", None)
-                    st = getattr(dll, f"{prefix}_set_num_threads{suffix}", None)
-                    if g is not None and st is not None:
-                        g.restype = ctypes.c_int
-                        st.argtypes = [ctypes.c_int]
-                        _BLAS_FNS = (g, st)
-                        return _BLAS_FNS
-    except (OSError, AttributeError, ValueError):
-        _BLAS_FNS = None
-    return _BLAS_FNS
 
 
 class _Projector:
@@ -621,6 +571,7 @@ def export_video(
     -------
     ExportResult
     """
+    # the per-frame products are small: BLAS threads would only compete with decode/encode
     with limit_blas_threads(1):
         return _export_video(
             video,

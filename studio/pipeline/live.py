@@ -68,6 +68,7 @@ from studio.core.manipulate import (
     prepare,
 )
 from studio.core.model import AAM
+from studio.core.threads import acquire_blas_limit, release_blas_limit
 from studio.errors import StudioError, VideoError
 from studio.io.camera import CameraSource, CapturedFrame
 
@@ -958,87 +959,6 @@ class _Identity:
     renderer: _Renderer | None = None
 
 
-# ============================================================================ BLAS threads
-
-
-def _openblas_controls() -> list[tuple[Callable[[], int], Callable[[int], None]]]:
-    """(get, set) thread-count functions of every OpenBLAS library loaded (Linux)."""
-    import ctypes
-    import re
-
-    try:
-        maps = Path("/proc/self/maps").read_text()
-    except OSError:
-        return []
-    out = []
-    for path in sorted(set(re.findall(r"(/\S*openblas\S*\.so[\w.\-]*)", maps))):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in (
-            "scipy_openblas_{}_num_threads64_",
-            "openblas_{}_num_threads64_",
-            "scipy_openblas_{}_num_threads",
-            "openblas_{}_num_threads",
-        ):
-            get, put = (
-                getattr(lib, name.format("get"), None),
-                getattr(lib, name.format("set"), None),
-            )
-            if get is not None and put is not None:
-                out.append((get, put))
-                break
-    return out
-
-
-class _BlasLimit:
-    """Process-wide cap on BLAS threads while live sessions run (reference counted).
-
-    OpenBLAS worker threads busy-wait after each call; on a two-core machine they starve
-    the capture thread and the GL driver's threads, and the live loop's p95 latency goes
-    from about 20 ms to 80 ms. The per-frame products are small, so one thread loses
-    nothing. Uses threadpoolctl when it is installed, else OpenBLAS's own functions.
-    """
-
-    _lock = threading.Lock()
-    _users = 0
-    _restore: Callable[[], None] | None = None
-
-    @classmethod
-    def acquire(cls, n: int) -> None:
-        with cls._lock:
-            cls._users += 1
-            if cls._users > 1:
-                return
-            try:
-                from threadpoolctl import threadpool_limits
-
-                lim = threadpool_limits(n, user_api="blas")
-                cls._restore = lim.restore_original_limits
-                return
-            except ImportError:
-                pass
-            controls = _openblas_controls()
-            before = [(put, int(get())) for get, put in controls]
-            for put, _ in before:
-                put(int(n))
-            cls._restore = lambda: [put(k) for put, k in before]
-
-    @classmethod
-    def release(cls) -> None:
-        with cls._lock:
-            cls._users = max(0, cls._users - 1)
-            if cls._users == 0 and cls._restore is not None:
-                cls._restore()
-                cls._restore = None
-
-
-def blas_threads() -> list[int]:
-    """Thread counts of the loaded OpenBLAS libraries (for tests and benchmarks)."""
-    return [int(get()) for get, _ in _openblas_controls()]
-
-
 # ============================================================================ sources
 
 
@@ -1513,7 +1433,7 @@ class LiveSession:
 
     def _process(self, frame: CapturedFrame) -> MonitorFrame:
         if self._blas_threads is not None and not self._blas_held:
-            _BlasLimit.acquire(self._blas_threads)
+            acquire_blas_limit(self._blas_threads)
             self._blas_held = True
         rgb = frame.rgb
         h, w = rgb.shape[:2]
@@ -1765,7 +1685,7 @@ class LiveSession:
                     self._gl_ctx = None
                 if self._blas_held:
                     self._blas_held = False
-                    _BlasLimit.release()
+                    release_blas_limit()
 
     def __enter__(self) -> LiveSession:
         return self

@@ -639,7 +639,7 @@ def test_appearance_from_the_face_crop_equals_the_whole_frame(synthetic_model, c
 
 
 def test_blas_threads_are_capped_while_the_session_runs(synthetic_model, clip):
-    from studio.pipeline.live import blas_threads
+    from studio.core.threads import blas_threads
 
     before = blas_threads()
     if not before:

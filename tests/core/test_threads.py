@@ -1,0 +1,69 @@
+"""The process-wide BLAS thread cap (studio.core.threads)."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from studio.core import threads
+from studio.core.threads import (
+    acquire_blas_limit,
+    blas_threads,
+    limit_blas_threads,
+    release_blas_limit,
+)
+
+
+@pytest.fixture
+def openblas():
+    """The thread counts before the test; skips where no OpenBLAS is loaded."""
+    np.dot(np.ones((4, 4)), np.ones(4))  # numpy's BLAS is loaded by now
+    before = blas_threads()
+    if not before:
+        pytest.skip("no OpenBLAS library loaded")
+    yield before
+    assert blas_threads() == before
+    assert threads._users == 0
+
+
+def test_the_block_runs_capped_and_the_counts_come_back(openblas):
+    with limit_blas_threads(1):
+        assert blas_threads() == [1] * len(openblas)
+    assert blas_threads() == openblas
+
+
+def test_counts_come_back_after_an_error(openblas):
+    with pytest.raises(RuntimeError), limit_blas_threads(1):
+        raise RuntimeError("boom")
+    assert blas_threads() == openblas
+
+
+def test_nested_holders_keep_the_cap_until_the_last_leaves(openblas):
+    acquire_blas_limit(1)
+    with limit_blas_threads(2):  # a later holder's n is ignored while the cap is held
+        assert blas_threads() == [1] * len(openblas)
+    assert blas_threads() == [1] * len(openblas)  # the first holder still holds it
+    release_blas_limit()
+    assert blas_threads() == openblas
+
+
+def test_acquire_and_release_on_different_threads(openblas):
+    seen = []
+    t = threading.Thread(target=lambda: (acquire_blas_limit(1), seen.append(blas_threads())))
+    t.start()
+    t.join()
+    assert seen == [[1] * len(openblas)]
+    release_blas_limit()
+
+
+def test_a_release_without_a_holder_changes_nothing(openblas):
+    release_blas_limit()
+    assert threads._users == 0
+    with limit_blas_threads(1):
+        assert blas_threads() == [1] * len(openblas)
+
+
+def test_a_cap_below_one_is_refused():
+    with pytest.raises(ValueError, match=">= 1"):
+        acquire_blas_limit(0)
+    assert threads._users == 0
