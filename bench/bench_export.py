@@ -14,12 +14,12 @@ Usage: ``.venv/bin/python bench/bench_export.py [--frames 250] [--size 512]
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from _machine import load_average, print_machine
 
 from studio.core.builder import build_aam
 from studio.core.synthetic import SyntheticFace, make_training_set
@@ -110,9 +110,9 @@ def main() -> None:
     ap.add_argument("--renderers", default="gl,cpu")
     args = ap.parse_args()
     renderers = [r.strip() for r in args.renderers.split(",") if r.strip()]
-    info = E.machine_info()
-    print("machine:", json.dumps(info))
-    print(f"x264 CPU flags: {E.x264_asm_flags()}; load average at start: {_load()}")
+    import av
+
+    print_machine(("pyav", av.__version__), ("x264 CPU flags", E.x264_asm_flags()))
     with tempfile.TemporaryDirectory() as td:
         d = Path(td)
         t = time.perf_counter()
@@ -134,16 +134,9 @@ def main() -> None:
                 f"{res.speed:4.2f}x real time ({res.n_frames / res.seconds:5.1f} fps)"
                 + (f"  notes: {res.notes}" if res.notes else "")
             )
-    print(f"load average at the end: {_load()} (other jobs on the 2 cores slow every figure)")
-
-
-def _load() -> str:
-    import os
-
-    try:
-        return " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        return "n/a"
+    print(
+        f"load average at the end: {load_average()} (other jobs on the 2 cores slow every figure)"
+    )
 
 
 if __name__ == "__main__":

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import tempfile
 import threading
@@ -42,55 +41,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import gl_renderer, print_machine
 
 ROOT = Path(__file__).resolve().parents[1]
 WEBCAM = ROOT.parent / "shared" / "data" / "video" / "webcam-c.mp4"
 CACHE = (
     Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "stimulus-studio" / "bench"
 )
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def gl_renderer() -> str:
-    try:
-        from studio.render.gl import create_context
-
-        ctx = create_context()
-        name = f"{ctx.info.get('GL_RENDERER', '?')} (GL {ctx.version_code})"
-        ctx.release()
-        return name
-    except Exception as e:  # noqa: BLE001
-        return f"unavailable ({e})"
-
-
-def print_machine() -> None:
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        usable = os.cpu_count()
-    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",) * 3
-    rows = [
-        ("platform", platform.platform()),
-        ("python", sys.version.split()[0]),
-        ("numpy", np.__version__),
-        ("cpu", cpu_model()),
-        ("cores (usable)", f"{os.cpu_count()} ({usable})"),
-        ("load average", " ".join(f"{v:.2f}" for v in load)),
-        ("GL_RENDERER", gl_renderer()),
-    ]
-    print("machine")
-    for k, v in rows:
-        print(f"  {k:15s} {v}")
-    print()
 
 
 # ---------------------------------------------------------------------------- material
@@ -319,7 +276,7 @@ def main() -> int:
     ap.add_argument("--skip-synthetic", action="store_true")
     args = ap.parse_args()
 
-    print_machine()
+    print_machine(("GL_RENDERER", gl_renderer()))
     if not args.skip_synthetic:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)

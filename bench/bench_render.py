@@ -21,51 +21,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
+from _machine import print_machine
 
 from studio.core import render_cpu as rc
 from studio.core.template import load_template
 
 FEATHER_PX = 6.0
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def machine_info(gl_info: dict) -> list[tuple[str, str]]:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",) * 3
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        usable = os.cpu_count()
-    import moderngl
-
-    return [
-        ("platform", platform.platform()),
-        ("python", sys.version.split()[0]),
-        ("cpu", cpu_model()),
-        ("cores (usable)", f"{os.cpu_count()} ({usable})"),
-        ("load average", " ".join(f"{x:.2f}" for x in load)),
-        ("GL_RENDERER", gl_info.get("GL_RENDERER", "?")),
-        ("GL_VERSION", gl_info.get("GL_VERSION", "?")),
-        (
-            "numpy / OpenCV / moderngl",
-            f"{np.__version__} / {cv2.__version__} / {moderngl.__version__}",
-        ),
-    ]
 
 
 def make_scene(size: tuple[int, int], n_frames: int, seed: int = 0):
@@ -165,8 +130,13 @@ def main(argv: list[str] | None = None) -> None:
     from studio.render.gl import GLRenderer, create_context
 
     ctx = create_context()
-    for k, v in machine_info(ctx.info):
-        print(f"{k:28s} {v}")
+    import moderngl
+
+    print_machine(
+        ("GL_RENDERER", ctx.info.get("GL_RENDERER", "?")),
+        ("GL_VERSION", ctx.info.get("GL_VERSION", "?")),
+        ("moderngl", moderngl.__version__),
+    )
     header = f"  {'':44s} {'median':>7s} {'p95':>7s} {'fps':>8s}"
 
     for w, h in sizes:

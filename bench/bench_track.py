@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -29,8 +27,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _machine import print_machine
 
-import studio
 from studio.core.builder import build_aam
 from studio.core.model import level_image, scale_points, to_grey
 from studio.core.pca import orthonormalise
@@ -42,30 +40,6 @@ from studio.pipeline.track import track_video
 ROOT = Path(__file__).resolve().parents[1]
 VIDEO_DIR = ROOT.parent / "shared" / "data" / "video"
 H, W, FPS = 288, 360, 25
-
-
-# ============================================================================ machine
-
-
-def machine_info() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
-        if names:
-            cpu = names[0]
-    except OSError:
-        pass
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    import av
-
-    return (
-        f"platform   {platform.platform()}\n"
-        f"cpu        {cpu}, {os.cpu_count()} cores (load average {load[0]:.1f} {load[1]:.1f} "
-        f"{load[2]:.1f})\n"
-        f"software   python {platform.python_version()}, numpy {np.__version__}, "
-        f"opencv {cv2.__version__}, pyav {av.__version__}, studio {studio.__version__}"
-    )
 
 
 # ============================================================================ synthetic video
@@ -295,7 +269,9 @@ def main() -> None:
     args = ap.parse_args()
     workdir = args.workdir or Path(tempfile.gettempdir()) / "studio-bench-track"
     workdir.mkdir(parents=True, exist_ok=True)
-    print(machine_info())
+    import av
+
+    print_machine(("pyav", av.__version__))
 
     n = args.frames
     video, truth, face = synthetic_video(workdir, n)

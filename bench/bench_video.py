@@ -11,9 +11,6 @@ thumbnails, and OpenCV's decoding of the same file, with the machine it ran on.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,32 +18,10 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
+from _machine import print_machine
 
 from studio.io.synthvideo import write_test_video
 from studio.io.video import VideoReader
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def machine_info() -> list[tuple[str, str]]:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",) * 3
-    return [
-        ("platform", platform.platform()),
-        ("python", sys.version.split()[0]),
-        ("cpu", cpu_model()),
-        ("cpu count", str(os.cpu_count())),
-        ("load average", " ".join(f"{x:.2f}" for x in load)),
-        ("PyAV / FFmpeg libavcodec", f"{av.__version__} / {av.library_versions['libavcodec']}"),
-        ("OpenCV (threads)", f"{cv2.__version__} ({cv2.getNumThreads()})"),
-    ]
 
 
 def best_fps(fn, n_expected: int, repeats: int) -> float:
@@ -155,9 +130,10 @@ def main() -> None:
         reader.close()
 
     print(f"Video decoding: {n} frames, 360x288, 25 fps H.264 (crf 18, veryfast, gop 250)")
-    for key, value in machine_info():
-        print(f"  {key:<26} {value}")
-    print()
+    print_machine(
+        ("PyAV / FFmpeg libavcodec", f"{av.__version__} / {av.library_versions['libavcodec']}"),
+        ("OpenCV threads", str(cv2.getNumThreads())),
+    )
     print(f"  {'decoder':<36} {'frames/s':>9}")
     for name, fps in rows:
         print(f"  {name:<36} {fps:9.0f}")
