@@ -109,3 +109,20 @@ def stub_demo(monkeypatch, stub_demo_dir):
     monkeypatch.setattr(demo, "make_demo", make_stub_demo, raising=False)
     monkeypatch.setattr(demo, "default_demo_dir", lambda: stub_demo_dir)
     return stub_demo_dir
+
+
+@pytest.fixture(scope="session")
+def preview_data(tmp_path_factory):
+    """The tracking/parameters/export panel tests' clip, models A and B (made once; see
+    tests/qt/preview_data.py). Tests read it and never change it."""
+    from tests.qt.preview_data import make_preview_data
+
+    return make_preview_data(tmp_path_factory.mktemp("preview"))
+
+
+@pytest.fixture
+def panel_ctx(qtbot, preview_data):
+    """A StudioContext over a document holding ``preview_data``'s clip, models and track."""
+    from tests.qt.preview_data import studio_context
+
+    yield from studio_context(preview_data)

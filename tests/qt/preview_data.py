@@ -118,7 +118,7 @@ def setup_document(doc, data: PreviewData, track=True, lost: int | None = LOST_F
 
 
 # ---------------------------------------------------------------------------- fixtures
-# Each panel test module declares its fixtures over these two (a module-scoped
+# tests/qt/conftest.py declares the fixtures over these two (a session-scoped
 # ``preview_data`` and a per-test ``panel_ctx``).
 
 

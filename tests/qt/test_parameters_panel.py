@@ -10,17 +10,6 @@ from PySide6.QtCore import Qt
 from studio.document import Ramp, Smoothing
 from studio.qt.panels.parameters import ParametersPanel, manipulation_summary
 from studio.qt.panels.tracking import TrackingPanel
-from tests.qt.preview_data import make_preview_data, studio_context
-
-
-@pytest.fixture(scope="module")
-def preview_data(tmp_path_factory):
-    return make_preview_data(tmp_path_factory.mktemp("preview"))
-
-
-@pytest.fixture
-def panel_ctx(qtbot, preview_data):
-    yield from studio_context(preview_data)
 
 
 @pytest.fixture

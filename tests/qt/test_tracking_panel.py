@@ -11,17 +11,7 @@ from PySide6.QtCore import QPoint, Qt
 
 from studio.io.video import VideoReader
 from studio.qt.panels.tracking import TrackingPanel, face_box
-from tests.qt.preview_data import LOST_FRAME, N_FRAMES, make_preview_data, studio_context
-
-
-@pytest.fixture(scope="module")
-def preview_data(tmp_path_factory):
-    return make_preview_data(tmp_path_factory.mktemp("preview"))
-
-
-@pytest.fixture
-def panel_ctx(qtbot, preview_data):
-    yield from studio_context(preview_data)
+from tests.qt.preview_data import LOST_FRAME, N_FRAMES
 
 
 @pytest.fixture
