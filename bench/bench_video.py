@@ -62,37 +62,23 @@ def main() -> None:
                 s.thread_type = "AUTO"
                 return sum(1 for _ in c.decode(s))
 
-        def cv2_bgr():
-            cap = cv2.VideoCapture(str(path))
-            k = 0
-            while cap.read()[0]:
-                k += 1
-            cap.release()
-            return k
+        def cv2_read(code=None):
+            """Frames OpenCV decodes, each converted with ``cv2.cvtColor(code)`` if given."""
 
-        def cv2_rgb():
-            cap = cv2.VideoCapture(str(path))
-            k = 0
-            while True:
-                ok, bgr = cap.read()
-                if not ok:
-                    break
-                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                k += 1
-            cap.release()
-            return k
+            def run():
+                cap = cv2.VideoCapture(str(path))
+                k = 0
+                while True:
+                    ok, bgr = cap.read()
+                    if not ok:
+                        break
+                    if code is not None:
+                        cv2.cvtColor(bgr, code)
+                    k += 1
+                cap.release()
+                return k
 
-        def cv2_grey():
-            cap = cv2.VideoCapture(str(path))
-            k = 0
-            while True:
-                ok, bgr = cap.read()
-                if not ok:
-                    break
-                cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-                k += 1
-            cap.release()
-            return k
+            return run
 
         rng = np.random.default_rng(0)
         targets = rng.integers(0, n, 20)
@@ -115,9 +101,15 @@ def main() -> None:
             ("studio VideoReader.frames()  RGB", best_fps(studio_rgb, n, args.repeats)),
             ("studio VideoReader.frames()  grey", best_fps(studio_grey, n, args.repeats)),
             ("PyAV decode only (no conversion)", best_fps(pyav_decode_only, n, args.repeats)),
-            ("cv2.VideoCapture.read()      BGR", best_fps(cv2_bgr, n, args.repeats)),
-            ("cv2.VideoCapture + cvtColor  RGB", best_fps(cv2_rgb, n, args.repeats)),
-            ("cv2.VideoCapture + cvtColor  grey", best_fps(cv2_grey, n, args.repeats)),
+            ("cv2.VideoCapture.read()      BGR", best_fps(cv2_read(), n, args.repeats)),
+            (
+                "cv2.VideoCapture + cvtColor  RGB",
+                best_fps(cv2_read(cv2.COLOR_BGR2RGB), n, args.repeats),
+            ),
+            (
+                "cv2.VideoCapture + cvtColor  grey",
+                best_fps(cv2_read(cv2.COLOR_BGR2GRAY), n, args.repeats),
+            ),
             ("studio read() random index", best_fps(random_reads, 20, args.repeats)),
             ("studio read() stepping forward", best_fps(strip_steps, 100, args.repeats)),
         ]
