@@ -815,31 +815,54 @@ class Smoothing:
     beta: float = 0.0
     d_cutoff: float = 1.0
 
+    def __post_init__(self) -> None:
+        for n in ("min_cutoff", "beta", "d_cutoff"):
+            object.__setattr__(self, n, _finite(getattr(self, n), f"smoothing {n}"))
+        if self.min_cutoff <= 0 or self.d_cutoff <= 0 or self.beta < 0:
+            raise ValueError("smoothing needs min_cutoff > 0, d_cutoff > 0 and beta >= 0")
+
 
 @dataclass(frozen=True)
 class Ramp:
-    """A smooth (raised-cosine) change of the gain from ``from_gain`` to ``to_gain`` over
-    ``duration_s`` seconds, starting at ``start_s``; constant before and after."""
+    """A smooth (raised-cosine, :func:`ease`) change of the gain from ``from_gain`` to
+    ``to_gain`` over ``duration_s`` seconds (>= 0), starting at ``start_s`` seconds of the
+    clip; constant before and after."""
 
     from_gain: float
     to_gain: float
     duration_s: float
     start_s: float = 0.0
 
+    def __post_init__(self) -> None:
+        for n in ("from_gain", "to_gain", "duration_s", "start_s"):
+            object.__setattr__(self, n, _finite(getattr(self, n), f"ramp {n}"))
+        if self.duration_s < 0:
+            raise ValueError(f"ramp duration_s must be >= 0, got {self.duration_s}")
+
     def value(self, t: float) -> float:
         return ramp_value(self, t)
 
 
+def ease(u: float) -> float:
+    """The transition curve of ramps and live gain changes: 0 at ``u <= 0``, 1 at
+    ``u >= 1``, ``(1 - cos(pi u)) / 2`` between (zero slope at both ends, so a gain change
+    starts and ends smoothly)."""
+    if u <= 0.0:
+        return 0.0
+    if u >= 1.0:
+        return 1.0
+    return 0.5 - 0.5 * math.cos(math.pi * u)
+
+
 def ramp_value(ramp: Ramp, t: float) -> float:
     """The ramp's gain at time ``t`` seconds: exactly ``from_gain`` up to ``start_s`` and
-    exactly ``to_gain`` from ``start_s + duration_s`` on, a raised cosine between."""
+    exactly ``to_gain`` from ``start_s + duration_s`` on, :func:`ease` between."""
     t = float(t)
     if t <= ramp.start_s:
         return float(ramp.from_gain)
     if ramp.duration_s <= 0 or t >= ramp.start_s + ramp.duration_s:
         return float(ramp.to_gain)
-    u = (t - ramp.start_s) / ramp.duration_s
-    w = 0.5 * (1.0 - math.cos(math.pi * u))
+    w = ease((t - ramp.start_s) / ramp.duration_s)
     return float(ramp.from_gain + (ramp.to_gain - ramp.from_gain) * w)
 
 
@@ -864,6 +887,30 @@ def _ro(a: Any) -> np.ndarray:
     return arr
 
 
+def _finite(value: Any, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v}")
+    return v
+
+
+def _mode_array(value: Any, name: str) -> np.ndarray:
+    """(k,) read-only float64, without trailing neutral entries (1 for gains, 0 for
+    offsets: modes beyond the list take those), so equal settings have equal arrays."""
+    arr = np.array([] if value is None else value, dtype=np.float64)
+    if arr.ndim > 1:
+        raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
+    arr = arr.reshape(-1)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    neutral = 1.0 if name.endswith("_gains") else 0.0
+    keep = np.flatnonzero(arr != neutral)
+    return _ro(arr[: keep[-1] + 1 if len(keep) else 0])
+
+
 @dataclass(frozen=True, eq=False)
 class Manipulation:
     """The numeric manipulation settings (field names as in ``studio.document``'s).
@@ -875,9 +922,11 @@ class Manipulation:
     pose_gain : float
         Gain on head movement about the reference pose (:func:`apply_pose_gain`).
     shape_mode_gains, appearance_mode_gains : (k,) float64
-        Per-mode gains multiplying the global gain (missing modes 1).
+        Per-mode gains multiplying the global gain (missing modes 1; kept without trailing
+        1s).
     shape_mode_offsets, appearance_mode_offsets : (k,) float64
-        Per-mode offsets in sd added after the gains (missing modes 0).
+        Per-mode offsets in sd added after the gains (missing modes 0; kept without
+        trailing 0s).
     limit_sd : float
         Each mode is clamped to +-limit_sd (before and after the gains).
     joint_limit : bool or float
@@ -921,24 +970,20 @@ class Manipulation:
     def __post_init__(self) -> None:
         s = object.__setattr__
         for n in ("shape_gain", "appearance_gain", "pose_gain", "limit_sd"):
-            v = float(getattr(self, n))
-            if not math.isfinite(v):
-                raise ValueError(f"{n} must be finite, got {v}")
-            s(self, n, v)
+            s(self, n, _finite(getattr(self, n), n))
         if self.limit_sd <= 0:
             raise ValueError(f"limit_sd must be > 0, got {self.limit_sd}")
         for n in self.ARRAY_FIELDS:
-            a = _ro(getattr(self, n))
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"{n} must be finite")
-            s(self, n, a)
+            s(self, n, _mode_array(getattr(self, n), n))
         j = self.joint_limit
-        if not isinstance(j, (bool, np.bool_)):
+        if isinstance(j, (bool, np.bool_)):
+            j = bool(j)
+        elif isinstance(j, (int, float, np.integer, np.floating)):
             j = float(j)
             if not (j > 0 and math.isfinite(j)):
                 raise ValueError(f"joint_limit must be True, False or a radius > 0, got {j}")
         else:
-            j = bool(j)
+            raise ValueError(f"joint_limit must be True, False or a radius > 0, got {j!r}")
         s(self, "joint_limit", j)
         if self.transfer_mode not in TRANSFER_MODES:
             raise ValueError(f"transfer_mode must be 'copy' or 'map', got {self.transfer_mode!r}")

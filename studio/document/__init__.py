@@ -1,6 +1,7 @@
 """The document layer: the one model-and-session object every view shares, its commands
 and undo stack, versioned atomic project files, autosave and crash recovery. No Qt."""
 
+from studio.core.manipulate import Ramp, Smoothing  # the document's settings use the core's
 from studio.document.autosave import (
     Autosaver,
     Recoverable,
@@ -15,8 +16,6 @@ from studio.document.document import (
     Document,
     Manipulation,
     ModelRef,
-    Ramp,
-    Smoothing,
     Track,
     register_model_loader,
 )

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from studio.core import manipulate as core_manipulate
 from studio.core.template import Template, load_template
 from studio.document import commands as cmds
 from studio.document.events import EventEmitter, values_equal
@@ -235,53 +236,15 @@ class Track:
     __hash__ = None  # type: ignore[assignment]
 
 
-@dataclass(frozen=True)
-class Smoothing:
-    """One-euro filter settings (Casiez et al. 2012) for the manipulated parameters."""
-
-    min_cutoff: float = 1.0
-    beta: float = 0.0
-    d_cutoff: float = 1.0
-
-    def __post_init__(self) -> None:
-        for n in ("min_cutoff", "beta", "d_cutoff"):
-            object.__setattr__(self, n, _finite_float(getattr(self, n), f"smoothing {n}"))
-        if self.min_cutoff <= 0 or self.d_cutoff <= 0 or self.beta < 0:
-            raise ValueError("smoothing needs min_cutoff > 0, d_cutoff > 0 and beta >= 0")
-
-
-@dataclass(frozen=True)
-class Ramp:
-    """Change the gain linearly from ``from_gain`` to ``to_gain`` over ``duration_s``."""
-
-    from_gain: float
-    to_gain: float
-    duration_s: float
-
-    def __post_init__(self) -> None:
-        for n in ("from_gain", "to_gain", "duration_s"):
-            object.__setattr__(self, n, _finite_float(getattr(self, n), f"ramp {n}"))
-        if self.duration_s < 0:
-            raise ValueError(f"ramp duration_s must be >= 0, got {self.duration_s}")
-
-
-def _as(cls: type, value: Any, name: str) -> Any:
-    if value is None or isinstance(value, cls):
-        return value
-    if isinstance(value, Mapping):
-        return cls(**value)
-    if isinstance(value, (tuple, list)):
-        return cls(*value)
-    raise ValueError(f"{name} must be a {cls.__name__}, a tuple, a dict or None; got {value!r}")
-
-
-TRANSFER_MODES = ("copy", "map")
 MODE_KINDS = ("shape", "appearance")
 
 
 @dataclass(frozen=True, eq=False)
-class Manipulation:
-    """How the tracked parameters are changed before rendering. Immutable; change it with
+class Manipulation(core_manipulate.Manipulation):
+    """How the tracked parameters are changed before rendering: the core's
+    :class:`studio.core.manipulate.Manipulation` (the same fields, values, validation and
+    ``to_dict`` / ``from_dict``, so the export and live mode read it as it is) plus the
+    editing helpers the document and its views use. Immutable; change it with
     :meth:`replace` (or ``doc.set_manipulation(...)``).
 
     Attributes
@@ -291,14 +254,15 @@ class Manipulation:
         the mean, 2 doubles every deviation from the mean.
     shape_mode_gains, appearance_mode_gains : (k,) float64
         Per-mode gains multiplying mode ``i`` on top of the global gain; modes beyond
-        ``k`` have gain 1 (so the default, empty, changes nothing).
+        ``k`` have gain 1 (so the default, empty, changes nothing). Kept without trailing 1s.
     shape_mode_offsets, appearance_mode_offsets : (k,) float64
         Per-mode offsets in standard deviations added to mode ``i`` (the sliders);
-        modes beyond ``k`` have offset 0.
+        modes beyond ``k`` have offset 0. Kept without trailing 0s.
     limit_sd : float
         Parameters are limited to +-limit_sd standard deviations (> 0).
-    joint_limit : bool
-        Limit the parameter vector's Mahalanobis length instead of each mode.
+    joint_limit : bool or float
+        Also limit the parameter vector's Mahalanobis length: True for the chi-square
+        radius matching ``limit_sd``, a number for that radius in sd.
     transfer_target : str or None
         Name of the model whose identity the expression is copied/mapped onto.
     transfer_mode : "copy" or "map"
@@ -308,78 +272,22 @@ class Manipulation:
     delay_frames : int
         Delay the manipulated parameters by this many frames (>= 0).
     ramp : Ramp or None
-        Ramp the global gain over time; None for a constant gain.
+        Multiplies the shape and appearance gains: a raised cosine from ``from_gain`` to
+        ``to_gain`` over ``duration_s`` seconds from ``start_s`` (default 0, the clip's
+        start); None for a constant gain.
     """
 
-    shape_gain: float = 1.0
-    appearance_gain: float = 1.0
-    pose_gain: float = 1.0
-    shape_mode_gains: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    shape_mode_offsets: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    appearance_mode_gains: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    appearance_mode_offsets: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    limit_sd: float = 3.0
-    joint_limit: bool = False
-    transfer_target: str | None = None
-    transfer_mode: str = "copy"
-    smoothing: Smoothing | None = None
-    delay_frames: int = 0
-    ramp: Ramp | None = None
-
-    ARRAY_FIELDS = (
-        "shape_mode_gains",
-        "shape_mode_offsets",
-        "appearance_mode_gains",
-        "appearance_mode_offsets",
-    )
-
-    def __post_init__(self) -> None:
-        s = object.__setattr__
-        for n in ("shape_gain", "appearance_gain", "pose_gain", "limit_sd"):
-            s(self, n, _finite_float(getattr(self, n), n))
-        if self.limit_sd <= 0:
-            raise ValueError(f"limit_sd must be > 0, got {self.limit_sd}")
-        for n in self.ARRAY_FIELDS:
-            arr = _readonly(getattr(self, n), np.float64, n, 1)
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"{n} must be finite")
-            neutral = 1.0 if n.endswith("_gains") else 0.0
-            keep = np.flatnonzero(arr != neutral)
-            arr = arr[: keep[-1] + 1 if len(keep) else 0]
-            arr.setflags(write=False)
-            s(self, n, arr)
-        if not isinstance(self.joint_limit, (bool, np.bool_)):
-            raise ValueError(f"joint_limit must be True or False, got {self.joint_limit!r}")
-        s(self, "joint_limit", bool(self.joint_limit))
-        if self.transfer_target is not None:
-            s(self, "transfer_target", str(self.transfer_target))
-        if self.transfer_mode not in TRANSFER_MODES:
-            raise ValueError(f"transfer_mode must be 'copy' or 'map', got {self.transfer_mode!r}")
-        s(self, "smoothing", _as(Smoothing, self.smoothing, "smoothing"))
-        s(self, "ramp", _as(Ramp, self.ramp, "ramp"))
-        d = self.delay_frames
-        if isinstance(d, bool) or int(d) != d or int(d) < 0:
-            raise ValueError(f"delay_frames must be an integer >= 0, got {d!r}")
-        s(self, "delay_frames", int(d))
-
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
-    def replace(self, **changes: Any) -> Manipulation:
-        """A copy with ``changes``; unknown names raise ``ValueError``."""
-        unknown = set(changes) - set(self.field_names())
-        if unknown:
-            raise ValueError(f"no manipulation setting {sorted(unknown)}")
-        return dataclasses.replace(self, **changes)
-
-    def changed_fields(self, other: Manipulation) -> list[str]:
+    def changed_fields(self, other: core_manipulate.Manipulation) -> list[str]:
+        """The names of the fields whose values differ from ``other``'s, in field order."""
         return [
-            n for n in self.field_names() if not values_equal(getattr(self, n), getattr(other, n))
+            n
+            for n in self.field_names()
+            if not values_equal(a := getattr(self, n), b := getattr(other, n))
+            or type(a) is not type(b)  # joint_limit True is not a radius of 1.0
         ]
 
     def __eq__(self, other: object) -> bool:
-        if not isinstance(other, Manipulation):
+        if not isinstance(other, core_manipulate.Manipulation):
             return NotImplemented
         return not self.changed_fields(other)
 
@@ -408,27 +316,6 @@ class Manipulation:
         arr = _fit(cur, max(len(cur), mode + 1), 1.0 if which == "gains" else 0.0)
         arr[mode] = _finite_float(value, name)
         return self.replace(**{name: arr})
-
-    # ------------------------------------------------------------------ JSON
-    def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {}
-        for n in self.field_names():
-            v = getattr(self, n)
-            if isinstance(v, np.ndarray):
-                v = v.tolist()
-            elif isinstance(v, (Smoothing, Ramp)):
-                v = dataclasses.asdict(v)
-            d[n] = v
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> Manipulation:
-        """Inverse of :meth:`to_dict`; missing keys take their defaults, unknown keys are
-        an error (``ValueError``)."""
-        unknown = set(d) - set(cls.field_names())
-        if unknown:
-            raise ValueError(f"unknown manipulation settings {sorted(unknown)}")
-        return cls(**dict(d))
 
 
 def _kind(kind: str) -> str:

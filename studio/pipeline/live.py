@@ -64,6 +64,7 @@ from studio.core.manipulate import (
     Manipulation,
     ManipulationState,
     Transfer,
+    ease,
     manipulate_frame,
     prepare,
 )
@@ -133,16 +134,6 @@ class ScheduleError(StudioError):
 
 
 # ============================================================================ settings
-
-
-def ease(u: float) -> float:
-    """The transition curve: 0 at ``u <= 0``, 1 at ``u >= 1``, ``(1 - cos(pi u)) / 2``
-    between (zero slope at both ends, so a gain change starts and ends smoothly)."""
-    if u <= 0.0:
-        return 0.0
-    if u >= 1.0:
-        return 1.0
-    return 0.5 - 0.5 * math.cos(math.pi * u)
 
 
 def _finite(name: str, v: Any) -> float:
@@ -280,6 +271,8 @@ class _Change:
 
 @dataclass
 class _GainRamp:
+    # Not core's Ramp: a change with no transition (duration 0) takes effect at its own
+    # time t0, where a clip's Ramp still holds from_gain at start_s. Same curve (ease).
     start: float
     end: float
     t0: float = 0.0
