@@ -165,22 +165,40 @@ class ModelRef:
 
 @dataclass(frozen=True, eq=False)
 class Track:
-    """Per-frame fits of a clip by a model. All arrays read-only, first axis ``n_frames``.
+    """A clip's track as the project stores it: per-frame fits of the clip by one model.
+    All arrays read-only; row ``i`` is frame ``i`` of the clip (from frame 0).
+
+    This is the document's type. A tracking run produces a
+    :class:`studio.pipeline.track.Track` (rows from its first tracked frame, timing, run
+    metadata, and the *grey fit-level* appearance parameters the fitter solves for);
+    :func:`studio.pipeline.track.track_to_document` is the one conversion between them.
+
+    A frame is *lost* when ``success`` is False: it has no usable fit. On construction a
+    frame whose points are not all finite is made lost, and the ``shape_params``, ``pose``
+    and ``appearance_params`` rows of every lost frame are set to NaN, so a lost frame never
+    looks like a fit (a zero pose is a valid similarity, zero appearance the mean face).
 
     Attributes
     ----------
     points : (n_frames, n_points, 2) float64
-        Fitted landmarks, x then y.
+        Fitted landmarks, x then y, 0-based pixels. For a lost frame NaN, or the points of
+        the rejected fit where the tracker kept them (for display only).
     success : (n_frames,) bool
-        Whether the fit of each frame converged to a plausible face.
+        Whether each frame has a plausible fit (False: lost).
     residual : (n_frames,) float64
-        Final fitting error of each frame.
+        Final fitting error of each frame; for a lost frame, the best rejected attempt's,
+        or inf / NaN when nothing was attempted.
     shape_params : (n_frames, n_shape_modes) float64
-        In standard deviations.
-    appearance_params : (n_frames, n_appearance_modes) float64
-        In standard deviations.
-    pose : (n_frames, n_pose) float64
-        The global (similarity) parameters of each fit, in the order the tracker defines.
+        In standard deviations; NaN for lost frames.
+    appearance_params : (n_frames, n_appearance_modes) float64 or (n_frames, 0)
+        The **colour** appearance parameters (sd) of the model named ``model``, as
+        :meth:`studio.core.model.AAM.project_appearance` gives them under ``points``
+        (what the export renders); or no columns when the track carries none (consumers
+        then project them per frame). Never the tracker's grey fit-level parameters.
+        NaN for lost frames.
+    pose : (n_frames, 4) float64
+        The similarity ``q = (a, b, tx, ty)`` of each fit (the model frame to the image);
+        NaN for lost frames.
     model : str
         Name of the model that made the track.
     """
@@ -217,6 +235,19 @@ class Track:
                     f"track {name} has {len(getattr(self, name))} frames, points has {n}"
                 )
         object.__setattr__(self, "model", str(self.model))
+        finite = np.all(np.isfinite(self.points), axis=(1, 2))
+        lost = ~(self.success & finite)
+        if lost.any():
+            object.__setattr__(self, "success", _readonly(~lost, np.bool_, "success"))
+            for name in ("shape_params", "appearance_params", "pose"):
+                a = np.array(getattr(self, name))
+                a[lost] = np.nan
+                object.__setattr__(self, name, _readonly(a, np.float64, name))
+
+    @property
+    def lost(self) -> np.ndarray:
+        """(n_frames,) bool: the frames without a usable fit (``~success``)."""
+        return ~self.success
 
     @property
     def n_frames(self) -> int:

@@ -46,7 +46,11 @@ from studio.errors import ProjectFileError, StudioError
 from studio.io.atomic import write_bytes_atomic, write_text_atomic
 
 PROJECT_FORMAT = "studio-project"
-PROJECT_VERSION = 1
+PROJECT_VERSION = 2
+"""Written by this version; versions 1 to PROJECT_VERSION are read. Version 2: the
+manipulation's ``ramp`` has ``start_s`` (a version-1 ramp starts at 0, as it always did)
+and ``joint_limit`` may be a radius; a lost track frame's parameters are stored as NaN
+(version-1 files may hold numbers there; they are read as NaN)."""
 PROJECT_SUFFIX = ".studio.json"
 ARRAYS_SUFFIX = ".studio.npz"
 BACKUP_SUFFIX = ".bak"

@@ -663,24 +663,40 @@ def _model_info(model: AAM) -> dict:
 
 
 def track_to_document(track: Track, model_name: str):
-    """The document's :class:`studio.document.Track` for a pipeline track.
+    """The document's :class:`studio.document.Track` (what a project stores) for a tracking
+    run: the one conversion from this module's :class:`Track` to it.
 
-    The document's appearance parameters are the colour model's; the pipeline track holds
-    grey fit-level ones, so the document track gets none (n_frames, 0) and consumers
-    project the colour appearance per frame. Frames without a fit have an infinite
-    residual there.
+    Rows are placed by ``frame_index``: row ``i`` of the document's track is frame ``i`` of
+    the video, so a run that started after frame 0 (or skipped frames) gives lost rows
+    before (and between) its frames. Lost frames get an infinite residual (and NaN
+    parameters, as the document's Track always has them). The run's appearance parameters
+    are the *grey fit-level* ones and are dropped: the document's are the colour model's,
+    so its track gets none, (n_frames, 0), and consumers project the colour appearance per
+    frame (or fill them in, as the GUI's tracking job does).
     """
     from studio.document import Track as DocTrack
 
-    n = track.n_frames
-    res = np.where(np.isfinite(track.residual) & track.success, track.residual, np.inf)
+    index = np.asarray(track.frame_index, dtype=np.int64).reshape(-1)
+    n = int(index.max()) + 1 if len(index) else 0
+    success = np.zeros(n, dtype=bool)
+    success[index] = np.asarray(track.success, dtype=bool)
+    residual = np.full(n, np.inf)
+    residual[index] = track.residual
+    residual[~success | ~np.isfinite(residual)] = np.inf
+
+    def rows(a: np.ndarray) -> np.ndarray:
+        a = np.asarray(a, dtype=np.float64)
+        out = np.full((n, *a.shape[1:]), np.nan)
+        out[index] = a
+        return out
+
     return DocTrack(
-        points=np.asarray(track.points, np.float64),
-        success=np.asarray(track.success, bool),
-        residual=res.astype(np.float64),
-        shape_params=np.nan_to_num(np.asarray(track.shape_params, np.float64)),
+        points=rows(track.points),
+        success=success,
+        residual=residual,
+        shape_params=rows(track.shape_params),
         appearance_params=np.zeros((n, 0)),
-        pose=np.nan_to_num(np.asarray(track.pose, np.float64)),
+        pose=rows(track.pose),
         model=model_name,
     )
 

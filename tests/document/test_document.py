@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from studio.core.template import delaunay_template
-from studio.document import Clip, Document, Manipulation, Ramp, Smoothing, register_model_loader
+from studio.document import (
+    Clip,
+    Document,
+    Manipulation,
+    Ramp,
+    Smoothing,
+    Track,
+    register_model_loader,
+)
 from studio.errors import TemplateError
 
 from .conftest import MEAN, make_track, populate
@@ -219,3 +227,27 @@ def test_populate_builds_the_session_other_tests_use(doc, tmp_path):
     assert doc.labelled_frames("alice_happy") == (0, 7)
     assert doc.manipulation.transfer_mode == "map"
     assert np.array_equal(doc.manipulation.shape_mode_offsets, [0, 0, -1.25])
+
+
+def test_a_lost_frame_never_looks_like_a_fit():
+    n, k = 4, 3
+    pts = np.arange(n * k * 2, dtype=float).reshape(n, k, 2)
+    pts[3, 1] = np.nan  # "success" with a missing point: lost
+    t = Track(
+        points=pts,
+        success=[True, False, True, True],
+        residual=[0.1, 0.9, 0.2, 0.3],
+        shape_params=np.ones((n, 2)),
+        appearance_params=np.ones((n, 5)),
+        pose=np.zeros((n, 4)),  # zeros: a valid similarity, which a lost frame must not show
+        model="m",
+    )
+    assert t.lost.tolist() == [False, True, False, True] and t.success.tolist() == [1, 0, 1, 0]
+    for a in (t.shape_params, t.appearance_params, t.pose):
+        assert np.isnan(a[[1, 3]]).all() and np.isfinite(a[[0, 2]]).all()
+        assert not a.flags.writeable
+    assert np.array_equal(t.points[1], pts[1])  # the rejected fit's points stay, for display
+    assert np.array_equal(t.residual, [0.1, 0.9, 0.2, 0.3])
+    assert Track(**{n: getattr(t, n) for n in Track.ARRAYS}, model="m") == t
+    empty = Track(pts[:0], [], [], np.zeros((0, 2)), np.zeros((0, 0)), np.zeros((0, 4)))
+    assert empty.n_frames == 0 and empty.lost.shape == (0,)

@@ -179,7 +179,12 @@ def damage_cases(path: Path):
             j,
         ),
         ("a list", lambda: j.write_text("[1, 2]"), "not a Stimulus Studio project", j),
-        ("newer", edit(lambda m: m.update(version=2)), "version 2, newer than", j),
+        (
+            "newer",
+            edit(lambda m: m.update(version=proj.PROJECT_VERSION + 1)),
+            f"version {proj.PROJECT_VERSION + 1}, newer than",
+            j,
+        ),
         ("version text", edit(lambda m: m.update(version="1")), "version '1' is not a number", j),
         ("no clips", edit(lambda m: m.pop("clips")), "missing the key 'clips'", j),
         (
@@ -302,6 +307,26 @@ def test_stale_view_state_is_dropped_not_an_error(session, tmp_path):
     assert view_state(back) == (None, 0, None, (1,))
 
 
+def test_version_2_keeps_the_ramp_start_a_joint_radius_and_lost_frames(session, tmp_path):
+    session.set_manipulation(ramp=(0.5, 1.5, 2.0, 1.25), joint_limit=2.5)
+    path = save_project(session, tmp_path / "s.studio.json")
+    meta = json.loads(path.read_text())
+    assert meta["version"] == proj.PROJECT_VERSION == 2
+    assert meta["manipulation"]["ramp"] == {
+        "from_gain": 0.5,
+        "to_gain": 1.5,
+        "duration_s": 2.0,
+        "start_s": 1.25,
+    }
+    assert meta["manipulation"]["joint_limit"] == 2.5
+    back = load_project(path)
+    assert back.manipulation == session.manipulation
+    assert back.manipulation.ramp.value(1.25) == 0.5 and back.manipulation.joint_limit == 2.5
+    (cid,) = back.tracks
+    tr = back.tracks[cid]
+    assert tr == session.tracks[cid] and tr.lost[1] and np.isnan(tr.pose[1]).all()
+
+
 def test_loads_the_version_1_fixture():
     """A project written by format version 1 (tests/document/fixtures/make_v1_fixture.py)."""
     path = FIXTURES / "v1" / "session.studio.json"
@@ -328,9 +353,18 @@ def test_loads_the_version_1_fixture():
     assert np.array_equal(tr.points[5], square + 2.5) and np.isnan(tr.points[2]).all()
     assert tr.success.tolist() == [True, True, False, True, True, True]
     assert np.array_equal(tr.residual, np.arange(6) / 10)
-    assert np.array_equal(tr.shape_params, np.arange(12.0).reshape(6, 2))
-    assert np.array_equal(tr.appearance_params, -np.arange(18.0).reshape(6, 3))
-    assert np.array_equal(tr.pose, np.tile([1.0, 0, 2, 3], (6, 1)))
+    # the file holds numbers in the lost frame's rows; they are read as NaN (no fit)
+    sp, ap, pose = (
+        np.arange(12.0).reshape(6, 2),
+        -np.arange(18.0).reshape(6, 3),
+        np.tile([1.0, 0, 2, 3], (6, 1)),
+    )
+    for a in (sp, ap, pose):
+        a[2] = np.nan
+    assert tr.lost.tolist() == [False, False, True, False, False, False]
+    assert np.array_equal(tr.shape_params, sp, equal_nan=True)
+    assert np.array_equal(tr.appearance_params, ap, equal_nan=True)
+    assert np.array_equal(tr.pose, pose, equal_nan=True)
     mp = doc.manipulation
     assert (mp.shape_gain, mp.appearance_gain, mp.pose_gain, mp.limit_sd) == (1.5, 0.5, 1, 3)
     assert (mp.transfer_target, mp.transfer_mode, mp.delay_frames) == ("alice-aam", "map", 2)

@@ -275,10 +275,16 @@ def test_track_to_document(synth):
     model, _ = synth
     track = _small_track(model)
     doc = track_to_document(track, "me")
-    assert doc.model == "me" and doc.n_frames == track.n_frames
-    assert doc.appearance_params.shape == (track.n_frames, 0)
-    assert np.isinf(doc.residual[2]) and not doc.success[2]
-    np.testing.assert_allclose(doc.points[0], track.points[0])
+    # rows by video frame: the run started at frame 10, so rows 0-9 are lost
+    first = int(track.frame_index[0])
+    assert first == 10 and doc.model == "me" and doc.n_frames == first + track.n_frames
+    assert doc.lost[:first].all() and np.isinf(doc.residual[:first]).all()
+    assert doc.appearance_params.shape == (doc.n_frames, 0)  # the grey ones are dropped
+    assert np.isinf(doc.residual[first + 2]) and not doc.success[first + 2]
+    assert np.isnan(doc.pose[first + 2]).all() and np.isnan(doc.shape_params[first + 2]).all()
+    np.testing.assert_allclose(doc.points[first:], track.points)
+    np.testing.assert_allclose(doc.shape_params[first], track.shape_params[0])
+    np.testing.assert_allclose(doc.residual[first], track.residual[0])
 
 
 def test_prefetching_iterator_passes_items_errors_and_stops():
