@@ -174,3 +174,11 @@ def test_summary_names_what_differs_from_the_defaults(panel_ctx):
     s = manipulation_summary(doc.manipulation)
     assert "shape α 1.5" in s and "map onto B" in s and "delay 2 frames" in s
     assert "shape mode 2 -0.5 sd" in s
+
+
+def test_editing_the_ramp_keeps_its_start(panel, panel_ctx):
+    doc = panel_ctx.document
+    doc.set_manipulation(ramp=Ramp(0.0, 2.0, 1.5, start_s=3.0))  # e.g. from a project file
+    panel.ramp_to.setValue(1.5)
+    assert doc.manipulation.ramp == Ramp(0.0, 1.5, 1.5, start_s=3.0)
+    assert "ramp ×0 → ×1.5 over 1.5 s from 3 s" in manipulation_summary(doc.manipulation)

@@ -644,7 +644,13 @@ class ParametersPanel(QWidget):
 
     def _on_ramp_edited(self, *_: Any) -> None:
         if self.ramp_check.isChecked():
-            value = Ramp(self.ramp_from.value(), self.ramp_to.value(), self.ramp_duration.value())
+            old = self.doc.manipulation.ramp  # its start_s has no control here: keep it
+            value = Ramp(
+                self.ramp_from.value(),
+                self.ramp_to.value(),
+                self.ramp_duration.value(),
+                0.0 if old is None else old.start_s,
+            )
         else:
             value = None
         self.doc.set_manipulation(ramp=value)
@@ -679,5 +685,6 @@ def manipulation_summary(m: Any, html: bool = False) -> str:
         parts.append(f"delay {m.delay_frames} frames")
     if m.ramp is not None:
         r = m.ramp
-        parts.append(f"ramp ×{r.from_gain:g} → ×{r.to_gain:g} over {r.duration_s:g} s")
+        start = f" from {r.start_s:g} s" if r.start_s else ""
+        parts.append(f"ramp ×{r.from_gain:g} → ×{r.to_gain:g} over {r.duration_s:g} s{start}")
     return " · ".join(parts)
