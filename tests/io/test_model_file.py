@@ -94,3 +94,34 @@ def test_damaged_files(tmp_path, synthetic_model):
     np.savez(evil, **arrays)
     with pytest.raises(ModelFileError, match="evil.npz"):
         load_model(evil)
+
+
+def _assert_same_summary(got, want, where="summary"):
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for k in want:
+            _assert_same_summary(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list) and want and isinstance(want[0], (dict, list)):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            _assert_same_summary(g, w, f"{where}[{i}]")
+    elif isinstance(want, float) or (
+        isinstance(want, list) and want and all(isinstance(x, float) for x in want)
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9, err_msg=where)
+    else:
+        assert got == want, where
+
+
+def test_loads_the_version_1_model_fixture():
+    """A model file written by model format version 1 (tests/io/fixtures/
+    make_model_v1_fixture.py) loads, and its arrays mean what they meant."""
+    from tests.io.fixtures.make_model_v1_fixture import EXPECTED, MODEL, summary
+
+    header = read_header(MODEL)
+    assert header["format"] == "studio-aam" and header["version"] == 1
+    model = load_model(MODEL)
+    _assert_same_summary(summary(model), json.loads(EXPECTED.read_text(encoding="utf-8")))
+    # and it still works as a model: its own mean appearance projects to zero parameters
+    lam = model.appearance.project(model.appearance.instance(None))
+    np.testing.assert_allclose(lam, 0.0, atol=1e-9)
