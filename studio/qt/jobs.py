@@ -132,6 +132,7 @@ class JobRunner(QObject):
         self._bridge.cancelled.connect(self._on_cancelled, q)
         self._ids = itertools.count(1)
         self._jobs: dict[int, tuple[Job, Callable | None, Callable | None]] = {}
+        self._on_end: dict[int, Callable[[Job], None]] = {}
 
     # ------------------------------------------------------------------ API
     def start(
@@ -141,15 +142,21 @@ class JobRunner(QObject):
         *,
         on_done: Callable[[T], None] | None = None,
         on_error: Callable[[BaseException], None] | None = None,
+        on_end: Callable[[Job], None] | None = None,
         **kwargs: Any,
     ) -> Job:
         """Run ``fn(**kwargs, progress=cb, cancel=flag)`` on a worker thread.
 
         ``on_done(result)`` / ``on_error(exc)`` run on the GUI thread. A job that raises
-        :class:`~studio.errors.Cancelled` calls neither; ``finished`` is emitted.
+        :class:`~studio.errors.Cancelled` calls neither; ``finished`` is emitted; so does a
+        job asked to cancel that returned anyway (its ``result`` is on the Job: what a
+        job stopped early kept). ``on_end(job)`` runs last whatever happened (done, failed
+        or cancelled): the place to undo a busy state.
         """
         job = Job(name, next(self._ids))
         self._jobs[job.id] = (job, on_done, on_error)
+        if on_end is not None:
+            self._on_end[job.id] = on_end
         self.started.emit(name)
         self._pool.start(_Runnable(job, fn, kwargs, self._bridge))
         return job
@@ -196,6 +203,11 @@ class JobRunner(QObject):
             entry[0]._running = False
         return entry
 
+    def _ended(self, job: Job) -> None:
+        on_end = self._on_end.pop(job.id, None)
+        if on_end is not None:
+            on_end(job)
+
     def _on_done(self, job_id: int, result: object) -> None:
         entry = self._finish(job_id)
         if entry is None:
@@ -206,14 +218,20 @@ class JobRunner(QObject):
             if on_done is not None and not job.cancel_requested:
                 on_done(result)
         finally:
-            self.finished.emit(job.name)
+            try:
+                self._ended(job)
+            finally:
+                self.finished.emit(job.name)
 
     def _on_cancelled(self, job_id: int) -> None:
         entry = self._finish(job_id)
         if entry is None:
             return
         entry[0].cancelled = True
-        self.finished.emit(entry[0].name)
+        try:
+            self._ended(entry[0])
+        finally:
+            self.finished.emit(entry[0].name)
 
     def _on_error(self, job_id: int, exc: BaseException, tb: str) -> None:
         entry = self._finish(job_id)
@@ -229,4 +247,7 @@ class JobRunner(QObject):
             if on_error is not None:
                 on_error(exc)
         finally:
-            self.failed.emit(job.name, str(exc) or type(exc).__name__)
+            try:
+                self._ended(job)
+            finally:
+                self.failed.emit(job.name, str(exc) or type(exc).__name__)

@@ -14,7 +14,9 @@ path can make, so it cannot be handed the camera image.
 participant sees, the latency and fps, condition buttons (hotkeys 1-9), gain sliders, the
 target, and a status line.
 
-:func:`open_live_windows` opens both (the main window's Live menu action calls it).
+:func:`open_live_windows` opens both. The main window's *Live > Start Live Session...*
+asks for the source, the model and the participant's screen in a :class:`LiveStartDialog`
+and calls it.
 """
 
 from __future__ import annotations
@@ -38,12 +40,20 @@ from PySide6.QtGui import (
 )
 from PySide6.QtWidgets import (
     QApplication,
+    QCheckBox,
     QComboBox,
+    QDialog,
+    QDialogButtonBox,
+    QFileDialog,
+    QFormLayout,
     QGridLayout,
     QHBoxLayout,
     QLabel,
+    QLineEdit,
     QPushButton,
+    QRadioButton,
     QSlider,
+    QSpinBox,
     QVBoxLayout,
     QWidget,
 )
@@ -62,6 +72,7 @@ __all__ = [
     "ControlWindow",
     "FrameRelay",
     "ImageView",
+    "LiveStartDialog",
     "LiveWindows",
     "ParticipantWindow",
     "open_live_windows",
@@ -578,3 +589,160 @@ def open_live_windows(
 def screen_names() -> Sequence[str]:
     """The screens a participant window can go to, by index."""
     return [f"{i}: {s.name()}" for i, s in enumerate(QGuiApplication.screens())]
+
+
+class LiveStartDialog(QDialog):
+    """What a live session starts with: the source (a camera or a video file played as a
+    camera would deliver it), the model of the tracked person, the participant's screen,
+    and whether to start from the Parameters panel's gains and target.
+
+    :meth:`options` gives the choices as a dict for :meth:`MainWindow.start_live`:
+    ``source`` (int camera index or file path str), ``model`` (name), ``participant_screen``
+    (int), ``fullscreen`` (bool), ``use_parameters`` (bool), ``log_path`` (str or None).
+    """
+
+    def __init__(self, doc: Any, parent: QWidget | None = None, last_file: str = ""):
+        super().__init__(parent)
+        self.setWindowTitle("Start a live session")
+        self.doc = doc
+        form = QFormLayout(self)
+        intro = QLabel(
+            "Tracks the person live, manipulates the face and shows only the re-rendered "
+            "face on the participant's screen. The control window shows the camera, the "
+            "tracking and the gains."
+        )
+        intro.setWordWrap(True)
+        form.addRow(intro)
+
+        self.camera_radio = QRadioButton("Camera")
+        self.camera_index = QSpinBox()
+        self.camera_index.setRange(0, 15)
+        self.camera_index.setPrefix("index ")
+        self.camera_index.setToolTip("0 is the first camera (/dev/video0), 1 the next")
+        row = QHBoxLayout()
+        row.addWidget(self.camera_radio)
+        row.addWidget(self.camera_index)
+        row.addStretch(1)
+        form.addRow("Source:", row)
+        self.file_radio = QRadioButton("Video file")
+        self.file_edit = QLineEdit(last_file)
+        self.file_edit.setPlaceholderText("a video, played at its frame rate (a rehearsal)")
+        browse = QPushButton("Browse\u2026")
+        browse.clicked.connect(self._browse)
+        row = QHBoxLayout()
+        row.addWidget(self.file_radio)
+        row.addWidget(self.file_edit, 1)
+        row.addWidget(browse)
+        form.addRow("", row)
+        self.camera_radio.setChecked(True)
+        self.file_edit.textEdited.connect(lambda _t: self.file_radio.setChecked(True))
+
+        self.model_box = QComboBox()
+        for name, ref in doc.models.items():
+            self.model_box.addItem(f"{name}" + (f"  ({ref.person})" if ref.person else ""), name)
+        i = self.model_box.findData(doc.current_model)
+        self.model_box.setCurrentIndex(max(i, 0))
+        form.addRow("Model:", self.model_box)
+
+        self.screen_box = QComboBox()
+        screens = QGuiApplication.screens()
+        for k, sc in enumerate(screens):
+            g = sc.geometry()
+            self.screen_box.addItem(f"screen {k}: {sc.name()} {g.width()}x{g.height()}", k)
+        self.screen_box.setCurrentIndex(max(0, len(screens) - 1))
+        self.screen_box.setToolTip("Usually the second monitor, the one the participant sees")
+        form.addRow("Participant screen:", self.screen_box)
+        self.fullscreen = QCheckBox("Full screen")
+        self.fullscreen.setChecked(True)
+        form.addRow("", self.fullscreen)
+
+        m = doc.manipulation
+        target = f", face of {m.transfer_target}" if m.transfer_target else ""
+        self.use_parameters = QCheckBox(
+            f"Start with the Parameters panel's settings (shape {m.shape_gain:g}, "
+            f"appearance {m.appearance_gain:g}, pose {m.pose_gain:g}{target})"
+        )
+        self.use_parameters.setChecked(True)
+        form.addRow("", self.use_parameters)
+
+        self.log_edit = QLineEdit()
+        self.log_edit.setPlaceholderText("optional: a CSV log of every frame and setting")
+        log_browse = QPushButton("Browse\u2026")
+        log_browse.clicked.connect(self._browse_log)
+        row = QHBoxLayout()
+        row.addWidget(self.log_edit, 1)
+        row.addWidget(log_browse)
+        form.addRow("Session log:", row)
+
+        self.problem = QLabel("")
+        self.problem.setStyleSheet("color: #d04040;")
+        self.problem.setWordWrap(True)
+        form.addRow(self.problem)
+        self.buttons = QDialogButtonBox(
+            QDialogButtonBox.StandardButton.Ok | QDialogButtonBox.StandardButton.Cancel
+        )
+        self.start_button = self.buttons.button(QDialogButtonBox.StandardButton.Ok)
+        self.start_button.setText("Start")
+        self.buttons.accepted.connect(self.accept)
+        self.buttons.rejected.connect(self.reject)
+        form.addRow(self.buttons)
+        for sig in (
+            self.camera_radio.toggled,
+            self.file_edit.textChanged,
+            self.model_box.currentIndexChanged,
+        ):
+            sig.connect(lambda *_: self._check())
+        self._check()
+
+    def _browse(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(
+            self,
+            "A video to play as the camera",
+            self.file_edit.text(),
+            "Videos (*.mp4 *.mov *.m4v *.mkv *.avi *.webm);;All files (*)",
+        )
+        if path:
+            self.file_edit.setText(path)
+            self.file_radio.setChecked(True)
+
+    def _browse_log(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(
+            self, "Session log", self.log_edit.text() or "live-session.csv", "CSV (*.csv)"
+        )
+        if path:
+            self.log_edit.setText(path)
+
+    def problem_text(self) -> str:
+        """Why the session cannot start with these choices ("" when it can)."""
+        from pathlib import Path
+
+        if self.model_box.count() == 0:
+            return "There is no model yet: build one (Model panel) or open a model file."
+        if self.file_radio.isChecked():
+            f = self.file_edit.text().strip()
+            if not f:
+                return "Choose the video file to play, or use a camera."
+            if not Path(f).is_file():
+                return f"There is no file {f}."
+        return ""
+
+    def _check(self) -> None:
+        text = self.problem_text()
+        self.problem.setText(text)
+        self.problem.setVisible(bool(text))
+        self.start_button.setEnabled(not text)
+
+    def options(self) -> dict[str, Any]:
+        log = self.log_edit.text().strip()
+        return {
+            "source": (
+                self.file_edit.text().strip()
+                if self.file_radio.isChecked()
+                else int(self.camera_index.value())
+            ),
+            "model": self.model_box.currentData(),
+            "participant_screen": self.screen_box.currentData(),
+            "fullscreen": self.fullscreen.isChecked(),
+            "use_parameters": self.use_parameters.isChecked(),
+            "log_path": log or None,
+        }

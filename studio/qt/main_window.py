@@ -65,18 +65,23 @@ QUICK_START = """
 <li><b>Import a video</b> of one person (File &gt; Import Video&hellip;), or open the demo
 session to look around first.</li>
 <li><b>Label 15&ndash;30 frames</b> in the Labelling panel. <i>Suggest frames&hellip;</i>
-picks frames that cover the clip's expressions. On each frame click the points in the
-order the template guide shows (Enter accepts the predicted ring), or start from
-<i>Auto-landmark</i> / <i>Fit from nearest labelled frame</i> and drag the points into
-place. A drag is one undo step (Ctrl+Z).</li>
+picks frames that cover the clip's expressions and, with the 68-point predictor installed,
+auto-landmarks them all. Review each one (N goes to the next frame to label, Z zooms to
+the face) and drag the points that are off into place. Without the predictor, click the
+points in the order the template guide shows (Enter accepts the predicted ring), or use
+<i>Fit from nearest labelled frame</i> (G) once 3 frames are labelled. A drag is one undo
+step (Ctrl+Z).</li>
 <li><b>Build the model</b> in the Model panel; watch its mean face and modes to check it.</li>
 <li><b>Track</b> the video with the model (Tracking panel) and correct bad frames.</li>
 <li><b>Manipulate</b> (Parameters panel: exaggerate, attenuate, copy or map an expression
 onto another identity) and <b>export</b> the stimulus video (Export panel).</li>
+<li><b>Live</b> (Live &gt; Start Live Session&hellip;): track a camera with the model and
+show the manipulated face on the participant's screen.</li>
 </ol>
 <p>Keys on the canvas: click to place, drag to move, Shift-drag to select, Delete to
-un-place, wheel to zoom, Left/Right for frames, PageUp/PageDown for labelled and suggested
-frames. The session is autosaved; File &gt; Save writes a project you can move or share.</p>
+un-place, wheel to zoom, Z / F face / whole frame, A auto-landmark, N next frame to label,
+Left/Right for frames, PageUp/PageDown for labelled and suggested frames. The session is
+autosaved; File &gt; Save writes a project you can move or share.</p>
 """
 
 ABOUT = f"""
@@ -277,6 +282,7 @@ class MainWindow(QMainWindow):
         self._pending_recovery: list = []  # recovered autosaves to discard once saved
         self.panels: dict[str, QWidget] = {}
         self.docks: dict[str, QDockWidget] = {}
+        self.live = None  # the LiveWindows of the running live session
         self.setObjectName("StudioMainWindow")
         self.setDockOptions(
             QMainWindow.DockOption.AnimatedDocks
@@ -343,6 +349,14 @@ class MainWindow(QMainWindow):
         self.act_quit = act("&Quit", self.close, K.Quit)
         self.act_undo = act("&Undo", lambda: self.ctx.document.undo(), K.Undo)
         self.act_redo = act("&Redo", lambda: self.ctx.document.redo(), K.Redo)
+        self.act_live = act(
+            "&Start Live Session\u2026",
+            self.start_live_dialog,
+            "Ctrl+L",
+            "Track a camera (or a video file) live and show the manipulated face on the "
+            "participant's screen",
+        )
+        self.act_stop_live = act("S&top Live Session", self.stop_live)
         self.act_quick = act("&Quick Start", self.show_quick_start, K.HelpContents)
         self.act_about = act("&About " + APP_NAME, self.show_about)
         self.act_reset_layout = act("&Reset Layout", self.reset_layout)
@@ -368,6 +382,9 @@ class MainWindow(QMainWindow):
         e.addAction(self.act_redo)
         self.view_menu = mb.addMenu("&View")
         self._fill_view_menu()
+        self.live_menu = mb.addMenu("&Live")
+        self.live_menu.addAction(self.act_live)
+        self.live_menu.addAction(self.act_stop_live)
         h = mb.addMenu("&Help")
         h.addAction(self.act_quick)
         h.addAction(self.act_about)
@@ -472,6 +489,7 @@ class MainWindow(QMainWindow):
         self._start_autosaver()
         self._on_session_changed(None)
         self._on_where_changed(None)
+        self._update_live_actions()
 
     def _on_document_replaced(self, _doc) -> None:
         self._rebuild_panels()
@@ -763,6 +781,108 @@ class MainWindow(QMainWindow):
             return False
         return self.open_project(Path(result["path"]), ask_save=False)
 
+    # ------------------------------------------------------------------ live mode
+    def make_live_dialog(self):
+        """The Live > Start dialog over the session (not shown; tests fill it in)."""
+        from studio.qt.live import LiveStartDialog
+
+        last = self.settings.value("live/file", "")
+        return LiveStartDialog(self.ctx.document, self, last_file=str(last or ""))
+
+    def start_live_dialog(self) -> None:
+        if self.live is not None:
+            self.live.control.raise_()
+            self.live.control.activateWindow()
+            self._show_status("A live session is running: its control window is in front")
+            return
+        dlg = self.make_live_dialog()
+        if dlg.exec() == dlg.DialogCode.Accepted:
+            self.start_live(dlg.options())
+
+    def start_live(self, options: dict, **session_kwargs):
+        """Open the live windows and start a session with the dialog's ``options`` (see
+        :class:`studio.qt.live.LiveStartDialog`); ``session_kwargs`` go to the
+        :class:`~studio.pipeline.live.LiveSession`. Returns the LiveWindows, or None (the
+        reason went to the status bar or an error message)."""
+        from studio.qt.live import open_live_windows
+
+        if self.live is not None:
+            self._show_status("A live session is running already: stop it first")
+            return None
+        doc = self.ctx.document
+        name = options.get("model") or doc.current_model
+        if name is None or name not in doc.models:
+            self._show_status("Build or open a model first: live mode tracks with it", 10000)
+            return None
+        try:
+            model = self.ctx.model(name)
+        except (StudioError, OSError) as e:
+            self.ctx.report_error("Cannot load the model for the live session", e)
+            return None
+        kw = dict(session_kwargs)
+        targets = {}
+        for other in doc.models:  # the faces the control window can switch to
+            if other != name:
+                try:
+                    targets[other] = self.ctx.model(other)
+                except (StudioError, OSError) as e:
+                    log.warning("live: target model %s not loaded: %s", other, e)
+        if targets:
+            kw.setdefault("target_model", targets)
+        if options.get("use_parameters", True):
+            m = doc.manipulation
+            values = {
+                "shape_gain": m.shape_gain,
+                "appearance_gain": m.appearance_gain,
+                "pose_gain": m.pose_gain,
+            }
+            if m.transfer_target in targets:
+                values.update(target=m.transfer_target, transfer=m.transfer_mode)
+            kw.setdefault("settings", values)
+        if options.get("log_path"):
+            kw.setdefault("log_path", options["log_path"])
+        source = options.get("source", 0)
+        if isinstance(source, str):
+            self.settings.setValue("live/file", source)
+        self._show_status("Starting the live session\u2026", 3000)
+        wins = open_live_windows(
+            self.ctx,
+            source=source,
+            model=model,
+            participant_screen=options.get("participant_screen"),
+            fullscreen=bool(options.get("fullscreen", True)),
+            **kw,
+        )
+        if wins is None:
+            return None
+        self.live = wins
+        wins.closed.connect(self._on_live_closed)
+        self._update_live_actions()
+        what = f"camera {source}" if isinstance(source, int) else Path(source).name
+        self._show_status(f"Live session on {what} with {name}; close its window to end it")
+        return wins
+
+    def stop_live(self) -> None:
+        """End the live session and close its windows."""
+        if self.live is not None:
+            self.live.close()
+
+    def _on_live_closed(self) -> None:
+        wins, self.live = self.live, None
+        summary = getattr(wins, "summary", None)
+        if summary is not None:
+            self._show_status(
+                f"Live session ended: {summary.frames} frames, {summary.lost} lost", 15000
+            )
+        else:
+            self._show_status("Live session ended", 5000)
+        self._update_live_actions()
+
+    def _update_live_actions(self) -> None:
+        running = self.live is not None
+        self.act_stop_live.setEnabled(running)
+        self.act_live.setText("Show the Live Session" if running else "&Start Live Session\u2026")
+
     # ------------------------------------------------------------------ recovery
     def offer_recovery(self) -> bool:
         """Offer the autosaves that crashed sessions left (newest first); True if one was
@@ -866,6 +986,7 @@ class MainWindow(QMainWindow):
         """Stop jobs and timers, remove the autosave (unless ``keep_autosave``), save the
         layout. Idempotent."""
         self._autosave_timer.stop()
+        self.stop_live()
         self.ctx.jobs.cancel_all()
         self.ctx.jobs.wait_all(10.0)
         if self.autosaver is not None:

@@ -33,7 +33,7 @@ def test_first_run_page_until_a_video_is_imported(window, demo_clip_path):
 
 def test_menus_and_panels(window):
     titles = [a.text() for a in window.menuBar().actions()]
-    assert titles == ["&File", "&Edit", "&View", "&Help"]
+    assert titles == ["&File", "&Edit", "&View", "&Live", "&Help"]
     file_items = [a.text() for a in window.menuBar().actions()[0].menu().actions() if a.text()]
     for want in (
         "&New",

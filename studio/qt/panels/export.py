@@ -379,8 +379,9 @@ class ExportPanel(QWidget):
         self._show_summary()
 
     def _stimuli_dir(self, clip: Any) -> Path:
-        base = self.doc.path.parent if self.doc.path is not None else clip.path.parent
-        return base / "stimuli"
+        from studio.qt.panels.model import default_output_dir
+
+        return default_output_dir(self.doc, "stimuli")
 
     def _default_out(self, clip: Any) -> Path:
         return self._stimuli_dir(clip) / f"{clip.id}_stimulus.mp4"

@@ -18,7 +18,14 @@ Delete           un-place the selected points
 Left / Right     previous / next frame (Shift: 10 frames)
 PageUp/PageDown  previous / next labelled or suggested frame
 Ctrl+A, Esc      select all / none
+A                auto-landmark this frame (dlib's 68-point predictor, when installed)
 G / C            fit from / copy the nearest labelled frame
+N                the next suggested frame still to label (wrapping round)
+Z                zoom to the face (F: the whole frame)
+
+*Suggest frames...* picks frames that cover the clip and (with the predictor installed)
+auto-landmarks them all in one go, one undo step; *Auto-landmark suggested frames* does the
+second half alone. Either way the points are a start to review and correct by dragging.
 
 Every change goes through the document (``set_point``, ``move_points`` in a stroke,
 ``set_landmarks``), so it is undoable and every other view follows. The panel keeps only
@@ -351,6 +358,14 @@ class LandmarkCanvas(pg.GraphicsView):
         if self._image_size is not None:
             w, h = self._image_size
             self.view.setRange(QRectF(-0.5, -0.5, w, h), padding=0.02)
+
+    def is_whole_frame(self) -> bool:
+        """Whether the view shows (nearly) the whole frame, i.e. is not zoomed in."""
+        if self._image_size is None:
+            return True
+        w, h = self._image_size
+        r = self.view.viewRect()
+        return r.width() >= 0.95 * w and r.height() >= 0.95 * h
 
     def redraw(self) -> None:
         pts = self.frame_points()
@@ -722,7 +737,9 @@ class FrameStrip(QWidget):
 
 # ====================================================================== suggest dialog
 class SuggestDialog(QDialog):
-    def __init__(self, parent, n_default: int, face_possible: bool):
+    """How many frames to suggest, how, and whether to auto-landmark them straight away."""
+
+    def __init__(self, parent, n_default: int, has_labels: bool, can_auto: bool = False):
         super().__init__(parent)
         self.setWindowTitle("Suggest frames to label")
         form = QFormLayout(self)
@@ -742,11 +759,22 @@ class SuggestDialog(QDialog):
         self.method.addItem("Most different first (farthest point)", "farthest")
         form.addRow("Method:", self.method)
         self.face = QCheckBox("Compare the face region only")
-        self.face.setEnabled(face_possible)
-        self.face.setChecked(face_possible)
-        if not face_possible:
-            self.face.setToolTip("Label a frame first to know where the face is.")
+        self.face.setChecked(True)
+        self.face.setToolTip(
+            "Where the labelled points are; before any frame is labelled, where the face "
+            "detector finds the face"
+            if not has_labels
+            else "Where the labelled points are"
+        )
         form.addRow(self.face)
+        self.auto = QCheckBox("Then auto-landmark them (68 points, to review)")
+        self.auto.setVisible(can_auto)
+        self.auto.setChecked(can_auto)
+        self.auto.setToolTip(
+            "Place the 68 points on every suggested frame that is not labelled yet, as one "
+            "undo step; review and correct them afterwards"
+        )
+        form.addRow(self.auto)
         bb = QDialogButtonBox(
             QDialogButtonBox.StandardButton.Ok | QDialogButtonBox.StandardButton.Cancel
         )
@@ -774,6 +802,73 @@ def _autolandmark_job(image, progress=None, cancel=None):
     from studio.pipeline.autolandmark import detect_landmarks
 
     return detect_landmarks(image)
+
+
+def autolandmark_frames(path, frames, progress=None, cancel=None):
+    """Auto-landmark ``frames`` of the video at ``path`` (a worker-thread job).
+
+    Returns ``(found, no_face, stopped)``: ``found`` {frame: (68, 2) points of the largest
+    face}, ``no_face`` the frames where no face was found, ``stopped`` True when ``cancel``
+    ended the run early (what was found by then is kept, not thrown away)."""
+    from studio.io.video import VideoReader
+    from studio.pipeline.autolandmark import detect_landmarks
+
+    frames = [int(f) for f in frames]
+    found: dict[int, np.ndarray] = {}
+    no_face: list[int] = []
+    with VideoReader(path) as video:
+        for k, f in enumerate(frames):
+            if cancel is not None and cancel():
+                return found, no_face, True
+            faces = detect_landmarks(video.read(f))
+            if faces:
+                found[f] = faces[0]
+            else:
+                no_face.append(f)
+            if progress is not None:
+                progress(k + 1, len(frames))
+    return found, no_face, False
+
+
+def detect_face_region(path, n_samples: int = 5, margin: float = 0.25):
+    """The region (x0, y0, x1, y1) the face occupies in a video: the union of the largest
+    face the detector finds in ``n_samples`` frames spread over the clip, widened by
+    ``margin`` of its size; None when no face is found."""
+    from studio.core.detect import detect_faces
+    from studio.io.video import VideoReader
+
+    boxes = []
+    with VideoReader(path) as video:
+        n = max(1, video.n_frames)
+        for f in np.linspace(0, n - 1, n_samples).round().astype(int):
+            found = detect_faces(video.read(int(f)))
+            if len(found):
+                boxes.append(found[0])
+    if not boxes:
+        return None
+    b = np.asarray(boxes)
+    lo = b[:, :2].min(0)
+    hi = (b[:, :2] + b[:, 2:]).max(0)
+    m = margin * float((hi - lo).max())
+    return (float(lo[0] - m), float(lo[1] - m), float(hi[0] + m), float(hi[1] + m))
+
+
+def _suggest_job(path, n, labelled_frames, region, find_face, method, progress=None, cancel=None):
+    """Suggest frames; with ``find_face`` and no ``region``, compare only the face region
+    the face detector finds (so hair, shoulders and background do not count)."""
+    from studio.pipeline.suggest import suggest_clip_frames
+
+    if region is None and find_face:
+        region = detect_face_region(path)
+    return suggest_clip_frames(
+        path,
+        n,
+        labelled_frames,
+        region=region,
+        method=method,
+        progress=progress,
+        cancel=cancel,
+    )
 
 
 def _fit_job(items, template, image, init, cache, key, base_size=96.0, progress=None, cancel=None):
@@ -895,6 +990,10 @@ class LabellingPanel(QWidget):
         self.next_label = QLabel("")
         self.next_label.setWordWrap(True)
         self.next_label.setTextFormat(Qt.TextFormat.RichText)
+        self.next_label.setAlignment(Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignTop)
+        # a fixed height: the buttons below must not move when the hint grows a line
+        # (a click aimed at a button would land on its neighbour)
+        self.next_label.setFixedHeight(4 * self.next_label.fontMetrics().lineSpacing() + 4)
         sv.addWidget(self.next_label)
         self.guide = TemplateGuide(self)
         self.guide.point_clicked.connect(self.set_active_point)
@@ -903,10 +1002,18 @@ class LabellingPanel(QWidget):
         sv.addWidget(_heading("Start from a suggestion"))
         self.auto_btn = QPushButton("Auto-landmark (68 points)")
         self.auto_btn.setToolTip(
-            "Find the face and place the 68 iBUG points with dlib's predictor; then correct."
+            "Find the face and place the 68 iBUG points with dlib's predictor, then "
+            "correct them. Key: A"
         )
         self.auto_btn.clicked.connect(self.auto_landmark)
         sv.addWidget(self.auto_btn)
+        self.auto_all_btn = QPushButton("Auto-landmark suggested frames")
+        self.auto_all_btn.setToolTip(
+            "Place the 68 points on every suggested frame not labelled yet, in one go "
+            "(one undo step); then review them with N / PageDown and drag to correct"
+        )
+        self.auto_all_btn.clicked.connect(lambda: self.auto_landmark_suggested())
+        sv.addWidget(self.auto_all_btn)
         self.licence = QLabel("")
         self.licence.setWordWrap(True)
         self.licence.setStyleSheet("color: #a0a0a0; font-size: 10px;")
@@ -914,7 +1021,8 @@ class LabellingPanel(QWidget):
         self.fit_btn = QPushButton("Fit from nearest labelled frame")
         self.fit_btn.setToolTip(
             "Build a quick model from the labelled frames and fit it to this frame, starting "
-            "from the nearest labelled frame's points (needs 3 labelled frames). Key: G"
+            "from the nearest labelled frame's points (needs 3 other frames labelled "
+            "completely). Key: G"
         )
         self.fit_btn.clicked.connect(self.fit_from_nearest)
         sv.addWidget(self.fit_btn)
@@ -946,6 +1054,7 @@ class LabellingPanel(QWidget):
         sv.addLayout(row)
         self.count_label = QLabel("")
         self.count_label.setWordWrap(True)
+        self.count_label.setTextFormat(Qt.TextFormat.RichText)
         sv.addWidget(self.count_label)
         row = QHBoxLayout()
         self.mesh_box = QCheckBox("Mesh")
@@ -956,11 +1065,20 @@ class LabellingPanel(QWidget):
         row.addWidget(self.mesh_box)
         row.addWidget(self.names_box)
         row.addStretch(1)
+        self.face_btn = QToolButton(text="Face")
+        self.face_btn.setToolTip("Zoom to the face (Z)")
+        self.face_btn.clicked.connect(self.zoom_to_face)
+        row.addWidget(self.face_btn)
+        self.frame_btn = QToolButton(text="Frame")
+        self.frame_btn.setToolTip("Show the whole frame (F)")
+        self.frame_btn.clicked.connect(lambda: self.canvas.fit())
+        row.addWidget(self.frame_btn)
         sv.addLayout(row)
         hint = QLabel(
             "Click: place next point \u00b7 drag a point: move \u00b7 Shift-drag: select "
             "\u00b7 Enter: accept the ring \u00b7 Del: un-place \u00b7 wheel: zoom "
-            "\u00b7 F: fit view \u00b7 G / C: fit / copy nearest "
+            "\u00b7 Z / F: face / whole frame \u00b7 A: auto-landmark "
+            "\u00b7 G / C: fit / copy nearest \u00b7 N: next to label "
             "\u00b7 \u2190 \u2192 PgUp PgDn: frames"
         )
         hint.setWordWrap(True)
@@ -969,6 +1087,10 @@ class LabellingPanel(QWidget):
         sv.addStretch(1)
         side.setMinimumWidth(200)
         side.setMaximumWidth(280)
+        for b in side.findChildren(QPushButton) + side.findChildren(QToolButton):
+            # the keys (A, N, Z, Enter ...) work on the canvas: a click on a button of the
+            # side column leaves the keyboard there
+            b.clicked.connect(lambda _c=False: self.canvas.setFocus())
         split.addWidget(side)
         split.setStretchFactor(0, 1)
         split.setStretchFactor(1, 0)
@@ -1008,18 +1130,24 @@ class LabellingPanel(QWidget):
         key("Ctrl+A", self._select_all, c)
         key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
         key(Qt.Key.Key_F, c.fit, c)
+        key(Qt.Key.Key_Z, self.zoom_to_face, c)
+        key(Qt.Key.Key_A, self.auto_landmark, c)
         key(Qt.Key.Key_G, self.fit_from_nearest, c)
         key(Qt.Key.Key_C, self.copy_nearest, c)
+        key(Qt.Key.Key_N, self.next_to_label, c)
 
     # ------------------------------------------------------------------ reading the document
-    def suggested(self) -> list[int]:
-        cid = self.doc.current_clip_id
-        return [] if cid is None else self._suggested.get(cid, [])
+    def suggested(self, clip_id: str | None = None) -> list[int]:
+        """The suggested frames of ``clip_id`` (default the current clip)."""
+        cid = clip_id or self.doc.current_clip_id
+        return [] if cid is None else list(self._suggested.get(cid, []))
 
     def set_suggested(self, clip_id: str, frames: list[int]) -> None:
         self._suggested[clip_id] = sorted(set(int(f) for f in frames))
         self.strip.update()
         self._update_state()
+        self._update_actions()
+        self._update_next_label()
 
     def next_point(self) -> int | None:
         """The point the next click places: the one chosen in the guide, else the first
@@ -1064,6 +1192,55 @@ class LabellingPanel(QWidget):
 
     def step(self, delta: int) -> None:
         self.go_to(max(0, self.doc.current_frame + int(delta)))
+
+    def to_label(self) -> list[int]:
+        """The suggested frames of the current clip not completely labelled yet."""
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return []
+        return [f for f in self.suggested() if not self.doc.is_complete(cid, f)]
+
+    def next_to_label(self) -> None:
+        """To the next suggested frame still to label (after the current one, wrapping
+        round); says so when there is none."""
+        todo = self.to_label()
+        if not todo:
+            if self.doc.current_clip_id is not None:
+                self.ctx.status(
+                    "Every suggested frame is labelled"
+                    if self.suggested()
+                    else "No suggested frames: Suggest frames\u2026 picks some"
+                )
+            return
+        f = self.doc.current_frame
+        later = [t for t in todo if t > f]
+        self.go_to(later[0] if later else todo[0])
+
+    def zoom_to_face(self) -> None:
+        """Zoom the canvas to the face: this frame's points, else the nearest labelled
+        frame's, else the clip's labelled region; the whole frame when there are none."""
+        cid, f = self.doc.current_clip_id, self.doc.current_frame
+        if cid is None:
+            return
+        pts = self.doc.get_landmarks(cid, f)
+        if pts is None or np.isfinite(pts).all(1).sum() < 2:
+            near = nearest_labelled(self.doc, cid, f, complete=False)
+            pts = None if near is None else self.doc.get_landmarks(cid, near)
+        region = None
+        if pts is not None:
+            p = np.asarray(pts)
+            p = p[np.isfinite(p).all(1)]
+            if len(p) >= 2:
+                lo, hi = p.min(0), p.max(0)
+                m = 0.2 * float((hi - lo).max())
+                region = (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)
+        if region is None:
+            region = self.face_region(cid)
+        if region is None:
+            self.canvas.fit()
+            return
+        x0, y0, x1, y1 = region
+        self.canvas.view.setRange(QRectF(x0, y0, x1 - x0, y1 - y0), padding=0)
 
     def jump(self, direction: int) -> None:
         """To the previous (-1) / next (+1) labelled or suggested frame."""
@@ -1162,24 +1339,27 @@ class LabellingPanel(QWidget):
         self._update_actions()
 
         def done(faces):
-            self._busy.discard("auto")
-            self._update_actions()
             if not faces:
                 self.ctx.status(f"No face found in frame {f}; place the points by hand")
                 return
             self._set_suggestion(cid, f, faces[0], f"Auto-landmark frame {f}")
             self.ctx.status(
-                f"Placed 68 points on frame {f}; correct them by dragging. "
-                + autolandmark.LICENCE_NOTE
+                f"Placed 68 points on frame {f}: drag any that are off (Z zooms to the "
+                "face); N goes to the next frame to label. " + autolandmark.LICENCE_NOTE,
+                15000,
             )
 
-        def failed(exc):
+        def ended(_job):
             self._busy.discard("auto")
             self._update_actions()
-            self.ctx.report_error("Auto-landmarking failed", exc)
 
         self.ctx.jobs.start(
-            "Auto-landmark", _autolandmark_job, image=image, on_done=done, on_error=failed
+            "Auto-landmark",
+            _autolandmark_job,
+            image=image,
+            on_done=done,
+            on_error=lambda exc: self.ctx.report_error("Auto-landmarking failed", exc),
+            on_end=ended,
         )
 
     def fit_from_nearest(self) -> None:
@@ -1213,8 +1393,6 @@ class LabellingPanel(QWidget):
         def done(result):
             model, fit = result
             self._interim = {key: model}
-            self._busy.discard("fit")
-            self._update_actions()
             if not np.all(np.isfinite(fit.points)):
                 self.ctx.status("The fit failed; place the points by hand or copy them")
                 return
@@ -1222,10 +1400,9 @@ class LabellingPanel(QWidget):
             quality = "" if fit.converged else " (not converged: check it carefully)"
             self.ctx.status(f"Fitted frame {f} from frame {near}{quality}; correct as needed")
 
-        def failed(exc):
+        def ended(_job):
             self._busy.discard("fit")
             self._update_actions()
-            self.ctx.report_error("Fitting from the nearest labelled frame failed", exc)
 
         self.ctx.jobs.start(
             "Fit from nearest labelled frame",
@@ -1237,18 +1414,34 @@ class LabellingPanel(QWidget):
             cache=dict(self._interim),
             key=key,
             on_done=done,
-            on_error=failed,
+            on_error=lambda e: self.ctx.report_error(
+                "Fitting from the nearest labelled frame failed", e
+            ),
+            on_end=ended,
         )
+
+    def can_auto_landmark(self) -> bool:
+        """Whether the 68-point predictor is installed and fits the template."""
+        from studio.pipeline import autolandmark
+
+        return autolandmark.suits_template(self.doc.template) and autolandmark.available()
 
     def suggest_dialog(self) -> None:
         cid = self.doc.current_clip_id
         if cid is None:
             return
         labelled = self.doc.labelled_frames(cid)
-        dlg = SuggestDialog(self, max(3, 20 - len(labelled)), bool(labelled))
+        dlg = SuggestDialog(
+            self, max(3, 20 - len(labelled)), bool(labelled), self.can_auto_landmark()
+        )
         if dlg.exec() != QDialog.DialogCode.Accepted:
             return
-        self.suggest_frames(dlg.n.value(), dlg.method.currentData(), dlg.face.isChecked())
+        self.suggest_frames(
+            dlg.n.value(),
+            dlg.method.currentData(),
+            dlg.face.isChecked(),
+            then_auto=dlg.auto.isVisible() and dlg.auto.isChecked(),
+        )
 
     def face_region(self, clip_id: str) -> tuple[float, float, float, float] | None:
         """Bounding box of every labelled point of a clip, with a margin."""
@@ -1266,34 +1459,118 @@ class LabellingPanel(QWidget):
         m = 0.15 * (hi - lo).max()
         return (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)
 
-    def suggest_frames(self, n: int, method: str = "kmeans", face_only: bool = True):
-        """Start the suggestion job; returns the Job (its result lands in the strip)."""
-        from studio.pipeline.suggest import suggest_clip_frames
+    def suggest_frames(
+        self, n: int, method: str = "kmeans", face_only: bool = True, then_auto: bool = False
+    ):
+        """Start the suggestion job; returns the Job (its result lands in the strip).
 
+        ``face_only`` compares the face region only: where the labelled points are, or
+        before any frame is labelled, where the face detector finds the face. With
+        ``then_auto`` the suggested frames are auto-landmarked when the job is done."""
         cid = self.doc.current_clip_id
         if cid is None:
             return None
         labelled = self.doc.labelled_frames(cid)
+        region = self.face_region(cid) if face_only else None
 
         def done(frames):
             self.set_suggested(cid, frames)
             todo = [fr for fr in frames if not self.doc.is_labelled(cid, fr)]
             if todo and self.doc.current_clip_id == cid:
                 self.go_to(todo[0])
+            if then_auto and todo and self.can_auto_landmark():
+                self.auto_landmark_suggested(cid)
+                return
             self.ctx.status(
-                f"Suggested {len(frames)} frames (blue in the strip); PageDown goes to the next"
+                f"Suggested {len(frames)} frames (blue in the strip). "
+                + (
+                    "Auto-landmark suggested frames places their points in one go; "
+                    if self.can_auto_landmark()
+                    else ""
+                )
+                + "N goes to the next one to label.",
+                15000,
             )
 
         return self.ctx.jobs.start(
             "Suggest frames",
-            suggest_clip_frames,
+            _suggest_job,
             path=self.doc.clip(cid).path,
             n=int(n),
             labelled_frames=labelled,
-            region=self.face_region(cid) if face_only else None,
+            region=region,
+            find_face=face_only and region is None,
             method=method,
             on_done=done,
             on_error=lambda e: self.ctx.report_error("Suggesting frames failed", e),
+        )
+
+    def auto_landmark_suggested(self, clip_id: str | None = None):
+        """Auto-landmark every suggested frame of the clip that is not labelled yet, on a
+        worker thread (progress in the status bar; Cancel keeps the frames done so far),
+        as one undo step. Returns the Job, or None when there is nothing to do."""
+        from studio.pipeline import autolandmark
+
+        cid = clip_id or self.doc.current_clip_id
+        if cid is None or "auto" in self._busy:
+            return None
+        if not self.can_auto_landmark():
+            self.ctx.status("Auto-landmarking needs dlib and the iBUG-68 template")
+            return None
+        frames = [f for f in self.suggested(cid) if not self.doc.is_labelled(cid, f)]
+        if not frames:
+            self.ctx.status("Every suggested frame is labelled already")
+            return None
+        self._busy.add("auto")
+        self._update_actions()
+
+        def apply(result):
+            found, no_face, stopped = result
+            # frames labelled by hand meanwhile are kept (replace=False)
+            if found:
+                n = len(found)
+                self.doc.import_landmarks(
+                    cid,
+                    found,
+                    replace=False,
+                    text=f"Auto-landmark {n} suggested frame{'s' if n != 1 else ''}",
+                )
+            msg = f"Placed 68 points on {len(found)} of {len(frames)} suggested frames"
+            if stopped:
+                msg += " (cancelled: the rest are still to do)"
+            if no_face:
+                shown = ", ".join(str(f) for f in no_face[:6])
+                msg += (
+                    f"; no face found in frame{'s' if len(no_face) != 1 else ''} {shown}"
+                    + ("\u2026" if len(no_face) > 6 else "")
+                    + " (label by hand, or G fits from the labelled frames)"
+                )
+            msg += ". Review each (N / PageDown) and drag points to correct them. "
+            self.ctx.status(msg + autolandmark.LICENCE_NOTE, 30000)
+            if self.doc.current_clip_id == cid and found:
+                if self.doc.current_frame not in found and not self.doc.is_labelled(
+                    cid, self.doc.current_frame
+                ):
+                    self.go_to(min(found))
+                if self.canvas.is_whole_frame():
+                    self.zoom_to_face()
+
+        def ended(job):
+            self._busy.discard("auto")
+            if job.cancel_requested and job.result is not None:
+                apply(job.result)  # stopped early: keep the frames done
+            elif job.cancel_requested:
+                self.ctx.status("Auto-landmarking cancelled")
+            self._update_actions()
+
+        return self.ctx.jobs.start(
+            "Auto-landmark suggested frames",
+            autolandmark_frames,
+            path=self.doc.clip(cid).path,
+            frames=frames,
+            on_done=apply,
+            on_error=lambda exc: self.ctx.report_error("Auto-landmarking failed", exc),
+            on_end=ended,
         )
 
     # import / export (the File menu calls these)
@@ -1474,9 +1751,10 @@ class LabellingPanel(QWidget):
             self.next_label.setText("")
             return
         if nxt is None:
+            more = " N: the next frame to label." if self.to_label() else ""
             self.next_label.setText(
-                "<b>All points placed.</b><br>Drag to correct; click a point in the "
-                "template to re-place it."
+                "<b>All points placed.</b><br><span style='color:#a0a0a0'>Drag any point "
+                f"that is off (Z zooms to the face).{more}</span>"
             )
             return
         name = pretty_name(self.doc.template.point_names[nxt])
@@ -1484,10 +1762,14 @@ class LabellingPanel(QWidget):
         how = "Click (or Enter for the ring)" if self.predicted_next() is not None else "Click"
         tip = ""
         if not self.doc.is_labelled(cid, self.doc.current_frame):
-            if self.fit_btn.isEnabled():
-                tip = "<br>Or let <i>Fit from nearest labelled frame</i> place them all."
-            elif self.auto_btn.isEnabled() and self.auto_btn.isVisible():
-                tip = "<br>Or let <i>Auto-landmark</i> place them all."
+            auto = self.auto_btn.isEnabled() and self.auto_btn.isVisible()
+            fit = self.fit_btn.isEnabled()
+            if auto and fit:
+                tip = "<br>Or place them all: <i>Auto-landmark</i> (A) or <i>Fit</i> (G)."
+            elif fit:
+                tip = "<br>Or let <i>Fit from nearest labelled frame</i> (G) place them all."
+            elif auto:
+                tip = "<br>Or let <i>Auto-landmark</i> (A) place them all."
         self.next_label.setText(
             f"Next point: <b style='color:{col}'>{nxt} \u00b7 {name}</b><br>"
             f"<span style='color:#a0a0a0'>{how} to place it.{tip}</span>"
@@ -1512,14 +1794,16 @@ class LabellingPanel(QWidget):
         self.state_label.setText(state)
         lab = self.doc.labelled_frames(cid)
         complete = sum(self.doc.is_complete(cid, x) for x in lab)
-        sugg = [s for s in self.suggested() if s not in lab]
-        text = f"{complete} frames labelled" + (
+        todo = self.to_label()
+        text = f"{complete} frame{'s' if complete != 1 else ''} labelled" + (
             f", {len(lab) - complete} partly" if len(lab) > complete else ""
         )
-        if sugg:
-            text += f"; {len(sugg)} suggested still to do"
+        if todo:
+            text += f"; {len(todo)} suggested still to do (N goes to the next)"
         if complete < 3:
             text += ". A model needs 3 or more (15-30 is typical)."
+        elif not todo:
+            text += ". <b>Next:</b> <i>Build model</i> in the Model panel."
         self.count_label.setText(text)
 
     def _update_actions(self) -> None:
@@ -1532,6 +1816,14 @@ class LabellingPanel(QWidget):
         self.auto_btn.setVisible(suits)
         self.licence.setVisible(suits)
         self.auto_btn.setEnabled(has and avail and "auto" not in self._busy)
+        n_todo = len([x for x in self.suggested() if not self.doc.is_labelled(cid, x)])
+        self.auto_all_btn.setVisible(suits and bool(self.suggested()))
+        self.auto_all_btn.setEnabled(has and avail and n_todo > 0 and "auto" not in self._busy)
+        self.auto_all_btn.setText(
+            f"Auto-landmark {n_todo} suggested frame{'s' if n_todo != 1 else ''}"
+            if n_todo
+            else "Auto-landmark suggested frames"
+        )
         self.licence.setText(
             autolandmark.LICENCE_NOTE
             if avail
@@ -1551,10 +1843,11 @@ class LabellingPanel(QWidget):
         self.fit_btn.setEnabled(
             has and n_train >= 3 and near is not None and "fit" not in self._busy
         )
+        # (short: the side column is narrow; the count is of the *other* complete frames)
         self.fit_btn.setText(
             "Fit from nearest labelled frame"
             if n_train >= 3 or not has
-            else f"Fit from nearest labelled frame ({n_train}/3 labelled)"
+            else f"Fit from nearest ({n_train} of 3 frames)"
         )
         self.copy_btn.setEnabled(
             has and nearest_labelled(self.doc, cid, f, complete=False) is not None

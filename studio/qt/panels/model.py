@@ -56,18 +56,39 @@ BACKGROUND = (118, 118, 124)
 
 
 # ====================================================================== Qt-free helpers
-def default_models_dir(doc) -> Path:
-    """Where a new model file goes: ``models/`` beside the project file; for an untitled
-    session ``models/`` beside the first clip's video, or the per-user data folder when
-    that is not writable."""
+def writable_dir(d: Path) -> bool:
+    """Whether new files may go in folder ``d`` (or, before it exists, in its nearest
+    existing parent). False also for a folder with every write bit off: root could write
+    there, but its owner marked it read-only (a shared data folder)."""
+    p = Path(d)
+    while not p.exists():
+        if p.parent == p:
+            return False
+        p = p.parent
+    try:
+        mode = p.stat().st_mode
+    except OSError:
+        return False
+    return p.is_dir() and os.access(p, os.W_OK) and bool(mode & 0o222)
+
+
+def default_output_dir(doc, name: str) -> Path:
+    """Where new files of a kind go (``name``: "models", "stimuli"): ``name/`` beside the
+    project file; for an untitled session ``name/`` beside the first clip's video when that
+    folder is writable, else the per-user data folder."""
     if doc.path is not None:
-        return doc.path.parent / "models"
+        return doc.path.parent / name
     for clip in doc.clips:
-        d = clip.path.parent / "models"
-        if os.access(d if d.exists() else clip.path.parent, os.W_OK):
+        d = clip.path.parent / name
+        if writable_dir(d):
             return d
     base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(base) / "stimulus-studio" / "models"
+    return Path(base) / "stimulus-studio" / name
+
+
+def default_models_dir(doc) -> Path:
+    """Where a new model file goes (:func:`default_output_dir` of "models")."""
+    return default_output_dir(doc, "models")
 
 
 def unique_model_name(doc, base: str) -> str:
@@ -543,8 +564,9 @@ class ModelPanel(QWidget):
             self.name_edit.clear()
             self.ctx.status(
                 f"Built model {name} from {len(items)} frames in "
-                f"{time.monotonic() - started:.1f} s; saved to {saved}",
-                10000,
+                f"{time.monotonic() - started:.1f} s; saved to {saved}. "
+                "Next: Track clip in the Tracking panel.",
+                15000,
             )
 
         def failed(exc):
@@ -797,6 +819,8 @@ __all__ = [
     "ModelPanel",
     "build_model_job",
     "default_models_dir",
+    "default_output_dir",
+    "writable_dir",
     "mode_list",
     "model_file_path",
     "render_instance",

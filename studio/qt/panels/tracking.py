@@ -864,6 +864,9 @@ class TrackingPanel(QWidget):
             self.residual_curve.setData([], [])
             self.lost_bars.setOpts(x=[], height=[])
             self._plot_title(None)
+            clip = self.doc.current_clip
+            n = clip.n_frames if clip is not None and clip.n_frames else 1
+            self.residual_plot.setXRange(-0.5, max(1, n) - 0.5, padding=0.01)
             return
         r = np.asarray(track.residual, dtype=np.float64)
         x = np.arange(len(r))
@@ -1049,7 +1052,16 @@ class TrackingPanel(QWidget):
             return
         self.doc.set_track(clip_id, track)
         n_lost = int((~track.success).sum())
-        self.ctx.status(f"Tracked {clip_id}: {track.n_frames} frames, {n_lost} lost")
+        hint = (
+            " (red in the plot: label a few of them, rebuild the model, track again)"
+            if n_lost
+            else ""
+        )
+        self.ctx.status(
+            f"Tracked {clip_id}: {track.n_frames} frames, {n_lost} lost{hint}. Next: set "
+            "the gains in the Parameters panel, then Export stimulus.",
+            15000,
+        )
 
     def _on_job_progress(self, name: str, done: int, total: int) -> None:
         if self._job is not None and name == self._job.name and self._job.is_running:
