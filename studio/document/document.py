@@ -32,6 +32,7 @@ Events (listeners get one :class:`~studio.document.events.Event`; its info as at
 ``dirty_changed``           ``dirty``
 ``history_changed``         (can_undo / undo_text ... may have changed)
 ``path_changed``            ``path``
+``suggested_frames_changed`` ``clip_id``
 ==========================  ===========================================================
 
 The people are derived (:attr:`Document.people`): the persons named by clips and models;
@@ -42,7 +43,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import os
 import re
 from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping
@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from studio.core import manipulate as core_manipulate
+from studio.core.manipulate import finite_float
 from studio.core.template import Template, load_template
 from studio.document import commands as cmds
 from studio.document.events import EventEmitter, values_equal
@@ -78,16 +79,6 @@ def _readonly(a: Any, dtype: Any, name: str, ndim: int | None = None) -> np.ndar
         raise ValueError(f"{name} must be {ndim}-D, got shape {arr.shape}")
     arr.setflags(write=False)
     return arr
-
-
-def _finite_float(value: Any, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {v}")
-    return v
 
 
 # ====================================================================== plain data
@@ -122,7 +113,7 @@ class Clip:
             )
         object.__setattr__(self, "path", Path(os.path.abspath(os.fspath(self.path))))
         object.__setattr__(self, "person", str(self.person))
-        fps = _finite_float(self.fps, "fps")
+        fps = finite_float(self.fps, "fps")
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
         object.__setattr__(self, "fps", fps)
@@ -345,7 +336,7 @@ class Manipulation(core_manipulate.Manipulation):
         name = f"{_kind(kind)}_mode_{which}"
         cur = getattr(self, name)
         arr = _fit(cur, max(len(cur), mode + 1), 1.0 if which == "gains" else 0.0)
-        arr[mode] = _finite_float(value, name)
+        arr[mode] = finite_float(value, name)
         return self.replace(**{name: arr})
 
 
@@ -417,6 +408,7 @@ class Document(EventEmitter):
         "dirty_changed",
         "history_changed",
         "path_changed",
+        "suggested_frames_changed",
     )
 
     def __init__(
@@ -442,6 +434,7 @@ class Document(EventEmitter):
         self._current_frame = 0
         self._current_model: str | None = None
         self._selection: tuple[int, ...] = ()
+        self._suggested: dict[str, tuple[int, ...]] = {}
         self._path: Path | None = None
         self._revision = 0
         self._model_loader = model_loader
@@ -768,6 +761,24 @@ class Document(EventEmitter):
             self._selection = sel
             self.emit("selection_changed", selection=sel)
 
+    def suggested_frames(self, clip_id: str) -> tuple[int, ...]:
+        """The frames of a clip suggested for labelling (increasing); () when none."""
+        return self._suggested.get(clip_id, ())
+
+    def set_suggested_frames(self, clip_id: str, frames: Iterable[int]) -> None:
+        """Set the frames of a clip suggested for labelling (view state: not undoable,
+        does not mark the document dirty; saved with the project)."""
+        fs = tuple(sorted({int(f) for f in frames}))
+        for f in fs:
+            self._check_frame_index(clip_id, f)
+        if fs == self._suggested.get(clip_id, ()):
+            return
+        if fs:
+            self._suggested[clip_id] = fs
+        else:
+            del self._suggested[clip_id]
+        self.emit("suggested_frames_changed", clip_id=clip_id)
+
     def clear_selection(self) -> None:
         self.set_selection(())
 
@@ -873,6 +884,7 @@ class Document(EventEmitter):
         position = list(self._clips).index(clip_id)
         frames = self._landmarks.pop(clip_id)
         track = self._tracks.pop(clip_id, None)
+        self._suggested.pop(clip_id, None)
         del self._clips[clip_id]
         self.emit("clips_changed", clip_id=clip_id, action="removed")
         for f in sorted(frames):

@@ -147,6 +147,11 @@ def snapshot(doc: Document) -> ProjectSnapshot:
             "current_frame": doc.current_frame,
             "current_model": doc.current_model,
             "selection": list(doc.selection),
+            "suggested": {
+                c.id: list(doc.suggested_frames(c.id))
+                for c in doc.clips
+                if doc.suggested_frames(c.id)
+            },
         },
     }
     return ProjectSnapshot(meta, arrays, doc.path)
@@ -558,3 +563,20 @@ def _restore_view(doc: Document, view: dict, src: Path) -> None:
     if isinstance(sel, list):
         ok = [i for i in sel if isinstance(i, int) and 0 <= i < doc.n_points]
         doc.set_selection(ok)
+    suggested = view.get("suggested", {})
+    if isinstance(suggested, dict):
+        for cid, frames in suggested.items():
+            if cid not in doc.clip_ids or not isinstance(frames, list):
+                continue
+            n = doc.clip(cid).n_frames
+            doc.set_suggested_frames(
+                cid,
+                [
+                    f
+                    for f in frames
+                    if isinstance(f, int)
+                    and not isinstance(f, bool)
+                    and f >= 0
+                    and (not n or f < n)
+                ],
+            )

@@ -28,8 +28,9 @@ auto-landmarks them all in one go, one undo step; *Auto-landmark suggested frame
 second half alone. Either way the points are a start to review and correct by dragging.
 
 Every change goes through the document (``set_point``, ``move_points`` in a stroke,
-``set_landmarks``), so it is undoable and every other view follows. The panel keeps only
-view helpers: the thumbnails, the suggested frames, and an interim model cache.
+``set_landmarks``), so it is undoable and every other view follows; the suggested frames
+are the document's too (view state, saved with the project). The panel keeps only view
+helpers: the thumbnails and an interim model cache.
 """
 
 from __future__ import annotations
@@ -921,7 +922,6 @@ class LabellingPanel(QWidget):
         super().__init__(parent)
         self.ctx = ctx
         self.doc = ctx.document
-        self._suggested: dict[str, list[int]] = {}
         self._active: int | None = None  # a point chosen in the guide to place next
         self._interim: dict[Any, Any] = {}  # interim models for "fit from nearest"
         self._thumb_job = None
@@ -935,6 +935,7 @@ class LabellingPanel(QWidget):
             "current_clip_changed",
             "current_frame_changed",
             "selection_changed",
+            "suggested_frames_changed",
         ):
             self.doc.connect(name, getattr(self, f"_on_{name}"))
         self._reload_clips()
@@ -1140,14 +1141,10 @@ class LabellingPanel(QWidget):
     def suggested(self, clip_id: str | None = None) -> list[int]:
         """The suggested frames of ``clip_id`` (default the current clip)."""
         cid = clip_id or self.doc.current_clip_id
-        return [] if cid is None else list(self._suggested.get(cid, []))
+        return [] if cid is None else list(self.doc.suggested_frames(cid))
 
     def set_suggested(self, clip_id: str, frames: list[int]) -> None:
-        self._suggested[clip_id] = sorted(set(int(f) for f in frames))
-        self.strip.update()
-        self._update_state()
-        self._update_actions()
-        self._update_next_label()
+        self.doc.set_suggested_frames(clip_id, frames)
 
     def next_point(self) -> int | None:
         """The point the next click places: the one chosen in the guide, else the first
@@ -1474,6 +1471,10 @@ class LabellingPanel(QWidget):
         region = self.face_region(cid) if face_only else None
 
         def done(frames):
+            if cid not in self.doc.clip_ids:
+                return  # the clip was removed meanwhile
+            n_frames = self.doc.clip(cid).n_frames
+            frames = [f for f in frames if not n_frames or f < n_frames]
             self.set_suggested(cid, frames)
             todo = [fr for fr in frames if not self.doc.is_labelled(cid, fr)]
             if todo and self.doc.current_clip_id == cid:
@@ -1710,6 +1711,13 @@ class LabellingPanel(QWidget):
 
     def _on_selection_changed(self, _ev) -> None:
         self._refresh_points()
+
+    def _on_suggested_frames_changed(self, ev) -> None:
+        if ev.clip_id == self.doc.current_clip_id:
+            self.strip.update()
+            self._update_state()
+            self._update_actions()
+            self._update_next_label()
 
     # ------------------------------------------------------------------ redraw helpers
     def _update_header(self) -> None:
