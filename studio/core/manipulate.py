@@ -817,7 +817,7 @@ class Smoothing:
 
     def __post_init__(self) -> None:
         for n in ("min_cutoff", "beta", "d_cutoff"):
-            object.__setattr__(self, n, _finite(getattr(self, n), f"smoothing {n}"))
+            object.__setattr__(self, n, finite_float(getattr(self, n), f"smoothing {n}"))
         if self.min_cutoff <= 0 or self.d_cutoff <= 0 or self.beta < 0:
             raise ValueError("smoothing needs min_cutoff > 0, d_cutoff > 0 and beta >= 0")
 
@@ -835,7 +835,7 @@ class Ramp:
 
     def __post_init__(self) -> None:
         for n in ("from_gain", "to_gain", "duration_s", "start_s"):
-            object.__setattr__(self, n, _finite(getattr(self, n), f"ramp {n}"))
+            object.__setattr__(self, n, finite_float(getattr(self, n), f"ramp {n}"))
         if self.duration_s < 0:
             raise ValueError(f"ramp duration_s must be >= 0, got {self.duration_s}")
 
@@ -887,7 +887,11 @@ def _ro(a: Any) -> np.ndarray:
     return arr
 
 
-def _finite(value: Any, name: str) -> float:
+def finite_float(value: Any, name: str) -> float:
+    """``value`` as a finite float, else ``ValueError`` naming the setting ``name`` (a bool
+    is not a number here: ``true`` in a settings file is a mistake, not a gain of 1)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -970,7 +974,7 @@ class Manipulation:
     def __post_init__(self) -> None:
         s = object.__setattr__
         for n in ("shape_gain", "appearance_gain", "pose_gain", "limit_sd"):
-            s(self, n, _finite(getattr(self, n), n))
+            s(self, n, finite_float(getattr(self, n), n))
         if self.limit_sd <= 0:
             raise ValueError(f"limit_sd must be > 0, got {self.limit_sd}")
         for n in self.ARRAY_FIELDS:

@@ -65,6 +65,7 @@ from studio.core.manipulate import (
     ManipulationState,
     Transfer,
     ease,
+    finite_float,
     manipulate_frame,
     prepare,
 )
@@ -136,18 +137,6 @@ class ScheduleError(StudioError):
 # ============================================================================ settings
 
 
-def _finite(name: str, v: Any) -> float:
-    if isinstance(v, bool):
-        raise ValueError(f"{name} must be a number, got {v!r}")
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    return f
-
-
 def _target_name(v: Any) -> str | None:
     if v is None or v is False:
         return None
@@ -184,7 +173,7 @@ class LiveValues:
     def __post_init__(self) -> None:
         s = object.__setattr__
         for k in GAIN_KEYS:
-            s(self, k, _finite(k, getattr(self, k)))
+            s(self, k, finite_float(getattr(self, k), k))
         s(self, "target", _target_name(self.target))
         if self.transfer not in TRANSFER_MODES:
             raise ValueError(f"transfer must be 'copy' or 'map', got {self.transfer!r}")
@@ -368,7 +357,7 @@ class LiveSettings:
             label = changes.pop("condition")
             condition = condition if condition is not None else label
         self._dest.replace(**changes)  # validates the values
-        d = _finite("transition_s", transition_s)
+        d = finite_float(transition_s, "transition_s")
         if d < 0:
             raise ValueError(f"transition_s must be >= 0, got {d}")
         return _Change(changes, d, condition, origin, t)
@@ -546,7 +535,7 @@ class Schedule:
             if "t" not in e:
                 raise fail(f"{what} has no 't' (seconds from the start of the session)")
             try:
-                t = _finite("t", e["t"])
+                t = finite_float(e["t"], "t")
             except ValueError as ex:
                 raise fail(f"{what}: {ex}") from None
             if t < 0:
@@ -625,7 +614,7 @@ def _parse_condition(c: Any, what: str, fail, need_name: bool = True) -> Conditi
     try:
         check_setting_keys(changes)
         LiveValues().replace(**{k: v for k, v in changes.items() if k != "condition"})
-        d = _finite("transition_s", c.get("transition_s", 0) or 0)
+        d = finite_float(c.get("transition_s", 0) or 0, "transition_s")
     except ValueError as ex:
         raise fail(f"{what}: {ex}") from None
     if d < 0:

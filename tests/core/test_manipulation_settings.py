@@ -31,6 +31,7 @@ def test_joint_limit_is_a_flag_or_a_radius():
     [
         ({"shape_gain": "big"}, "shape_gain must be a number, got 'big'"),
         ({"pose_gain": None}, "pose_gain must be a number"),
+        ({"shape_gain": True}, "shape_gain must be a number, got True"),
         ({"appearance_gain": float("nan")}, "appearance_gain must be finite"),
         ({"limit_sd": 0}, "limit_sd must be > 0"),
         ({"shape_mode_offsets": [[1.0]]}, "shape_mode_offsets must be 1-D"),
