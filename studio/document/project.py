@@ -44,6 +44,7 @@ from studio.document.document import (
 )
 from studio.errors import ProjectFileError, StudioError
 from studio.io.atomic import write_bytes_atomic, write_text_atomic
+from studio.io.files import file_sha256
 
 PROJECT_FORMAT = "studio-project"
 PROJECT_VERSION = 2
@@ -189,13 +190,10 @@ def _sha256(data: bytes) -> str:
 
 
 def _file_sha256(path: Path) -> str | None:
+    """The file's SHA-256, or None when it cannot be read (a missing arrays file)."""
     try:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-        return h.hexdigest()
-    except OSError:
+        return file_sha256(path)
+    except StudioError:
         return None
 
 

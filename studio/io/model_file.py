@@ -8,7 +8,6 @@ written atomically at exactly the path given.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import zipfile
 from pathlib import Path
@@ -22,6 +21,7 @@ from studio.core.template import Template
 from studio.core.warp import BaseFrame
 from studio.errors import ModelFileError, TemplateError
 from studio.io.atomic import write_npz_atomic
+from studio.io.files import file_sha256
 
 MODEL_FORMAT = "studio-aam"
 MODEL_VERSION = 1
@@ -180,8 +180,5 @@ def load_model(path: str | Path, template: Template | None = None) -> AAM:
 
 
 def model_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    """SHA-256 of a model file (:func:`studio.io.files.file_sha256`)."""
+    return file_sha256(path)

@@ -19,7 +19,6 @@ file and the problem; PyAV exceptions never leave this module.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import math
 import platform
 import weakref
@@ -35,8 +34,9 @@ import cv2
 import numpy as np
 from av.video.reformatter import ColorRange, Colorspace
 
-from studio.errors import StudioError, VideoError
+from studio.errors import VideoError
 from studio.io.atomic import atomic_path
+from studio.io.files import file_sha256  # re-exported: records import it from here
 
 __all__ = [
     "VideoInfo",
@@ -110,29 +110,6 @@ def frame_rate_fraction(fps: float | int | str | Fraction) -> Fraction:
     if rate <= 0:
         raise ValueError(f"frame rate must be positive, not {fps!r}")
     return rate
-
-
-def file_sha256(path: str | Path, chunk_size: int = 1 << 20) -> str:
-    """SHA-256 of a file's contents as 64 lower-case hex digits (for settings records).
-
-    Raises
-    ------
-    StudioError
-        If the file cannot be read.
-    """
-    path = Path(path)
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            while block := f.read(chunk_size):
-                digest.update(block)
-    except FileNotFoundError:
-        raise StudioError("file not found", path) from None
-    except IsADirectoryError:
-        raise StudioError("is a folder, not a file", path) from None
-    except OSError as e:
-        raise StudioError(f"cannot be read ({e.strerror or e})", path) from None
-    return digest.hexdigest()
 
 
 def _open_input(path: Path) -> av.container.InputContainer:
