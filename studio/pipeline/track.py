@@ -707,6 +707,18 @@ _FIXED = ["frame", "timestamp", "success", "residual"]
 _POSE = ["pose_scale", "pose_rotation_deg", "pose_tx", "pose_ty"]
 
 
+def _csv_header(n: int, k: int, m: int) -> list[str]:
+    """The track CSV's columns for n points, k shape and m appearance parameters."""
+    return (
+        _FIXED
+        + [f"x_{i}" for i in range(n)]
+        + [f"y_{i}" for i in range(n)]
+        + _POSE
+        + [f"p_{i}" for i in range(k)]
+        + [f"a_{i}" for i in range(m)]
+    )
+
+
 def _sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
@@ -723,14 +735,7 @@ def write_track_csv(path: str | Path, track: Track, model: AAM | None = None) ->
         )
     A = track.appearance_params
     m = 0 if A is None else A.shape[1]
-    header = (
-        _FIXED
-        + [f"x_{i}" for i in range(n)]
-        + [f"y_{i}" for i in range(n)]
-        + _POSE
-        + [f"p_{i}" for i in range(k)]
-        + [f"a_{i}" for i in range(m)]
-    )
+    header = _csv_header(n, k, m)
     pose = np.full((track.n_frames, 4), np.nan)
     for i in np.flatnonzero(np.all(np.isfinite(track.pose), axis=1)):
         d = pose_from_similarity(track.pose[i])
@@ -807,14 +812,7 @@ def read_track_csv(path: str | Path) -> Track:
     n = sum(1 for c in header if c.startswith("x_"))
     k = sum(1 for c in header if c.startswith("p_"))
     m = sum(1 for c in header if c.startswith("a_"))
-    want = (
-        _FIXED
-        + [f"x_{i}" for i in range(n)]
-        + [f"y_{i}" for i in range(n)]
-        + _POSE
-        + [f"p_{i}" for i in range(k)]
-        + [f"a_{i}" for i in range(m)]
-    )
+    want = _csv_header(n, k, m)
     if header != want:
         bad = next((i for i, (a, b) in enumerate(zip(header, want)) if a != b), len(want))
         got = header[bad] if bad < len(header) else "(end of line)"
