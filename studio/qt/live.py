@@ -242,10 +242,13 @@ class ParticipantWindow(QWidget):
             raise ValueError(f"there is no screen {i} (screens 0-{len(screens) - 1})")
         screen = screens[i]
         self.setScreen(screen)
-        self.setGeometry(screen.geometry())
+        g = screen.geometry()
         if fullscreen:
+            self.setGeometry(g)
             self.showFullScreen()
-        else:
+        else:  # a window on that screen (a rehearsal on one monitor): leave room for others
+            w, h = int(g.width() * 0.45), int(g.height() * 0.45)
+            self.setGeometry(g.x() + g.width() - w - 20, g.y() + g.height() - h - 60, w, h)
             self.show()
 
 
@@ -653,7 +656,13 @@ class LiveStartDialog(QDialog):
         self.screen_box.setToolTip("Usually the second monitor, the one the participant sees")
         form.addRow("Participant screen:", self.screen_box)
         self.fullscreen = QCheckBox("Full screen")
-        self.fullscreen.setChecked(True)
+        # one screen: a full-screen participant window (no cursor) would hide everything
+        # else, the control window included; a window is the safe default for a rehearsal
+        self.fullscreen.setChecked(len(screens) > 1)
+        self.fullscreen.setToolTip(
+            "The participant's screen shows only the rendered face; Esc does not close it: "
+            "close the control window (or Live > Stop) to end the session"
+        )
         form.addRow("", self.fullscreen)
 
         m = doc.manipulation

@@ -871,8 +871,10 @@ class MainWindow(QMainWindow):
         wins, self.live = self.live, None
         summary = getattr(wins, "summary", None)
         if summary is not None:
+            n = summary.frames
             self._show_status(
-                f"Live session ended: {summary.frames} frames, {summary.lost} lost", 15000
+                f"Live session ended: {n} frame{'s' if n != 1 else ''} shown, {summary.lost} lost",
+                15000,
             )
         else:
             self._show_status("Live session ended", 5000)

@@ -320,6 +320,9 @@ class ExportPanel(QWidget):
     # ------------------------------------------------------------------ document -> view
     def _on_manipulation_changed(self, event) -> None:
         self._show_summary()
+        clip = self.doc.current_clip
+        if self._out_auto and clip is not None:
+            self.out_edit.setText(str(self._default_out(clip)))  # the name follows the gains
 
     def _on_current_clip_changed(self, event) -> None:
         self._refresh()
@@ -384,7 +387,22 @@ class ExportPanel(QWidget):
         return default_output_dir(self.doc, "stimuli")
 
     def _default_out(self, clip: Any) -> Path:
-        return self._stimuli_dir(clip) / f"{clip.id}_stimulus.mp4"
+        """``stimuli/<clip>_<what changed>.mp4``, e.g. ``speaker_shape1.5.mp4``: a new
+        setting suggests a new file instead of replacing the last stimulus."""
+        m = self.doc.manipulation
+        parts = [
+            f"{label}{value:g}"
+            for label, value in (
+                ("shape", m.shape_gain),
+                ("app", m.appearance_gain),
+                ("pose", m.pose_gain),
+            )
+            if value != 1.0
+        ]
+        if m.transfer_target:
+            parts.append(f"{m.transfer_mode}-{m.transfer_target}")
+        stem = re.sub(r"[^A-Za-z0-9_.\-]+", "_", "_".join([clip.id, *parts]))
+        return self._stimuli_dir(clip) / f"{stem if parts else clip.id + '_rerendered'}.mp4"
 
     def _refresh_targets(self, source: str | None) -> None:
         checked = {

@@ -9,7 +9,9 @@ a frame).
 Mouse and keys on the canvas
 ----------------------------
 click            place the next point (highlighted in the guide, predicted as a ring)
-click a point    select it (Shift: add to the selection)
+click a point    select it (Shift: add to the selection); while points remain to be
+                 placed a click places the next one even on top of a placed point
+                 (closed lips: the inner lip points coincide), so select with Shift
 drag a point     move it (or the whole selection); one undo step per drag
 Shift-drag       select the points in a rectangle (Ctrl+Shift: add to the selection)
 wheel / drag     zoom / pan; F fits the frame
@@ -429,9 +431,11 @@ class LandmarkCanvas(pg.GraphicsView):
         i = self.hover
         if pts is None or i is None or not np.all(np.isfinite(pts[i])):
             self.label.setText("")
+            self.label.setVisible(False)  # (its dark fill would show as a small box)
             return
         self.label.setText(f"{i}  {pretty_name(self.doc.template.point_names[i])}")
         self.label.setPos(pts[i, 0], pts[i, 1])
+        self.label.setVisible(True)
 
     # ------------------------------------------------------------------ hit testing
     def point_at(self, xy: tuple[float, float]) -> int | None:
@@ -460,14 +464,17 @@ class LandmarkCanvas(pg.GraphicsView):
 
     # ------------------------------------------------------------------ interaction
     def click(self, xy: tuple[float, float], modifiers=Qt.KeyboardModifier.NoModifier) -> None:
-        """A left click at view position ``xy``: select the point there, else place the
-        next point there."""
+        """A left click at view position ``xy``: place the next point there; on a placed
+        point when every point is placed (or with Shift), select that point instead.
+
+        (While placing, a click on a placed point places the next one on top of it: the
+        iBUG inner lip points of a closed mouth coincide, and must be placeable.)"""
         cid, f = self.current()
         if cid is None:
             return
         hit = self.point_at(xy)
         shift = bool(modifiers & Qt.KeyboardModifier.ShiftModifier)
-        if hit is not None:
+        if hit is not None and (shift or self.panel.next_point() is None):
             sel = set(self.doc.selection)
             if shift:
                 sel ^= {hit}
@@ -770,7 +777,7 @@ class SuggestDialog(QDialog):
         form.addRow(self.face)
         self.auto = QCheckBox("Then auto-landmark them (68 points, to review)")
         self.auto.setVisible(can_auto)
-        self.auto.setChecked(can_auto)
+        self.auto.setChecked(can_auto)  # (unchecked, and hidden, without the predictor)
         self.auto.setToolTip(
             "Place the 68 points on every suggested frame that is not labelled yet, as one "
             "undo step; review and correct them afterwards"
@@ -926,7 +933,9 @@ class LabellingPanel(QWidget):
         self._interim: dict[Any, Any] = {}  # interim models for "fit from nearest"
         self._thumb_job = None
         self._busy: set[str] = set()
+        self._follow_face = False  # zoomed to the face: stay on it from frame to frame
         self._build_ui()
+        self.canvas.view.sigRangeChangedManually.connect(self._on_manual_zoom)
         for name in (
             "template_changed",
             "clips_changed",
@@ -936,6 +945,7 @@ class LabellingPanel(QWidget):
             "current_frame_changed",
             "selection_changed",
             "suggested_frames_changed",
+            "models_changed",
         ):
             self.doc.connect(name, getattr(self, f"_on_{name}"))
         self._reload_clips()
@@ -1072,7 +1082,7 @@ class LabellingPanel(QWidget):
         row.addWidget(self.face_btn)
         self.frame_btn = QToolButton(text="Frame")
         self.frame_btn.setToolTip("Show the whole frame (F)")
-        self.frame_btn.clicked.connect(lambda: self.canvas.fit())
+        self.frame_btn.clicked.connect(self.show_whole_frame)
         row.addWidget(self.frame_btn)
         sv.addLayout(row)
         hint = QLabel(
@@ -1130,7 +1140,7 @@ class LabellingPanel(QWidget):
         key(Qt.Key.Key_Enter, self.accept_prediction, c)
         key("Ctrl+A", self._select_all, c)
         key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
-        key(Qt.Key.Key_F, c.fit, c)
+        key(Qt.Key.Key_F, self.show_whole_frame, c)
         key(Qt.Key.Key_Z, self.zoom_to_face, c)
         key(Qt.Key.Key_A, self.auto_landmark, c)
         key(Qt.Key.Key_G, self.fit_from_nearest, c)
@@ -1229,7 +1239,7 @@ class LabellingPanel(QWidget):
             p = p[np.isfinite(p).all(1)]
             if len(p) >= 2:
                 lo, hi = p.min(0), p.max(0)
-                m = 0.2 * float((hi - lo).max())
+                m = 0.3 * float((hi - lo).max())  # room for the next frame's head motion
                 region = (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)
         if region is None:
             region = self.face_region(cid)
@@ -1238,6 +1248,15 @@ class LabellingPanel(QWidget):
             return
         x0, y0, x1, y1 = region
         self.canvas.view.setRange(QRectF(x0, y0, x1 - x0, y1 - y0), padding=0)
+        self._follow_face = True
+
+    def show_whole_frame(self) -> None:
+        """Show the whole frame (and stop following the face)."""
+        self._follow_face = False
+        self.canvas.fit()
+
+    def _on_manual_zoom(self, *_args) -> None:
+        self._follow_face = False  # the wheel or a pan: the user's view now
 
     def jump(self, direction: int) -> None:
         """To the previous (-1) / next (+1) labelled or suggested frame."""
@@ -1437,7 +1456,7 @@ class LabellingPanel(QWidget):
             dlg.n.value(),
             dlg.method.currentData(),
             dlg.face.isChecked(),
-            then_auto=dlg.auto.isVisible() and dlg.auto.isChecked(),
+            then_auto=dlg.auto.isChecked() and self.can_auto_landmark(),
         )
 
     def face_region(self, clip_id: str) -> tuple[float, float, float, float] | None:
@@ -1510,8 +1529,6 @@ class LabellingPanel(QWidget):
         """Auto-landmark every suggested frame of the clip that is not labelled yet, on a
         worker thread (progress in the status bar; Cancel keeps the frames done so far),
         as one undo step. Returns the Job, or None when there is nothing to do."""
-        from studio.pipeline import autolandmark
-
         cid = clip_id or self.doc.current_clip_id
         if cid is None or "auto" in self._busy:
             return None
@@ -1546,8 +1563,8 @@ class LabellingPanel(QWidget):
                     + ("\u2026" if len(no_face) > 6 else "")
                     + " (label by hand, or G fits from the labelled frames)"
                 )
-            msg += ". Review each (N / PageDown) and drag points to correct them. "
-            self.ctx.status(msg + autolandmark.LICENCE_NOTE, 30000)
+            msg += ". Review each (PageDown) and drag the points that are off."
+            self.ctx.status(msg, 30000)
             if self.doc.current_clip_id == cid and found:
                 if self.doc.current_frame not in found and not self.doc.is_labelled(
                     cid, self.doc.current_frame
@@ -1689,6 +1706,7 @@ class LabellingPanel(QWidget):
             self.strip.update()
             self._update_state()
             self._update_actions()
+            self._update_next_label()
 
     def _on_current_clip_changed(self, _ev) -> None:
         self._reload_clips()
@@ -1704,6 +1722,8 @@ class LabellingPanel(QWidget):
         self.frame_spin.setValue(self.doc.current_frame)
         self.frame_spin.blockSignals(False)
         self._load_image()
+        if self._follow_face:
+            self.zoom_to_face()
         self._update_actions()
         self._refresh_points()
         self.strip.update()
@@ -1711,6 +1731,9 @@ class LabellingPanel(QWidget):
 
     def _on_selection_changed(self, _ev) -> None:
         self._refresh_points()
+
+    def _on_models_changed(self, _ev) -> None:
+        self._update_state()  # (the next step it suggests)
 
     def _on_suggested_frames_changed(self, ev) -> None:
         if ev.clip_id == self.doc.current_clip_id:
@@ -1759,7 +1782,9 @@ class LabellingPanel(QWidget):
             self.next_label.setText("")
             return
         if nxt is None:
-            more = " N: the next frame to label." if self.to_label() else ""
+            more = (
+                " N: the next frame to label." if self.to_label() else " PageDown: the next frame."
+            )
             self.next_label.setText(
                 "<b>All points placed.</b><br><span style='color:#a0a0a0'>Drag any point "
                 f"that is off (Z zooms to the face).{more}</span>"
@@ -1767,6 +1792,14 @@ class LabellingPanel(QWidget):
             return
         name = pretty_name(self.doc.template.point_names[nxt])
         col = "#{:02x}{:02x}{:02x}".format(*C_NEXT)
+        if not self.doc.labelled_frames(cid) and not self.suggested():
+            auto = " and places their points" if self.can_auto_landmark() else ""
+            self.next_label.setText(
+                f"<b>Start:</b> <i>Suggest frames\u2026</i> (below) picks the frames to "
+                f"label{auto}.<br><span style='color:#a0a0a0'>Or click to place point "
+                f"<b style='color:{col}'>{nxt} \u00b7 {name}</b>.</span>"
+            )
+            return
         how = "Click (or Enter for the ring)" if self.predicted_next() is not None else "Click"
         tip = ""
         if not self.doc.is_labelled(cid, self.doc.current_frame):
@@ -1808,8 +1841,15 @@ class LabellingPanel(QWidget):
         )
         if todo:
             text += f"; {len(todo)} suggested still to do (N goes to the next)"
+        person = self.doc.clip(cid).person
+        has_model = any(m.person == person for m in self.doc.models.values())
         if complete < 3:
             text += ". A model needs 3 or more (15-30 is typical)."
+        elif not todo and has_model:
+            text += (
+                ". <b>Next:</b> <i>Track clip</i> in the Tracking panel (after changing "
+                "labels, build the model again)."
+            )
         elif not todo:
             text += ". <b>Next:</b> <i>Build model</i> in the Model panel."
         self.count_label.setText(text)
@@ -1861,6 +1901,13 @@ class LabellingPanel(QWidget):
             has and nearest_labelled(self.doc, cid, f, complete=False) is not None
         )
         self.clear_btn.setEnabled(has and self.doc.is_labelled(cid, f))
+        start = has and not self.doc.labelled_frames(cid) and not self.suggested()
+        self.suggest_btn.setStyleSheet(
+            "QPushButton { font-weight: bold; border: 2px solid #3a8ee6; border-radius: 3px;"
+            " padding: 3px; }"
+            if start
+            else ""
+        )
         self.prev_lab.setEnabled(has)
         self.next_lab.setEnabled(has)
 
