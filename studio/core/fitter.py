@@ -7,6 +7,15 @@ base frame, subtract the mean appearance, one small matrix product, and a cheap 
 68 vertices. Everything else (template gradient, warp Jacobian, steepest-descent images,
 Hessian and its inverse) is computed once per model and level.
 
+Every step is checked against the projected-out residual it leads to (the error image at
+the new parameters is the one the next iteration needs anyway): a step that raises it is
+halved, up to ``backtrack`` times, and the level stops where no halving helps. The plain
+algorithm takes every step, and far from its training data (a pose or expression none of
+the training frames showed, shape parameters at their clamp) it can climb steadily away
+from a good start: on a webcam video with a model of the first half's frames, 10 of 60
+fits of the second half's frames from 5% starts went 15-55% of the face size astray, none
+with the check (bench/eval_fit.py).
+
 Roles (menpofit): :class:`ProjectOutLevel` is the algorithm at one resolution
 (``run(level_image, initial_points) -> (points, info)``), :class:`ProjectOutFitter` the
 multi-resolution fitter (``fit(image, initial_points) -> FitResult``).
@@ -26,6 +35,8 @@ Sec. 4.1 (the inverse compositional algorithm, its precomputation list, Fig. 10)
 (composition of the warp with the inverted increment, averaged over a vertex's triangles),
 sec. 4.2 (the normalising similarity transform), sec. 4.2.3 and 6.2 (project-out, with the
 appearance basis augmented to cover global gain and bias).
+Nocedal, J. & Wright, S. J. (2006). Numerical Optimization, 2nd ed., sec. 3.1 (backtracking
+along the Gauss-Newton direction).
 """
 
 from __future__ import annotations
@@ -64,10 +75,12 @@ class LevelInfo:
 
     face_size : the level's face size (px in its base frame)
     iterations : iterations run
-    residual : RMS of the projected-out error at the start of the level's last iteration
-        (grey levels in [0, 1])
-    update_px : size (RMS over points, image pixels) of the last update
-    converged : the update fell below the tolerance before the iteration limit
+    residual : RMS of the projected-out error at the level's returned shape (grey levels
+        in [0, 1])
+    update_px : size (RMS over points, image pixels) of the last update (0 when the level
+        stopped because no step lowered the residual)
+    converged : the level stopped before its iteration limit: the update fell below the
+        tolerance, or no step (halved as far as allowed) lowered the residual
     """
 
     face_size: float
@@ -464,6 +477,7 @@ class ProjectOutLevel:
         self._mx, self._my = self._maps[0:1], self._maps[1:2]
         self._warped = np.empty((1, m), _F32)
         self._err = np.empty(m, _F32)
+        self._new_err = np.empty(m, _F32)
 
     # ---------------------------------------------------------------- model <-> shape
     def _state(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -529,44 +543,77 @@ class ProjectOutLevel:
         n_iterations: int,
         tol: float = 0.0,
         pose_iterations: int = 0,
+        backtrack: int | None = 3,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, LevelInfo]:
         """Fit the level image (float32 grey) from ``points`` (level-image coordinates).
 
         ``tol`` is the update size (RMS over points, level-image pixels) below which the
         iterations stop; the first ``pose_iterations`` (part of ``n_iterations``) update
         the similarity only, which keeps the expression from absorbing a misplaced start.
-        Returns (points, p in model-frame units, q, info).
+        ``backtrack``: a step that raises the projected-out residual is halved up to this
+        many times, and the level stops at the last shape when none of them lowers it (in
+        the pose-only iterations: the full iterations start; None: every step is taken,
+        the plain algorithm). Returns (points, p in
+        model-frame units, q, info); ``info.residual`` is the residual at those points and
+        ``self._err`` holds their error image.
 
-        Per iteration (paper Fig. 10): warp ``I(W(x; p))``, error ``I(W) - A0``,
-        ``dp = R e``, vertices of ``W(x; p) o W(x; dp)^-1``, back onto the model.
+        Per iteration (paper Fig. 10): ``dp = R e`` from the error ``e = I(W(x; p)) - A0``,
+        vertices of ``W(x; p) o W(x; dp)^-1``, back onto the model, then the warp
+        ``I(W(x; p'))`` and error at the new parameters. The Gauss-Newton step of the
+        project-out cost has no guarantee of descent: far from the training data (a pose
+        or expression none of the frames showed, or parameters at their clamp) it can climb
+        steadily away from a good start. The residual at the new parameters is one small
+        product with the projected-out basis more than the warp the next iteration needs
+        anyway, so every step is checked.
         """
         n = self.n_points
         p, q = self._state(np.asarray(points, dtype=np.float64).reshape(-1))
         w = self._weights(p, q)
         v = w @ self._M_points
         err = self._err
-        it, upd, converged = 0, np.inf, False
+        if n_iterations <= 0:
+            np.subtract(self._warp_w(image, w), self.A0, out=err)
+            info = LevelInfo(self.face_size, 0, self.residual(err), 0.0, False)
+            return v.reshape(n, 2), p, q, info
+        np.subtract(self._warp_w(image, w), self.A0, out=err)
+        res = self.residual(err)
+        it, done, upd, converged = 0, 0, np.inf, False
         while it < n_iterations:
             it += 1
-            np.subtract(self._warp_w(image, w), self.A0, out=err)
+            done += 1
             R = self.R_pose if it <= pose_iterations else self.R
             dp = (R @ err).astype(np.float64)
             if self.update == "parameters":
-                p, q = self._update_parameters(p, q, dp)
+                p1, q1 = self._update_parameters(p, q, dp)
             else:
                 delta = (dp @ self._basis_flat).reshape(n, 2)
                 composed = self.composer.compose_inverse(v.reshape(n, 2), delta).reshape(-1)
-                p, q = self._state(composed)
-            w = self._weights(p, q)
-            new = w @ self._M_points
+                p1, q1 = self._state(composed)
+            new_err = self._new_err
+            np.subtract(self._warp_w(image, self._weights(p1, q1)), self.A0, out=new_err)
+            res1 = self.residual(new_err)
+            halvings = 0
+            while backtrack is not None and res1 > res and halvings < backtrack:
+                halvings += 1
+                p1, q1 = 0.5 * (p + p1), 0.5 * (q + q1)
+                np.subtract(self._warp_w(image, self._weights(p1, q1)), self.A0, out=new_err)
+                res1 = self.residual(new_err)
+            if backtrack is not None and res1 > res:
+                if it <= pose_iterations:  # the pose alone is done: go on with everything
+                    it = pose_iterations
+                    continue
+                converged = True  # no step along dp lowers the residual: a minimum
+                upd = 0.0
+                break
+            new = self._weights(p1, q1) @ self._M_points
             d = new - v
             upd = float(np.sqrt((d @ d) / n))
-            v = new
+            p, q, v, res = p1, q1, new, res1
+            err[:] = new_err
             if upd < tol and it > pose_iterations:
                 converged = True
                 break
-        residual = self.residual(err) if n_iterations > 0 else float("nan")
-        info = LevelInfo(self.face_size, it if n_iterations > 0 else 0, residual, upd, converged)
+        info = LevelInfo(self.face_size, done, res, upd, converged)
         return v.reshape(n, 2), p, q, info
 
     def _update_parameters(
@@ -628,6 +675,9 @@ class ProjectOutFitter:
         not drive the expression parameters to their limits; 0 while tracking
     update : the warp update, see :class:`ProjectOutLevel`
     clamp_sd : clamp shape parameters to +-clamp_sd standard deviations (None: no clamp)
+    backtrack : a step that raises the residual is halved up to this many times before a
+        level stops (None: every step is taken, the plain algorithm); see
+        :meth:`ProjectOutLevel.run`
 
     The fitter is cheap to call and not thread-safe (it keeps work buffers); make one per
     thread.
@@ -642,6 +692,7 @@ class ProjectOutFitter:
         clamp_sd: float | None = 3.5,
         pose_iterations: int = 5,
         update: str = "containing",
+        backtrack: int | None = 3,
     ):
         if not model.fit_levels:
             raise ValueError("the model has no fit levels")
@@ -652,6 +703,7 @@ class ProjectOutFitter:
         self.n_iterations = self._iterations(n_iterations)
         self.tol = float(tol)
         self.pose_iterations = int(pose_iterations)
+        self.backtrack = None if backtrack is None else int(backtrack)
         self.shape = model.shape
 
     def _iterations(self, n: int | Sequence[int]) -> tuple[int, ...]:
@@ -713,15 +765,16 @@ class ProjectOutFitter:
             if small.shape[0] < 2 or small.shape[1] < 2:
                 return self._failed(pts + origin)
             pl = scale_points(pts, f)
-            pl, p, q, info = lv.run(small, pl, n_it, tol, n_pose if i == first else 0)
+            pl, p, q, info = lv.run(
+                small, pl, n_it, tol, n_pose if i == first else 0, self.backtrack
+            )
             info.update_px /= f
             pts = pl if f == 1.0 else (pl + 0.5) / f - 0.5
             infos.append(info)
             total += info.iterations
-        # the error image at the returned shape (one more warp at the finest level)
+        # the finest level's error image and residual at the returned shape
         err = lv._err
-        np.subtract(lv.warp(small, p, q), lv.A0, out=err)
-        residual = lv.residual(err)
+        residual = infos[-1].residual
         pts = pts + origin
         # the level's state in image terms (the same as self.shape.project(pts), cheaper)
         shape_params = p / lv.sd if lv.k else np.zeros(0)

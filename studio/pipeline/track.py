@@ -23,8 +23,10 @@ A fit is rejected (the reasons are recorded per frame) when
   its finest level (an in-sample figure; new frames of the same person have 2-4 times it,
   hence ``expected_factor`` 4);
 - its shape is implausible: the Mahalanobis distance of the shape parameters beyond the
-  chi-square 99.99% point, a face size more than 30% away from the previous frame's, or
-  more than a quarter of the points outside the image.
+  99.99% point of a new shape's (Hotelling's prediction bound for a model estimated from
+  its training shapes, see :func:`_shape_limit`; the chi-square point, used before, lost
+  0.5% of a webcam video's frames that were well fitted), a face size more than 30% away
+  from the previous frame's, or more than a quarter of the points outside the image.
 
 Residuals between ``recovery_factor`` (1.6) and ``lost_factor`` times the median trigger a
 retry with a full schedule from the last fit and, when the best is still above
@@ -117,13 +119,24 @@ class TrackStep:
         return not self.success
 
 
-def _chi2_limit(k: int, z: float = 3.719) -> float:
-    """Chi-square quantile for ``k`` degrees of freedom at the normal quantile ``z``
-    (Wilson-Hilferty; z = 3.719 is the 99.99% point)."""
-    if k <= 0:
+def _shape_limit(k: int, n: int, prob: float = 0.9999) -> float:
+    """The squared Mahalanobis length (sum of squared shape parameters in training sd) that
+    a new shape of the person exceeds with probability ``1 - prob``.
+
+    The model's mean and covariance are estimated from ``n`` training shapes, so a new
+    shape's length is Hotelling's prediction statistic, not chi-square:
+    ``T^2 = k (n - 1) (n + 1) / (n (n - k)) F(k, n - k)`` (it tends to the chi-square
+    quantile as ``n`` grows; for 20 frames and 7 modes the 99.99% point is 127, where
+    chi-square says 30, and fits of new frames of the person measured up to 33 on a
+    webcam video). ``inf`` when ``n <= k`` (nothing can be said).
+    """
+    from scipy.special import chdtri, fdtri  # quantiles (scipy.stats is slow to import)
+
+    if k <= 0 or n <= k:
         return math.inf
-    a = 2.0 / (9.0 * k)
-    return k * (1.0 - a + z * math.sqrt(a)) ** 3
+    if n > 10_000:
+        return float(chdtri(k, 1.0 - prob))
+    return float(k * (n - 1) * (n + 1) / (n * (n - k)) * fdtri(k, n - k, prob))
 
 
 class Tracker:
@@ -181,7 +194,7 @@ class Tracker:
         self.min_face = float(min_face)
         self.train_rms = self.fitter.residual_stats[-1]["train_rms"]
         self.expected_factor = float(expected_factor)
-        self._chi2 = _chi2_limit(model.n_shape_modes)
+        self._chi2 = _shape_limit(model.n_shape_modes, len(model.training_shape_params))
         self._search: ModelSearch | None = None
         self._history: deque[float] = deque(maxlen=int(history))
         self._typical: float | None = None

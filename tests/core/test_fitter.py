@@ -11,6 +11,7 @@ from studio.core.detect import ModelSearch, detect_faces, initial_shape_from_box
 from studio.core.fitter import (
     ProjectOutFitter,
     WarpComposer,
+    _face_crop,
     extend_image,
     steepest_descent_images,
     warp_jacobian,
@@ -321,3 +322,96 @@ def test_warp_updates_converge(synth, update):
         assert errs.max() < 0.5
     with pytest.raises(ValueError, match="unknown warp update"):
         ProjectOutFitter(model, update="sideways")
+
+
+def _level_start(model, face, fitter, seed, offset=(6.0, -4.0)):
+    """A face, its finest level image and a shifted start in that image's coordinates."""
+    ((img, true),) = _test_faces(model, face, 1, seed=seed)
+    lv = fitter.levels[-1]
+    small, f = level_image(to_grey(img), face_size(true), lv.face_size)
+    return img, true, lv, small, scale_points(true + np.asarray(offset), f)
+
+
+def test_backtracking_never_raises_the_residual(synth):
+    """With backtracking, each iteration's residual is at most the last one's (the runs
+    are deterministic, so n iterations extend n - 1); the level's reported residual and
+    error image are those of the returned shape."""
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    _, _, lv, small, start = _level_start(model, face, fitter, seed=13, offset=(9.0, -7.0))
+    p0, q0 = lv.params_from_points(start)
+    seq = [lv.residual(lv.warp(small, p0, q0) - lv.A0)]
+    for n in range(1, 9):
+        pts, p, q, info = lv.run(small, start, n, 0.0, 0, backtrack=3)
+        np.testing.assert_allclose(pts, lv.points_from_params(p, q), atol=1e-9)
+        err = lv.warp(small, p, q) - lv.A0
+        assert info.residual == pytest.approx(lv.residual(err), rel=1e-5)
+        np.testing.assert_allclose(lv._err, err, atol=1e-6)
+        seq.append(info.residual)
+    assert np.all(np.diff(seq) <= 1e-9), np.round(seq, 5)
+    assert seq[-1] < 0.5 * seq[0]
+
+
+def test_backtracking_rescues_overshooting_steps(synth):
+    """Gauss-Newton steps 2.5 times too long (R scaled) oscillate without backtracking;
+    halving the steps that raise the residual converges to the true shape."""
+    model, face = synth
+    ((img, true),) = _test_faces(model, face, 1, seed=17)
+    errs = {}
+    for bt in (None, 3):
+        fitter = ProjectOutFitter(model, n_iterations=(0, 30), pose_iterations=0, backtrack=bt)
+        for lv in fitter.levels:
+            lv.R = lv.R * np.float32(2.5)
+        r = fitter.fit(img, true + [6.0, -4.0])
+        errs[bt] = np.linalg.norm(r.points - true, axis=1).mean()
+    assert errs[None] > 1.0 and errs[3] < 0.3, errs
+
+
+def test_backtracking_stops_when_no_step_helps(synth):
+    """An ascent direction (R negated): every halving still raises the residual, so the
+    level stops at once, at its start, and says it stopped; without backtracking the
+    fit runs away."""
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    img, true, lv, small, start = _level_start(model, face, fitter, seed=19)
+    R = lv.R.copy()
+    lv.R = -R
+    p0, q0 = lv.params_from_points(start)
+    pts, p, q, info = lv.run(small, start, 10, 0.0, 0, backtrack=3)
+    np.testing.assert_allclose(pts, lv.points_from_params(p0, q0), atol=1e-9)
+    assert info.iterations == 1 and info.converged and info.update_px == 0.0
+    assert info.residual == pytest.approx(lv.residual(lv.warp(small, p0, q0) - lv.A0), rel=1e-5)
+    away, *_ = lv.run(small, start, 10, 0.0, 0, backtrack=None)
+    assert np.linalg.norm(away - pts, axis=1).mean() > 2.0
+    lv.R = R
+
+
+def test_fit_residual_is_that_of_the_returned_shape(synth):
+    """The result's residual is the finest level's at the returned shape (the level image
+    is the one the fit sampled: cropped round the start, scaled by the start's size)."""
+    model, face = synth
+    fitter = ProjectOutFitter(model, n_iterations=(0, 20))
+    ((img, true),) = _test_faces(model, face, 1, seed=23)
+    start = true + [3.0, 2.0]
+    r = fitter.fit(img, start)
+    lv = fitter.levels[-1]
+    crop, origin = _face_crop(img, start)
+    small, f = level_image(crop, face_size(start - origin), lv.face_size)
+    p, q = lv.params_from_points(scale_points(r.points - origin, f))
+    assert r.residual == pytest.approx(lv.residual(lv.warp(small, p, q) - lv.A0), rel=1e-4)
+    assert r.residual == r.levels[-1].residual
+
+
+def test_failed_pose_steps_hand_over_to_the_full_iterations(synth):
+    """When no pose-only step lowers the residual (R_pose negated here), the level goes on
+    with the full iterations instead of stopping, and still converges."""
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    img, true, lv, small, start = _level_start(model, face, fitter, seed=29)
+    _, f = level_image(to_grey(img), face_size(true), lv.face_size)
+    R_pose = lv.R_pose.copy()
+    lv.R_pose = -R_pose
+    pts, p, q, info = lv.run(small, start, 30, 0.001, 5, backtrack=3)
+    lv.R_pose = R_pose
+    assert info.converged and info.iterations < 30
+    assert np.linalg.norm(pts - scale_points(true, f), axis=1).mean() < 0.3

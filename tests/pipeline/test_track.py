@@ -15,6 +15,7 @@ from studio.pipeline.track import (
     Track,
     Tracker,
     TrackFileError,
+    _shape_limit,
     read_track_csv,
     track_to_document,
     track_video,
@@ -314,3 +315,41 @@ def test_prefetching_iterator_passes_items_errors_and_stops():
     next(it)
     it.close()  # returns: the thread stopped
     assert not it._thread.is_alive()
+
+
+def test_shape_limit_is_the_prediction_bound_of_a_new_shape():
+    """A new draw's squared Mahalanobis length under a mean and covariance estimated from
+    n draws exceeds the limit with the stated probability (Monte Carlo), far above the
+    chi-square quantile for few draws, and tends to it for many."""
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(0)
+    k, n, trials = 5, 20, 20000
+    X = rng.normal(size=(trials, n, k))
+    mean = X.mean(1)
+    C = np.einsum("tni,tnj->tij", X - mean[:, None], X - mean[:, None]) / (n - 1)
+    d = rng.normal(size=(trials, k)) - mean
+    t2 = np.einsum("ti,ti->t", d, np.linalg.solve(C, d[..., None])[..., 0])
+    for prob in (0.9, 0.99):
+        assert np.mean(t2 > _shape_limit(k, n, prob)) == pytest.approx(1 - prob, abs=0.005)
+    assert _shape_limit(5, 20) > 2.5 * chi2.ppf(0.9999, 5)
+    assert _shape_limit(5, 5000) == pytest.approx(chi2.ppf(0.9999, 5), rel=0.02)
+    assert _shape_limit(5, 5) == np.inf and _shape_limit(0, 20) == np.inf
+
+
+def test_a_shape_beyond_the_chi_square_point_is_tracked(synth, background):
+    """Shape parameters at 3 sd in every mode (the model's clamp is 3.5): a legitimate
+    new frame for a 20-frame model, though beyond chi-square's 99.99% point."""
+    from scipy.stats import chi2
+
+    model, face = synth
+    k = model.n_shape_modes
+    sp = 3.0 * np.resize([1.0, -1.0], k)
+    pts = model.shape_instance(sp, model.training_poses[0])
+    img = face.render(pts, (H, W), background)
+    tracker = Tracker(model, init_points=pts)
+    for _ in range(3):
+        st = tracker.step(img)
+        assert st.success, st.reason
+        assert np.linalg.norm(st.points - pts, axis=1).mean() < 1.5
+    assert np.sum(st.shape_params**2) > chi2.ppf(0.9999, k)
