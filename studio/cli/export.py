@@ -7,6 +7,8 @@ Thin over :mod:`studio.pipeline.export`; registered in :mod:`studio.cli.main` th
         --shape-gain 1.5 --appearance-gain 1.5 [--pose-gain 0.5] \\
         [--target other.model.npz --transfer copy|map] [--smooth 1.0,0.01] [--delay 3] \\
         [--renderer gl|cpu] [--background composite|plain]
+        [--background-video TARGET.mp4 --background-track TARGET.track.csv
+         [--background-frame N]]
     studio export-set conditions.json [--workers 2]
 """
 
@@ -87,10 +89,37 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
     )
     r = p.add_argument_group("rendering")
     r.add_argument("--renderer", choices=("gl", "cpu"), default="gl")
-    r.add_argument("--background", choices=("composite", "plain"))
+    r.add_argument("--background", choices=("composite", "plain", "video"))
     r.add_argument("--background-colour", type=_colour, metavar="R,G,B")
+    r.add_argument(
+        "--background-video",
+        type=Path,
+        metavar="VIDEO",
+        help="draw the face into this video's frames (e.g. the target person's own video "
+        "for --target); needs --background-track; implies --background video",
+    )
+    r.add_argument(
+        "--background-track",
+        type=Path,
+        metavar="TRACK.csv",
+        help="the track of --background-video (where the face sits in it)",
+    )
+    r.add_argument(
+        "--background-frame",
+        type=int,
+        metavar="N",
+        help="use frame N of --background-video as a still (the face's pose follows the "
+        "source's head movement from there); without it the video runs in sequence",
+    )
     r.add_argument("--feather", type=float, metavar="PX", help="feathered edge width (px)")
     r.add_argument("--colour-match", choices=("none", "mean", "meanstd"))
+    r.add_argument(
+        "--detail",
+        type=float,
+        metavar="W",
+        help="carry this much (0..1) of each frame's own detail, what the model cannot "
+        "represent, onto the manipulated face (0: the model alone; not with --target)",
+    )
     r.add_argument("--crf", type=int, help="H.264 quality (18)")
     r.add_argument("--preset", help="x264 speed preset")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
@@ -138,11 +167,21 @@ def settings_from_args(args: argparse.Namespace) -> Any:
     elif args.transfer is not None:
         raise ExportError("--transfer needs --target (the model to carry the face onto)")
     r: dict[str, Any] = {}
+    if args.background_video is not None:
+        if args.background_track is None:
+            raise ExportError("--background-video needs --background-track (its track CSV)")
+        r["background"] = "video"
+        r["background_video"] = str(Path(args.background_video).resolve())
+        r["background_track"] = str(Path(args.background_track).resolve())
+    elif args.background_track is not None or args.background_frame is not None:
+        raise ExportError("--background-track and --background-frame need --background-video")
     for opt, name in (
+        ("background_frame", "background_frame"),
         ("background", "background"),
         ("background_colour", "background_colour"),
         ("feather", "feather_px"),
         ("colour_match", "colour_match"),
+        ("detail", "detail"),
         ("crf", "crf"),
         ("preset", "preset"),
     ):

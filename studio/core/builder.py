@@ -28,6 +28,70 @@ class BuildError(StudioError):
     """The training data cannot make a model (too few frames, mismatched shapes...)."""
 
 
+SEGMENT_ALLOCATIONS = ("fraction", "greedy")
+SEGMENT_WEIGHTS = ("variance", "sqrt-area", "area")
+DEFAULT_BLEND_FRACTION = 0.01
+"""Default segment-border cross-fade, as a fraction of the base frame's face size."""
+
+
+def allocate_modes(
+    variances: dict[str, np.ndarray],
+    n_pixels: dict[str, int],
+    *,
+    n_modes: int | None = None,
+    variance: float | None = None,
+    weight: str = "variance",
+    fixed: dict[str, int] | None = None,
+) -> dict[str, int]:
+    """Modes per segment, taken greedily across segments by weighted explained variance.
+
+    Each segment's modes come in its PCA's order (descending variance), so taking the
+    best-scoring next mode of any segment, one at a time, is the same as taking the
+    ``n_modes`` best scores overall. The score is the mode's variance times the segment's
+    weight (``"variance"``: 1; ``"sqrt-area"``: ``1 / sqrt(n_pixels)``; ``"area"``:
+    ``1 / n_pixels``). With ``variance`` instead of ``n_modes``, modes are taken until the
+    kept (unweighted) variance reaches that fraction of the total.
+
+    Parameters
+    ----------
+    variances : segment name -> (k_s,) descending PCA variances (all the segment's modes)
+    n_pixels : segment name -> pixel count of the segment
+    n_modes : total number of modes (including the ``fixed`` ones)
+    variance : total fraction of variance to keep (when ``n_modes`` is None)
+    fixed : segment name -> a count that is not allocated (``segment_modes``)
+    """
+    fixed = dict(fixed or {})
+    names = list(variances)
+    out = {k: int(min(fixed[k], len(variances[k]))) if k in fixed else 0 for k in names}
+    w = {
+        "variance": {k: 1.0 for k in names},
+        "sqrt-area": {k: 1.0 / np.sqrt(max(n_pixels[k], 1)) for k in names},
+        "area": {k: 1.0 / max(n_pixels[k], 1) for k in names},
+    }[weight]
+    cand = [
+        (float(v) * w[k], k, j)
+        for k in names
+        if k not in fixed
+        for j, v in enumerate(np.asarray(variances[k], dtype=np.float64))
+        if v > 1e-12 * max(float(np.max(variances[k])), 1e-300)
+    ]
+    cand.sort(key=lambda t: (-t[0], names.index(t[1]), t[2]))
+    total = float(sum(np.sum(v) for v in variances.values()))
+    kept = float(sum(np.sum(variances[k][: out[k]]) for k in names))
+    budget = None if n_modes is None else int(n_modes) - sum(out.values())
+    for _, k, j in cand:
+        if budget is not None:
+            if budget <= 0:
+                break
+        elif variance is None or total <= 0 or kept / total >= variance - 1e-12:
+            break
+        out[k] += 1  # j == out[k] - 1: a segment's modes are taken in order
+        kept += float(variances[k][j])
+        if budget is not None:
+            budget -= 1
+    return out
+
+
 def build_aam(
     images: Sequence[np.ndarray],
     shapes: Sequence[np.ndarray],
@@ -40,6 +104,9 @@ def build_aam(
     segmented: bool = False,
     segment_variance: dict[str, float] | None = None,
     segment_modes: dict[str, int] | None = None,
+    segment_allocation: str = "fraction",
+    segment_weight: str = "variance",
+    segment_blend_px: float | None = None,
     base_size: float = 128.0,
     fit_sizes: Sequence[float] = (32.0, 64.0),
     fit_variance: float = 0.98,
@@ -59,6 +126,21 @@ def build_aam(
     appearance_variance, appearance_modes : the same for the colour appearance PCA
     segmented : one appearance PCA per template segment (skin, eyes, nose, mouth)
     segment_variance, segment_modes : per-segment overrides (segment name to value)
+    segment_allocation : how a multi-segment model's modes are chosen:
+        ``"fraction"`` -- each segment keeps ``appearance_variance`` of its own variance
+        (or its ``segment_variance`` / ``segment_modes``); ``"greedy"`` -- the modes of all
+        segments compete: they are taken in order of (weighted) explained variance until
+        ``appearance_modes`` modes are kept, or until the kept modes explain
+        ``appearance_variance`` of the whole face's variance (:func:`allocate_modes`);
+        ``segment_modes`` still fixes a segment's count
+    segment_weight : the greedy allocation's score of a mode: ``"variance"`` (its variance:
+        the allocation that minimises the face's total squared error), ``"sqrt-area"``
+        (variance over the square root of the segment's pixel count) or ``"area"``
+        (variance per pixel: small regions such as the eyes and mouth count as much as the
+        skin)
+    segment_blend_px : cross-fade between segments in the base frame (base-frame pixels;
+        see :class:`studio.core.model.AppearanceModel`); None for 1% of ``base_size``, 0
+        for none
     base_size : face size of the mean shape in the render base frame (pixels); sets the
         rendering resolution
     fit_sizes : face sizes of the fitter's levels, coarse to fine
@@ -97,6 +179,17 @@ def build_aam(
         colour.append(_sample(img, pts, base, base_size, channels=3))
         tick()
     C = np.stack(colour)  # (n, m, 3)
+    if segment_allocation not in SEGMENT_ALLOCATIONS:
+        raise BuildError(
+            f"segment_allocation must be one of {SEGMENT_ALLOCATIONS}, got {segment_allocation!r}"
+        )
+    if segment_weight not in SEGMENT_WEIGHTS:
+        raise BuildError(f"segment_weight must be one of {SEGMENT_WEIGHTS}, got {segment_weight!r}")
+    blend = (
+        DEFAULT_BLEND_FRACTION * base_size if segment_blend_px is None else float(segment_blend_px)
+    )
+    if not blend >= 0:
+        raise BuildError(f"segment_blend_px must be >= 0, got {segment_blend_px}")
     appearance = _appearance_model(
         C,
         base,
@@ -107,7 +200,11 @@ def build_aam(
         n_modes=appearance_modes,
         segment_variance=segment_variance or {},
         segment_modes=segment_modes or {},
+        allocation=segment_allocation,
+        weight=segment_weight,
     )
+    if segmented:
+        appearance.blend_px = blend
     tick()
 
     levels = []
@@ -147,6 +244,9 @@ def build_aam(
             "segmented": segmented,
             "segment_variance": segment_variance,
             "segment_modes": segment_modes,
+            "segment_allocation": segment_allocation,
+            "segment_weight": segment_weight,
+            "segment_blend_px": appearance.blend_px,
             "base_size": base_size,
             "fit_sizes": list(fit_sizes),
             "fit_variance": fit_variance,
@@ -191,6 +291,8 @@ def _appearance_model(
     n_modes: int | None,
     segment_variance: dict[str, float],
     segment_modes: dict[str, int],
+    allocation: str = "fraction",
+    weight: str = "variance",
 ) -> AppearanceModel:
     n = len(data)
     if not segmented:
@@ -200,6 +302,21 @@ def _appearance_model(
         segs = {name: np.flatnonzero(tri_seg == i) for i, name in enumerate(template.segment_names)}
         segs = {k: v for k, v in segs.items() if len(v)}
     out = []
+    if segmented and allocation == "greedy":
+        full = {
+            name: fit_pca(data[:, idx].reshape(n, -1), variance=None) for name, idx in segs.items()
+        }
+        counts = allocate_modes(
+            {k: p.variances for k, p in full.items()},
+            {k: len(v) for k, v in segs.items()},
+            n_modes=n_modes,
+            variance=variance if n_modes is None else None,
+            weight=weight,
+            fixed=segment_modes,
+        )
+        for name, idx in segs.items():
+            out.append(SegmentAppearance(name, idx, full[name].truncated(counts[name])))
+        return AppearanceModel(base=base, channels=channels, segments=out)
     for name, idx in segs.items():
         Xs = data[:, idx].reshape(n, -1)
         var = segment_variance.get(name, variance)

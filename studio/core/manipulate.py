@@ -570,7 +570,9 @@ def copy_model(source: AAM, target: AAM) -> AAM:
                 PCA(tgt_mean[idx].reshape(-1), np.zeros((0, len(idx) * c)), np.zeros(0), 0.0),
             )
         )
-    appearance = AppearanceModel(target.base, target.appearance.channels, segs)
+    appearance = AppearanceModel(
+        target.base, target.appearance.channels, segs, blend_px=source.appearance.blend_px
+    )
     meta = {
         "person": target.meta.get("person", ""),
         "copy_of": model_fingerprint(source),

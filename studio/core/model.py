@@ -45,11 +45,19 @@ class AppearanceModel:
 
     Parameters of a multi-segment model are the segments' parameters concatenated in
     segment order (``mode_slices`` says where each segment's are).
+
+    ``blend_px`` > 0 (multi-segment models only) cross-fades the segments' deviations from
+    the mean over a band of ``2 * blend_px`` base-frame pixels centred on each border
+    between segments, so independently reconstructed segments meet without a step (a
+    seam). It changes synthesis only (:meth:`instance`, :meth:`synthesis_basis`), never
+    projection: each segment's parameters are still its own PCA's projection of its own
+    pixels (:meth:`project`, :meth:`basis`). See :func:`segment_blend_weights`.
     """
 
     base: BaseFrame
     channels: int
     segments: list[SegmentAppearance]
+    blend_px: float = 0.0
 
     @property
     def n_modes(self) -> int:
@@ -76,18 +84,39 @@ class AppearanceModel:
         """(m, channels) float64 mean appearance A0."""
         return self.instance(None)
 
+    @property
+    def blended(self) -> bool:
+        """True when synthesis cross-fades segment borders (see the class docstring)."""
+        return self.blend_px > 0 and len(self.segments) > 1
+
     def instance(self, params: np.ndarray | None = None) -> np.ndarray:
         """Appearance values for ``params`` (n_modes,) in sd: (m, channels) float64."""
         m = self.base.n_pixels
         out = np.zeros((m, self.channels))
         p = None if params is None else np.asarray(params, dtype=np.float64)
         for s, sl in zip(self.segments, self.mode_slices.values()):
-            if p is None or s.pca.n_modes == 0:
+            if p is None or s.pca.n_modes == 0 or self.blended:
                 v = s.pca.mean
             else:
                 v = s.pca.reconstruct_sd(p[sl])
             out[s.pixel_index] = v.reshape(-1, self.channels)
+        if self.blended and p is not None and self.n_modes:
+            out += ((p * self.sd) @ self.synthesis_basis()).reshape(m, self.channels)
         return out
+
+    def synthesis_basis(self) -> np.ndarray:
+        """(n_modes, m * channels): what one unit (in data units, not sd) of each mode adds
+        to :meth:`instance`. The orthonormal :meth:`basis` itself, except for a blended
+        multi-segment model, whose modes are cross-faded into the neighbouring segments
+        (cached; :func:`blended_basis`)."""
+        if not self.blended:
+            return self.basis()
+        key = (float(self.blend_px), self.n_modes, id(self.segments))
+        cache = getattr(self, "_synthesis_cache", None)
+        if cache is None or cache[0] != key:
+            cache = (key, blended_basis(self))
+            object.__setattr__(self, "_synthesis_cache", cache)
+        return cache[1]
 
     def project(self, values: np.ndarray) -> np.ndarray:
         """(m, channels) or (m,) appearance values to parameters in sd."""
@@ -109,6 +138,102 @@ class AppearanceModel:
             cols = (s.pixel_index[:, None] * c + np.arange(c)).reshape(-1)
             out[sl.start : sl.stop, cols] = s.pca.components
         return out
+
+
+def segment_blend_weights(
+    base: BaseFrame, pixel_sets: list[np.ndarray], blend_px: float
+) -> np.ndarray:
+    """(n_segments, m) float64 cross-fade weights of the segments over the masked pixels.
+
+    For segment ``s``, ``t_s = clip(0.5 + d_s / (2 blend_px), 0, 1)`` with ``d_s`` the
+    signed distance (pixels, positive inside) to the border with the *other segments* (the
+    mesh's outer edge is no border); the weights are the ``t_s`` normalised to sum to 1 at
+    every pixel. So two segments meet half and half at their border and each fades out
+    over ``blend_px`` pixels beyond it; a pixel farther than ``blend_px`` from every other
+    segment has weight 1 for its own segment and 0 for the others. ``blend_px`` 0 gives
+    each pixel to its own segment alone.
+    """
+    h, w = base.shape
+    m = base.n_pixels
+    rows, cols = base.pixels[:, 0], base.pixels[:, 1]
+    r = float(blend_px)
+    T = np.zeros((len(pixel_sets), m))
+    for k, idx in enumerate(pixel_sets):
+        if r <= 0:
+            T[k, idx] = 1.0
+            continue
+        own = np.zeros((h, w), np.uint8)
+        own[rows[idx], cols[idx]] = 1
+        others = np.zeros((h, w), np.uint8)
+        others[rows, cols] = 1
+        others[rows[idx], cols[idx]] = 0
+        if not others.any():
+            T[k] = 1.0
+            continue
+        # distance to the nearest pixel of the other segments / of this one
+        d_in = cv2.distanceTransform(1 - others, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        d_out = cv2.distanceTransform(1 - own, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        inside = own[rows, cols].astype(bool)
+        sd = np.where(inside, d_in[rows, cols] - 0.5, -(d_out[rows, cols] - 0.5))
+        T[k] = np.clip(0.5 + sd / (2.0 * r), 0.0, 1.0)
+    total = T.sum(0)
+    total[total <= 0] = 1.0
+    return T / total
+
+
+def _fill_outward(base: BaseFrame, idx: np.ndarray, values: np.ndarray, rounds: int) -> np.ndarray:
+    """Extend per-pixel ``values`` (len(idx), k) of the masked pixels ``idx`` to the other
+    masked pixels up to ``rounds`` pixels away: each round gives every empty pixel next to a
+    filled one the mean of its filled 8-neighbours (linear in ``values``). Returns (m, k),
+    zero where not reached."""
+    h, w = base.shape
+    rows, cols = base.pixels[:, 0], base.pixels[:, 1]
+    k = values.shape[1]
+    img = np.zeros((h, w, k), np.float64)
+    img[rows[idx], cols[idx]] = values
+    filled = np.zeros((h, w), bool)
+    filled[rows[idx], cols[idx]] = True
+    kernel = np.ones((3, 3), np.float64)
+    for _ in range(int(rounds)):
+        wgt = filled.astype(np.float64)
+        den = cv2.filter2D(wgt, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        grow = (~filled) & (den > 0.5) & base.mask
+        if not grow.any():
+            break
+        num = np.stack(
+            [
+                cv2.filter2D(
+                    np.ascontiguousarray(img[..., j]), -1, kernel, borderType=cv2.BORDER_CONSTANT
+                )
+                for j in range(k)
+            ],
+            axis=-1,
+        )
+        img[grow] = num[grow] / den[grow, None]
+        filled |= grow
+    return img[rows, cols]
+
+
+def blended_basis(app: AppearanceModel) -> np.ndarray:
+    """(n_modes, m * channels) synthesis modes of a multi-segment model with its borders
+    cross-faded: mode ``i`` of segment ``s`` is its component extended outward from the
+    segment (:func:`_fill_outward`) and weighted by ``s``'s cross-fade weight
+    (:func:`segment_blend_weights`). Linear, so the texture stays ``mean + sum of modes``."""
+    base, c = app.base, app.channels
+    m = base.n_pixels
+    r = float(app.blend_px)
+    W = segment_blend_weights(base, [s.pixel_index for s in app.segments], r)
+    out = np.zeros((app.n_modes, m, c))
+    rounds = int(np.ceil(r)) + 1
+    for k, (s, sl) in enumerate(zip(app.segments, app.mode_slices.values())):
+        n = s.pca.n_modes
+        if n == 0:
+            continue
+        comp = s.pca.components.reshape(n, len(s.pixel_index), c)
+        vals = comp.transpose(1, 0, 2).reshape(len(s.pixel_index), n * c)
+        ext = _fill_outward(base, s.pixel_index, vals, rounds).reshape(m, n, c)
+        out[sl] = (ext * W[k][:, None, None]).transpose(1, 0, 2)
+    return out.reshape(app.n_modes, m * c)
 
 
 @dataclass
@@ -188,6 +313,13 @@ class AAM:
     training_appearance_params: np.ndarray
     training_poses: np.ndarray
     meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # the segment-border blend is a build setting (meta "settings"), so a model file
+        # keeps it without a field of its own
+        bp = (self.meta.get("settings") or {}).get("segment_blend_px")
+        if bp is not None and not self.appearance.blend_px:
+            self.appearance.blend_px = float(bp)
 
     @property
     def base(self) -> BaseFrame:

@@ -62,7 +62,7 @@ EXPORT_VERSION = 1
 SET_FORMAT = "studio-export-set"
 MANIFEST_FORMAT = "studio-export-manifest"
 RENDERERS = ("gl", "cpu")
-BACKGROUNDS = ("composite", "plain")
+BACKGROUNDS = ("composite", "plain", "video")
 
 Progress = Callable[[int, int], None]
 Cancel = Callable[[], bool]
@@ -83,19 +83,39 @@ class ExportSettings:
     Attributes
     ----------
     manipulation : studio.core.manipulate.Manipulation
-    background : "composite" (the face feathered into the source frame) or "plain" (the
-        face on ``background_colour``)
+    background : "composite" (the face feathered into the source frame), "plain" (the
+        face on ``background_colour``) or "video" (the face feathered into frames of
+        ``background_video``, e.g. the target person's own video for a map or copy: see
+        :class:`BackgroundVideo`)
     background_colour : (r, g, b) uint8 for the plain background
+    background_video, background_track : the canvas video for ``background="video"`` and
+        its track (a track CSV or ``.npy`` of points, with the output model's template): where
+        the face sits in each canvas frame
+    background_frame : one frame of ``background_video`` as a still canvas, the face's pose
+        following the source's head movement from that frame's pose (see
+        :class:`BackgroundVideo`); None runs the canvas video in sequence (looping) with the
+        face at the canvas's own tracked pose
     feather_px : width of the feathered edge of the face, pixels
     colour_match : "none", "mean" or "meanstd" (see :func:`studio.core.render_cpu.composite`)
+    detail : 0..1, how much of each frame's own detail, the part of its appearance the
+        model cannot represent (the projection residual in the base frame: skin texture,
+        the teeth and eyes of that frame), is carried onto the manipulated face. 0 (the
+        default) renders the face from the model alone, as the paper does; 1 adds the whole
+        residual, warped with the manipulated shape, so gain 1 gives back the frame (to
+        resampling) and gains change only what the model represents. Not with a transfer
+        onto another person (it would carry the source's identity)
     crf, preset : libx264 quality and speed
     """
 
     manipulation: Manipulation = field(default_factory=Manipulation)
     background: str = "composite"
     background_colour: tuple[int, int, int] = (128, 128, 128)
+    background_video: str | None = None
+    background_track: str | None = None
+    background_frame: int | None = None
     feather_px: float = 4.0
     colour_match: str = "none"
+    detail: float = 0.0
     crf: int = 18
     preset: str = "veryfast"
 
@@ -103,7 +123,21 @@ class ExportSettings:
         s = object.__setattr__
         s(self, "manipulation", Manipulation.coerce(self.manipulation))
         if self.background not in BACKGROUNDS:
-            raise ValueError(f"background must be 'composite' or 'plain', got {self.background!r}")
+            raise ValueError(
+                f"background must be 'composite', 'plain' or 'video', got {self.background!r}"
+            )
+        for name in ("background_video", "background_track"):
+            v = getattr(self, name)
+            s(self, name, None if v is None else str(v))
+        if self.background == "video" and (
+            self.background_video is None or self.background_track is None
+        ):
+            raise ValueError("background 'video' needs background_video and background_track")
+        f = self.background_frame
+        if f is not None:
+            if isinstance(f, bool) or int(f) != f or int(f) < 0:
+                raise ValueError(f"background_frame must be a frame index >= 0, got {f!r}")
+            s(self, "background_frame", int(f))
         col = tuple(int(c) for c in self.background_colour)
         if len(col) != 3 or not all(0 <= c <= 255 for c in col):
             raise ValueError(f"background_colour must be three values 0..255, got {col}")
@@ -113,6 +147,14 @@ class ExportSettings:
             raise ValueError(f"feather_px must be >= 0, got {self.feather_px}")
         if self.colour_match not in ("none", "mean", "meanstd"):
             raise ValueError(f"colour_match must be none, mean or meanstd: {self.colour_match!r}")
+        s(self, "detail", float(self.detail))
+        if not (0.0 <= self.detail <= 1.0):
+            raise ValueError(f"detail must be in [0, 1], got {self.detail}")
+        if self.detail > 0 and self.manipulation.transfer_target is not None:
+            raise ValueError(
+                "detail carries the source person's own appearance into the output; it "
+                "cannot be used with a transfer onto another model (set detail 0)"
+            )
         s(self, "crf", int(self.crf))
 
     def replace(self, **changes: Any) -> ExportSettings:
@@ -129,8 +171,12 @@ class ExportSettings:
             "manipulation": self.manipulation.to_dict(),
             "background": self.background,
             "background_colour": list(self.background_colour),
+            "background_video": self.background_video,
+            "background_track": self.background_track,
+            "background_frame": self.background_frame,
             "feather_px": self.feather_px,
             "colour_match": self.colour_match,
+            "detail": self.detail,
             "crf": self.crf,
             "preset": self.preset,
         }
@@ -260,6 +306,127 @@ def _points_of_track(track: Any) -> tuple[np.ndarray, np.ndarray]:
     return full, full_ok
 
 
+class BackgroundVideo:
+    """The canvas of ``background="video"``: frames of another video, typically the target
+    person's own for a map or copy (the source's behaviour on the target's face, in a video
+    of the target), and where the face sits in them.
+
+    The face's pose in output frame ``i`` is ``A_i o Ref^-1 o Q_i`` (similarities, model
+    frame to image): ``Q_i`` the manipulated pose of the source's face, ``Ref`` the source's
+    reference pose (the median pose of its track, which the pose gain scales about), both
+    in the output model's frame, and ``A_i`` the pose of the canvas person's own face,
+    fitted to the canvas track with the output model's shape model. So the source's head
+    movement *relative to its reference* is carried onto the canvas face, in model-frame
+    units (it scales with the face). With ``pose_gain`` 0 the face sits exactly where the
+    canvas face is.
+
+    The canvas frame itself is moved rigidly with the face (:meth:`moved_canvas`: the
+    image similarity taking ``A_i`` to the output pose), so the canvas person's head, hair
+    and shoulders follow the face and the face's border meets its own head, not a double
+    contour. The canvas's edges are repeated where the move uncovers them.
+
+    Still (``frame`` given): every output frame is drawn from that one canvas frame (pick
+    one with the mouth closed and a typical pose, e.g. the target's neutral frame).
+    Sequence (``frame`` None): output frame ``i`` is canvas frame ``i`` (looping when the
+    canvas is shorter) and ``A_i`` its tracked pose (the nearest tracked frame's where the
+    canvas track has none); use ``pose_gain`` 0 there, so the face and head move as in the
+    canvas video instead of adding the source's movement to it.
+
+    Parameters
+    ----------
+    video, track : the canvas video and its track (CSV, ``.npy`` or points array)
+    model : the output model (the target's for a map, the copy model for a copy)
+    frame : the still frame's index, or None for the sequence
+    """
+
+    def __init__(self, video: str | Path, track: Any, model: AAM, frame: int | None = None):
+        from studio.io.video import VideoReader
+
+        self.path = Path(video)
+        self.reader = VideoReader(self.path)
+        try:
+            n = self.reader.n_frames
+            self.size = (self.reader.width, self.reader.height)
+            tp = _track_points(track, n, model.template.n_points)
+            self.track_path = tp.path
+            self.frame = frame
+            if frame is not None:
+                if not 0 <= frame < n:
+                    raise ExportError(
+                        f"background frame {frame} is outside the video's 0..{n - 1}", self.path
+                    )
+                if not tp.ok[frame]:
+                    raise ExportError(
+                        f"the background track has no face in frame {frame}", tp.path or self.path
+                    )
+                self._still = self.reader.read(frame)
+            elif not tp.ok.any():
+                raise ExportError("the background track has no face in any frame", tp.path)
+            # each canvas frame's nearest tracked frame (itself where tracked)
+            ok = np.flatnonzero(tp.ok)
+            at = np.arange(n)
+            pos = np.searchsorted(ok, at)
+            before = ok[np.clip(pos - 1, 0, len(ok) - 1)]
+            after = ok[np.clip(pos, 0, len(ok) - 1)]
+            self._nearest = np.where(np.abs(at - before) <= np.abs(after - at), before, after)
+            self._points = tp.points
+            self._shape = model.shape
+            self._anchor: dict[int, np.ndarray] = {}
+            self.n_frames = n
+        except BaseException:
+            self.reader.close()
+            raise
+
+    def index(self, i: int) -> int:
+        """The canvas frame of output frame ``i``."""
+        return self.frame if self.frame is not None else int(i) % self.n_frames
+
+    def canvas(self, i: int) -> np.ndarray:
+        """(h, w, 3) uint8 canvas for output frame ``i`` (do not modify it)."""
+        if self.frame is not None:
+            return self._still
+        return self.reader.read(self.index(i))
+
+    def anchor(self, i: int) -> np.ndarray:
+        """(4,) pose ``A_i`` of the canvas face for output frame ``i``."""
+        j = int(self._nearest[self.index(i)])
+        if j not in self._anchor:
+            self._anchor[j] = self._shape.project(self._points[j])[1]
+        return self._anchor[j]
+
+    def pose(self, i: int, pose: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """``A_i o reference^-1 o pose``: the output pose of frame ``i`` on the canvas."""
+        from studio.core.shape import compose_similarity, invert_similarity
+
+        rel = compose_similarity(invert_similarity(reference), pose)
+        return compose_similarity(self.anchor(i), rel)
+
+    def moved_canvas(self, i: int, face_pose: np.ndarray) -> np.ndarray:
+        """The canvas of frame ``i`` moved rigidly with the face: warped by the image
+        similarity ``face_pose o A_i^-1`` (the canvas face's pose onto the output pose), so
+        the canvas person's head, hair and neck follow the face and its border meets the
+        canvas without a double contour. Exactly the canvas when the face sits at ``A_i``
+        (pose gain 0). Pixels moved in from outside repeat the canvas's edge."""
+        import cv2
+
+        from studio.core.shape import compose_similarity, invert_similarity, similarity_matrix
+
+        img = self.canvas(i)
+        move = similarity_matrix(compose_similarity(face_pose, invert_similarity(self.anchor(i))))
+        if np.allclose(move, np.eye(3), rtol=0.0, atol=1e-9):
+            return img
+        return cv2.warpAffine(
+            img,
+            move[:2].astype(np.float64),
+            self.size,
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+
+    def close(self) -> None:
+        self.reader.close()
+
+
 def _sha256(path: Path | None) -> str | None:
     if path is None:
         return None
@@ -341,6 +508,7 @@ class _Projector:
             pts = scale_points(pts, f)
         xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
         vals = sample_points(small, xy.astype(np.float32, copy=False))
+        self.last_values = vals
         return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
 
 
@@ -394,17 +562,41 @@ class _Texturer:
         k = app.n_modes
         stack = np.zeros((k + 1, *base.shape, c), np.float32)
         stack[0][base.pixels[:, 0], base.pixels[:, 1]] = app.mean
-        B = app.basis().reshape(k, base.n_pixels, c) * app.sd[:, None, None]
+        # the synthesis modes: the basis itself, or its border-blended version for a
+        # multi-segment model (AppearanceModel.synthesis_basis)
+        B = app.synthesis_basis().reshape(k, base.n_pixels, c) * app.sd[:, None, None]
         stack[1:, base.pixels[:, 0], base.pixels[:, 1]] = B
         filled = _fill_linear(stack, base.mask, TEXTURE_PAD_PX)
         self.mean = np.ascontiguousarray(filled[0])
         self.modes = np.ascontiguousarray(filled[1:].reshape(k, -1))
         self.shape = self.mean.shape
+        self._rows, self._cols = base.pixels[:, 0], base.pixels[:, 1]
 
-    def __call__(self, appearance_params: np.ndarray) -> np.ndarray:
-        lam = np.asarray(appearance_params, dtype=np.float32)
-        tex = self.mean + (lam @ self.modes).reshape(self.shape) if len(lam) else self.mean.copy()
+    def __call__(
+        self, appearance_params: np.ndarray, detail: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The texture for ``appearance_params`` (sd), plus ``detail`` (h, w, c) float32
+        (base-frame values added before the clip, e.g. from :meth:`residual`)."""
+        tex = self._unclipped(appearance_params)
+        if detail is not None:
+            tex += detail
         return np.clip(tex, 0.0, 1.0, out=tex)
+
+    def _unclipped(self, appearance_params: np.ndarray) -> np.ndarray:
+        lam = np.asarray(appearance_params, dtype=np.float32)
+        return self.mean + (lam @ self.modes).reshape(self.shape) if len(lam) else self.mean.copy()
+
+    def residual(
+        self, values: np.ndarray, appearance_params: np.ndarray, weight: float = 1.0
+    ) -> np.ndarray:
+        """(h, w, c) float32: ``weight`` times what the model leaves out of ``values``
+        ((m, c) base-frame samples of a frame, whose parameters are ``appearance_params``):
+        the samples minus the model's synthesis, inside the mask, zero outside."""
+        rec = self._unclipped(appearance_params)[self._rows, self._cols]
+        out = np.zeros(self.shape, np.float32)
+        v = np.asarray(values, dtype=np.float32).reshape(len(self._rows), -1)
+        out[self._rows, self._cols] = (v - rec) * np.float32(weight)
+        return out
 
 
 def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str]):
@@ -494,6 +686,15 @@ def _make_renderer(name: str, model: AAM, size: tuple[int, int], notes: list[str
 
 
 # ============================================================================ the export
+
+
+def _output_reference(pipe: ManipulationPipeline) -> np.ndarray:
+    """The pipeline's reference pose (source frame) in the output model's frame."""
+    from studio.core.manipulate import pose_to_target_frame
+
+    ref = pipe.state.reference_pose
+    al = pipe.state.alignment
+    return ref if al is None else pose_to_target_frame(ref, al)
 
 
 def _params_header(n_shape: int, n_app: int) -> list[str]:
@@ -609,6 +810,7 @@ def _export_video(
         )
     notes: list[str] = []
     reader = VideoReader(video)
+    bg: BackgroundVideo | None = None
     try:
         n = reader.n_frames
         rate = reader.rate
@@ -631,6 +833,11 @@ def _export_video(
         n_values = 4 + out_model.n_shape_modes + out_model.n_appearance_modes
         project = _Projector(src)
         texturer = _Texturer(out_model)
+        if s.background == "video":
+            bg = BackgroundVideo(
+                s.background_video, s.background_track, out_model, s.background_frame
+            )
+            size = bg.size
         render = _make_renderer(renderer, out_model, size, notes)
         rows: list[list[str]] = []
         failed: list[int] = []
@@ -679,14 +886,21 @@ def _export_video(
                 if cancel is not None and cancel():
                     raise Cancelled()
                 i, frame = item
+                canvas = frame if bg is None else bg.canvas(i)
                 if tp.ok[i]:
                     pts = tp.points[i]
                     p, q = src.shape.project(pts)
                     lam = project(frame, pts)
                     o = pipe.step(i, p, lam, q)
-                    texture = texturer(o.appearance_params)
+                    if bg is not None:
+                        o.pose = bg.pose(i, o.pose, _output_reference(pipe))
+                        canvas = bg.moved_canvas(i, o.pose)
+                    detail = None
+                    if s.detail > 0:  # no transfer: the output model is the source's
+                        detail = texturer.residual(project.last_values, lam, s.detail)
+                    texture = texturer(o.appearance_params, detail)
                     dst = out_model.shape_instance(o.shape_params, o.pose)
-                    image = render(texture, dst, frame, s)
+                    image = render(texture, dst, canvas, s)
                     rows.append(
                         [
                             str(i),
@@ -697,7 +911,7 @@ def _export_video(
                         ]
                     )
                 else:
-                    image = frame
+                    image = canvas
                     failed.append(i)
                     rows.append([str(i), "0"] + [""] * n_values)
                 if not _put(q_out, image, stop):
@@ -725,6 +939,8 @@ def _export_video(
             render.close()
     finally:
         reader.close()
+        if bg is not None:
+            bg.close()
     seconds = time.perf_counter() - t0
     record_path = out_path.with_suffix(".json")
     params_path = out_path.with_name(out_path.stem + ".params.csv")
@@ -772,6 +988,15 @@ def _export_video(
                 "path": None if tp.path is None else str(tp.path.resolve()),
                 "sha256": _sha256(tp.path),
                 "n_tracked": int(tp.ok.sum()),
+            },
+            "background_video": None
+            if bg is None
+            else {
+                "path": str(bg.path.resolve()),
+                "sha256": _sha256(bg.path),
+                "track": None if bg.track_path is None else str(bg.track_path.resolve()),
+                "track_sha256": _sha256(bg.track_path),
+                "frame": bg.frame,
             },
             "model": _model_record(src, src_path),
             "target_model": _model_record(tgt, tgt_path),
@@ -829,6 +1054,11 @@ def reproduce(
     inputs = {"source video": rec["source"], "track": rec["track"], "model": rec["model"]}
     if rec.get("target_model"):
         inputs["target model"] = rec["target_model"]
+    bgr = rec.get("background_video")
+    if bgr:
+        inputs["background video"] = {"path": bgr["path"], "sha256": bgr.get("sha256")}
+        if bgr.get("track"):
+            inputs["background track"] = {"path": bgr["track"], "sha256": bgr.get("track_sha256")}
     for what, r in inputs.items():
         if not r.get("path"):
             raise ExportError(
