@@ -552,8 +552,9 @@ class ProjectOutLevel:
         the similarity only, which keeps the expression from absorbing a misplaced start.
         ``backtrack``: a step that raises the projected-out residual is halved up to this
         many times, and the level stops at the last shape when none of them lowers it (in
-        the pose-only iterations: the full iterations start; None: every step is taken,
-        the plain algorithm). Returns (points, p in
+        the pose-only iterations: the full iterations start; a step already below ``tol``
+        is not halved, the level has converged; None: every step is taken, the plain
+        algorithm). Returns (points, p in
         model-frame units, q, info); ``info.residual`` is the residual at those points and
         ``self._err`` holds their error image.
 
@@ -592,6 +593,11 @@ class ProjectOutLevel:
             new_err = self._new_err
             np.subtract(self._warp_w(image, self._weights(p1, q1)), self.A0, out=new_err)
             res1 = self.residual(new_err)
+            if backtrack is not None and res1 > res and it > pose_iterations:
+                d = self._weights(p1, q1) @ self._M_points - v
+                if float(np.sqrt((d @ d) / n)) < tol:  # converged: a step below the
+                    converged, upd = True, 0.0  # tolerance that does not help is noise
+                    break
             halvings = 0
             while backtrack is not None and res1 > res and halvings < backtrack:
                 halvings += 1

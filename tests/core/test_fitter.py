@@ -415,3 +415,18 @@ def test_failed_pose_steps_hand_over_to_the_full_iterations(synth):
     lv.R_pose = R_pose
     assert info.converged and info.iterations < 30
     assert np.linalg.norm(pts - scale_points(true, f), axis=1).mean() < 0.3
+
+
+def test_a_level_at_its_optimum_costs_two_warps(synth, monkeypatch):
+    """Started where it converged, a level samples the image twice (the start and one
+    step) and stops: a step below the tolerance is not halved, whether or not it helps."""
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    _, _, lv, small, start = _level_start(model, face, fitter, seed=31)
+    done, *_ = lv.run(small, start, 50, 1e-4, 0, backtrack=3)
+    calls = []
+    warp = lv._warp_w
+    monkeypatch.setattr(lv, "_warp_w", lambda *a: calls.append(1) or warp(*a))
+    pts, p, q, info = lv.run(small, done, 10, 0.05, 0, backtrack=3)
+    assert info.converged and info.iterations == 1 and len(calls) == 2
+    assert np.abs(pts - done).max() < 0.05
