@@ -196,6 +196,34 @@ def measure_map(src: Speaker, tgt: Speaker, path: Path) -> dict:
     }
 
 
+def acceptance(summary: dict) -> list[str]:
+    """PASS/FAIL lines for the criteria: (1) face PSNR >= 25 dB at gain 1; (2) opening std
+    ratio 1.2-1.9 at gain 1.5 and 0.05-0.5 at 0.25; (3) the map is nearer the target than
+    the source and under 0.6, with the opening correlated >= 0.8."""
+
+    def verdict(ok: bool) -> str:
+        return "PASS" if ok else "FAIL"
+
+    out = []
+    for name, m in summary.items():
+        if "gain 1" in m:
+            p = m["gain 1"]["psnr_face"]
+            r15 = m["gain 1.5"]["opening_std_ratio"]
+            r025 = m["gain 0.25"]["opening_std_ratio"]
+            out.append(f"{name}: (1) {verdict(p >= 25)} {p:.2f} dB")
+            out.append(f"{name}: (2) gain 1.5 {verdict(1.2 <= r15 <= 1.9)} {r15:.2f}")
+            out.append(f"{name}: (2) gain 0.25 {verdict(0.05 <= r025 <= 0.5)} {r025:.2f}")
+        else:
+            d_t, d_s = m["dist_to_target_mean"], m["dist_to_source_mean"]
+            c = m["opening_corr"]
+            ok = d_t < d_s and d_t < 0.6 and c >= 0.8
+            out.append(
+                f"{name}: (3) {verdict(ok)} distance to target {d_t:.3f}, to source "
+                f"{d_s:.3f}, opening corr {c:.3f}"
+            )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", default="speaker-a,speaker-b,speaker-d")
@@ -309,6 +337,9 @@ def main() -> None:
         )
         outputs[f"{a}_on_{b}"] = {1.0: out}
     R.write_json(args.workdir / f"summary.{args.tag}.json", summary)
+    print("\nacceptance (issue 3):")
+    for line in acceptance(summary):
+        print(f"  {line}")
     print(f"\nsummary: {args.workdir / f'summary.{args.tag}.json'}")
     print(R.machine().replace("machine:", "machine at the end:"))
 
