@@ -336,7 +336,10 @@ def main() -> None:
             f"the face in {mm['frames_with_face']} frames"
         )
         outputs[f"{a}_on_{b}"] = {1.0: out}
-    R.write_json(args.workdir / f"summary.{args.tag}.json", summary)
+    path = args.workdir / f"summary.{args.tag}.json"
+    if path.exists():  # runs of the same tag on other videos add to it
+        summary = {**json.loads(path.read_text(encoding="utf-8")), **summary}
+    R.write_json(path, summary)
     print("\nacceptance (issue 3):")
     for line in acceptance(summary):
         print(f"  {line}")
