@@ -271,7 +271,7 @@ def main() -> None:
             track, wall = studio_track(v, model, csv, args)
             r = evaluate(track.points, track.success, lab, excl)
             fps = f"{track.meta.get('fps_end_to_end')} ({len(lab) / wall:.0f} whole command)"
-            name = video.stem if k == 1 else f"{video.stem}, every {k}th frame"
+            name = video.stem if k == 1 else f"{video.stem}, 1 frame in {k}"
             results.append((name, r, fps, track.meta.get("lost_reasons", {})))
             print(f"  {name}: lost reasons {track.meta.get('lost_reasons', {})}", flush=True)
     if results:
