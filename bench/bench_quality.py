@@ -26,6 +26,7 @@ Every step runs the ``studio`` command the user would run. Work files go to
 
 Run:  .venv/bin/python bench/bench_quality.py [--videos speaker-a,speaker-b,speaker-d]
       [--tag NAME] [--build-args "--shape-variance 0.98"] [--export-args "--detail 1"]
+      (an argument that is one option alone needs "=": --build-args=--segments)
       [--map-args "--colour-match mean"] [--renderer gl]
 """
 
