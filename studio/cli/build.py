@@ -1,6 +1,6 @@
 """``studio build``: build a person-specific model from a folder of labelled images.
 
-    studio build TRAIN_DIR -o MODEL [--template NAME|PATH] [--shape-variance 0.95]
+    studio build TRAIN_DIR -o MODEL [--template NAME|PATH] [--shape-variance 0.98]
         [--appearance-variance 0.95] [--base-size 128] [--segments] [--person NAME]
 
 Every image (.png, .jpg, .jpeg, .bmp) in TRAIN_DIR with a landmark file ``<stem>.pts``
@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from studio.core.defaults import DEFAULT_SHAPE_VARIANCE
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -37,8 +39,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--shape-variance",
         type=_fraction,
-        default=0.95,
-        help="fraction of shape variance kept (default 0.95)",
+        default=DEFAULT_SHAPE_VARIANCE,
+        help=f"fraction of shape variance kept (default {DEFAULT_SHAPE_VARIANCE})",
     )
     p.add_argument(
         "--appearance-variance",

@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 import studio
+from studio.core.defaults import DEFAULT_SHAPE_VARIANCE
 from studio.core.model import (
     AAM,
     AppearanceModel,
@@ -97,7 +98,7 @@ def build_aam(
     shapes: Sequence[np.ndarray],
     template: Template,
     *,
-    shape_variance: float | None = 0.95,
+    shape_variance: float | None = DEFAULT_SHAPE_VARIANCE,
     shape_modes: int | None = None,
     appearance_variance: float | None = 0.95,
     appearance_modes: int | None = None,

@@ -44,6 +44,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from studio.core.defaults import DEFAULT_SHAPE_VARIANCE
 from studio.errors import Cancelled, StudioError
 from studio.qt.panels.labelling import training_frames
 
@@ -350,7 +351,9 @@ class ModelPanel(QWidget):
         self.name_edit = QLineEdit()
         self.name_edit.setPlaceholderText("model name (default: the person)")
         form.addRow("Name:", self.name_edit)
-        self.shape_var = _percent(95, "Shape variance kept by the shape modes")
+        self.shape_var = _percent(
+            round(100 * DEFAULT_SHAPE_VARIANCE), "Shape variance kept by the shape modes"
+        )
         form.addRow("Shape variance:", self.shape_var)
         self.app_var = _percent(95, "Appearance variance kept by the appearance modes")
         form.addRow("Appearance variance:", self.app_var)
