@@ -52,7 +52,7 @@ VIEW_SIZE = 240
 SWEEP_STEPS = 48  # frames per +-3 sd cycle
 SWEEP_MS = 50
 SWEEP_SD = 3.0
-MAX_BASE_SIZE = 200
+MAX_BASE_SIZE = 512  # a 512 px face texture is ~0.8 M pixels, already past any video face
 BACKGROUND = (118, 118, 124)
 
 
@@ -358,8 +358,6 @@ class ModelPanel(QWidget):
         self.app_var = _percent(95, "Appearance variance kept by the appearance modes")
         form.addRow("Appearance variance:", self.app_var)
         self.base_size = QSpinBox()
-        # (above ~200 px the base frame has more than 32767 pixels, which the core's
-        # warp (one cv2.remap row) cannot sample yet)
         self.base_size.setRange(48, MAX_BASE_SIZE)
         self.base_size.setSingleStep(16)
         self.base_size.setValue(128)
