@@ -627,28 +627,29 @@ class TemplateGuide(QWidget):
             p.setBrush(Qt.BrushStyle.NoBrush)
             p.drawEllipse(QPointF(*xy[nxt]), 9, 9)
 
-    def mousePressEvent(self, ev) -> None:  # noqa: N802
+    def _nearest(self, ev) -> tuple[int, float] | None:
+        """The guide point nearest the mouse and its distance in pixels (None: no layout)."""
         lay = self._layout()
         if lay is None:
-            return
+            return None
         xy, _ = lay
-        pos = np.array([ev.position().x(), ev.position().y()])
-        d = np.hypot(*(xy - pos).T)
+        d = np.hypot(*(xy - [ev.position().x(), ev.position().y()]).T)
         i = int(np.argmin(d))
-        if d[i] < 10:
-            self.point_clicked.emit(i)
+        return i, float(d[i])
+
+    def mousePressEvent(self, ev) -> None:  # noqa: N802
+        hit = self._nearest(ev)
+        if hit is not None and hit[1] < 10:
+            self.point_clicked.emit(hit[0])
 
     def mouseMoveEvent(self, ev) -> None:  # noqa: N802
-        lay = self._layout()
-        if lay is None:
+        hit = self._nearest(ev)
+        if hit is None:
             return
-        xy, _ = lay
-        pos = np.array([ev.position().x(), ev.position().y()])
-        d = np.hypot(*(xy - pos).T)
-        i = int(np.argmin(d))
+        i, d = hit
         names = self.panel.doc.template.point_names
         self.setToolTip(
-            f"{i}  {pretty_name(names[i])}" if d[i] < 10 else "Click a point to place it next."
+            f"{i}  {pretty_name(names[i])}" if d < 10 else "Click a point to place it next."
         )
 
 
