@@ -1018,17 +1018,24 @@ def _export_video(
 # ============================================================================ reproduce
 
 
+def _read_json(path: Path, name: str, kind: str, fmt: str) -> dict:
+    """A JSON file of the given ``format``; errors name the file and the problem."""
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ExportError(f"no such {name}", path) from None
+    except json.JSONDecodeError as e:
+        raise ExportError(f"not valid JSON: {e.msg}", path, e.lineno) from None
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        got = d.get("format") if isinstance(d, dict) else None
+        raise ExportError(f"not {kind} (format {got!r})", path)
+    return d
+
+
 def read_record(path: str | Path) -> dict:
     """A settings record written by :func:`export_video`."""
     path = Path(path)
-    try:
-        rec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ExportError("no such settings record", path) from None
-    except json.JSONDecodeError as e:
-        raise ExportError(f"not valid JSON: {e.msg}", path, e.lineno) from None
-    if rec.get("format") != EXPORT_FORMAT:
-        raise ExportError(f"not an export settings record (format {rec.get('format')!r})", path)
+    rec = _read_json(path, "settings record", "an export settings record", EXPORT_FORMAT)
     if int(rec.get("version", -1)) > EXPORT_VERSION:
         raise ExportError(f"record version {rec.get('version')} is newer than this studio", path)
     return rec
@@ -1136,14 +1143,7 @@ def read_export_set(set_json: str | Path) -> tuple[dict, list[Condition]]:
     the output stem from the factor values (and ``video``); by default factor=value pairs.
     """
     path = Path(set_json)
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ExportError("no such export set file", path) from None
-    except json.JSONDecodeError as e:
-        raise ExportError(f"not valid JSON: {e.msg}", path, e.lineno) from None
-    if d.get("format") != SET_FORMAT:
-        raise ExportError(f"not an export set (format {d.get('format')!r})", path)
+    d = _read_json(path, "export set file", "an export set", SET_FORMAT)
     for key in ("video", "model", "track"):
         if key not in d:
             raise ExportError(f"the export set names no {key!r}", path)
