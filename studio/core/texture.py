@@ -1,0 +1,153 @@
+"""Base-frame textures of an AAM for the renderers: projection of a frame's pixels onto the
+appearance model (:class:`Projector`), the border-filled appearance texture for parameters
+(:class:`Texturer`), and the linear border fill they use (:func:`fill_linear`).
+
+Moved here from ``studio.pipeline.export`` so that the compositor (``studio.render``), the
+export, live mode and the preview share one implementation.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from studio.core.warp import sample_points
+
+if TYPE_CHECKING:
+    from studio.core.model import AAM
+
+__all__ = ["Projector", "Texturer", "fill_linear"]
+
+
+class Projector:
+    """:meth:`AAM.project_appearance` with the per-frame work cut down: the pixels'
+    vertices and barycentric weights are gathered once, and the (block-)orthonormal
+    appearance basis is one matrix."""
+
+    def __init__(self, model: AAM):
+        base = model.base
+        tri = base.pixel_vertices
+        self.v = [np.ascontiguousarray(tri[:, k]) for k in range(3)]
+        self.w = [np.ascontiguousarray(base.bary[:, k : k + 1]) for k in range(3)]
+        app = model.appearance
+        self.channels = app.channels
+        self.mean = app.mean.reshape(-1)
+        self.basis = np.ascontiguousarray(app.basis())
+        self.sd = app.sd
+        self.face_size = model.face_size
+
+    def __call__(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
+
+        from studio.core.model import level_image, scale_points
+        from studio.core.template import face_size
+
+        pts = np.asarray(points, dtype=np.float64)
+        fs = face_size(pts)
+        if self.face_size / max(fs, 1e-6) >= 0.75:  # level_image's test: no shrinking
+            # no shrinking: only the face's bounding box (plus the bilinear neighbours) is
+            # ever sampled, so convert just that
+            h, w = image.shape[:2]
+            x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, 0, w))
+            y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, 0, h))
+            x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, 0, w))
+            y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, 0, h))
+            if x1 - x0 < 2 or y1 - y0 < 2:
+                x0, y0, x1, y1 = 0, 0, w, h
+            small = image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / 255.0)
+            pts = pts - [x0, y0]
+        else:
+            img = image.astype(np.float32) * np.float32(1.0 / 255.0)
+            small, f = level_image(img, fs, self.face_size)
+            pts = scale_points(pts, f)
+        xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
+        vals = sample_points(small, xy.astype(np.float32, copy=False))
+        self.last_values = vals
+        return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
+
+
+def fill_linear(images: np.ndarray, mask: np.ndarray, rounds: int) -> np.ndarray:
+    """The border fill of :func:`studio.core.render_cpu.prepare_texture` without its clip,
+    applied to a stack (k, h, w, c) of base-frame images: the fill is linear, so the filled
+    mean plus the filled modes is the filled texture."""
+    import cv2
+
+    out = images.copy()
+    filled = mask.astype(bool).copy()
+    out[:, ~filled] = 0.0
+    kernel = np.ones((3, 3), np.float32)
+    k, h, w, c = out.shape
+    flat = out.transpose(1, 2, 0, 3).reshape(h, w, k * c)
+    for _ in range(rounds):
+        wgt = filled.astype(np.float32)
+        num = np.stack(
+            [
+                cv2.filter2D(
+                    np.ascontiguousarray(flat[..., j] * wgt),
+                    -1,
+                    kernel,
+                    borderType=cv2.BORDER_CONSTANT,
+                )
+                for j in range(k * c)
+            ],
+            axis=-1,
+        )
+        den = cv2.filter2D(wgt, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        grow = (~filled) & (den > 0.5)
+        if not grow.any():
+            break
+        flat[grow] = num[grow] / den[grow, None]
+        filled |= grow
+    if not filled.all():
+        flat[~filled] = flat[mask.astype(bool)].mean(0)
+    return flat.reshape(h, w, k, c).transpose(2, 0, 1, 3)
+
+
+class Texturer:
+    """The output model's appearance texture for parameters (sd), already border-filled
+    for the renderers: ``clip(A0 + sum_i A_i sd_i lambda_i)`` over the whole base frame."""
+
+    def __init__(self, model: AAM):
+        from studio.core.render_cpu import TEXTURE_PAD_PX
+
+        app = model.appearance
+        base = app.base
+        c = app.channels
+        k = app.n_modes
+        stack = np.zeros((k + 1, *base.shape, c), np.float32)
+        stack[0][base.pixels[:, 0], base.pixels[:, 1]] = app.mean
+        # the synthesis modes: the basis itself, or its border-blended version for a
+        # multi-segment model (AppearanceModel.synthesis_basis)
+        B = app.synthesis_basis().reshape(k, base.n_pixels, c) * app.sd[:, None, None]
+        stack[1:, base.pixels[:, 0], base.pixels[:, 1]] = B
+        filled = fill_linear(stack, base.mask, TEXTURE_PAD_PX)
+        self.mean = np.ascontiguousarray(filled[0])
+        self.modes = np.ascontiguousarray(filled[1:].reshape(k, -1))
+        self.shape = self.mean.shape
+        self._rows, self._cols = base.pixels[:, 0], base.pixels[:, 1]
+
+    def __call__(
+        self, appearance_params: np.ndarray, detail: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The texture for ``appearance_params`` (sd), plus ``detail`` (h, w, c) float32
+        (base-frame values added before the clip, e.g. from :meth:`residual`)."""
+        tex = self._unclipped(appearance_params)
+        if detail is not None:
+            tex += detail
+        return np.clip(tex, 0.0, 1.0, out=tex)
+
+    def _unclipped(self, appearance_params: np.ndarray) -> np.ndarray:
+        lam = np.asarray(appearance_params, dtype=np.float32)
+        return self.mean + (lam @ self.modes).reshape(self.shape) if len(lam) else self.mean.copy()
+
+    def residual(
+        self, values: np.ndarray, appearance_params: np.ndarray, weight: float = 1.0
+    ) -> np.ndarray:
+        """(h, w, c) float32: ``weight`` times what the model leaves out of ``values``
+        ((m, c) base-frame samples of a frame, whose parameters are ``appearance_params``):
+        the samples minus the model's synthesis, inside the mask, zero outside."""
+        rec = self._unclipped(appearance_params)[self._rows, self._cols]
+        out = np.zeros(self.shape, np.float32)
+        v = np.asarray(values, dtype=np.float32).reshape(len(self._rows), -1)
+        out[self._rows, self._cols] = (v - rec) * np.float32(weight)
+        return out

@@ -1,0 +1,314 @@
+"""The one compositor: frame, tracked shape, manipulated parameters -> output frame.
+
+Export, live mode and the GUI preview all call :class:`Compositor`, so the preview shows
+exactly what is exported and what a participant sees.
+
+Two render modes (:data:`RENDER_MODES`):
+
+``"video"`` (the default)
+    The stimulus is made from the frame's own pixels, at the frame's full resolution: the
+    face is warped (piecewise affine, sharp Catmull-Rom sampling) from its tracked shape to
+    the manipulated shape, and the change of appearance the model predicts (manipulated
+    minus tracked, synthesised in the base frame) is added. An outer ring of vertices that
+    map to themselves makes the warp continuous into the untouched frame (no seam); where
+    the manipulated inner mouth or eyes open wider than the frame's, the model's own
+    appearance is blended in by the local stretch. See :mod:`studio.core.render_video`.
+``"model"``
+    The paper's model-only face: the output model's appearance texture for the manipulated
+    parameters warped onto the manipulated shape and feathered into the canvas (or onto a
+    plain colour), optionally colour-matched and carrying the frame's residual detail.
+    Bit-for-bit what ``studio.pipeline.export`` rendered before the compositor existed.
+
+``renderer="gl"`` renders with moderngl on an EGL context (:mod:`studio.render.gl`),
+falling back to the CPU oracle (noted in :attr:`Compositor.notes`) when no context can be
+made. moderngl is imported lazily.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from studio.core.render_cpu import COLOUR_MATCH_MODES
+from studio.core.texture import Texturer
+
+if TYPE_CHECKING:  # pragma: no cover
+    from studio.core.model import AAM
+
+RENDER_MODES = ("video", "model")
+"""``"video"`` (default): the frame's own pixels; ``"model"``: the paper's model-only face."""
+
+RENDERERS = ("gl", "cpu")
+
+
+@dataclass(frozen=True)
+class ComposeOptions:
+    """How :class:`Compositor` draws the face.
+
+    Attributes
+    ----------
+    mode : ``"video"`` or ``"model"``
+    feather_px : float
+        Model mode: width of the feathered edge, px.
+    colour_match : ``"none"``, ``"mean"`` or ``"meanstd"``
+        Model mode: match the face's colour to a band of the canvas around it.
+    background : (r, g, b) or None
+        Model mode: a plain background colour; None composites into the canvas.
+    detail : float
+        Model mode: weight of the frame's residual (what the model leaves out of the
+        tracked frame) carried onto the face; 0 = none.
+    fill : bool
+        Video mode: fill mouth/eye interiors the frame lacks from the model's appearance.
+    """
+
+    mode: str = "video"
+    feather_px: float = 4.0
+    colour_match: str = "none"
+    background: tuple[int, int, int] | None = None
+    detail: float = 0.0
+    fill: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in RENDER_MODES:
+            raise ValueError(f"render mode must be one of {RENDER_MODES}, got {self.mode!r}")
+        if self.colour_match not in COLOUR_MATCH_MODES:
+            raise ValueError(
+                f"colour_match must be one of {COLOUR_MATCH_MODES}, got {self.colour_match!r}"
+            )
+        if not self.feather_px >= 0:
+            raise ValueError(f"feather_px must be >= 0, got {self.feather_px}")
+        if not self.detail >= 0:
+            raise ValueError(f"detail must be >= 0, got {self.detail}")
+        if self.background is not None:
+            bg = tuple(int(c) for c in self.background)
+            if len(bg) != 3 or min(bg) < 0 or max(bg) > 255:
+                raise ValueError(f"background must be (r, g, b) in 0..255, got {self.background}")
+            object.__setattr__(self, "background", bg)
+
+
+class _ModelCPU:
+    """Model mode on the CPU: :func:`studio.core.render_cpu.render_composited`."""
+
+    name = "cpu"
+
+    def __init__(self, model: AAM, size: tuple[int, int]):
+        self.tex_points = model.base.base_points
+        self.triangles = model.template.triangles
+        self.shape = (int(size[1]), int(size[0]), 3)
+
+    def __call__(self, texture, dst, canvas, o: ComposeOptions) -> np.ndarray:
+        from studio.core.render_cpu import render_composited
+
+        return render_composited(
+            texture,
+            self.tex_points,
+            self.triangles,
+            dst,
+            canvas,
+            feather_px=o.feather_px,
+            colour_match=o.colour_match,
+            tex_mask=None,  # the texture comes border-filled (Texturer)
+            background=o.background if canvas is not None else (o.background or (0, 0, 0)),
+            out_shape=self.shape,
+        )
+
+    def close(self) -> None:
+        pass
+
+    def info(self) -> str:
+        return "studio.core.render_cpu"
+
+
+class _ModelGL:
+    """Model mode with moderngl: :meth:`studio.render.gl.GLRenderer.render_composited`."""
+
+    name = "gl"
+
+    def __init__(self, model: AAM, size: tuple[int, int], ctx=None):
+        from studio.render.gl import GLRenderer
+
+        w, h = size
+        self.r = GLRenderer(w, h, ctx=ctx)
+        self.r.set_mesh(model.base.base_points, model.template.triangles)
+
+    def __call__(self, texture, dst, canvas, o: ComposeOptions) -> np.ndarray:
+        self.r.set_texture(texture)  # border-filled already (Texturer)
+        return self.r.render_composited(
+            dst,
+            canvas,
+            feather_px=o.feather_px,
+            colour_match=o.colour_match,
+            background=o.background,
+        )
+
+    def close(self) -> None:
+        self.r.release()
+
+    def info(self) -> str:
+        return self.r.gl_renderer
+
+
+class Compositor:
+    """Draws the manipulated face into a frame; one per output size and output model.
+
+    Parameters
+    ----------
+    model : AAM
+        The *output* model: the one whose shape and appearance parameters are given (the
+        target's model in a copy or map).
+    size : (width, height)
+        Size of the frames composed.
+    renderer : ``"gl"`` or ``"cpu"``
+        ``"gl"`` falls back to ``"cpu"`` when no OpenGL context can be made (noted in
+        :attr:`notes`).
+    options : ComposeOptions
+    ctx : moderngl.Context, optional
+        A context to render in (e.g. a Qt widget's); by default a standalone EGL one.
+
+    Attributes
+    ----------
+    name : ``"gl"`` or ``"cpu"``, the renderer actually used
+    notes : list of str, what the user should know (e.g. the GL fallback)
+
+    Examples
+    --------
+    >>> with Compositor(model, (1920, 1080)) as comp:           # doctest: +SKIP
+    ...     out = comp.compose(frame, tracked, manipulated, lam_out, lam_tracked)
+    """
+
+    def __init__(
+        self,
+        model: AAM,
+        size: tuple[int, int],
+        renderer: str = "gl",
+        options: ComposeOptions = ComposeOptions(),
+        ctx: Any = None,
+    ):
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+        if not isinstance(options, ComposeOptions):
+            raise TypeError(f"options must be ComposeOptions, got {type(options).__name__}")
+        w, h = int(size[0]), int(size[1])
+        if w <= 0 or h <= 0:
+            raise ValueError(f"frame size must be positive, got {w}x{h}")
+        self.model = model
+        self.size = (w, h)
+        self.options = options
+        self.notes: list[str] = []
+        self._texturer = Texturer(model)
+        self._impl: Any = None
+        self.name = "cpu"
+        if renderer == "gl":
+            from studio.render.gl import GLUnavailable
+
+            try:
+                self._impl = self._make_gl(ctx)
+                self.name = "gl"
+            except GLUnavailable as e:
+                self.notes.append(f"OpenGL unavailable ({e}); rendered on the CPU")
+        if self._impl is None:
+            self._impl = self._make_cpu()
+
+    # ------------------------------------------------------------------ construction
+    def _make_gl(self, ctx):
+        if self.options.mode == "model":
+            return _ModelGL(self.model, self.size, ctx)
+        raise NotImplementedError("video mode is not implemented yet (issue 8, milestone 2)")
+
+    def _make_cpu(self):
+        if self.options.mode == "model":
+            return _ModelCPU(self.model, self.size)
+        raise NotImplementedError("video mode is not implemented yet (issue 8, milestone 2)")
+
+    # ------------------------------------------------------------------ use
+    def info(self) -> str:
+        """The renderer in words: ``"studio.core.render_cpu"`` or the GL_RENDERER string,
+        with the mode, e.g. ``"video: llvmpipe (LLVM 15.0.6, 256 bits)"``."""
+        return f"{self.options.mode}: {self._impl.info()}"
+
+    def _check(self, name: str, a: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+        if a is None:
+            raise ValueError(f"{name} is needed in {self.options.mode} mode")
+        arr = np.asarray(a, dtype=np.float64)
+        if arr.shape != shape:
+            raise ValueError(f"{name} must be {shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or inf")
+        return arr
+
+    def compose(
+        self,
+        canvas: np.ndarray | None,
+        canvas_points: np.ndarray | None,
+        out_points: np.ndarray,
+        out_appearance: np.ndarray,
+        canvas_appearance: np.ndarray | None = None,
+        canvas_values: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The output frame.
+
+        Parameters
+        ----------
+        canvas : (H, W, 3) uint8 RGB or None
+            The frame the face goes into: the source frame for gains, the target person's
+            frame for a copy or map onto their video. None (model mode only) draws onto
+            the plain ``options.background`` colour (black when that is None).
+        canvas_points : (n_points, 2) float64 or None
+            The tracked shape of the face in ``canvas`` (the model's template). Video mode.
+        out_points : (n_points, 2) float64
+            The manipulated shape, in canvas pixels.
+        out_appearance : (k,) float64
+            The manipulated appearance parameters of the model, sd.
+        canvas_appearance : (k,) float64, optional
+            The model's appearance parameters of ``canvas`` under ``canvas_points``, sd.
+            Needed in video mode and for model-mode detail.
+        canvas_values : (m, c) float32, optional
+            The base-frame samples of the canvas (``Projector.last_values``), for model-mode
+            detail.
+
+        Returns
+        -------
+        (H, W, 3) uint8, a new array
+        """
+        o = self.options
+        w, h = self.size
+        n = self.model.template.n_points
+        k = self.model.n_appearance_modes
+        dst = self._check("out_points", out_points, (n, 2))
+        lam = self._check("out_appearance", out_appearance, (k,))
+        if canvas is not None:
+            canvas = np.asarray(canvas)
+            if canvas.shape != (h, w, 3) or canvas.dtype != np.uint8:
+                raise ValueError(
+                    f"canvas must be ({h}, {w}, 3) uint8, got {canvas.shape} {canvas.dtype}"
+                )
+        if o.mode == "model":
+            if canvas is None and o.colour_match != "none":
+                raise ValueError("colour matching needs a canvas")
+            detail = None
+            if o.detail > 0:
+                if canvas_values is None or canvas_appearance is None:
+                    raise ValueError("detail needs canvas_values and canvas_appearance")
+                lam_c = self._check("canvas_appearance", canvas_appearance, (k,))
+                detail = self._texturer.residual(canvas_values, lam_c, o.detail)
+            texture = self._texturer(lam, detail)
+            return self._impl(texture, dst, canvas, o)
+        if canvas is None:
+            raise ValueError("video mode needs a canvas (the frame's own pixels)")
+        src = self._check("canvas_points", canvas_points, (n, 2))
+        lam_c = self._check("canvas_appearance", canvas_appearance, (k,))
+        return self._impl(canvas, src, dst, lam, lam_c, self._texturer)
+
+    def close(self) -> None:
+        """Free the renderer (GL objects and context)."""
+        if self._impl is not None:
+            self._impl.close()
+            self._impl = None
+
+    def __enter__(self) -> Compositor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
