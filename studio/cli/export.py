@@ -1,7 +1,7 @@
-"""``studio export`` and ``studio export-set``: stimulus export from the command line.
+"""``studio export``: stimulus export from the command line.
 
 Thin over :mod:`studio.pipeline.export`; registered in :mod:`studio.cli.main` through
-:func:`register` (both subcommands live here)::
+:func:`register` (``studio export-set`` is :mod:`studio.cli.export_set`)::
 
     studio export clip.mp4 -m person.model.npz --track clip.track.csv -o stim.mp4 \\
         --shape-gain 1.5 --appearance-gain 1.5 [--pose-gain 0.5] \\
@@ -9,14 +9,12 @@ Thin over :mod:`studio.pipeline.export`; registered in :mod:`studio.cli.main` th
         [--renderer gl|cpu] [--background composite|plain]
         [--background-video TARGET.mp4 --background-track TARGET.track.csv
          [--background-frame N]]
-    studio export-set conditions.json [--workers 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -232,48 +230,10 @@ def run_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_export_set_arguments(p: argparse.ArgumentParser) -> None:
-    """The arguments of ``studio export-set``."""
-    p.add_argument("set", type=Path, help="the export set (JSON: inputs and conditions)")
-    p.add_argument("--workers", type=int, default=2, help="processes (2)")
-    p.add_argument("--renderer", choices=("gl", "cpu"), help="override the set's renderer")
-    p.add_argument("-q", "--quiet", action="store_true")
-
-
-def run_export_set(args: argparse.Namespace) -> int:
-    """Run ``studio export-set``; returns 0 when every condition was made, else 1."""
-    from studio.cli.progress import ProgressLine
-    from studio.pipeline.export import export_set, iter_manifest
-
-    bar = ProgressLine("conditions")
-    bar.enabled = bar.enabled and not args.quiet
-    try:
-        manifest = export_set(args.set, workers=args.workers, progress=bar, renderer=args.renderer)
-    finally:
-        bar.close()
-    entries = list(iter_manifest(manifest))
-    bad = [e for e in entries if e.get("status") != "ok"]
-    if not args.quiet:
-        print(f"{len(entries) - len(bad)} of {len(entries)} conditions made; manifest {manifest}")
-    for e in bad:
-        print(
-            f"condition {e['index']} {e['factors']}: {e.get('error', e.get('status'))}",
-            file=sys.stderr,
-        )
-    return 1 if bad else 0
-
-
 def register(subparsers: Any) -> None:
-    """Add ``export`` and ``export-set`` to a ``studio`` argparse subparsers object."""
+    """Add ``export`` to a ``studio`` argparse subparsers object."""
     p = subparsers.add_parser(
         "export", help="export a stimulus video", description=run_export.__doc__
     )
     add_export_arguments(p)
     p.set_defaults(func=run_export)
-    p = subparsers.add_parser(
-        "export-set",
-        help="export a condition matrix of stimuli",
-        description=run_export_set.__doc__,
-    )
-    add_export_set_arguments(p)
-    p.set_defaults(func=run_export_set)

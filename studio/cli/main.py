@@ -25,7 +25,7 @@ import studio
 from studio.errors import Cancelled, StudioError
 
 #: Subcommand modules (``studio.cli.<name>``), in the order ``--help`` lists them.
-SUBCOMMANDS: tuple[str, ...] = ("build", "fit", "track", "export", "live")
+SUBCOMMANDS: tuple[str, ...] = ("build", "fit", "track", "export", "export_set", "live")
 
 
 def build_parser() -> argparse.ArgumentParser:

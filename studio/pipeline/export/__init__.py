@@ -1,0 +1,68 @@
+"""Stimulus export: a tracked video re-rendered with the face manipulated.
+
+The package's parts, each a module:
+
+* :mod:`.settings`: :class:`ExportSettings`, :class:`ExportResult`, :class:`ExportError`,
+  the formats' names and versions;
+* :mod:`.inputs`: model files, tracks as per-frame points, :class:`BackgroundVideo`, file
+  hashes, :func:`machine_info`;
+* :mod:`.renderers`: the GL and CPU face renderers;
+* :mod:`.stages`: the decode/render/encode threads' helpers and the writer;
+* :mod:`.video`: :func:`export_video`, the export of one stimulus;
+* :mod:`.record`: the settings record and parameters CSV, :func:`read_record`,
+  :func:`reproduce`;
+* :mod:`.sets`: export sets (:class:`Condition`, :func:`read_export_set`,
+  :func:`export_set`, :func:`iter_manifest`).
+
+``from studio.pipeline.export import X`` works for every public name.
+"""
+
+from __future__ import annotations
+
+from studio.core.texture import Projector as _Projector  # the old private names
+from studio.core.texture import Texturer as _Texturer
+from studio.core.texture import fill_linear as _fill_linear
+
+from .inputs import BackgroundVideo, machine_info
+from .record import read_record, reproduce
+from .renderers import _make_renderer
+from .sets import Condition, export_set, iter_manifest, read_export_set
+from .settings import (
+    BACKGROUNDS,
+    EXPORT_FORMAT,
+    EXPORT_VERSION,
+    MANIFEST_FORMAT,
+    RENDERERS,
+    SET_FORMAT,
+    ExportError,
+    ExportResult,
+    ExportSettings,
+)
+from .stages import _open_writer
+from .video import export_video
+
+__all__ = [
+    "BACKGROUNDS",
+    "EXPORT_FORMAT",
+    "EXPORT_VERSION",
+    "MANIFEST_FORMAT",
+    "RENDERERS",
+    "SET_FORMAT",
+    "BackgroundVideo",
+    "Condition",
+    "ExportError",
+    "ExportResult",
+    "ExportSettings",
+    "export_set",
+    "export_video",
+    "iter_manifest",
+    "machine_info",
+    "read_export_set",
+    "read_record",
+    "reproduce",
+    "_Projector",
+    "_Texturer",
+    "_fill_linear",
+    "_make_renderer",
+    "_open_writer",
+]
