@@ -176,6 +176,7 @@ def read_landmark_folder(
             files[(p.stem, p.suffix.lower())] = p
     stems = sorted({s for (s, e) in files if e in IMAGE_EXTENSIONS}, key=_natural_key)
     out: dict[str, np.ndarray] = {}
+    sources: dict[str, Path] = {}
     for stem in stems:
         found = [files[(stem, e)] for e in exts if (stem, e) in files]
         if len(found) > 1:
@@ -183,7 +184,35 @@ def read_landmark_folder(
             raise LandmarkFileError(f"{names} both label image {stem!r}; keep one", folder)
         if found:
             out[stem] = read_landmarks(found[0], template)
+            sources[stem] = found[0]
+    if template is None and out:
+        _check_same_count(out, sources, folder)
     return out
+
+
+def _check_same_count(
+    marks: Mapping[str, np.ndarray], sources: Mapping[str, Path], folder: Path
+) -> None:
+    """The landmark files of a folder must agree on the point count: name the files that
+    differ from the most common count (ties: the first file's)."""
+    counts: dict[int, list[str]] = {}
+    for stem, pts in marks.items():
+        counts.setdefault(len(pts), []).append(stem)
+    if len(counts) <= 1:
+        return
+    first = len(next(iter(marks.values())))
+    usual = max(counts, key=lambda n: (len(counts[n]), n == first))
+    odd = [s for n, stems in counts.items() if n != usual for s in stems]
+    bad = sources[odd[0]]
+    more = ""
+    if len(odd) > 1:
+        names = ", ".join(sources[s].name for s in odd[1:4]) + (", ..." if len(odd) > 4 else "")
+        more = f"; {len(odd) - 1} more files differ too: {names}"
+    raise LandmarkFileError(
+        f"has {len(marks[odd[0]])} points, but {len(counts[usual])} other landmark files in "
+        f"this folder have {usual}{more}",
+        bad,
+    )
 
 
 def write_landmark_folder(
@@ -210,7 +239,12 @@ def write_landmark_folder(
 
 # ---------------------------------------------------------------- helpers
 def _read_text(path: Path) -> str:
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise LandmarkFileError("no such file", path) from None
+    except OSError as e:
+        raise LandmarkFileError(f"cannot be read ({e.strerror or e})", path) from None
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
@@ -254,8 +288,16 @@ def _is_xy(raw: str) -> bool:
     return len(toks) == 2
 
 
+#: The ``version:`` values .pts writers use: ``1`` (300-W, menpo), ``1.0`` (300-VW), ``1.00``.
+_PTS_VERSION = re.compile(r"1(\.0*)?")
+
+
 def read_pts(path: Path, template: Template | None = None) -> np.ndarray:
-    """iBUG ``.pts``: 1-based in the file, returned 0-based."""
+    """iBUG ``.pts``: 1-based in the file, returned 0-based.
+
+    Accepts what the field's tools write: ``version: 1`` or ``1.0`` (300-VW), CRLF or LF
+    line ends, a UTF-8 byte-order mark, blank lines and trailing blanks anywhere.
+    """
     lines = _read_text(path).splitlines()
     n_points = None
     n_line = 1
@@ -276,8 +318,10 @@ def read_pts(path: Path, template: Template | None = None) -> np.ndarray:
         if ":" in raw:
             key, value = (s.strip() for s in raw.split(":", 1))
             key = key.lower()
-            if key == "version" and value != "1":
-                raise LandmarkFileError(f"unsupported .pts version {value!r} (known: 1)", path, i)
+            if key == "version" and not _PTS_VERSION.fullmatch(value):
+                raise LandmarkFileError(
+                    f"unsupported .pts version {value!r} (known: 1, also written 1.0)", path, i
+                )
             if key == "n_points":
                 try:
                     n_points = int(value)
