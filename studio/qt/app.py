@@ -166,6 +166,9 @@ def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
         window.hide()  # (not close(): that would ask about unsaved changes)
         sys.excepthook = previous_hook
         if tmp is not None:
+            # QSettings writes lazily (and again when it is destroyed): write it now, so
+            # nothing re-creates the folder after it is removed
+            window.settings.sync()
             tmp.cleanup()
 
 

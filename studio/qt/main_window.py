@@ -52,6 +52,7 @@ from studio.document import (
 from studio.document.project import PROJECT_SUFFIX
 from studio.errors import StudioError
 from studio.qt.context import StudioContext
+from studio.qt.widgets import install_wheel_guard
 
 log = logging.getLogger(__name__)
 
@@ -273,6 +274,7 @@ class MainWindow(QMainWindow):
         autosave_interval_s: float = 30.0,
     ):
         super().__init__()
+        install_wheel_guard()  # before the panels: their value widgets get StrongFocus
         self.ctx = ctx
         ctx.dialog_parent = self
         self.settings = settings or QSettings("StimulusStudio", "studio")
