@@ -29,6 +29,9 @@ class ParticipantFrame:
     held : bool
         True when this is the last good rendering again (or the neutral face) because
         tracking was lost or the frame could not be rendered.
+    render : "model" or "video"
+        How the image was drawn: the model-only face on the plain background, or the
+        camera frame's own pixels warped to the manipulated shape (own face only).
     """
 
     image: np.ndarray
@@ -37,6 +40,7 @@ class ParticipantFrame:
     render_ts: float
     held: bool
     _origin: object = field(default=None, repr=False, compare=False)
+    render: str = "model"
 
     def __post_init__(self) -> None:
         if self._origin is not _RENDERED:

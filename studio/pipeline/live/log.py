@@ -32,11 +32,14 @@ LOG_COLUMNS = (
     "held",
     "fade",
     "event",
+    "render",
 )
 """Columns of the session log: the first 14 are the frame's record and the settings in
 force; ``t_s`` is the session time, ``held`` 1 when the participant got a held frame,
 ``fade`` the weight of the current identity during a cross-fade (1 otherwise) and ``event``
-the setting changes applied at this frame."""
+the setting changes applied at this frame, ``render`` how the participant image was drawn
+("model": the model-only face on the plain background; "video": the camera frame's own
+pixels warped to the manipulated shape)."""
 
 
 def _fmt(v: float, digits: int = 6) -> str:
@@ -85,6 +88,7 @@ class SessionLog:
                 int(out.held),
                 f"{mon.settings.fade:.4f}",
                 "; ".join(mon.settings.events),
+                out.render,
             ]
         )
         self.rows += 1

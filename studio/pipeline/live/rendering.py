@@ -1,8 +1,16 @@
-"""Drawing the participant image."""
+"""Drawing the participant image: through the one compositor (:mod:`studio.render.compositor`).
+
+Each way the face can be shown (:class:`Identity`: the own face, or a target by copy or map)
+has one :class:`~studio.render.compositor.Compositor` per render mode it uses, all at the
+source's frame size and on the session's one GL context. ``"model"`` (the default) draws
+the output model's face on the plain background (``canvas=None``: no camera pixel is an
+input); ``"video"`` (own face only) warps the camera frame's face to the manipulated shape
+and adds the model's change of appearance.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -35,56 +43,27 @@ def project_appearance_cropped(model: AAM, rgb: np.ndarray, points: np.ndarray) 
     return model.project_appearance(crop, pts - np.array([x0, y0], dtype=np.float64))
 
 
-class _Renderer:
-    """Draws one output model's face onto a plain canvas: GL or CPU, same call."""
+def compose_options(mode: str, feather_px: float, background) -> Any:
+    """The compositor's options for a live render mode (``"model"`` or ``"video"``)."""
+    from studio.render.compositor import ComposeOptions
 
-    def __init__(self, kind: str, model: AAM, size: tuple[int, int], ctx: Any = None):
-        self.kind = kind
-        self.model = model
-        self.width, self.height = size
-        self.base_points = model.base.base_points
-        self.triangles = model.template.triangles
-        self.mask = model.base.mask
-        self._gl = None
-        if kind == "gl":
-            from studio.render.gl import GLRenderer
-
-            self._gl = GLRenderer(self.width, self.height, ctx=ctx)
-            self._gl.set_mesh(self.base_points, self.triangles)
-
-    def draw(
-        self, dst_points: np.ndarray, texture: np.ndarray, feather_px: float, background
-    ) -> np.ndarray:
-        """(H, W, 3) uint8, a new array: the face over the background colour."""
-        if self._gl is not None:
-            self._gl.set_texture(texture, self.mask)
-            return self._gl.render_composited(
-                dst_points, None, feather_px=feather_px, background=background
-            )
-        from studio.core.render_cpu import render_composited
-
-        return render_composited(
-            texture,
-            self.base_points,
-            self.triangles,
-            dst_points,
-            None,
-            feather_px=feather_px,
-            tex_mask=self.mask,
-            background=background,
-            out_shape=(self.height, self.width),
-        )
-
-    def release(self) -> None:
-        if self._gl is not None:
-            self._gl.release()
-            self._gl = None
+    if mode == "video":
+        return ComposeOptions(mode="video", feather_px=feather_px)
+    return ComposeOptions(
+        mode="model", feather_px=feather_px, background=tuple(int(c) for c in background)
+    )
 
 
 @dataclass
-class _Identity:
-    """One way of rendering the face: the own face, or a target by copy or map."""
+class Identity:
+    """One way of rendering the face: the own face, or a target by copy or map, with its
+    compositors by render mode (made at the warm-up, at the source's frame size)."""
 
     key: tuple[str | None, str | None]
     state: ManipulationState
-    renderer: _Renderer | None = None
+    compositors: dict[str, Any] = field(default_factory=dict)
+
+    def release(self) -> None:
+        for c in self.compositors.values():
+            c.close()
+        self.compositors = {}

@@ -13,7 +13,12 @@ from studio.core.manipulate import (
     finite_float,
 )
 from studio.errors import StudioError
-from studio.pipeline.live.settings import LiveValues, _target_name, check_setting_keys
+from studio.pipeline.live.settings import (
+    LiveValues,
+    _target_name,
+    check_setting_keys,
+    implied_changes,
+)
 
 SCHEDULE_FORMAT = "studio-live-schedule"
 SCHEDULE_VERSION = 1
@@ -55,9 +60,12 @@ class Schedule:
     or an object ``{"format": "studio-live-schedule", "version": 1, "conditions": {name:
     {"set": {...}, "transition_s": d}}, "timeline": [...]}``. ``set`` takes the keys of
     :data:`SETTING_KEYS` (``target``: a target model's name or null for the own face;
-    ``transfer``: "copy" or "map"). A timeline entry names a condition with ``"condition"``
-    (its settings) or gives its own ``"set"`` (and an optional ``"name"``, which also makes
-    it a named condition).
+    ``transfer``: "copy" or "map"; ``render``: "model", the default, the model-only face on
+    the plain background, or "video", the camera frame's own pixels warped to the
+    manipulated shape, for the own face only: a condition or entry that sets it with a
+    target, or while a target is in force, is refused). A timeline entry names a condition
+    with ``"condition"`` (its settings) or gives its own ``"set"`` (and an optional
+    ``"name"``, which also makes it a named condition).
     """
 
     timeline: list[ScheduleEntry] = field(default_factory=list)
@@ -159,7 +167,23 @@ class Schedule:
             )
         if any(b.t < a.t for a, b in zip(timeline, timeline[1:])):
             raise fail("timeline entries must be in order of 't'")
-        return cls(timeline, conditions, where)
+        out = cls(timeline, conditions, where)
+        out.check_timeline(LiveValues())
+        return out
+
+    def check_timeline(self, initial: LiveValues) -> None:
+        """Play the timeline's settings from ``initial`` and raise :class:`ScheduleError`
+        at the first entry that would be refused (the video-pixel render while the face is
+        carried onto a target). A change to a target implies ``render="model"``."""
+        state = initial
+        for i, e in enumerate(self.timeline):
+            try:
+                state = state.replace(**implied_changes(e.changes))
+            except ValueError as ex:
+                since = "" if e.changes.get("target") else f" (target {state.target!r} is in force)"
+                raise ScheduleError(
+                    f"entry {i + 1} at t={e.t:g}s{since}: {ex}", self.path
+                ) from None
 
     def to_json(self) -> dict[str, Any]:
         return {

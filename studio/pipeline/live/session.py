@@ -3,14 +3,17 @@
 One frame of a :class:`LiveSession`:
 
 1. the newest frame from the source (:class:`studio.io.camera.CameraSource` captures in its
-   own thread; frames the loop was too slow to take are dropped and counted),
+   own thread; frames the loop was too slow to take are dropped and counted; a video file
+   starts playing only after the warm-up, :meth:`LiveSession.begin`),
 2. the fit, started from the previous frame's fit, re-initialised from the face detector
    when tracking is lost (:class:`studio.pipeline.track.Tracker`),
 3. the colour appearance under the fitted shape, the manipulation with the settings in force
    at the frame's time (:class:`LiveSettings`, changed by the GUI, hotkeys or a
    :class:`Schedule`; :func:`studio.core.manipulate.manipulate_frame`),
-4. the rendering of the manipulated face onto a plain background (moderngl, or the CPU
-   renderer),
+4. the rendering through the one compositor (:class:`studio.render.compositor.Compositor`,
+   moderngl or the CPU): by default the model-only face on the plain background; for the
+   own face, where the experimenter chose it (``render="video"``), the camera frame's own
+   pixels warped to the manipulated shape plus the model's change of appearance,
 5. the hand-off to the sinks: *participant* sinks (the participant's window, a virtual
    camera) get a :class:`ParticipantFrame`, *monitor* sinks (the experimenter's window) a
    :class:`MonitorFrame`, and the session log gets one CSV row.
@@ -19,14 +22,30 @@ Blindness
 ---------
 The participant must never see the raw camera image, not for one frame. This is structural:
 
-* the participant image is drawn by the face renderer onto a canvas filled with the
-  background colour (``frame=None``); camera pixels are never an input of that drawing;
+* by default (``render="model"``) the participant image is drawn by the compositor onto
+  the plain background colour (``canvas=None``); camera pixels are never an input of that
+  drawing. The video-pixel render is the experimenter's explicit choice (a setting, a
+  condition or schedule key), for the own face only: with a target (a copy or map), during
+  a cross-fade to or from one, and for the neutral face, the model-only render is used,
+  and a setting or schedule that asks for video pixels with a target is refused
+  (:data:`~studio.pipeline.live.settings.VIDEO_REFUSED`). Each frame's mode is in the log;
 * participant sinks receive only :class:`ParticipantFrame` objects, which refuse to be made
   anywhere but in this module's render path (a private token), and whose image is a
   read-only array that shares no memory with the camera frame;
 * when tracking is lost, the fit or the renderer fails, or the camera drops or errors, the
   participant gets the last good rendered frame again (``held``), or, before the first good
-  fit, the model's mean face rendered at the last known pose. Nothing else is ever sent.
+  fit (or when the last good frame was drawn from video pixels and a copy or map is now in
+  force), the model's mean face rendered at the last known pose. Nothing else is ever sent.
+
+Warm-up
+-------
+:meth:`LiveSession.begin` (called by :meth:`~LiveSession.run`, or by the first
+:meth:`~LiveSession.step`) makes the GL context and a compositor for every identity and
+render mode the settings, conditions and schedule use, draws a frame with each at the
+source's frame size, and runs the fitter once on a synthetic frame of that size, all
+before the source starts: a video file then starts playing, and a camera's pre-roll (what
+it captured meanwhile) is discarded, not counted as dropped. So the first frames are
+neither dropped nor late by the start-up.
 
 Timing
 ------
@@ -74,9 +93,16 @@ from studio.pipeline.live.frames import (
     percentiles,
 )
 from studio.pipeline.live.log import SessionLog
-from studio.pipeline.live.rendering import _Identity, _Renderer, project_appearance_cropped
+from studio.pipeline.live.rendering import Identity, compose_options, project_appearance_cropped
 from studio.pipeline.live.schedule import Schedule, ScheduleError, default_conditions
-from studio.pipeline.live.settings import LiveSettings, LiveValues, SettingsFrame, _target_name
+from studio.pipeline.live.settings import (
+    VIDEO_REFUSED,
+    LiveSettings,
+    LiveValues,
+    SettingsFrame,
+    _target_name,
+    implied_changes,
+)
 from studio.pipeline.live.sources import open_source
 
 DEFAULT_BACKGROUND = (0, 0, 0)
@@ -230,6 +256,8 @@ class LiveSession:
             self.settings.set_schedule(schedule)
         self._check_target(self.settings.values.target)
         self._initial_values = self.settings.values
+        if schedule is not None:
+            schedule.check_timeline(self._initial_values)
         if schedule is not None and schedule.conditions:
             self.conditions = dict(schedule.conditions)
         else:
@@ -257,7 +285,7 @@ class LiveSession:
         # and the map are computed here, not mid-session)
         self._reference_pose: np.ndarray | None = None
         self._identity_lock = threading.Lock()
-        self._identities: dict[tuple[str | None, str | None], _Identity] = {}
+        self._identities: dict[tuple[str | None, str | None], Identity] = {}
         for key in self._identity_keys():
             self._identity(key)
 
@@ -265,6 +293,10 @@ class LiveSession:
         self.source, self._own_source = open_source(source, pace)
         self._clock = clock
         self._fps = float(getattr(self.source, "fps", None) or 25.0)
+        self._begun = False
+        self.warm_up_ms = 0.0  # the fitter's warm-up (the last one)
+        self._base_captured = 0  # a camera's pre-roll (captured before the session began)
+        self._base_dropped = 0
         self.log = SessionLog(log_path) if log_path is not None else None
 
         # per-frame state (the session's thread)
@@ -308,14 +340,14 @@ class LiveSession:
                 keys.add((t, ch.get("transfer", "copy")))
         return sorted(keys, key=lambda k: (k[0] or "", k[1] or ""))
 
-    def _identity(self, key: tuple[str | None, str | None]) -> _Identity:
+    def _identity(self, key: tuple[str | None, str | None]) -> Identity:
         ident = self._identities.get(key)
         if ident is not None:
             return ident
         with self._identity_lock:  # the GUI thread may prepare one while frames run
             return self._make_identity(key)
 
-    def _make_identity(self, key: tuple[str | None, str | None]) -> _Identity:
+    def _make_identity(self, key: tuple[str | None, str | None]) -> Identity:
         ident = self._identities.get(key)
         if ident is None:
             target, mode = key
@@ -328,12 +360,24 @@ class LiveSession:
                 if mode == "map" and self._transfer_cache is None:
                     self._transfer_cache = state.transfer
             state.reference_pose = self._reference_pose
-            ident = _Identity(key, state)
+            ident = Identity(key, state)
             self._identities = {**self._identities, key: ident}  # readers see old or new
         return ident
 
-    def _renderer_for(self, ident: _Identity) -> _Renderer:
-        if ident.renderer is None:
+    def video_render_used(self) -> bool:
+        """Whether the initial settings, a condition or the schedule use ``render="video"``
+        (then the video-pixel compositor is made and drawn at the warm-up too)."""
+        changes = [{"render": self.settings.values.render}]
+        changes += [c.changes for c in self.conditions.values()]
+        if self.schedule is not None:
+            changes += [e.changes for e in self.schedule.timeline]
+        return any(ch.get("render") == "video" for ch in changes)
+
+    def _compositor_for(self, ident: Identity, mode: str):
+        comp = ident.compositors.get(mode)
+        if comp is None:
+            from studio.render.compositor import Compositor
+
             kind = self.renderer_kind
             if kind == "gl" and self._gl_ctx is None:
                 from studio.render.gl import GLUnavailable, create_context
@@ -344,8 +388,17 @@ class LiveSession:
                     self.notes.append(f"OpenGL unavailable ({e}); rendering on the CPU")
                     self.renderer_kind = kind = "cpu"
             assert self._size is not None
-            ident.renderer = _Renderer(kind, ident.state.output_model, self._size, self._gl_ctx)
-        return ident.renderer
+            comp = Compositor(
+                ident.state.output_model,
+                self._size,
+                kind,
+                compose_options(mode, self.feather_px, self.background),
+                ctx=self._gl_ctx if kind == "gl" else None,
+            )
+            for n in comp.notes:
+                self._note_once(n)
+            ident.compositors[mode] = comp
+        return comp
 
     @property
     def renderer_info(self) -> str:
@@ -385,6 +438,7 @@ class LiveSession:
             raise TypeError(f"a condition is a name, a number or a dict, not {condition!r}")
         if transition_s is not None:
             d = float(transition_s)
+        changes = implied_changes(changes)
         target = _target_name(changes.get("target", self.settings.values.target))
         self._check_target(target)
         key = (
@@ -451,15 +505,9 @@ class LiveSession:
         """Process frames until the source ends or fails, :meth:`stop`, ``cancel()`` or
         ``max_frames`` rendered frames. Returns the summary (the session is not closed).
 
-        When the source reports its frame size, the renderers are made and run once first
-        (:meth:`warm_up`), so the first frames are not late by the GL start-up."""
-        if self.frames == 0:
-            w, h = (
-                int(getattr(self.source, "width", 0) or 0),
-                int(getattr(self.source, "height", 0) or 0),
-            )
-            if w > 0 and h > 0:
-                self.warm_up((w, h))
+        Begins the session first (:meth:`begin`: the warm-up, then the source starts), so
+        the first frames are neither dropped nor late by the start-up."""
+        self.begin()
         while not self._stop.is_set() and not (cancel is not None and cancel()):
             if max_frames is not None and self.frames >= max_frames:
                 break
@@ -467,33 +515,112 @@ class LiveSession:
                 break
         return self.summary()
 
+    def _source_size(self) -> tuple[int, int] | None:
+        w = int(getattr(self.source, "width", 0) or 0)
+        h = int(getattr(self.source, "height", 0) or 0)
+        return (w, h) if w > 0 and h > 0 else None
+
+    def begin(self) -> None:
+        """Warm up, then start the source (once; on the thread that runs the frames).
+
+        When the source reports its frame size (a camera, a video file), :meth:`warm_up`
+        runs at that size; then the source is started (``start()``, a video file) and a
+        camera's pre-roll (frames it captured before now) is discarded and left out of the
+        counts. A source that reports no size is warmed up at its first frame."""
+        if self._begun:
+            return
+        self._begun = True
+        if self._blas_threads is not None and not self._blas_held:
+            acquire_blas_limit(self._blas_threads)
+            self._blas_held = True
+        size = self._source_size()
+        if size is not None:
+            self.warm_up(size)
+        start = getattr(self.source, "start", None)
+        if callable(start):
+            start()
+        if size is None and (size := self._source_size()) is not None:
+            self.warm_up(size)
+        if not getattr(self.source, "is_file", False):
+            try:
+                self.source.latest(0.0)  # the pre-roll's newest frame, if any: not ours
+            except VideoError:
+                pass  # the first step reports it
+        self._base_captured = int(getattr(self.source, "captured", 0))
+        self._base_dropped = int(getattr(self.source, "dropped", 0))
+
     def warm_up(self, size: tuple[int, int]) -> None:
-        """Make the renderers for frames of ``size`` (width, height) and draw each face
-        once (GL context, shaders, textures), on the calling thread, which must be the one
-        that runs the frames. Nothing is sent to the sinks. (The face detector is loaded
-        when the session is made.)"""
-        if self._size != tuple(size):
+        """Make the compositors for frames of ``size`` (width, height) and draw a frame
+        with each (GL context, shaders, textures: every identity the settings, conditions
+        and schedule name, in every render mode they use), and run the fitter once on a
+        synthetic frame of that size; on the calling thread, which must be the one that
+        runs the frames. Nothing is sent to the sinks. (The face detector is loaded when
+        the session is made.)"""
+        size = (int(size[0]), int(size[1]))
+        if self._size != size:
             self._release_renderers()
-            self._size = (int(size[0]), int(size[1]))
+            self._size = size
         sf = self.settings.value_at(0.0)
+        values = sf.values.replace(target=None, render="model")
         zeros_p = np.zeros(self.model.n_shape_modes)
         zeros_a = np.zeros(self.model.n_appearance_modes)
         pose = self._default_pose()
+        face = None
         for key in list(self._identities):
             try:
-                self._draw(key, sf.values, zeros_p, zeros_a, pose)
+                img = self._draw(key, values, zeros_p, zeros_a, pose, "model")
+                if key == (None, None):
+                    face = img
             except Exception as e:  # noqa: BLE001 - the frames will report it again
                 self._note_once(f"warm-up of the renderer failed ({type(e).__name__}: {e})")
+        if face is None:
+            w, h = size
+            face = np.full((h, w, 3), 128, np.uint8)
+        points = self.model.shape_instance(zeros_p, pose)
+        if self.video_render_used():
+            try:
+                self._draw(
+                    (None, None), values, zeros_p, zeros_a, pose, "video", face, points, zeros_a
+                )
+            except Exception as e:  # noqa: BLE001
+                self._note_once(
+                    f"warm-up of the video-pixel render failed ({type(e).__name__}: {e})"
+                )
+        self._warm_fitter(face, points)
+
+    def _warm_fitter(self, image: np.ndarray, points: np.ndarray) -> None:
+        """Fit once from ``points`` on ``image`` (first-call costs: pyramid buffers, BLAS
+        threads, OpenCV), and project the appearance. The tracker's state is untouched."""
+        t = time.perf_counter()
+        try:
+            warm = getattr(self.tracker, "warm_up", None)
+            fitter = getattr(self.tracker, "fitter", None)
+            if callable(warm):
+                warm(image)
+            elif fitter is not None and hasattr(fitter, "fit"):
+                import cv2
+
+                grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+                iters = getattr(self.tracker, "init_iterations", None)
+                if iters is not None:
+                    fitter.fit(grey, points, n_iterations=iters, pose_iterations=5, tol=0.01)
+                fitter.fit(grey, points)
+            project_appearance_cropped(self.model, image, points)
+        except Exception as e:  # noqa: BLE001 - tracking will meet the problem and say so
+            self._note_once(f"warm-up of the fitter failed ({type(e).__name__}: {e})")
+        self.warm_up_ms = 1e3 * (time.perf_counter() - t)
 
     def step(self, timeout: float | None = None) -> MonitorFrame | None:
         """Process one frame: wait for the newest, track, manipulate, render, hand off.
 
-        Returns the :class:`MonitorFrame`, or None when no frame came within ``timeout``
-        (default ``frame_timeout``) or the source has ended or failed (:attr:`ended`,
+        Begins the session first if :meth:`run` did not (:meth:`begin`). Returns the
+        :class:`MonitorFrame`, or None when no frame came within ``timeout`` (default
+        ``frame_timeout``) or the source has ended or failed (:attr:`ended`,
         :attr:`error`). The participant's last image stays as it was in that case.
         """
         if self._closed:
             raise RuntimeError("the session is closed")
+        self.begin()
         try:
             frame = self.source.latest(self.frame_timeout if timeout is None else timeout)
         except VideoError as e:
@@ -518,14 +645,10 @@ class LiveSession:
         return frame.capture_ts - self._t0
 
     def _process(self, frame: CapturedFrame) -> MonitorFrame:
-        if self._blas_threads is not None and not self._blas_held:
-            acquire_blas_limit(self._blas_threads)
-            self._blas_held = True
         rgb = frame.rgb
         h, w = rgb.shape[:2]
         if self._size != (w, h):
-            self._release_renderers()
-            self._size = (w, h)
+            self.warm_up((w, h))
         sf = self.settings.advance(self._time(frame))
         for e in sf.events:
             self.recent_events.append((frame.index, sf.t, e))
@@ -554,19 +677,26 @@ class LiveSession:
                     for ident in self._identities.values():
                         ident.state.reference_pose = pose.copy()
                 app = project_appearance_cropped(self.model, rgb, points)
-                image = self._render(sf, shape_params, app, pose)
+                image, mode = self._render(sf, shape_params, app, pose, rgb, points)
                 self._last_pose = pose
             except Exception as e:  # noqa: BLE001 - hold the last good frame instead
                 self._note_once(f"rendering failed ({type(e).__name__}: {e}); holding the output")
                 image = None
         held = image is None
         if held:
-            if self._last_good is not None:
-                image = self._last_good.image
-            else:
-                image = self._neutral(sf)
+            last = self._last_good
+            if last is not None and (last.render == "model" or self._video_allowed(sf)):
+                image, mode = last.image, last.render
+            else:  # never a video-pixel frame again once a copy or map is in force
+                image, mode = self._neutral(sf), "model"
         out = ParticipantFrame(
-            image, frame.index, frame.capture_ts, time.perf_counter(), held, _RENDERED
+            image,
+            frame.index,
+            frame.capture_ts,
+            time.perf_counter(),
+            held,
+            _RENDERED,
+            render=mode,
         )
         if not held:
             self._last_good = out
@@ -598,7 +728,7 @@ class LiveSession:
             render_ms=render_ms,
             latency_ms=latency,
             fps=self.recent_fps(),
-            dropped=int(self.source.dropped),
+            dropped=self._dropped(),
         )
         if self.log is not None:
             self.log.write(mon)
@@ -616,7 +746,7 @@ class LiveSession:
         if text not in self.notes:
             self.notes.append(text)
 
-    def _manipulate(self, ident: _Identity, values: LiveValues, p, lam, q):
+    def _manipulate(self, ident: Identity, values: LiveValues, p, lam, q):
         m = Manipulation(
             shape_gain=values.shape_gain,
             appearance_gain=values.appearance_gain,
@@ -627,33 +757,71 @@ class LiveSession:
         )
         return manipulate_frame(self.model, p, lam, q, m, ident.state)
 
-    def _draw(self, key, values: LiveValues, p, lam, q) -> np.ndarray:
+    def _draw(
+        self,
+        key,
+        values: LiveValues,
+        p,
+        lam,
+        q,
+        mode: str = "model",
+        frame: np.ndarray | None = None,
+        points: np.ndarray | None = None,
+        app: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """One identity's image. ``mode="model"``: the face on the plain background (no
+        camera pixel is an input); ``"video"`` (the own face only): ``frame``'s face,
+        tracked at ``points`` with appearance ``app``, warped to the manipulated shape."""
         ident = self._identity(key)
         p2, lam2, q2 = self._manipulate(ident, values, p, lam, q)
-        out_model = ident.state.output_model
-        dst = out_model.shape_instance(p2, q2)
-        tex = out_model.appearance_image(lam2)
-        return self._renderer_for(ident).draw(dst, tex, self.feather_px, self.background)
+        dst = ident.state.output_model.shape_instance(p2, q2)
+        comp = self._compositor_for(ident, mode)
+        if mode == "video":
+            if key != (None, None):  # the structural guarantee, whatever the caller
+                raise RuntimeError(VIDEO_REFUSED)
+            return comp.compose(frame, points, dst, lam2, canvas_appearance=app)
+        return comp.compose(None, None, dst, lam2)
 
-    def _render(self, sf: SettingsFrame, p, lam, q) -> np.ndarray:
-        """The participant image: the face over the background (never the camera)."""
-        img = self._draw(sf.values.identity, sf.values, p, lam, q)
+    @staticmethod
+    def _video_allowed(sf: SettingsFrame) -> bool:
+        """The video-pixel render only for the own face, with no cross-fade to or from a
+        target in progress."""
+        return sf.values.target is None and sf.fade_from is None
+
+    def _render(
+        self,
+        sf: SettingsFrame,
+        p,
+        lam,
+        q,
+        frame: np.ndarray | None = None,
+        points: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, str]:
+        """The participant image (read-only, sharing no memory with the camera frame)
+        and how it was drawn ("model" or "video")."""
+        mode = "video" if sf.values.render == "video" and self._video_allowed(sf) else "model"
+        if mode == "video" and frame is None:
+            mode = "model"
+        img = self._draw(sf.values.identity, sf.values, p, lam, q, mode, frame, points, lam)
         if sf.fade_from is not None and sf.fade < 1.0:
             other = self._draw(sf.fade_from, sf.values, p, lam, q)
             blend = other.astype(np.float32) * (1.0 - sf.fade) + img.astype(np.float32) * sf.fade
             img = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
+        if frame is not None and np.may_share_memory(img, frame):
+            img = img.copy()
         img.flags.writeable = False
-        return img
+        return img, mode
 
     def _neutral(self, sf: SettingsFrame) -> np.ndarray:
-        """The mean face at the last known pose (or the initial / a centred pose)."""
+        """The mean face at the last known pose (or the initial / a centred pose), drawn
+        model-only."""
         pose = self._last_pose
         if pose is None:
             pose = self._default_pose()
         zeros_p = np.zeros(self.model.n_shape_modes)
         zeros_a = np.zeros(self.model.n_appearance_modes)
         try:
-            return self._render(sf, zeros_p, zeros_a, pose)
+            return self._render(sf, zeros_p, zeros_a, pose)[0]
         except Exception as e:  # noqa: BLE001 - even then: a blank canvas, not the camera
             self._note_once(f"neutral rendering failed ({type(e).__name__}: {e})")
             assert self._size is not None
@@ -687,8 +855,8 @@ class LiveSession:
             dur = self._last_render - self._first_render
         return LiveSummary(
             frames=self.frames,
-            captured=int(getattr(self.source, "captured", self.frames)),
-            dropped=int(getattr(self.source, "dropped", 0)),
+            captured=int(getattr(self.source, "captured", self.frames)) - self._base_captured,
+            dropped=self._dropped(),
             lost=self.lost_frames,
             held=self.held_frames,
             duration_s=dur,
@@ -743,11 +911,13 @@ class LiveSession:
             "summary": dataclasses.asdict(self.summary()),
         }
 
+    def _dropped(self) -> int:
+        """Frames the source dropped since the session began (not the pre-roll)."""
+        return int(getattr(self.source, "dropped", 0)) - self._base_dropped
+
     def _release_renderers(self) -> None:
         for ident in self._identities.values():
-            if ident.renderer is not None:
-                ident.renderer.release()
-                ident.renderer = None
+            ident.release()
 
     def close(self) -> None:
         """Stop the source (if the session opened it), finish the log, free the renderer.

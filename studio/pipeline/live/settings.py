@@ -20,7 +20,17 @@ if TYPE_CHECKING:
 
 
 GAIN_KEYS = ("shape_gain", "appearance_gain", "pose_gain")
-SETTING_KEYS = (*GAIN_KEYS, "target", "transfer", "condition")
+SETTING_KEYS = (*GAIN_KEYS, "target", "transfer", "render", "condition")
+LIVE_RENDER_MODES = ("model", "video")
+"""How the participant image is drawn: ``"model"`` (the default) the model-only face on the
+plain background, never a camera pixel; ``"video"`` the camera frame itself, its face warped
+to the manipulated shape plus the model's change of appearance (the experimenter's explicit
+choice per condition; never for a copy or map)."""
+
+VIDEO_REFUSED = (
+    "the video-pixel render ('render': 'video') is never used for a copy or map: it would "
+    "show the tracked person's camera pixels; a copy or map is drawn model-only"
+)
 
 
 def _target_name(v: Any) -> str | None:
@@ -45,6 +55,9 @@ class LiveValues:
         own face.
     transfer : "copy" or "map"
         How the face is carried onto the target (used only with a target).
+    render : "model" or "video"
+        How the participant image is drawn (:data:`LIVE_RENDER_MODES`); "video" only for
+        the own face (ValueError with a target).
     condition : str
         Label of the condition in force (for the log), "" when none was named.
     """
@@ -54,6 +67,7 @@ class LiveValues:
     pose_gain: float = 1.0
     target: str | None = None
     transfer: str = "copy"
+    render: str = "model"
     condition: str = ""
 
     def __post_init__(self) -> None:
@@ -63,6 +77,10 @@ class LiveValues:
         s(self, "target", _target_name(self.target))
         if self.transfer not in TRANSFER_MODES:
             raise ValueError(f"transfer must be 'copy' or 'map', got {self.transfer!r}")
+        if self.render not in LIVE_RENDER_MODES:
+            raise ValueError(f"render must be 'model' or 'video', got {self.render!r}")
+        if self.render == "video" and self.target is not None:
+            raise ValueError(VIDEO_REFUSED)
         s(self, "condition", "" if self.condition is None else str(self.condition))
 
     @property
@@ -100,6 +118,15 @@ class LiveValues:
                 transfer=d.get("transfer_mode", "copy"),
             )
         raise TypeError(f"cannot read live settings from {type(value).__name__}")
+
+
+def implied_changes(changes: Mapping[str, Any]) -> dict[str, Any]:
+    """``changes`` with what they imply: a change that carries the face onto a target and
+    does not name the render mode renders model-only (``render="model"``)."""
+    out = dict(changes)
+    if "render" not in out and _target_name(out.get("target")) is not None:
+        out["render"] = "model"
+    return out
 
 
 def check_setting_keys(changes: Mapping[str, Any]) -> None:
@@ -242,7 +269,8 @@ class LiveSettings:
         if "condition" in changes:
             label = changes.pop("condition")
             condition = condition if condition is not None else label
-        self._dest.replace(**changes)  # validates the values
+        changes = implied_changes(changes)
+        self._dest.replace(**changes)  # validates the values (ValueError: refused)
         d = finite_float(transition_s, "transition_s")
         if d < 0:
             raise ValueError(f"transition_s must be >= 0, got {d}")
@@ -262,12 +290,10 @@ class LiveSettings:
             while self._next < len(self._timeline) and self._timeline[self._next].t <= t:
                 ch = self._timeline[self._next]
                 self._next += 1
-                self._apply(ch, float(ch.t))
-                events.append(_describe(ch))
+                events.append(self._apply(ch, float(ch.t)))
             pending, self._pending = self._pending, []
             for ch in pending:
-                self._apply(ch, t)
-                events.append(_describe(ch))
+                events.append(self._apply(ch, t))
             frame = self._evaluate(t, tuple(events))
             dest = self._dest
         if events:
@@ -280,9 +306,20 @@ class LiveSettings:
             return 1.0
         return ease((t - self._fade_t0) / self._fade_d)
 
-    def _apply(self, ch: _Change, t: float) -> None:
+    def _apply(self, ch: _Change, t: float) -> str:
+        """Apply one change at time ``t``; returns its description for the log."""
         d = ch.transition_s
-        new = self._dest.replace(**ch.changes)
+        try:
+            new = self._dest.replace(**ch.changes)
+        except ValueError:
+            # Two requests that were each valid when made (a target, then the video-pixel
+            # render, both pending): the later render request is refused, never the rule.
+            kept = {k: v for k, v in ch.changes.items() if k != "render"}
+            ch = dataclasses.replace(ch, changes=kept)
+            new = self._dest.replace(**kept)
+            refused = " (refused render=video: a copy or map is model-only)"
+        else:
+            refused = ""
         if ch.condition is not None:
             new = new.replace(condition=ch.condition)
         elif ch.origin == "gui":
@@ -304,6 +341,7 @@ class LiveSettings:
             else:
                 self._fade_from = None
         self._dest = new
+        return _describe(ch) + refused
 
     def _evaluate(self, t: float, events: tuple[str, ...]) -> SettingsFrame:
         w = self._fade_weight(t)
