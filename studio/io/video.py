@@ -200,6 +200,9 @@ class VideoInfo:
     truncated_at : int or None
         ``None`` for a complete file; otherwise the index of the first frame the file should
         have but does not (see :attr:`VideoReader.truncated_at`).
+    note : str or None
+        A remark that is not damage, e.g. a header that promises more frames than the file
+        holds (see :attr:`VideoReader.note`).
     """
 
     path: Path
@@ -212,6 +215,7 @@ class VideoInfo:
     has_audio: bool
     audio_codec: str | None = None
     truncated_at: int | None = None
+    note: str | None = None
 
     @property
     def width(self) -> int:
@@ -248,7 +252,15 @@ class VideoReader:
     rate : Fraction
         The same, exactly (``Fraction(30000, 1001)`` for 29.97).
     n_frames : int
-        Number of frames that can be decoded (exact).
+        Number of frames in the file, counted from its packets, not taken from its header
+        (a header that promises more is :attr:`note`, not damage).
+    header_frames : int or None
+        The frame count the header promises (estimated from its duration when it gives no
+        count), or None when it says nothing.
+    note : str or None
+        A remark about the file that is not damage: the header promises more frames than
+        the file holds. ``truncated_at`` is set only with evidence of damage (an MP4 index
+        whose sample data lies beyond the end of the file, a read or decode error).
     width, height : int
         Frame size in pixels, as stored (see ``rotation``).
     duration : float
@@ -288,6 +300,10 @@ class VideoReader:
         self._cache: OrderedDict[int, av.VideoFrame] = OrderedDict()
         self._truncated_at: int | None = None
         self._problem: str | None = None
+        self._dropped_last = False
+        #: A remark about the file that is not damage, e.g. a header that promises more
+        #: frames than the file holds; None when there is none.
+        self.note: str | None = None
         container = _open_input(self.path)
         try:
             self._read_header(container)
@@ -358,6 +374,8 @@ class VideoReader:
         # also loses the frames still in flight).
         self._last_dts: int | None = None
         n_packets = 0
+        n_discard = 0  # packets an edit list hides (decoded, never shown)
+        last_end = None  # byte offset where the last packet read ends
         try:
             for packet in container.demux(stream):
                 if packet.size == 0:
@@ -368,32 +386,53 @@ class VideoReader:
                 if limit is not None:
                     self._last_dts = packet.dts
                 if packet.is_discard:
+                    n_discard += 1
                     continue
                 pts.append(packet.pts if packet.pts is not None else packet.dts)
                 dts.append(packet.dts)
                 keys.append(bool(packet.is_keyframe))
                 durs.append(int(packet.duration or 0))
+                last_end = (
+                    None if packet.pos is None or packet.pos < 0 else packet.pos + packet.size
+                )
         except (av.FFmpegError, OSError) as e:
             read_problem = _av_message(e)
 
-        # Is the file shorter than its header says?
+        # Does the header promise more frames than the file holds? That alone is a note
+        # (phone and web videos often over-promise: edit lists, a duration rounded up, a
+        # recorder that wrote its header first), not damage: the frames counted are the
+        # frames there. The file is *truncated* only with evidence: its MP4 index lists
+        # samples whose data lies beyond the end of the file, or reading failed midway.
+        self.header_frames: int | None = self._header_frames or None
         expected = f"{self._header_frames}"
-        short = len(pts) < self._header_frames
+        short = len(pts) + n_discard < self._header_frames
         if self._header_frames == 0 and self._header_duration is not None:
             # No frame count in the header (Matroska, WebM): compare with its duration.
             about = round(self._header_duration * self.fps)
+            self.header_frames = about
             short = len(pts) < about - 1
             expected = f"about {about}"
-        truncated = short or (read_problem is not None and self._header_frames == 0)
-        if truncated and limit is None and len(pts) > 1 and dts[-2] is not None:
-            # Without an index of packet sizes the last packet read may be cut off: drop it.
+        truncated = limit is not None or read_problem is not None
+        size = self.path.stat().st_size
+        if (
+            (truncated or short)
+            and limit is None
+            and len(pts) > 1
+            and dts[-2] is not None
+            and (read_problem is not None or (last_end is not None and last_end >= size))
+        ):
+            # Without an index of packet sizes, a last packet that ends at the very end of
+            # a file that holds less than promised (or whose reading failed) may be cut
+            # off: drop it. (Demuxers drop a packet they can see is incomplete themselves.)
             for column in (pts, dts, keys, durs):
                 column.pop()
             self._last_dts = dts[-1]
+            self._dropped_last = True
         if not pts:
             why = f" ({read_problem})" if read_problem else ""
             raise VideoError(f"its video stream contains no frames{why}", self.path)
 
+        n_after_gap = 0
         if any(t is None for t in pts):
             self._use_count_mode(len(pts))
             n = len(pts)
@@ -403,13 +442,15 @@ class VideoReader:
             key_arr = np.asarray(keys, bool)[order]
             dur_arr = np.asarray(durs, np.int64)[order]
             n = len(pts_arr)
-            if truncated:
-                # With B-frames, the last packets present may be frames whose neighbours in
-                # display order are missing. Keep the run of frames without a gap.
+            if truncated or short:
+                # With B-frames, the last packets of a cut file may be frames whose
+                # neighbours in display order are missing: keep the run of frames without a
+                # gap, so that frame i stays the video's i-th frame.
                 steps = np.diff(pts_arr)
                 gaps = np.flatnonzero((dur_arr[:-1] > 0) & (steps > dur_arr[:-1]))
                 if len(gaps):
                     n = int(gaps[0]) + 1
+                    n_after_gap = len(pts_arr) - n
             self._pts = pts_arr[:n]
             self._index_of = {int(t): i for i, t in enumerate(self._pts)}
             self._key_idx = np.flatnonzero(key_arr[:n]).astype(np.int64)
@@ -423,6 +464,16 @@ class VideoReader:
             self._mark_truncated(
                 self.n_frames,
                 f"the file is truncated: it holds {self.n_frames} of {expected} frames{detail}",
+            )
+        elif self.n_frames < self._header_frames or (short and not self._header_frames):
+            hidden = f" ({n_discard} more are hidden by its edit list)" if n_discard else ""
+            if n_after_gap:
+                hidden += (
+                    f"; {n_after_gap} frames after a hole in the display order at its end are "
+                    "left out (the file looks cut off)"
+                )
+            self.note = (
+                f"the header promises {expected} frames; the file holds {self.n_frames}{hidden}"
             )
 
     def _use_count_mode(self, n: int) -> None:
@@ -506,6 +557,7 @@ class VideoReader:
             has_audio=self.has_audio,
             audio_codec=self.audio_codec,
             truncated_at=self._truncated_at,
+            note=self.note,
         )
 
     def timestamp(self, frame_index: int) -> float:

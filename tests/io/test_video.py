@@ -320,9 +320,13 @@ def test_truncated_mkv(videos, tmp_path):
     cut = tmp_path / "cut.mkv"
     cut.write_bytes(data[: len(data) // 2])
     with VideoReader(cut) as r:
-        assert 5 < r.n_frames < 40 and r.truncated_at == r.n_frames
-        assert "about 40" in r.problem
-        assert _codes(r.frames()) == list(range(r.n_frames))  # the cut-off packet is dropped
+        # a Matroska file holding less than its duration says: a note, not damage (the
+        # demuxer drops the cut-off block; frames after a hole in display order are left
+        # out so that frame i stays the i-th frame)
+        assert 5 < r.n_frames < 40 and r.truncated_at is None
+        assert "about 40" in r.note and r.header_frames == 40
+        assert _codes(r.frames()) == list(range(r.n_frames))
+        assert r.truncated_at is None
 
 
 def _damage_packet(src: Path, dst: Path, frame: int) -> None:
