@@ -2,7 +2,9 @@
 
     studio build TRAIN_DIR -o MODEL ...       build a model from labelled images
     studio fit -m MODEL IN_DIR -o OUT_DIR     fit a model to images from starting shapes
+    studio label VIDEO -o TRAIN_DIR           diverse frames, auto-landmarked
     studio track VIDEO -m MODEL -o TRACK.csv  track a face through a video
+    studio track-set VIDEOS... -m MODEL -o DIR  many videos (Dask: cores, cluster, Slurm)
     studio export ... / export-set ...        stimulus export
     studio [--demo] [PROJECT]                 the studio window
 
@@ -25,7 +27,16 @@ import studio
 from studio.errors import Cancelled, StudioError
 
 #: Subcommand modules (``studio.cli.<name>``), in the order ``--help`` lists them.
-SUBCOMMANDS: tuple[str, ...] = ("build", "fit", "track", "export", "export_set", "live")
+SUBCOMMANDS: tuple[str, ...] = (
+    "label",
+    "build",
+    "fit",
+    "track",
+    "track_set",
+    "export",
+    "export_set",
+    "live",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

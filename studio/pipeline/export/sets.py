@@ -1,26 +1,34 @@
-"""Export sets: a condition matrix (e.g. gains x targets) expanded from a set file, run
-across processes, and the manifest of its outputs."""
+"""Export sets: a condition matrix (e.g. gains x targets x videos) expanded from a set file,
+run on the batch engine (:mod:`studio.pipeline.batch`: local processes, a Dask scheduler or
+Slurm), and the manifest of its outputs.
+
+Each condition is one batch job: :func:`studio.pipeline.export.export_video` writing the
+stimulus, its settings record ``OUT.json`` and ``OUT.params.csv`` exactly where a single
+``studio export`` would. The record gets the batch stamp (the SHA-256 of the source video,
+model, track, target model and background files, the settings, and of the output), so a
+second run of the same set skips the stimuli that are current and redoes only the missing
+or changed ones. Models are loaded once per worker process (cached by path and SHA-256);
+the record still names the model files and their hashes, so ``studio export --reproduce``
+works on a batch's stimuli as on any other.
+
+One stimulus set uses one render mode (the ``render`` setting, "video" or "model") for all
+its conditions: stimuli of one experiment must differ only in the factors.
+"""
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import itertools
 import json
-import multiprocessing
-import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import studio
-from studio.errors import Cancelled, StudioError
 from studio.io.atomic import write_json_atomic
 
 from .inputs import _sha256
 from .record import _read_json
 from .settings import (
-    EXPORT_VERSION,
     MANIFEST_FORMAT,
     SET_FORMAT,
     Cancel,
@@ -30,16 +38,32 @@ from .settings import (
 )
 from .video import export_video
 
+__all__ = [
+    "Condition",
+    "export_set",
+    "iter_manifest",
+    "plan_export_jobs",
+    "read_export_set",
+    "run_export_job",
+]
+
+#: Settings that name files: relative paths are relative to the set file, and the files'
+#: hashes are part of a condition's batch fingerprint.
+_FILE_SETTINGS = ("background_video", "background_track")
+
 
 @dataclass
 class Condition:
-    """One cell of an export set: its factor values and where its output goes."""
+    """One cell of an export set: its factor values, inputs and where its output goes."""
 
     index: int
     factors: dict[str, Any]
     settings: dict[str, Any]
     target: str | None
     out_path: Path
+    video: str | None = None
+    model: str | None = None
+    track: str | None = None
 
 
 def _resolve(base: Path, p: Any) -> str | None:
@@ -59,6 +83,33 @@ def _label(v: Any) -> str:
     return str(v)
 
 
+def _inputs_of(d: dict, path: Path) -> list[dict[str, str]]:
+    """The (video, model, track) triples of a set: ``"inputs"`` (a list of objects, each
+    naming its ``video``, ``model`` and ``track``; a missing model or track falls back to
+    the top-level one) or the top-level ``video``, ``model``, ``track``."""
+    base = path.parent
+    if "inputs" in d:
+        rows = d["inputs"]
+        if not isinstance(rows, list) or not rows:
+            raise ExportError("'inputs' must be a non-empty list of objects", path)
+        out = []
+        for i, r in enumerate(rows):
+            if not isinstance(r, Mapping):
+                raise ExportError(f"input {i} is not an object", path)
+            row = {}
+            for key in ("video", "model", "track"):
+                v = r.get(key, d.get(key))
+                if v is None:
+                    raise ExportError(f"input {i} names no {key!r}", path)
+                row[key] = _resolve(base, v)
+            out.append(row)
+        return out
+    for key in ("video", "model", "track"):
+        if key not in d:
+            raise ExportError(f"the export set names no {key!r}", path)
+    return [{k: _resolve(base, d[k]) for k in ("video", "model", "track")}]
+
+
 def read_export_set(set_json: str | Path) -> tuple[dict, list[Condition]]:
     """Read an export set file and expand its condition matrix.
 
@@ -67,7 +118,7 @@ def read_export_set(set_json: str | Path) -> tuple[dict, list[Condition]]:
         {"format": "studio-export-set", "version": 1,
          "video": "clip.mp4", "model": "A.npz", "track": "clip.track.csv",
          "output_dir": "stimuli", "renderer": "cpu",
-         "settings": {"background": "composite", "transfer_mode": "map", ...},
+         "settings": {"render": "video", "background": "composite", ...},
          "conditions": {"shape_gain": [0.25, 0.5, 1, 1.5], "target": ["A.npz", "B.npz"]},
          "name": "{video}_{target}_sg{shape_gain}"}
 
@@ -75,179 +126,247 @@ def read_export_set(set_json: str | Path) -> tuple[dict, list[Condition]]:
     cells themselves). A factor is any export or manipulation setting, or ``target`` (a
     model file; ``null`` for none; the source model itself is allowed). ``name`` formats
     the output stem from the factor values (and ``video``); by default factor=value pairs.
+
+    Many videos: ``"inputs": [{"video": "a.mp4", "model": "A.npz", "track": "a.csv"},
+    ...]`` instead of the top-level ``video``/``model``/``track``; the matrix is made for
+    each input in turn (the default name starts with the video's stem; a given ``name``
+    should use ``{video}``). ``background_video`` and ``background_track`` settings are
+    relative to the set file too.
+
+    Raises
+    ------
+    ExportError
+        Not an export set, a missing input, a malformed condition, an unknown factor in
+        ``name``, or conditions with different ``render`` modes.
     """
     path = Path(set_json)
     d = _read_json(path, "export set file", "an export set", SET_FORMAT)
-    for key in ("video", "model", "track"):
-        if key not in d:
-            raise ExportError(f"the export set names no {key!r}", path)
     base = path.parent
+    inputs = _inputs_of(d, path)
     conds = d.get("conditions", {})
     if isinstance(conds, Mapping):
         names = list(conds)
         values = [v if isinstance(v, list) else [v] for v in conds.values()]
         cells = [dict(zip(names, combo)) for combo in itertools.product(*values)]
     elif isinstance(conds, list):
+        if not all(isinstance(c, Mapping) for c in conds):
+            raise ExportError("'conditions' must be a dict of lists or a list of dicts", path)
         cells = [dict(c) for c in conds]
     else:
         raise ExportError("'conditions' must be a dict of lists or a list of dicts", path)
     if not cells:
         cells = [{}]
     out_dir = Path(_resolve(base, d.get("output_dir", ".")))
-    video = _resolve(base, d["video"])
     template = d.get("name")
     ext = d.get("extension", ".mp4")
     out: list[Condition] = []
     seen: set[str] = set()
     base_settings = dict(d.get("settings", {}))
-    for i, cell in enumerate(cells):
-        st = dict(base_settings)
-        target = _resolve(base, st.pop("target", None))
-        for k, v in cell.items():
-            if k == "target":
-                target = _resolve(base, v)
-            else:
-                st[k] = v
-        if target is not None:
-            st["transfer_target"] = Path(target).stem
-        else:
-            st["transfer_target"] = None
-        try:
-            ExportSettings.from_dict(st)
-        except (TypeError, ValueError) as e:
-            raise ExportError(f"condition {i} ({cell}): {e}", path) from None
-        labels = {k: _label(v) for k, v in cell.items()}
-        if template:
+    renders: dict[str, int] = {}
+    i = 0
+    for inp in inputs:
+        video = inp["video"]
+        for cell in cells:
+            st = dict(base_settings)
+            target = _resolve(base, st.pop("target", None))
+            for k, v in cell.items():
+                if k == "target":
+                    target = _resolve(base, v)
+                else:
+                    st[k] = v
+            for k in _FILE_SETTINGS:
+                if st.get(k) is not None:
+                    st[k] = _resolve(base, st[k])
+            st["transfer_target"] = None if target is None else Path(target).stem
             try:
-                stem = template.format(video=Path(video).stem, index=i, **labels)
-            except (KeyError, IndexError) as e:
-                raise ExportError(f"'name' uses an unknown factor {e}", path) from None
-        else:
-            stem = "_".join([Path(video).stem] + [f"{k}{v}" for k, v in labels.items()])
-        if stem in seen:
-            stem = f"{stem}_{i}"
-        seen.add(stem)
-        out.append(Condition(i, dict(cell), st, target, out_dir / f"{stem}{ext}"))
+                s = ExportSettings.from_dict(st)
+            except (TypeError, ValueError) as e:
+                raise ExportError(f"condition {i} ({cell}): {e}", path) from None
+            renders.setdefault(str(getattr(s, "render", "")), i)
+            labels = {k: _label(v) for k, v in cell.items()}
+            if template:
+                try:
+                    stem = template.format(video=Path(video).stem, index=i, **labels)
+                except (KeyError, IndexError) as e:
+                    raise ExportError(f"'name' uses an unknown factor {e}", path) from None
+            else:
+                stem = "_".join([Path(video).stem] + [f"{k}{v}" for k, v in labels.items()])
+            if stem in seen:
+                stem = f"{stem}_{i}"
+            seen.add(stem)
+            out.append(
+                Condition(
+                    i,
+                    dict(cell),
+                    st,
+                    target,
+                    out_dir / f"{stem}{ext}",
+                    video=video,
+                    model=inp["model"],
+                    track=inp["track"],
+                )
+            )
+            i += 1
+    if len(renders) > 1:
+        which = ", ".join(f"{r!r} (condition {k})" for r, k in renders.items())
+        raise ExportError(
+            f"a stimulus set uses one render mode for all its conditions; this one mixes "
+            f"{which}: make one set per render mode",
+            path,
+        )
     return d, out
 
 
-def _run_condition(args: dict) -> dict:
-    """One condition in a worker process (module-level, so spawn can import it)."""
-    try:
-        res = export_video(
-            args["video"],
-            args["model"],
-            args["track"],
-            args["out_path"],
-            ExportSettings.from_dict(args["settings"]),
-            target_model=args["target"],
-            renderer=args["renderer"],
+# ---------------------------------------------------------------------------- jobs
+
+
+def plan_export_jobs(set_json: str | Path, renderer: str | None = None):
+    """The batch jobs of an export set: ``(set dict, conditions, jobs)``, one
+    :class:`studio.pipeline.batch.Job` per condition."""
+    from studio.pipeline.batch import Job
+
+    set_path = Path(set_json)
+    d, conds = read_export_set(set_path)
+    rend = renderer or d.get("renderer", "gl")
+    jobs = []
+    for c in conds:
+        inputs = {"video": c.video, "model": c.model, "track": c.track, "target": c.target}
+        for k in _FILE_SETTINGS:
+            inputs[k] = c.settings.get(k)
+        out = Path(c.out_path)
+        jobs.append(
+            Job(
+                key=out.stem,
+                kind="export",
+                runner="studio.pipeline.export.sets:run_export_job",
+                output=str(out),
+                record=str(out.with_suffix(".json")),  # export_video's OUT.json
+                inputs=inputs,
+                params={"settings": c.settings, "renderer": rend},
+            )
         )
-        return {
-            "status": "ok",
-            "path": str(res.path),
-            "record": str(res.record_path),
-            "params": str(res.params_path),
-            "n_frames": res.n_frames,
-            "failed_frames": len(res.failed_frames),
-            "renderer": res.renderer,
-            "seconds": round(res.seconds, 3),
-            "sha256": _sha256(res.path),
-        }
-    except (StudioError, ValueError, OSError) as e:
-        return {"status": "error", "error": f"{type(e).__name__}: {e}"}
+    return d, conds, jobs
+
+
+def run_export_job(job, hashes: dict[str, str | None], cancel: Cancel | None = None) -> dict:
+    """One condition (in a worker): export it with the worker's cached models; the record
+    names the model files and their SHA-256 as a single export's record does."""
+    from studio.pipeline.batch import cached_model
+
+    src = cached_model(job.inputs["model"], hashes.get("model"))
+    tgt_path = job.inputs.get("target")
+    tgt = None if tgt_path is None else cached_model(tgt_path, hashes.get("target"))
+    res = export_video(
+        job.inputs["video"],
+        src,
+        job.inputs["track"],
+        job.output,
+        ExportSettings.from_dict(job.params["settings"]),
+        target_model=tgt,
+        renderer=job.params.get("renderer", "gl"),
+        cancel=cancel,
+    )
+    # the models were handed over as objects (loaded once per worker): put their files in
+    # the record, as export_video does when it loads them itself
+    rec = json.loads(res.record_path.read_text(encoding="utf-8"))
+    for key, role in (("model", "model"), ("target_model", "target")):
+        if rec.get(key) and job.inputs.get(role):
+            rec[key]["path"] = str(Path(job.inputs[role]).resolve())
+            rec[key]["sha256"] = hashes.get(role)
+    write_json_atomic(res.record_path, rec)
+    return {
+        "path": str(res.path),
+        "params": str(res.params_path),
+        "n_frames": res.n_frames,
+        "failed_frames": len(res.failed_frames),
+        "renderer": res.renderer,
+        "export_seconds": round(res.seconds, 3),
+        "sha256": _sha256(res.path),
+    }
 
 
 def export_set(
     set_json: str | Path,
-    workers: int = 2,
+    workers: int | None = 2,
     progress: Progress | None = None,
     cancel: Cancel | None = None,
     renderer: str | None = None,
+    *,
+    engine: Any = None,
+    force: bool = False,
+    client: Any = None,
+    on_job: Any = None,
 ) -> Path:
-    """Run every condition of an export set across ``workers`` processes (spawned) and
-    write the manifest ``<output_dir>/<set name>.manifest.json``; returns its path.
+    """Run every condition of an export set on the batch engine and write the manifest
+    ``<output_dir>/<set name>.manifest.json``; returns its path.
 
-    ``progress`` gets (conditions done, total). ``cancel`` is polled while waiting: True
-    cancels the conditions not yet started (running ones finish) and raises
-    :class:`Cancelled` after writing the manifest of what was done.
-    A condition that fails is recorded in the manifest with its error; the others go on.
+    Parameters
+    ----------
+    set_json : the set file (:func:`read_export_set`)
+    workers : local worker processes when no ``engine`` is given (0: serially in this
+        process; None: the cores)
+    progress : ``progress(conditions finished, total)`` (skipped ones included)
+    cancel : polled a few times a second; True stops the running conditions (their
+        partial outputs are removed), drops the queued ones and raises
+        :class:`studio.errors.Cancelled` after writing the manifest of what was done
+    renderer : "gl" or "cpu", overriding the set's
+    engine : a :class:`studio.pipeline.batch.EngineOptions` (a scheduler, Slurm ...)
+    force : redo conditions whose stimulus is current
+    client : an existing ``distributed.Client``
+    on_job : called with each condition's manifest entry as it finishes
+
+    A condition that fails is recorded in the manifest (``status`` "failed", ``error``);
+    the others go on. Entries: ``index``, ``factors``, ``target``, ``video``, ``output``,
+    ``path``, ``record``, ``sha256``, ``status``, ``seconds``, ``worker`` ...
     """
+    from studio.pipeline.batch import EngineOptions, run_jobs
+
     set_path = Path(set_json)
-    d, conds = read_export_set(set_path)
-    base = set_path.parent
-    common = {
-        "video": _resolve(base, d["video"]),
-        "model": _resolve(base, d["model"]),
-        "track": _resolve(base, d["track"]),
-        "renderer": renderer or d.get("renderer", "gl"),
-    }
-    jobs = [
-        {**common, "out_path": str(c.out_path), "settings": c.settings, "target": c.target}
+    d, conds, jobs = plan_export_jobs(set_path, renderer)
+    engine = engine if engine is not None else EngineOptions(workers=workers)
+    out_dir = conds[0].out_path.parent if conds else set_path.parent
+    manifest_path = out_dir / f"{set_path.stem}.manifest.json"
+    extra = [
+        {
+            "index": c.index,
+            "factors": c.factors,
+            "target": c.target,
+            "video": c.video,
+            "path": str(c.out_path),
+        }
         for c in conds
     ]
-    results: list[dict | None] = [None] * len(jobs)
-    t0 = time.perf_counter()
-    cancelled = False
-    total = len(jobs)
-    if progress is not None:
-        progress(0, total)
-    workers = max(1, int(workers))
-    ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=min(workers, total), mp_context=ctx) as pool:
-        futs = {pool.submit(_run_condition, j): k for k, j in enumerate(jobs)}
-        pending = set(futs)
-        done_n = 0
-        while pending:
-            done, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
-            for f in done:
-                k = futs[f]
-                if f.cancelled():
-                    results[k] = {"status": "cancelled"}
-                else:
-                    try:
-                        results[k] = f.result()
-                    except Exception as e:  # noqa: BLE001 - a crashed worker
-                        results[k] = {"status": "error", "error": f"{type(e).__name__}: {e}"}
-                done_n += 1
-                if progress is not None:
-                    progress(done_n, total)
-            if not cancelled and cancel is not None and cancel():
-                cancelled = True
-                for f in pending:
-                    f.cancel()
-    out_dir = conds[0].out_path.parent if conds else base
-    manifest_path = out_dir / f"{set_path.stem}.manifest.json"
-    manifest = {
-        "format": MANIFEST_FORMAT,
-        "version": EXPORT_VERSION,
-        "studio_version": studio.__version__,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    header = {
         "set": str(set_path.resolve()),
         "set_sha256": _sha256(set_path),
-        "workers": workers,
-        "seconds": round(time.perf_counter() - t0, 3),
-        "inputs": common,
-        "conditions": [
-            {
-                "index": c.index,
-                "factors": c.factors,
-                "target": c.target,
-                "output": str(c.out_path),
-                **(results[c.index] or {"status": "cancelled"}),
-            }
-            for c in conds
-        ],
+        "renderer": jobs[0].params["renderer"] if jobs else None,
     }
-    write_json_atomic(manifest_path, manifest)
-    if cancelled:
-        raise Cancelled()
+    run_jobs(
+        jobs,
+        engine,
+        manifest_path,
+        progress,
+        cancel,
+        force=force,
+        header=header,
+        extra=extra,
+        manifest_format=MANIFEST_FORMAT,
+        entries_key="conditions",
+        on_job=on_job,
+        client=client,
+    )
     return manifest_path
 
 
 def iter_manifest(manifest_path: str | Path) -> Iterator[dict]:
     """The condition entries of a manifest written by :func:`export_set`."""
-    d = json.loads(Path(manifest_path).read_text(encoding="utf-8"))
-    if d.get("format") != MANIFEST_FORMAT:
-        raise ExportError("not an export manifest", manifest_path)
+    p = Path(manifest_path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ExportError("no such export manifest", p) from None
+    except json.JSONDecodeError as e:
+        raise ExportError(f"not valid JSON: {e.msg}", p, e.lineno) from None
+    if not isinstance(d, dict) or d.get("format") != MANIFEST_FORMAT:
+        raise ExportError("not an export manifest", p)
     yield from d["conditions"]
