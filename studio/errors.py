@@ -41,5 +41,15 @@ class ProjectFileError(StudioError):
     """A project (session) file is damaged or from a newer version."""
 
 
+class FileWriteError(StudioError, OSError):
+    """A file could not be written (disk full, a file-size limit, no permission); the
+    previous file at that path, if any, is unchanged. Also an ``OSError`` (``errno`` kept),
+    so code that catches ``OSError`` around a write still does. The CLI exits with 1."""
+
+    def __init__(self, message: str, path: str | Path | None = None, errno: int | None = None):
+        super().__init__(message, path)
+        self.errno = errno
+
+
 class Cancelled(Exception):
     """A long job was cancelled by its caller."""

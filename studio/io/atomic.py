@@ -1,8 +1,14 @@
-"""Atomic file writes: write to a temporary file beside the target, fsync, then os.replace."""
+"""Atomic file writes: write to a temporary file beside the target, fsync, then os.replace.
+
+Every writer of the studio goes through :func:`atomic_path`, so a failed write (disk full,
+a file-size limit) leaves the previous file byte-identical and raises one
+:class:`~studio.errors.FileWriteError` naming the file.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -13,31 +19,69 @@ from typing import Any
 
 import numpy as np
 
+from studio.errors import FileWriteError
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically.
 
-    On an exception the temporary file is removed and ``path`` is left untouched.
+    On an exception the temporary file is removed and ``path`` is left untouched. A failure
+    to write (the disk full, a file-size limit, no permission: an ``OSError`` while making,
+    writing, syncing or moving the temporary file) is raised as
+    :class:`~studio.errors.FileWriteError` naming ``path``.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=suffix or ".tmp", dir=str(path.parent)
-    )
-    os.close(fd)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.name}.", suffix=suffix or ".tmp", dir=str(path.parent)
+        )
+        os.close(fd)
+    except OSError as e:
+        raise write_error(path, e) from None
     tmp_path = Path(tmp)
     try:
-        yield tmp_path
-        with open(tmp_path, "rb+") as f:
-            os.fsync(f.fileno())
-        # mkstemp makes 0600 files; give the result the permissions a plain open() would
-        os.chmod(tmp_path, 0o666 & ~_umask())
-        os.replace(tmp_path, path)
+        try:
+            yield tmp_path
+        except OSError as e:
+            # a write to the temporary file (no file name, or its own): name the target.
+            # An OSError about another file (a reader's) passes unchanged.
+            if isinstance(e, FileWriteError) or e.filename not in (None, str(tmp_path)):
+                raise
+            raise write_error(path, e) from None
+        try:
+            with open(tmp_path, "rb+") as f:
+                os.fsync(f.fileno())
+            # mkstemp makes 0600 files; give the result the permissions a plain open() would
+            os.chmod(tmp_path, 0o666 & ~_umask())
+            os.replace(tmp_path, path)
+        except OSError as e:
+            raise write_error(path, e) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+_WHY = {
+    errno.EFBIG: "a file-size limit was reached",
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota is exceeded",
+    errno.EROFS: "the file system is read-only",
+    errno.EACCES: "no permission to write there",
+    errno.EPERM: "no permission to write there",
+}
+
+
+def write_error(path: str | Path, e: OSError) -> FileWriteError:
+    """The :class:`FileWriteError` for an ``OSError`` met while writing ``path``."""
+    text = e.strerror or str(e) or type(e).__name__
+    why = _WHY.get(e.errno)
+    detail = f"{text}: {why}" if why else text
+    return FileWriteError(
+        f"cannot be written ({detail}); the previous file, if any, is unchanged", path, e.errno
+    )
 
 
 def _umask() -> int:

@@ -19,6 +19,7 @@ file and the problem; PyAV exceptions never leave this module.
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import platform
 import weakref
@@ -34,8 +35,8 @@ import cv2
 import numpy as np
 from av.video.reformatter import ColorRange, Colorspace
 
-from studio.errors import VideoError
-from studio.io.atomic import atomic_path
+from studio.errors import FileWriteError, StudioError, VideoError
+from studio.io.atomic import atomic_path, write_error
 from studio.io.files import file_sha256  # re-exported: records import it from here
 
 __all__ = [
@@ -63,6 +64,7 @@ _REMUX_AUDIO = {
     "mov": {"aac", "mp3", "alac", "ac3", "pcm_s16le", "pcm_s24le"},
     "matroska": {"aac", "mp3", "ac3", "opus", "vorbis", "flac", "pcm_s16le", "pcm_s24le"},
 }
+_DISK_FULL = frozenset({errno.EFBIG, errno.ENOSPC, errno.EDQUOT})
 _AAC_RATES = (96000, 88200, 64000, 48000, 44100, 32000, 24000, 22050, 16000, 12000, 11025, 8000)
 
 
@@ -1231,7 +1233,7 @@ class VideoWriter:
         except BaseException as e:
             self._abort(e)
             if isinstance(e, av.FFmpegError | OSError):
-                raise VideoError(f"cannot be written ({_av_message(e)})", self.path) from None
+                raise self._failure("cannot be written", e) from None
             raise
         self._finalizer = weakref.finalize(self, _discard, self._container, self._tmp)
 
@@ -1273,7 +1275,7 @@ class VideoWriter:
                 self._audio.pump(self._container, self.n_written / self.rate)
         except (av.FFmpegError, OSError) as e:
             self._abort(e)
-            raise VideoError(f"writing failed ({_av_message(e)})", self.path) from None
+            raise self._failure("writing failed", e) from None
 
     def close(self) -> None:
         """Finish the file and move it into place. Idempotent."""
@@ -1291,7 +1293,7 @@ class VideoWriter:
             self._container.close()
         except (av.FFmpegError, OSError) as e:
             self._abort(e)
-            raise VideoError(f"writing failed ({_av_message(e)})", self.path) from None
+            raise self._failure("writing failed", e) from None
         self._closed = True
         self._finalizer.detach()
         self._atomic.__exit__(None, None, None)
@@ -1313,8 +1315,17 @@ class VideoWriter:
         if self._audio is not None:
             with contextlib.suppress(Exception):
                 self._audio.close()
-        # atomic_path removes the temporary file when the exception is thrown into it.
-        self._atomic.__exit__(type(exc), exc, exc.__traceback__)
+        # atomic_path removes the temporary file when the exception is thrown into it (and
+        # re-raises an OSError as a FileWriteError, which the caller raises itself)
+        with contextlib.suppress(FileWriteError):
+            self._atomic.__exit__(type(exc), exc, exc.__traceback__)
+
+    def _failure(self, what: str, e: BaseException) -> StudioError:
+        """The error for a failed write: a :class:`FileWriteError` when the disk is full or
+        a size limit was reached, else a :class:`VideoError`."""
+        if isinstance(e, OSError) and getattr(e, "errno", None) in _DISK_FULL:
+            return write_error(self.path, e)
+        return VideoError(f"{what} ({_av_message(e)})", self.path)
 
     def __enter__(self) -> VideoWriter:
         return self
