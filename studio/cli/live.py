@@ -51,6 +51,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g.add_argument("--target", type=Path, help="another person's model to carry the face onto")
     g.add_argument("--transfer", choices=("copy", "map"), help="with --target: start on it")
     g.add_argument("--schedule", type=Path, help="condition schedule (JSON), see docs/live.md")
+    g.add_argument(
+        "--render",
+        choices=("model", "video"),
+        default="model",
+        help="model: the model-only face on the plain background (default, never a camera "
+        "pixel); video: the camera frame's own pixels, its face warped to the manipulated "
+        "shape (own face only; refused with --transfer)",
+    )
     o = p.add_argument_group("output")
     o.add_argument("--no-display", action="store_true", help="run without any window")
     o.add_argument("--participant-screen", type=int, metavar="N", help="screen for the participant")
@@ -86,6 +94,11 @@ def make_session(args: argparse.Namespace):
             target.meta["person"] = args.target.name.split(".")[0]
     elif args.transfer is not None:
         raise StudioError("--transfer needs --target (the model to carry the face onto)")
+    if args.render == "video" and args.transfer is not None:
+        raise StudioError(
+            "--render video is never used for a copy or map (--transfer): it would show the "
+            "tracked person's camera pixels"
+        )
     init = None
     if args.init is not None:
         init = read_landmarks(args.init)
@@ -96,6 +109,7 @@ def make_session(args: argparse.Namespace):
             "shape_gain": args.shape_gain,
             "appearance_gain": args.appearance_gain,
             "pose_gain": args.pose_gain,
+            "render": args.render,
         },
         target_model=target,
         transfer=args.transfer,

@@ -252,6 +252,11 @@ class ParticipantWindow(QWidget):
             self.show()
 
 
+RENDER_ITEMS = ("model", "video")
+RENDER_LABELS = {"model": "model-only face", "video": "video pixels (own face only)"}
+RENDER_SHORT = {"model": "model-only", "video": "VIDEO PIXELS"}
+
+
 def _mesh_edges(triangles: np.ndarray) -> np.ndarray:
     t = np.asarray(triangles, dtype=np.int64)
     e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
@@ -329,6 +334,22 @@ class ControlWindow(QWidget):
         self.target_box.currentIndexChanged.connect(self._on_target)
         grid.addWidget(QLabel("Face", self), len(GAIN_KEYS), 0)
         grid.addWidget(self.target_box, len(GAIN_KEYS), 1)
+        # how the participant image is drawn: the model-only face (the default), or the
+        # camera's own pixels warped to the manipulated shape (own face only)
+        self.render_box = QComboBox(self)
+        for mode in RENDER_ITEMS:
+            self.render_box.addItem(RENDER_LABELS[mode])
+        self.render_box.setToolTip(
+            "Model-only: the model's face on the plain background, never a camera pixel. "
+            "Video pixels: the camera frame itself, its face warped to the manipulated shape "
+            "(the participant sees the camera's picture); own face only, never with a copy "
+            "or map."
+        )
+        self.render_box.setCurrentIndex(RENDER_ITEMS.index(values.render))
+        self.render_box.setEnabled(values.target is None)
+        self.render_box.currentIndexChanged.connect(self._on_render)
+        grid.addWidget(QLabel("Render", self), len(GAIN_KEYS) + 1, 0)
+        grid.addWidget(self.render_box, len(GAIN_KEYS) + 1, 1)
 
         # participant screen
         bottom = QHBoxLayout()
@@ -411,6 +432,15 @@ class ControlWindow(QWidget):
         except (ValueError, TypeError) as e:
             self.set_status(str(e))
 
+    def _on_render(self, i: int) -> None:
+        if self._updating:
+            return
+        try:
+            self.session.settings.set(render=RENDER_ITEMS[i])
+        except ValueError as e:
+            self.set_status(str(e))
+            self._sync_controls(self.session.settings.values)
+
     def set_status(self, text: str) -> None:
         self.status_line.setText(text)
 
@@ -427,7 +457,7 @@ class ControlWindow(QWidget):
             f"frame {mon.frame_index}   {mon.fps:5.1f} fps   latency {mon.latency_ms:5.1f} ms "
             f"(p95 {p.get('p95', 0.0):.1f})   fit {mon.fit_ms:.1f} ms   "
             f"render {mon.render_ms:.1f} ms   "
-            f"dropped {mon.dropped}   {state}   "
+            f"dropped {mon.dropped}   {state}   {RENDER_SHORT[mon.output.render]}   "
             f"shape {v.shape_gain:.2f} app {v.appearance_gain:.2f} pose {v.pose_gain:.2f}"
             + (f"   {v.target} ({v.transfer})" if v.target else "")
             + (f"   [{v.condition}]" if v.condition else "")
@@ -454,6 +484,10 @@ class ControlWindow(QWidget):
             i = self._target_index(dest)
             if self.target_box.currentIndex() != i:
                 self.target_box.setCurrentIndex(i)
+            r = RENDER_ITEMS.index(dest.render)
+            if self.render_box.currentIndex() != r:
+                self.render_box.setCurrentIndex(r)
+            self.render_box.setEnabled(dest.target is None)
         finally:
             self._updating = False
         if dest.condition and dest.condition != "manual":

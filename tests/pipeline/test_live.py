@@ -651,3 +651,252 @@ def test_blas_threads_are_capped_while_the_session_runs(synthetic_model, clip):
     _run(s)
     assert during and all(d == [1] * len(before) for d in during)
     assert blas_threads() == before
+
+
+# ============================================================================ render modes, warm-up
+
+
+def _checker(shape) -> np.ndarray:
+    """A unique high-contrast pattern: a checkerboard of 2 px squares, +1 / -1."""
+    y, x = np.mgrid[: shape[0], : shape[1]]
+    return ((x // 2 + y // 2) % 2 * 2 - 1).astype(np.float64)
+
+
+@pytest.fixture(scope="module")
+def patterned(clip):
+    """The talking clip with the checkerboard stamped (+-60 grey levels) over each face's
+    box, so any camera pixel of the face that reaches the participant carries it."""
+    frames, pts = clip
+    chk = _checker(frames[0].shape[:2])
+    out = []
+    for f, p in zip(frames, pts):
+        g = f.astype(np.float64)
+        (x0, y0), (x1, y1) = np.floor(p.min(0)).astype(int), np.ceil(p.max(0)).astype(int)
+        g[y0 : y1 + 1, x0 : x1 + 1] += 60.0 * chk[y0 : y1 + 1, x0 : x1 + 1, None]
+        out.append(np.clip(g, 0, 255).astype(np.uint8))
+    return out, pts, chk
+
+
+def _pattern_r(image, points, chk) -> float:
+    """Correlation of the image's grey level with the checkerboard inside the face's box
+    (an independent measure: a plain Pearson r over the box's pixels)."""
+    g = image.astype(np.float64).mean(2)
+    (x0, y0), (x1, y1) = np.floor(points.min(0)).astype(int), np.ceil(points.max(0)).astype(int)
+    a = g[y0 : y1 + 1, x0 : x1 + 1].ravel()
+    b = chk[y0 : y1 + 1, x0 : x1 + 1].ravel()
+    a = a - a.mean()
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12))
+
+
+VIDEO_THEN_COPY_THEN_MAP = [
+    {"t": 0.0, "set": {"render": "video"}, "name": "own video pixels"},
+    {"t": 0.4, "set": {"target": "other", "transfer": "copy"}, "name": "copy"},
+    {"t": 0.8, "set": {"target": "other", "transfer": "map"}, "name": "map"},
+]
+
+
+def test_copy_and_map_never_show_a_pixel_of_the_source_frame(
+    synthetic_model, target_model, patterned, tmp_path
+):
+    frames, pts, chk = patterned
+    log = tmp_path / "modes.csv"
+    sched = Schedule.from_json(VIDEO_THEN_COPY_THEN_MAP)
+    s = _session(
+        synthetic_model, frames, pts, target_model=target_model, schedule=sched, log_path=log
+    )
+    got, mons, _ = _run(s)
+    assert len(got) == N
+    r = np.array([_pattern_r(g.image, pts[g.frame_index], chk) for g in got])
+    own = [i for i, m in enumerate(mons) if m.settings.values.target is None]
+    carried = [i for i, m in enumerate(mons) if m.settings.values.target == "other"]
+    assert own == list(range(10)) and carried == list(range(10, N))
+    # the positive control: the own face in video pixels carries the camera's pattern ...
+    assert r[own].min() > 0.5, r[own]
+    # ... a copy or map carries none of it, not even at the switch
+    assert np.abs(r[carried]).max() < 0.05, r[carried]
+    # and the log says so, frame by frame
+    rows = read_log(log)
+    assert [row["render"] for row in rows] == ["video"] * 10 + ["model"] * (N - 10)
+    assert [g.render for g in got] == [row["render"] for row in rows]
+
+
+def test_lost_tracking_holds_the_last_composited_frame(synthetic_model, target_model, patterned):
+    frames, pts, chk = patterned
+    sched = Schedule.from_json(VIDEO_THEN_COPY_THEN_MAP)
+    # lost at 5-7 (video pixels, own face), at 9-12 (across the switch to the copy) and
+    # at 15-16 (copy)
+    lost = {5, 6, 7, 9, 10, 11, 12, 15, 16}
+    s = _session(synthetic_model, frames, pts, target_model=target_model, schedule=sched, lost=lost)
+    got, mons, summary = _run(s, max_frames=20)
+    assert summary.held == len(lost)
+    for i in (5, 6, 7):  # the last good composited frame again, video pixels and all
+        assert got[i].held and got[i].image is got[4].image and got[i].render == "video"
+    assert got[9].held and got[9].image is got[8].image  # still the own face's condition
+    # the copy is in force from frame 10: the last good frame was video pixels, so the
+    # participant gets the model-only neutral face instead, never that frame
+    for i in (10, 11, 12):
+        assert got[i].held and got[i].render == "model"
+        assert abs(_pattern_r(got[i].image, pts[i], chk)) < 0.05
+        assert not np.array_equal(got[i].image, got[8].image)
+    assert not got[13].held
+    for i in (15, 16):  # a copy frame held: the last good copy frame
+        assert got[i].image is got[14].image and got[i].render == "model"
+
+
+def test_video_pixels_with_a_target_are_refused(synthetic_model, target_model, patterned):
+    frames, pts, _ = patterned
+    msg = "never used for a copy or map"
+    with pytest.raises(ScheduleError, match=msg) as e:
+        Schedule.from_json(
+            {"conditions": {"bad": {"set": {"target": "other", "render": "video"}}}},
+            "conds.json",
+        )
+    assert "conds.json" in str(e.value) and "condition 1" in str(e.value)
+    with pytest.raises(ScheduleError, match=msg) as e:
+        Schedule.from_json(
+            [
+                {"t": 0, "set": {"target": "other", "transfer": "map"}},
+                {"t": 1, "set": {"render": "video"}},
+            ]
+        )
+    assert "entry 2" in str(e.value) and "'other' is in force" in str(e.value)
+    # a change to a target implies the model-only render: video, then a copy, is fine
+    ok = Schedule.from_json(VIDEO_THEN_COPY_THEN_MAP)
+    assert ok.timeline[1].changes == {"target": "other", "transfer": "copy"}
+    # the session checks the timeline from its own initial settings
+    with pytest.raises(ScheduleError, match=msg):
+        _session(
+            synthetic_model,
+            frames,
+            pts,
+            target_model=target_model,
+            transfer="copy",
+            schedule=Schedule.from_json([{"t": 1, "set": {"render": "video"}}]),
+        )
+    # at set time
+    s = _session(synthetic_model, frames, pts, target_model=target_model, transfer="copy")
+    with pytest.raises(ValueError, match=msg):
+        s.settings.set(render="video")
+    with pytest.raises(ValueError, match=msg):
+        s.apply_condition({"render": "video"})
+    with pytest.raises(ValueError, match=msg):
+        LiveValues(target="other", render="video")
+    with pytest.raises(ValueError, match="render must be"):
+        LiveValues(render="camera")
+    s.close()
+    # two requests each valid when made (a target, then video pixels): the second is
+    # refused when it would apply, and the log says so
+    s = _session(synthetic_model, frames, pts, target_model=target_model)
+    s.settings.set(target="other", transfer="copy")
+    s.settings.set(render="video")
+    got, mons, _ = _run(s, max_frames=3)
+    assert all(g.render == "model" for g in got)
+    assert mons[0].settings.values.render == "model"
+    assert any("refused render=video" in e for e in mons[0].settings.events)
+
+
+def test_render_mode_switches_on_the_own_face(synthetic_model, patterned, tmp_path):
+    frames, pts, chk = patterned
+    log = tmp_path / "switch.csv"
+    s = _session(synthetic_model, frames, pts, log_path=log)
+    s.settings.set(render="video")
+    got, mons, _ = _run(s, max_frames=12, cancel=None)
+    assert {g.render for g in got} == {"video"}
+    rows = read_log(log)
+    assert rows[0]["render"] == "video" and "render=video" in rows[0]["event"]
+    # at gain 1 the video-pixel render is the camera frame up to the warp's resampling
+    d = np.abs(got[5].image.astype(int) - frames[5].astype(int))
+    assert np.median(d) <= 2
+
+
+class _SlowWarmTracker(OracleTracker):
+    """An oracle tracker whose warm-up takes 0.3 s (a stand-in for a slow first fit)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.warmed_at: float | None = None
+
+    def warm_up(self, image):
+        time.sleep(0.3)
+        self.warmed_at = time.perf_counter()
+
+
+def test_warm_up_before_the_source_starts_no_frame_dropped(
+    synthetic_model, target_model, clip, tmp_path
+):
+    """A paced video file: the session is made, left waiting (as a GUI would), warmed up
+    slowly; then every frame is rendered, the first ones included, and none is dropped.
+    (Before: the file started playing when the session was made, so those waits dropped
+    the first frames.)"""
+    from studio.io.video import VideoWriter
+
+    frames, pts = clip
+    n = 20
+    path = tmp_path / "paced10.mp4"
+    with VideoWriter(path, 10, W, H, crf=12) as w:
+        for f in frames[:n]:
+            w.write(f)
+    sched = Schedule.from_json(
+        [
+            {"t": 0.0, "set": {"render": "video"}, "name": "video"},
+            {"t": 1.0, "set": {"target": "other", "transfer": "map"}, "name": "map"},
+        ]
+    )
+    tracker = _SlowWarmTracker(synthetic_model, pts)
+    s = LiveSession(
+        str(path), synthetic_model, target_model=target_model, schedule=sched, tracker=tracker
+    )
+    assert s.source.width == W and s.source.height == H and s.source.captured == 0
+    time.sleep(0.5)  # five frame periods
+    assert s.source.captured == 0  # not started yet
+    made = {}
+    start = s.source.start
+
+    def start_after_warm_up():  # what was made when the file starts playing
+        made.update({k: sorted(i.compositors) for k, i in s._identities.items()})
+        start()
+
+    s.source.start = start_after_warm_up
+    got, _, summary = _run(s)
+    assert [g.frame_index for g in got] == list(range(n))
+    assert summary.frames == summary.captured == n and summary.dropped == 0
+    assert tracker.seen == list(range(n))  # the warm-up did not go through the tracker
+    assert got[0].capture_ts > tracker.warmed_at  # the file started after the warm-up
+    # every identity and render mode the schedule uses was drawn before frame 0
+    assert made[(None, None)] == ["model", "video"] and made[("other", "map")] == ["model"]
+
+
+def test_camera_pre_roll_is_not_counted(synthetic_model, clip):
+    """A camera captures from when it is opened; what it captured before the session
+    began is discarded, not counted as dropped."""
+    frames, pts = clip
+
+    class Camera(ListSource):
+        is_file = False
+        width, height = W, H
+
+    src = Camera(frames, skip={0, 1, 2})  # three frames captured and replaced before
+    src.latest = _preroll(src, 4)
+    s = _session(synthetic_model, frames, pts, source=src)
+    got, _, summary = _run(s, max_frames=5)
+    assert got[0].frame_index == 4  # 3 was the pre-roll's newest frame, discarded
+    assert summary.captured == 5 and summary.dropped == 0 and summary.frames == 5
+
+
+def _preroll(src, k):
+    """Wrap ``src.latest``: the first call (the session's pre-roll discard) finds the
+    camera has captured ``k`` frames (the last one pending)."""
+    orig = src.latest
+    state = {"first": True}
+
+    def latest(timeout=None):
+        if state["first"]:
+            state["first"] = False
+            while src.i < k - 1:
+                src.i += 1
+                src.captured += 1
+                src.dropped += 1
+            return orig(timeout)
+        return orig(timeout)
+
+    return latest

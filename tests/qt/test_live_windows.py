@@ -163,3 +163,35 @@ def test_open_live_windows_reports_a_missing_model(qtbot):
     ctx.error_reported.connect(lambda *a: errors.append(a))
     assert open_live_windows(ctx, source=0) is None
     assert errors and "no model" in errors[0][1]
+
+
+def test_control_window_render_choice_is_shown_and_refused_for_a_copy(qtbot, synthetic_model, clip):
+    from studio.core.builder import build_aam
+    from studio.core.synthetic import make_training_set
+
+    images, shapes, _, face = make_training_set(12, seed=5)
+    other = build_aam(images, shapes, face.template, person="other")
+    session, _ = _session(synthetic_model, clip, target_model=other)
+    ctl = ControlWindow(session)
+    qtbot.addWidget(ctl)
+    relay = FrameRelay()
+    relay.frame.connect(ctl.show_frame)
+    session.monitor_sinks.append(relay.push)
+    assert ctl.render_box.currentIndex() == 0 and ctl.render_box.isEnabled()
+
+    ctl.render_box.setCurrentIndex(1)  # video pixels, own face
+    m = session.step()
+    assert m.settings.values.render == "video" and m.output.render == "video"
+    qtbot.waitUntil(lambda: ctl.last_frame is m, timeout=2000)
+    assert "VIDEO PIXELS" in ctl.readout.text()
+
+    ctl.target_box.setCurrentIndex(1)  # other (copy): implies the model-only render
+    m = session.step()
+    assert m.settings.values.target == "other" and m.output.render == "model"
+    qtbot.waitUntil(lambda: ctl.last_frame is m, timeout=2000)
+    assert ctl.render_box.currentIndex() == 0 and not ctl.render_box.isEnabled()
+    assert "model-only" in ctl.readout.text()
+    ctl._on_render(1)  # forced (the box is disabled): refused, said in the status line
+    assert "never used for a copy or map" in ctl.status_line.text()
+    assert session.step().output.render == "model"
+    session.close()

@@ -253,11 +253,10 @@ class LiveSession:
                     f"but the session has {', '.join(self.targets) or 'no target model'}",
                     schedule.path,
                 )
+            schedule.check_timeline(self.settings.values)  # ScheduleError: refused
             self.settings.set_schedule(schedule)
         self._check_target(self.settings.values.target)
         self._initial_values = self.settings.values
-        if schedule is not None:
-            schedule.check_timeline(self._initial_values)
         if schedule is not None and schedule.conditions:
             self.conditions = dict(schedule.conditions)
         else:
