@@ -13,18 +13,21 @@ does not depend on what else is installed) providing either ``add_parser(subpars
 (returning its parser) and ``run(args) -> int``, or ``register(subparsers)`` which sets
 ``func`` on its parsers. Modules import their heavy dependencies inside ``run`` so that
 ``studio --help`` is quick. Errors a user can cause (:class:`studio.errors.StudioError`)
-print ``studio: error: <message>`` and exit with status 2, without a traceback.
+print ``studio: error: <message>`` and exit with status 2, without a traceback; a failed
+write exits with 1, an interruption with 130 (see :func:`main`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
 import studio
-from studio.errors import Cancelled, StudioError
+from studio.errors import Cancelled, FileWriteError, StudioError
 
 #: Subcommand modules (``studio.cli.<name>``), in the order ``--help`` lists them.
 SUBCOMMANDS: tuple[str, ...] = (
@@ -69,7 +72,63 @@ def _subcommand_names(parser: argparse.ArgumentParser) -> set[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the ``studio`` command; returns the exit status."""
+    """Run the ``studio`` command; returns the exit status.
+
+    Every failure ends in one line on stderr, never a traceback: ``studio: error: <file>:
+    <problem>`` with status 2 for bad input (:class:`StudioError`), 1 for a failed write
+    (:class:`FileWriteError` or any other ``OSError``, e.g. a full disk) and for an internal
+    error (set ``STUDIO_DEBUG=1`` to see its traceback), 130 when interrupted (Ctrl-C).
+    """
+    try:
+        return _main(argv)
+    except (Cancelled, KeyboardInterrupt):
+        newline = "\n" if getattr(sys.stderr, "isatty", lambda: False)() else ""
+        print(f"{newline}studio: interrupted", file=sys.stderr)
+        return 130
+    except FileWriteError as e:
+        print(f"studio: error: {e}", file=sys.stderr)
+        return 1
+    except StudioError as e:
+        print(f"studio: error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # the reader of our output went away (`studio ... | head`)
+        with contextlib.suppress(OSError):
+            sys.stderr.close()
+        return 1
+    except OSError as e:
+        print(f"studio: error: {_os_error_line(e)}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        print("studio: error: out of memory", file=sys.stderr)
+        return 1
+    except Exception as e:  # a bug: one line, the traceback only on request
+        if os.environ.get("STUDIO_DEBUG"):
+            raise
+        print(
+            f"studio: error: internal error ({type(e).__name__}: {_first_line(e)}); "
+            "run with STUDIO_DEBUG=1 for the details and please report it",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else ""
+
+
+def _os_error_line(e: OSError) -> str:
+    """``<file>: <problem>`` for an OSError that no reader or writer turned into a
+    StudioError."""
+    what = e.strerror or _first_line(e) or type(e).__name__
+    where = e.filename if e.filename is not None else None
+    if where is None:
+        return f"{what} (an input or output file could not be read or written)"
+    other = f" -> {e.filename2}" if getattr(e, "filename2", None) else ""
+    return f"{where}{other}: {what}"
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     # `studio PROJECT`: a first argument that is no subcommand or option but a project file
@@ -78,14 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         return _gui(args)
-    try:
-        return int(args.func(args) or 0)
-    except StudioError as e:
-        print(f"studio: error: {e}", file=sys.stderr)
-        return 2
-    except (Cancelled, KeyboardInterrupt):
-        print("\nstudio: interrupted", file=sys.stderr)
-        return 130
+    return int(args.func(args) or 0)
 
 
 def _gui(args: argparse.Namespace) -> int:
@@ -100,11 +152,7 @@ def _gui(args: argparse.Namespace) -> int:
             )
             return 2
         raise
-    try:
-        return int(app.main(args) or 0)
-    except StudioError as e:
-        print(f"studio: error: {e}", file=sys.stderr)
-        return 2
+    return int(app.main(args) or 0)
 
 
 if __name__ == "__main__":

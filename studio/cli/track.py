@@ -5,7 +5,11 @@
 The first frame starts from ``--init`` (landmarks of the face in the first frame) or the
 face detector; lost frames are re-detected. Writes an OpenFace-style CSV, one row per frame
 (see :mod:`studio.pipeline.track`), and its metadata beside it (``TRACK.csv.json``).
-Exit status 1 (after writing the partial track) when the video is truncated or damaged.
+The frames tracked are the frames that decode: a video whose header promises more frames
+than it holds is tracked to its last frame, with a note (also in the metadata,
+``video_note``). Exit status 1 (after writing the partial track) when the video is damaged
+(a frame cannot be decoded, or the file is cut off); 2 for bad input; 1 when the CSV cannot
+be written, and then the previous CSV is unchanged.
 """
 
 from __future__ import annotations
@@ -38,24 +42,28 @@ def run(args: argparse.Namespace) -> int:
     from studio.cli.progress import ProgressLine
     from studio.io.landmarks import read_landmarks
     from studio.io.model_file import load_model
-    from studio.pipeline.track import track_video, write_track_csv
+    from studio.pipeline.track import track_video_to_csv
 
     model = load_model(args.model)
     init = None if args.init is None else read_landmarks(args.init, model.template)
     bar = ProgressLine("tracking", "frames")
     try:
-        track = track_video(
-            args.video, model, init_points=init, progress=bar, detector=args.detector
+        # rows go to a temporary file as they are fitted (constant memory), which replaces
+        # the output at the end: a failed or interrupted run leaves the previous file
+        run = track_video_to_csv(
+            args.video, model, args.output, init_points=init, progress=bar, detector=args.detector
         )
     finally:
         bar.close()
-    write_track_csv(args.output, track, model)
-    n, ok = track.n_frames, int(track.success.sum())
-    fps = track.meta.get("fps_end_to_end")
+    n, ok = run.n_frames, run.n_success
+    fps = run.meta.get("fps_end_to_end")
     print(f"tracked {n} frames ({ok} found, {n - ok} lost) at {fps} frames/s -> {args.output}")
-    if track.truncated:
+    note = run.meta.get("video_note")
+    if note:
+        print(f"studio: note: {args.video}: {note}", file=sys.stderr)
+    if run.truncated:
         print(
-            f"studio: warning: {args.video}: {track.meta.get('problem')}; the track is partial",
+            f"studio: warning: {args.video}: {run.meta.get('problem')}; the track is partial",
             file=sys.stderr,
         )
         return 1

@@ -44,6 +44,7 @@ has no fit), and a JSON sidecar ``<name>.csv.json`` with the track's metadata;
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -63,17 +64,20 @@ from studio.core.fitter import FitResult, ProjectOutFitter
 from studio.core.model import AAM
 from studio.core.shape import pose_from_similarity, similarity_from_pose
 from studio.core.template import face_size
-from studio.errors import StudioError
-from studio.io.atomic import atomic_path, write_json_atomic
+from studio.errors import FileWriteError, StudioError
+from studio.io.atomic import atomic_path, write_error, write_json_atomic
 
 __all__ = [
     "Track",
+    "TrackCsvWriter",
     "TrackFileError",
     "TrackStep",
+    "TrackSummary",
     "Tracker",
     "read_track_csv",
     "track_to_document",
     "track_video",
+    "track_video_to_csv",
     "write_track_csv",
 ]
 
@@ -487,36 +491,121 @@ def track_video(
 
     Returns
     -------
-    Track, one row per decoded frame. A truncated or damaged file gives the frames before
-    the damage, ``truncated`` True and the reader's problem in ``meta["problem"]``.
+    Track, one row per decoded frame (the count comes from decoding, not the video's
+    header: a header that promises more frames is ``meta["video_note"]``, not an error).
+    A damaged file gives the frames before the damage, ``truncated`` True and the reader's
+    problem in ``meta["problem"]``.
 
     Raises
     ------
     studio.errors.VideoError
         The file cannot be opened as a video.
+
+    See also
+    --------
+    track_video_to_csv : the same run written to a CSV as it goes, in constant memory.
     """
+    n, k = model.shape.n_points, model.n_shape_modes
+    m = model.fit_levels[-1].appearance.n_modes if appearance else 0
+    rows = _Rows(n, k, m)
+    meta = _run_tracking(
+        video_path, model, init_points, progress, cancel, start, stop, detector,
+        appearance, prefetch, tracker_options, rows.add, rows.reserve,
+    )  # fmt: skip
+    return rows.track(meta, appearance)
+
+
+def track_video_to_csv(
+    video_path: str | Path,
+    model: AAM,
+    output: str | Path,
+    init_points: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    *,
+    start: int = 0,
+    stop: int | None = None,
+    detector: str = "auto",
+    appearance: bool = True,
+    prefetch: int = 8,
+    **tracker_options: Any,
+) -> TrackSummary:
+    """Track a video straight into a track CSV (and its sidecar), row by row.
+
+    Memory does not grow with the video's length: each frame's row is written as it is
+    fitted, to a temporary file beside ``output`` that replaces it when the run ends (so a
+    failed or interrupted run leaves the previous file byte-identical). Arguments as
+    :func:`track_video`.
+
+    Returns
+    -------
+    TrackSummary : the path, the frame counts and the metadata written to the sidecar
+
+    Raises
+    ------
+    studio.errors.VideoError
+        The file cannot be opened as a video.
+    studio.errors.FileWriteError
+        The CSV cannot be written (disk full, ...); the previous file is unchanged.
+    studio.errors.Cancelled
+        ``cancel`` returned True; the previous file is unchanged.
+    """
+    from studio.errors import Cancelled
+
+    n, k = model.shape.n_points, model.n_shape_modes
+    m = model.fit_levels[-1].appearance.n_modes if appearance else 0
+    with TrackCsvWriter(output, n, k, m) as writer:
+        meta = _run_tracking(
+            video_path, model, init_points, progress, cancel, start, stop, detector,
+            appearance, prefetch, tracker_options, writer.add_step,
+        )  # fmt: skip
+        if meta["cancelled"]:
+            raise Cancelled(f"tracking {video_path} was cancelled")
+        writer.meta = meta
+        writer.model = model
+    return TrackSummary(
+        path=writer.path, n_frames=writer.n_rows, n_success=writer.n_success, meta=writer.meta
+    )
+
+
+@dataclass
+class TrackSummary:
+    """What :func:`track_video_to_csv` wrote: the CSV's path, its row counts, and the
+    metadata (the sidecar's contents)."""
+
+    path: Path
+    n_frames: int
+    n_success: int
+    meta: dict
+
+    @property
+    def truncated(self) -> bool:
+        return bool(self.meta.get("truncated", False))
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.meta.get("complete", True))
+
+
+def _run_tracking(
+    video_path, model, init_points, progress, cancel, start, stop, detector, appearance,
+    prefetch, tracker_options, on_frame, on_total=None,
+) -> dict:  # fmt: skip
+    """The tracking loop both entry points share: ``on_frame(index, timestamp, step)`` per
+    decoded frame (in order); returns the run's metadata."""
     from studio.io.video import VideoReader
 
     path = Path(video_path)
     t_start = time.perf_counter()
     tracker = Tracker(model, init_points=init_points, detector=detector, **tracker_options)
-    n, k = model.shape.n_points, model.n_shape_modes
-    m = model.fit_levels[-1].appearance.n_modes
     with VideoReader(path) as reader:
         start = max(0, int(start))
         end = reader.n_frames if stop is None else min(int(stop), reader.n_frames)
-        total = max(0, end - start)
-        P = np.full((total, n, 2), np.nan)
-        S = np.zeros(total, bool)
-        R = np.full(total, np.nan)
-        SP = np.full((total, k), np.nan)
-        Q = np.full((total, 4), np.nan)
-        A = np.full((total, m), np.nan) if appearance else None
-        T = np.zeros(total)
-        F = np.zeros(total)
-        I = np.zeros(total, np.int64)
+        total = max(0, end - start)  # from the packets; the count itself comes from decoding
+        if on_total is not None:
+            on_total(total)
         reasons: dict[str, int] = {}
-        done, cancelled, reinits = 0, False, 0
+        done, n_ok, cancelled, reinits = 0, 0, False, 0
         frames = reader.frames(start, end, grey=True, on_error="stop")
         if prefetch:
             frames = _prefetched(frames, prefetch)
@@ -526,31 +615,32 @@ def track_video(
                     cancelled = True
                     break
                 st = tracker.step(grey)
-                i = done
-                I[i], T[i], F[i], S[i], R[i] = idx, ts, st.fit_ms, st.success, st.residual
+                if not appearance:
+                    st.appearance_params = st.appearance_params[:0]
+                on_frame(idx, ts, st)
                 if st.success:
-                    P[i], SP[i], Q[i] = st.points, st.shape_params, st.pose
-                    if A is not None:
-                        A[i] = st.appearance_params
-                else:
+                    n_ok += 1
+                elif len(reasons) < _MAX_REASONS or st.reason in reasons:
                     reasons[st.reason] = reasons.get(st.reason, 0) + 1
+                else:
+                    reasons["other"] = reasons.get("other", 0) + 1
                 reinits += st.reinitialised
                 done += 1
                 if progress is not None and (done % 8 == 0 or done == total):
-                    progress(done, total)
+                    progress(done, max(total, done))
         finally:
             if prefetch:
                 frames.close()  # stops the decoding thread (at once when cancelled)
         truncated_at, problem = reader.truncated_at, reader.problem
         info = {"fps": reader.fps, "width": reader.width, "height": reader.height}
         video_frames = reader.n_frames
-    # the reader counts only decodable frames; damage inside the requested range makes
-    # the track partial
+        note, header_frames = reader.note, reader.header_frames
+    # damage inside the requested range makes the track partial
     truncated = (
         truncated_at is not None and (stop is None or truncated_at < int(stop)) and not cancelled
     )
     elapsed = time.perf_counter() - t_start
-    meta = {
+    return {
         "format": TRACK_FORMAT,
         "version": TRACK_VERSION,
         "studio_version": studio.__version__,
@@ -558,14 +648,17 @@ def track_video(
         "video": str(path),
         **info,
         "video_frames": video_frames,
+        "header_frames": header_frames,
+        "video_note": note,
+        "decoded_frames": done,
         "start": start,
         "stop": end,
         "truncated": bool(truncated),
         "truncated_at": truncated_at,
         "problem": problem,
         "cancelled": cancelled,
-        "complete": done == total and not truncated,
-        "n_success": int(S[:done].sum()),
+        "complete": done == total and not truncated and not cancelled,
+        "n_success": n_ok,
         "n_reinitialised": int(reinits),
         "lost_reasons": reasons,
         "seconds": round(elapsed, 3),
@@ -578,18 +671,72 @@ def track_video(
         },
         "appearance": "grey fit level" if appearance else None,
     }
-    return Track(
-        points=P[:done],
-        success=S[:done],
-        residual=R[:done],
-        shape_params=SP[:done],
-        pose=Q[:done],
-        appearance_params=None if A is None else A[:done],
-        timestamps=T[:done],
-        fit_ms=F[:done],
-        frame_index=I[:done],
-        meta=meta,
-    )
+
+
+#: Distinct lost-frame reasons counted one by one in the metadata; more go to "other" (a
+#: reason can hold a number, and the metadata must not grow with the video).
+_MAX_REASONS = 64
+
+
+class _Rows:
+    """Growing per-frame arrays for :func:`track_video` (capacity doubles when the video
+    holds more frames than its packets promised)."""
+
+    def __init__(self, n: int, k: int, m: int):
+        self.n, self.k, self.m = n, k, m
+        self.size = 0
+        self._alloc(0)
+
+    def _alloc(self, cap: int) -> None:
+        n, k, m = self.n, self.k, self.m
+        new = {
+            "points": np.full((cap, n, 2), np.nan),
+            "success": np.zeros(cap, bool),
+            "residual": np.full(cap, np.nan),
+            "shape_params": np.full((cap, k), np.nan),
+            "pose": np.full((cap, 4), np.nan),
+            "appearance_params": np.full((cap, m), np.nan),
+            "timestamps": np.zeros(cap),
+            "fit_ms": np.zeros(cap),
+            "frame_index": np.zeros(cap, np.int64),
+        }
+        old = getattr(self, "a", None)
+        if old is not None:
+            for key, arr in new.items():
+                arr[: self.size] = old[key][: self.size]
+        self.a = new
+        self.cap = cap
+
+    def reserve(self, total: int) -> None:
+        if total > self.cap:
+            self._alloc(total)
+
+    def add(self, idx: int, ts: float, st: TrackStep) -> None:
+        if self.size == self.cap:
+            self._alloc(max(16, 2 * self.cap))
+        i, a = self.size, self.a
+        a["frame_index"][i], a["timestamps"][i], a["fit_ms"][i] = idx, ts, st.fit_ms
+        a["success"][i], a["residual"][i] = st.success, st.residual
+        if st.success:
+            a["points"][i], a["shape_params"][i], a["pose"][i] = st.points, st.shape_params, st.pose
+            if self.m:
+                a["appearance_params"][i] = st.appearance_params
+        self.size += 1
+
+    def track(self, meta: dict, appearance: bool) -> Track:
+        a, n = self.a, self.size
+        return Track(
+            points=a["points"][:n],
+            success=a["success"][:n],
+            residual=a["residual"][:n],
+            shape_params=a["shape_params"][:n],
+            pose=a["pose"][:n],
+            appearance_params=a["appearance_params"][:n] if appearance else None,
+            timestamps=a["timestamps"][:n],
+            fit_ms=a["fit_ms"][:n],
+            frame_index=a["frame_index"][:n],
+            meta=meta,
+        )
 
 
 class _prefetched:
@@ -736,6 +883,186 @@ def _sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
+class TrackCsvWriter:
+    """Write a track CSV row by row (the format of the module docstring), atomically.
+
+    Rows go, a block at a time, to a temporary file beside ``path``; :meth:`close` writes
+    the metadata sidecar (``<path>.json``, also atomically) and moves the CSV into place.
+    An exception inside the ``with`` block (or :meth:`abort`) removes the temporary file
+    and leaves the previous CSV and sidecar byte-identical. Memory stays constant however
+    many rows are written.
+
+    Parameters
+    ----------
+    path : the CSV to write
+    n_points, n_shape_modes, n_appearance_modes : the columns (see :func:`_csv_header`)
+
+    Attributes
+    ----------
+    meta : dict written to the sidecar by :meth:`close` (set it before); ``model`` (an
+        :class:`AAM`, optional) adds the model's description
+    n_rows, n_success : rows written so far, and of them the found frames
+    """
+
+    BLOCK = 256  # rows formatted together (vectorised)
+
+    def __init__(self, path: str | Path, n_points: int, n_shape_modes: int,
+                 n_appearance_modes: int = 0):  # fmt: skip
+        self.path = Path(path)
+        self.n, self.k, self.m = int(n_points), int(n_shape_modes), int(n_appearance_modes)
+        self.meta: dict = {}
+        self.model: AAM | None = None
+        self.n_rows = 0
+        self.n_success = 0
+        self._last_frame: int | None = None
+        self._block: list[tuple] = []
+        self._closed = False
+        self._atomic = atomic_path(self.path)
+        self._tmp = self._atomic.__enter__()
+        try:
+            self._f = open(self._tmp, "w", encoding="utf-8", newline="\n")  # noqa: SIM115
+            self._f.write(",".join(_csv_header(self.n, self.k, self.m)) + "\n")
+        except BaseException as e:
+            self._abort(e)
+            if isinstance(e, OSError) and not isinstance(e, FileWriteError):
+                raise write_error(self.path, e) from None
+            raise
+
+    # -- rows ---------------------------------------------------------------------------------
+    def add(
+        self,
+        frame: int,
+        timestamp: float,
+        success: bool,
+        residual: float,
+        points: np.ndarray,
+        pose: np.ndarray,
+        shape_params: np.ndarray,
+        appearance_params: np.ndarray | None = None,
+    ) -> None:
+        """Append one frame's row. ``points`` (n_points, 2); ``pose`` (4,) similarity q;
+        ``shape_params`` (k,); ``appearance_params`` (m,); NaN values are left empty."""
+        if self._closed:
+            raise TrackFileError("the track writer is closed", self.path)
+        frame = int(frame)
+        if self._last_frame is not None and frame <= self._last_frame:
+            raise ValueError(f"frame {frame} does not follow frame {self._last_frame}")
+        self._last_frame = frame
+        a = np.zeros(0) if appearance_params is None else appearance_params
+        self._block.append((frame, timestamp, bool(success), residual, points, pose,
+                            shape_params, a))  # fmt: skip
+        self.n_rows += 1
+        self.n_success += bool(success)
+        if len(self._block) >= self.BLOCK:
+            self._flush_block()
+
+    def add_step(self, frame: int, timestamp: float, step: TrackStep) -> None:
+        """Append a :class:`TrackStep`'s row."""
+        self.add(frame, timestamp, step.success, step.residual, step.points, step.pose,
+                 step.shape_params, step.appearance_params if self.m else None)  # fmt: skip
+
+    def _flush_block(self) -> None:
+        if not self._block:
+            return
+        rows, self._block = self._block, []
+        B = len(rows)
+        n, k, m = self.n, self.k, self.m
+        pts = np.array([r[4] for r in rows], dtype=np.float64).reshape(B, n, 2)
+        q = np.array([r[5] for r in rows], dtype=np.float64).reshape(B, 4)
+        sp = np.array([r[6] for r in rows], dtype=np.float64).reshape(B, k)
+        ap = np.array([r[7] for r in rows], dtype=np.float64).reshape(B, m)
+        try:
+            self._f.write(_format_rows(
+                [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows],
+                [r[3] for r in rows], pts, q, sp, ap,
+            ))  # fmt: skip
+        except BaseException as e:
+            self._abort(e)
+            if isinstance(e, OSError) and not isinstance(e, FileWriteError):
+                raise write_error(self.path, e) from None
+            raise
+
+    # -- ending -------------------------------------------------------------------------------
+    def close(self) -> Path:
+        """Write the remaining rows and the sidecar, and move both into place."""
+        if self._closed:
+            return self.path
+        try:
+            self._flush_block()
+            self._f.close()
+            meta = dict(self.meta)
+            meta.update({"format": TRACK_FORMAT, "version": TRACK_VERSION, "csv": self.path.name})
+            if self.model is not None:
+                if self.model.shape.n_points != self.n:
+                    raise TrackFileError(
+                        f"the track has {self.n} points but the model has "
+                        f"{self.model.shape.n_points}",
+                        self.path,
+                    )
+                meta["model"] = _model_info(self.model)
+            self.meta = meta
+            write_json_atomic(_sidecar(self.path), _json_clean(meta))
+        except BaseException as e:
+            self._abort(e)
+            if isinstance(e, OSError) and not isinstance(e, FileWriteError):
+                raise write_error(self.path, e) from None
+            raise
+        self._closed = True
+        self._atomic.__exit__(None, None, None)  # fsync and replace the CSV
+        return self.path
+
+    def abort(self) -> None:
+        """Stop without saving: the temporary file goes, the previous CSV stays."""
+        if not self._closed:
+            self._abort(TrackFileError("writing was aborted", self.path))
+
+    def _abort(self, exc: BaseException) -> None:
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._f.close()
+        # atomic_path removes the temporary file; a write error it re-raises as a
+        # FileWriteError is the caller's to raise (it already is)
+        with contextlib.suppress(Exception):
+            self._atomic.__exit__(type(exc), exc, exc.__traceback__)
+
+    def __enter__(self) -> TrackCsvWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _format_rows(frames, timestamps, success, residual, points, pose, shape_params,
+                 appearance) -> str:  # fmt: skip
+    """CSV text of a block of rows (one format definition for every writer).
+
+    points : (B, n, 2); pose : (B, 4) similarity q; shape_params : (B, k); appearance :
+    (B, m). Non-finite values become empty fields.
+    """
+    B, n = points.shape[:2]
+    k, m = shape_params.shape[1], appearance.shape[1]
+    dec = np.full((B, 4), np.nan)
+    for i in np.flatnonzero(np.all(np.isfinite(pose), axis=1)):
+        d = pose_from_similarity(pose[i])
+        dec[i] = d["scale"], d["rotation_deg"], d["tx"], d["ty"]
+    fmts = ["%.4f"] * (2 * n) + ["%.7f", "%.5f", "%.4f", "%.4f"] + ["%.5f"] * k + ["%.5f"] * m
+    body = np.concatenate([points[:, :, 0], points[:, :, 1], dec, shape_params, appearance], 1)
+    cols = [np.char.mod(f, c) for f, c in zip(fmts, body.T)]
+    for c, v in zip(cols, body.T):
+        c[~np.isfinite(v)] = ""
+    lines = []
+    for j in range(B):
+        res = float(residual[j])
+        fixed = f"{int(frames[j])},{float(timestamps[j]):.6f},{int(bool(success[j]))}," + (
+            "" if not math.isfinite(res) else f"{res:.6f}"
+        )
+        lines.append(fixed + "," + ",".join(c[j] for c in cols) if cols else fixed)
+    return "\n".join(lines) + "\n"
+
+
 def write_track_csv(path: str | Path, track: Track, model: AAM | None = None) -> Path:
     """Write ``track`` as an OpenFace-style CSV (see the module docstring), atomically,
     with its metadata in ``<path>.json``. ``model`` (optional) checks the point count and
@@ -748,40 +1075,13 @@ def write_track_csv(path: str | Path, track: Track, model: AAM | None = None) ->
         )
     A = track.appearance_params
     m = 0 if A is None else A.shape[1]
-    header = _csv_header(n, k, m)
-    pose = np.full((track.n_frames, 4), np.nan)
-    for i in np.flatnonzero(np.all(np.isfinite(track.pose), axis=1)):
-        d = pose_from_similarity(track.pose[i])
-        pose[i] = d["scale"], d["rotation_deg"], d["tx"], d["ty"]
-    fmts = ["%.4f"] * (2 * n) + ["%.7f", "%.5f", "%.4f", "%.4f"] + ["%.5f"] * k + ["%.5f"] * m
-    body = np.concatenate(
-        [
-            track.points[:, :, 0],
-            track.points[:, :, 1],
-            pose,
-            track.shape_params,
-            np.zeros((track.n_frames, 0)) if A is None else A,
-        ],
-        axis=1,
-    )
-    cols = [np.char.mod(f, c) for f, c in zip(fmts, body.T)]
-    for c, v in zip(cols, body.T):
-        c[~np.isfinite(v)] = ""
-    lines = [",".join(header)]
-    for j in range(track.n_frames):
-        res = track.residual[j]
-        fixed = (
-            f"{int(track.frame_index[j])},{track.timestamps[j]:.6f},{int(track.success[j])},"
-            + ("" if not math.isfinite(res) else f"{res:.6f}")
-        )
-        lines.append(fixed + "," + ",".join(c[j] for c in cols) if cols else fixed)
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    meta = dict(track.meta)
-    meta.update({"format": TRACK_FORMAT, "version": TRACK_VERSION, "csv": path.name})
-    if model is not None:
-        meta["model"] = _model_info(model)
-    write_json_atomic(_sidecar(path), _json_clean(meta))
+    with TrackCsvWriter(path, n, k, m) as w:
+        for j in range(track.n_frames):
+            w.add(track.frame_index[j], track.timestamps[j], track.success[j],
+                  track.residual[j], track.points[j], track.pose[j], track.shape_params[j],
+                  None if A is None else A[j])  # fmt: skip
+        w.meta = dict(track.meta)
+        w.model = model
     return path
 
 

@@ -181,7 +181,8 @@ def test_gui_missing_prints_a_clear_message(monkeypatch, capsys):
 
 
 def test_registry_lists_the_subcommands():
-    assert SUBCOMMANDS[:3] == ("build", "fit", "track")
+    core = [SUBCOMMANDS.index(name) for name in ("build", "fit", "track", "export")]
+    assert core == sorted(core) and len(set(SUBCOMMANDS)) == len(SUBCOMMANDS)
 
 
 def test_a_project_path_opens_the_window(monkeypatch, tmp_path):
