@@ -13,6 +13,12 @@ from studio.core.shape import similarity_from_pose
 from studio.core.synthetic import SyntheticFace, face_layout, make_training_set
 from studio.core.template import delaunay_template
 from studio.errors import TemplateError
+from tests.core.identities import (
+    ROTATION_DEG,
+    make_other_person_set,
+    similarity_angle_scale,
+    similarity_linear,
+)
 
 
 # ---------------------------------------------------------------------------- fixtures
@@ -33,11 +39,18 @@ def model_a(face, set_a):
 
 
 @pytest.fixture(scope="module")
-def model_b(face):
-    """The same synthetic person, other frames, a segmented appearance model."""
-    images, shapes, _, _ = make_training_set(20, seed=2, face=face)
+def set_b():
+    """Another person (tests/core/identities.py): another mean shape and texture, filmed
+    rotated by 15 degrees and at 0.85 times A's size."""
+    return make_other_person_set(20, seed=2)
+
+
+@pytest.fixture(scope="module")
+def model_b(set_b):
+    """Person B, a segmented appearance model."""
+    images, shapes, _, face_b = set_b
     return build_aam(
-        images, shapes, face.template, shape_modes=5, fit_sizes=(32.0,), segmented=True
+        images, shapes, face_b.template, shape_modes=5, fit_sizes=(32.0,), segmented=True
     )
 
 
@@ -191,14 +204,28 @@ def test_fold_guard_unfolds_flipped_triangles(model_a):
 
 
 # ---------------------------------------------------------------------------- copy
+def test_two_identities_really_differ(model_a, model_b):
+    """The copy/map fixtures: B's model frame is rotated by about ROTATION_DEG from A's,
+    and B's mean is not a similarity of A's (another mean shape)."""
+    deg, _ = similarity_angle_scale(model_a.shape.mean, model_b.shape.mean)
+    assert abs(deg - ROTATION_DEG) < 3.0
+    lin = similarity_linear(model_a.shape.mean, model_b.shape.mean)
+    a = model_a.shape.mean - model_a.shape.mean.mean(0)
+    b = model_b.shape.mean - model_b.shape.mean.mean(0)
+    assert np.abs(a @ lin.T - b).max() > 0.03 * model_b.face_size
+
+
 def test_copy_is_mean_substitution_of_shape(model_a, model_b):
+    """eq. 6 across a rotation of the model frame: the source's deviation, rotated and
+    scaled into the target's frame (a closed-form Procrustes of the two means, not the
+    code's), added to the target's mean."""
     c = M.copy_model(model_a, model_b)
-    lin = M._linear(M.frame_alignment(model_a, model_b))
+    lin = similarity_linear(model_a.shape.mean, model_b.shape.mean)
     rng = np.random.default_rng(1)
     for _ in range(5):
         p = rng.normal(0, 1, model_a.n_shape_modes)
         expect = model_b.shape.mean + (model_a.shape_instance(p) - model_a.shape.mean) @ lin.T
-        assert np.allclose(c.shape_instance(p), expect, atol=1e-10)
+        assert np.allclose(c.shape_instance(p), expect, atol=1e-8)
     # zero parameters give the target's mean face (shape and appearance)
     assert np.array_equal(c.shape_instance(np.zeros(5)), model_b.shape.mean)
     assert np.allclose(c.appearance.mean, model_b.appearance.mean, atol=1e-12)
@@ -254,26 +281,48 @@ def test_map_to_itself_is_identity(model_a, model_b):
         assert np.allclose(p2, p, atol=1e-12) and np.allclose(lam2, lam, atol=1e-12)
 
 
-def test_map_between_models_of_one_person_reproduces_shapes(model_a, model_b, test_frames):
+def test_map_is_the_projection_of_the_aligned_deviation(model_a, model_b, test_frames):
+    """eq. 7 between two people whose model frames differ by ~15 degrees: the mapped
+    parameters are the target basis' least-squares coefficients of the source's deviation
+    rotated into the target's frame. Expected values from an independent closed form
+    (complex Procrustes of the two means, the target's orthonormal modes); a map that does
+    not align the source basis is off by ~4% and fails."""
     t = M.build_transfer(model_a, model_b)
     assert t.source_fingerprint == M.model_fingerprint(model_a)
     assert t.target_fingerprint == M.model_fingerprint(model_b)
-    lin = M._linear(t.alignment)
-    fs = model_b.face_size
+    lin = similarity_linear(model_a.shape.mean, model_b.shape.mean)
+    _, shapes = test_frames
+    P, _ = _in_model(model_a, shapes)
+    T = model_b.shape.components  # (k_b, 2n), orthonormal rows
+    for p in P:
+        pt, _ = t.apply(p, np.zeros(model_a.n_appearance_modes))
+        dev = (model_a.shape.instance(p) - model_a.shape.mean) @ lin.T
+        expect = (T @ dev.reshape(-1)) / model_b.shape.sd
+        np.testing.assert_allclose(pt, expect, rtol=1e-7, atol=1e-9)
+
+
+def test_map_reproduces_the_source_movement_in_the_image(model_a, model_b, test_frames):
+    """The mapped face in the image: B's mean where A's face was, plus A's movement as far
+    as B's modes express it (B's modes are B's own expressions of the same displacement
+    fields: most of the movement, not all)."""
+    t = M.build_transfer(model_a, model_b)
+    lin = similarity_linear(model_a.shape.mean, model_b.shape.mean)
     _, shapes = test_frames
     P, Q = _in_model(model_a, shapes)
-    offset = model_b.shape.mean - model_a.shape.mean @ lin.T  # the two means' difference
-    for p, q, s in zip(P, Q, shapes):
+    rel = []
+    for p, q in zip(P, Q):
         pt, _ = t.apply(p, np.zeros(model_a.n_appearance_modes))
-        # every movement away from the mean is carried over almost exactly ...
         dev_a = (model_a.shape.instance(p) - model_a.shape.mean) @ lin.T
         dev_b = model_b.shape.instance(pt) - model_b.shape.mean
-        assert np.abs(dev_b - dev_a).max() < 0.002 * fs
-        # ... so the image shape is the source's, up to the two training means' difference
-        img = model_b.shape_instance(pt, t.pose_to_target(q))
+        rel.append(np.linalg.norm(dev_b - dev_a) / np.linalg.norm(dev_a))
+        # the target's mean lands on the source face: centroid and size as the source's
+        img = model_b.shape_instance(np.zeros_like(pt), t.pose_to_target(q))
+        src = model_a.shape_instance(np.zeros_like(p), q)
         face_px = math.exp(M.pose_to_log(q)[0]) * model_a.face_size
-        assert np.abs(img - s).max() < 0.02 * face_px
-        assert np.abs(img - s).max() <= (np.abs(offset).max() / fs + 0.002) * face_px * 1.01
+        assert np.abs(img.mean(0) - src.mean(0)).max() < 0.01 * face_px
+        deg, scale = similarity_angle_scale(src, img)
+        assert abs(deg) < 0.5 and abs(scale - 1.0) < 0.01
+    assert np.median(rel) < 0.05 and max(rel) < 0.1
 
 
 def test_map_appearance_is_projection_of_the_copied_deviation(model_a, model_a_other_texture):
@@ -318,10 +367,15 @@ def test_mapped_parameters_stay_within_target_limits(model_a, model_b):
         assert p2.shape == (model_b.n_shape_modes,)
         assert lam2.shape == (model_b.n_appearance_modes,)
         k = settings.limit_sd
-        for v in (p2, lam2):
-            assert np.all(np.abs(v) <= k + 1e-12)
+        # after the gains: +-k joined with its image under the gain (gain_limits)
+        for v, g, ref in (
+            (p2, settings.shape_gain, state.shape_reference),
+            (lam2, settings.appearance_gain, None),
+        ):
+            lo, hi = M.gain_limits(k, g, None, len(v), ref)
+            assert np.all(v >= lo - 1e-12) and np.all(v <= hi + 1e-12)
             if settings.joint_limit:
-                assert np.linalg.norm(v) <= M.chi2_radius(len(v), k) + 1e-9
+                assert np.linalg.norm(v) <= M.chi2_radius(len(v), k) * max(1.0, g) + 1e-9
         assert not state.guard.is_folded(
             model_b.shape.instance(p2), state.source_guard.problems(model_a.shape.instance(p))
         )
@@ -447,7 +501,10 @@ def test_pipeline_delay_ramp_and_transfer(model_a, model_b, set_a):
         out = pipe.step(0, P[0], lam[0], Q[0])
         img = pipe.output_model.shape_instance(out.shape_params, out.pose)
         face_px = math.exp(M.pose_to_log(Q[0])[0]) * model_a.face_size
-        assert np.abs(img - shapes[0]).max() < 0.03 * face_px
+        # another person's face: where the source's was, at its size and angle
+        assert np.abs(img.mean(0) - shapes[0].mean(0)).max() < 0.02 * face_px
+        deg, scale = similarity_angle_scale(shapes[0], img)
+        assert abs(deg) < 2.0 and abs(scale - 1.0) < 0.05
     with pytest.raises(ValueError, match="no target model"):
         M.ManipulationPipeline(model_a, M.Manipulation(transfer_target="B"))
 
