@@ -123,12 +123,14 @@ class SlurmOptions:
 class EngineOptions:
     """Where a batch runs (see the module docstring): ``workers`` local processes (None:
     :func:`default_workers`; 0: serially in this process), or ``scheduler`` (an address),
-    or ``cluster="slurm"`` with ``slurm`` options."""
+    or ``cluster="slurm"`` with ``slurm`` options; ``connect_timeout`` (seconds) for
+    reaching a scheduler."""
 
     workers: int | None = None
     scheduler: str | None = None
     cluster: str | None = None
     slurm: SlurmOptions = field(default_factory=SlurmOptions)
+    connect_timeout: float = 10.0
 
     def __post_init__(self) -> None:
         if self.cluster not in (None, "local", "slurm"):
@@ -178,7 +180,7 @@ def open_client(options: EngineOptions) -> Iterator[Any]:
     try:
         if options.scheduler:
             try:
-                client = Client(options.scheduler, timeout="10s")
+                client = Client(options.scheduler, timeout=f"{options.connect_timeout}s")
             except (OSError, TimeoutError) as e:
                 raise BatchError(
                     f"cannot reach the Dask scheduler at {options.scheduler} ({e})"
@@ -191,7 +193,7 @@ def open_client(options: EngineOptions) -> Iterator[Any]:
                     n_workers=int(options.workers or default_workers()),
                     threads_per_worker=1,
                     processes=True,
-                    dashboard_address=None,
+                    dashboard_address=":0",
                     silence_logs=logging.ERROR,
                 )
             client = Client(cluster)
