@@ -6,7 +6,7 @@ Thin over :mod:`studio.pipeline.export`; registered in :mod:`studio.cli.main` th
     studio export clip.mp4 -m person.model.npz --track clip.track.csv -o stim.mp4 \\
         --shape-gain 1.5 --appearance-gain 1.5 [--pose-gain 0.5] \\
         [--target other.model.npz --transfer copy|map] [--smooth 1.0,0.01] [--delay 3] \\
-        [--renderer gl|cpu] [--background composite|plain]
+        [--render video|model] [--renderer gl|cpu] [--background composite|plain]
         [--background-video TARGET.mp4 --background-track TARGET.track.csv
          [--background-frame N]]
 """
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +87,13 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
         help="ramp the gains from FROM to TO over DURATION s from START s",
     )
     r = p.add_argument_group("rendering")
+    r.add_argument(
+        "--render",
+        choices=("video", "model"),
+        help="video (default): the frame's own pixels warped to the manipulated face, plus "
+        "the appearance change the model predicts; model: the paper's model-only face. A "
+        "copy or map without --background-video is always model-only",
+    )
     r.add_argument("--renderer", choices=("gl", "cpu"), default="gl")
     r.add_argument("--background", choices=("composite", "plain", "video"))
     r.add_argument("--background-colour", type=_colour, metavar="R,G,B")
@@ -174,6 +182,7 @@ def settings_from_args(args: argparse.Namespace) -> Any:
     elif args.background_track is not None or args.background_frame is not None:
         raise ExportError("--background-track and --background-frame need --background-video")
     for opt, name in (
+        ("render", "render"),
         ("background_frame", "background_frame"),
         ("background", "background"),
         ("background_colour", "background_colour"),
@@ -193,9 +202,10 @@ def settings_from_args(args: argparse.Namespace) -> Any:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    """Run ``studio export``; returns the exit status."""
+    """Run ``studio export``; returns the exit status (1 when writing an output failed,
+    e.g. a full disk: one line naming the file; an older file there is left as it was)."""
     from studio.cli.progress import ProgressLine
-    from studio.pipeline.export import export_video
+    from studio.pipeline.export import ExportWriteError, export_video
 
     settings = settings_from_args(args)
     bar = ProgressLine("export", "frames")
@@ -211,6 +221,10 @@ def run_export(args: argparse.Namespace) -> int:
             renderer=args.renderer,
             progress=bar,
         )
+    except ExportWriteError as e:
+        bar.close()
+        print(f"studio: error: {e}", file=sys.stderr)
+        return 1
     finally:
         bar.close()
     if not args.quiet:

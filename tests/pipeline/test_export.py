@@ -390,6 +390,7 @@ def test_gl_falls_back_to_cpu_with_a_note(data, monkeypatch):
         raise gl.GLUnavailable("no EGL here")
 
     monkeypatch.setattr(gl, "GLRenderer", no_gl)
-    res = _export(data, "fallback.mp4", None, renderer="gl", record=False)
+    s = E.ExportSettings(render="model")  # the model-only face is drawn by GLRenderer
+    res = _export(data, "fallback.mp4", s, renderer="gl", record=False)
     assert res.renderer == "cpu"
     assert any("OpenGL unavailable" in n for n in res.notes)

@@ -258,7 +258,7 @@ def test_detail_brings_the_frame_back_at_gain_1(data, tmp_path):
 
     errs = {}
     for w in (0.0, 1.0):
-        s = E.ExportSettings(detail=w, crf=0)
+        s = E.ExportSettings(detail=w, crf=0, render="model")  # detail: model-only
         res = E.export_video(
             tmp_path / "other.mp4",
             a,

@@ -6,8 +6,9 @@ The package's parts, each a module:
   the formats' names and versions;
 * :mod:`.inputs`: model files, tracks as per-frame points, :class:`BackgroundVideo`, file
   hashes, :func:`machine_info`;
-* :mod:`.renderers`: the GL and CPU face renderers;
-* :mod:`.stages`: the decode/render/encode threads' helpers and the writer;
+* :mod:`.frame`: :class:`FrameRenderer`, one output frame from a frame and its tracked
+  points (the export loop and the window's preview call it);
+* :mod:`.stages`: the decode/render/encode threads and queues that never wait forever;
 * :mod:`.video`: :func:`export_video`, the export of one stimulus;
 * :mod:`.record`: the settings record and parameters CSV, :func:`read_record`,
   :func:`reproduce`;
@@ -23,20 +24,22 @@ from studio.core.texture import Projector as _Projector  # the old private names
 from studio.core.texture import Texturer as _Texturer
 from studio.core.texture import fill_linear as _fill_linear
 
+from .frame import FACES, FrameRenderer, RenderedFrame, track_reference
 from .inputs import BackgroundVideo, machine_info
 from .record import read_record, reproduce
-from .renderers import _make_renderer
 from .sets import Condition, export_set, iter_manifest, read_export_set
 from .settings import (
     BACKGROUNDS,
     EXPORT_FORMAT,
     EXPORT_VERSION,
     MANIFEST_FORMAT,
+    RENDER_MODES,
     RENDERERS,
     SET_FORMAT,
     ExportError,
     ExportResult,
     ExportSettings,
+    ExportWriteError,
 )
 from .stages import _open_writer
 from .video import export_video
@@ -46,6 +49,8 @@ __all__ = [
     "EXPORT_FORMAT",
     "EXPORT_VERSION",
     "MANIFEST_FORMAT",
+    "FACES",
+    "RENDER_MODES",
     "RENDERERS",
     "SET_FORMAT",
     "BackgroundVideo",
@@ -53,6 +58,9 @@ __all__ = [
     "ExportError",
     "ExportResult",
     "ExportSettings",
+    "ExportWriteError",
+    "FrameRenderer",
+    "RenderedFrame",
     "export_set",
     "export_video",
     "iter_manifest",
@@ -60,9 +68,9 @@ __all__ = [
     "read_export_set",
     "read_record",
     "reproduce",
+    "track_reference",
     "_Projector",
     "_Texturer",
     "_fill_linear",
-    "_make_renderer",
     "_open_writer",
 ]

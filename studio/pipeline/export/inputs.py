@@ -204,6 +204,22 @@ class BackgroundVideo:
             borderMode=cv2.BORDER_REPLICATE,
         )
 
+    def points(self, i: int) -> np.ndarray:
+        """(n_points, 2) the canvas face's tracked shape for output frame ``i`` (the
+        nearest tracked canvas frame's where the canvas frame itself has none)."""
+        return self._points[int(self._nearest[self.index(i)])]
+
+    def moved_points(self, i: int, face_pose: np.ndarray) -> np.ndarray:
+        """:meth:`points` moved by the same similarity as :meth:`moved_canvas`: where the
+        canvas face sits in the moved canvas."""
+        from studio.core.shape import compose_similarity, invert_similarity, similarity_matrix
+
+        pts = self.points(i)
+        move = similarity_matrix(compose_similarity(face_pose, invert_similarity(self.anchor(i))))
+        if np.allclose(move, np.eye(3), rtol=0.0, atol=1e-9):
+            return pts
+        return pts @ move[:2, :2].T + move[:2, 2]
+
     def close(self) -> None:
         self.reader.close()
 

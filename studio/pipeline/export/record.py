@@ -3,13 +3,22 @@ rows, reading a record back and :func:`reproduce`."""
 
 from __future__ import annotations
 
+import csv
 import json
+import time
 from pathlib import Path
+from typing import Any
 
-from .inputs import _sha256
+import numpy as np
+
+import studio
+from studio.io.atomic import atomic_path
+
+from .inputs import _model_record, _sha256, machine_info
 from .settings import (
     EXPORT_FORMAT,
     EXPORT_VERSION,
+    RENDERERS,
     Cancel,
     ExportError,
     ExportResult,
@@ -18,7 +27,21 @@ from .settings import (
 )
 
 
-def _params_header(n_shape: int, n_app: int) -> list[str]:
+def record_path_of(out_path: Path) -> Path:
+    """``OUT.json`` beside ``OUT.mp4``."""
+    return Path(out_path).with_suffix(".json")
+
+
+def params_path_of(out_path: Path) -> Path:
+    """``OUT.params.csv`` beside ``OUT.mp4``."""
+    out_path = Path(out_path)
+    return out_path.with_name(out_path.stem + ".params.csv")
+
+
+def params_header(n_shape: int, n_app: int) -> list[str]:
+    """The columns of ``OUT.params.csv``: frame, tracked (1/0), the manipulated pose
+    (a, b, tx, ty), shape and appearance parameters (sd) of the output model; a frame
+    without a track has empty values."""
     return (
         ["frame", "tracked", "pose_a", "pose_b", "pose_tx", "pose_ty"]
         + [f"shape_{i}" for i in range(n_shape)]
@@ -26,8 +49,96 @@ def _params_header(n_shape: int, n_app: int) -> list[str]:
     )
 
 
+_params_header = params_header  # the old name
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
+
+
+def write_params_csv(path: Path, output_model: Any, rows: list[list[str]]) -> None:
+    """Write ``OUT.params.csv`` atomically (rows from :meth:`RenderedFrame.row`)."""
+    header = params_header(output_model.n_shape_modes, output_model.n_appearance_modes)
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def settings_record(
+    result: ExportResult,
+    *,
+    settings: ExportSettings,
+    face: str,
+    rate: Any,
+    size: tuple[int, int],
+    audio: bool,
+    x264_asm: str | None,
+    video: Path,
+    n_source: int,
+    track: Any,
+    background: Any,
+    model: tuple[Any, Path | None],
+    target_model: tuple[Any, Path | None],
+    renderer_requested: str,
+    renderer_info: str,
+) -> dict[str, Any]:
+    """The settings record ``OUT.json`` of an export (see docs/file-formats.md)."""
+    s = settings
+    out_path = result.path
+    bg = background
+    return {
+        "format": EXPORT_FORMAT,
+        "version": EXPORT_VERSION,
+        "studio_version": studio.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "output": {
+            "path": str(out_path.resolve()),
+            "sha256": _sha256(out_path),
+            "codec": "h264",
+            "n_frames": result.n_frames,
+            "fps": float(rate),
+            "rate": f"{rate.numerator}/{rate.denominator}",
+            "size": list(size),
+            "audio": bool(audio),
+            "crf": s.crf,
+            "preset": s.preset,
+            "x264_asm": x264_asm,
+        },
+        "source": {
+            "path": str(Path(video).resolve()),
+            "sha256": _sha256(Path(video)),
+            "n_frames": n_source,
+        },
+        "track": {
+            "path": None if track.path is None else str(track.path.resolve()),
+            "sha256": _sha256(track.path),
+            "n_tracked": int(np.asarray(track.ok).sum()),
+        },
+        "background_video": None
+        if bg is None
+        else {
+            "path": str(bg.path.resolve()),
+            "sha256": _sha256(bg.path),
+            "track": None if bg.track_path is None else str(bg.track_path.resolve()),
+            "track_sha256": _sha256(bg.track_path),
+            "frame": bg.frame,
+        },
+        "model": _model_record(*model),
+        "target_model": _model_record(*target_model),
+        "render": s.render,
+        "face": face,
+        "renderer": result.renderer,
+        "renderer_requested": renderer_requested,
+        "renderer_info": renderer_info,
+        "settings": s.to_dict(),
+        "frame_count": result.n_frames,
+        "failed_frames": result.failed_frames,
+        "params_csv": result.params_path.name,
+        "seconds": round(result.seconds, 3),
+        "machine": machine_info(),
+        "notes": result.notes,
+    }
 
 
 def _read_json(path: Path, name: str, kind: str, fmt: str) -> dict:
@@ -44,12 +155,89 @@ def _read_json(path: Path, name: str, kind: str, fmt: str) -> dict:
     return d
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_record(rec: dict, path: Path) -> None:
+    """Raise :class:`ExportError` naming ``path`` unless ``rec`` has the keys and types
+    :func:`reproduce` and the readers of a record rely on."""
+
+    def bad(what: str) -> ExportError:
+        return ExportError(f"the settings record's {what}", path)
+
+    def section(key: str, optional: bool = False) -> dict | None:
+        if key not in rec:
+            if optional:
+                return None
+            raise bad(f"{key!r} is missing")
+        v = rec[key]
+        if v is None and optional:
+            return None
+        if not isinstance(v, dict):
+            raise bad(f"{key!r} must be an object, not {type(v).__name__}")
+        return v
+
+    def text(d: dict, where: str, key: str, required: bool = True) -> None:
+        if key not in d:
+            if required:
+                raise bad(f"{where}.{key} is missing")
+            return
+        v = d[key]
+        if v is not None and not isinstance(v, str):
+            raise bad(f"{where}.{key} must be a string, not {type(v).__name__}")
+
+    if not _is_int(rec.get("version")):
+        raise bad(f"'version' must be an integer, not {rec.get('version')!r}")
+    out = section("output")
+    text(out, "output", "path")
+    if out.get("path") is None:
+        raise bad("output.path is missing")
+    for key in ("source", "track", "model"):
+        d = section(key)
+        text(d, key, "path")
+        text(d, key, "sha256", required=False)
+    tm = section("target_model", optional=True)
+    if tm is not None:
+        text(tm, "target_model", "path")
+        text(tm, "target_model", "sha256", required=False)
+    bg = section("background_video", optional=True)
+    if bg is not None:
+        for key in ("path", "sha256", "track", "track_sha256"):
+            text(bg, "background_video", key, required=key == "path")
+    settings = section("settings")
+    for key in ("renderer", "render", "face"):
+        if key in rec and not isinstance(rec[key], str):
+            raise bad(f"{key!r} must be a string, not {type(rec[key]).__name__}")
+    if "renderer" in rec and rec["renderer"] not in RENDERERS:
+        raise bad(f"'renderer' must be 'gl' or 'cpu', not {rec['renderer']!r}")
+    for key in ("frame_count",):
+        if key in rec and not _is_int(rec[key]):
+            raise bad(f"{key!r} must be an integer, not {rec[key]!r}")
+    ff = rec.get("failed_frames", [])
+    if not isinstance(ff, list) or not all(_is_int(v) for v in ff):
+        raise bad("'failed_frames' must be a list of frame indices")
+    try:
+        ExportSettings.from_dict(settings)
+    except (TypeError, ValueError, AttributeError) as e:
+        raise bad(f"settings are not valid: {e}") from None
+
+
 def read_record(path: str | Path) -> dict:
-    """A settings record written by :func:`export_video`."""
+    """A settings record written by :func:`export_video`, checked (keys and types;
+    :class:`ExportError` naming the file otherwise). A record of version 1 (before the
+    ``render`` setting) was rendered model-only: its settings read as ``render="model"``.
+    """
     path = Path(path)
     rec = _read_json(path, "settings record", "an export settings record", EXPORT_FORMAT)
-    if int(rec.get("version", -1)) > EXPORT_VERSION:
-        raise ExportError(f"record version {rec.get('version')} is newer than this studio", path)
+    v = rec.get("version")
+    if _is_int(v) and v > EXPORT_VERSION:
+        raise ExportError(f"record version {v} is newer than this studio", path)
+    if _is_int(v) and v < 2 and isinstance(rec.get("settings"), dict):
+        rec["settings"].setdefault("render", "model")
+        rec.setdefault("render", "model")
+        rec.setdefault("face", "model-only")
+    _check_record(rec, path)
     return rec
 
 

@@ -13,11 +13,14 @@ from studio.core.manipulate import Manipulation
 from studio.errors import StudioError
 
 EXPORT_FORMAT = "studio-export"
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2
+"""2: the ``render`` setting and the record's ``face``; records of version 1 (no ``render``)
+were rendered model-only and read back as ``render="model"``."""
 SET_FORMAT = "studio-export-set"
 MANIFEST_FORMAT = "studio-export-manifest"
 RENDERERS = ("gl", "cpu")
 BACKGROUNDS = ("composite", "plain", "video")
+RENDER_MODES = ("video", "model")
 
 Progress = Callable[[int, int], None]
 Cancel = Callable[[], bool]
@@ -28,6 +31,13 @@ class ExportError(StudioError):
     a malformed settings or set file."""
 
 
+class ExportWriteError(ExportError):
+    """Writing an output failed part-way (e.g. the disk is full); the partial output was
+    removed and a previous file at that path left untouched. The CLI exits with status 1."""
+
+    exit_status = 1
+
+
 @dataclass(frozen=True, eq=False)
 class ExportSettings:
     """Everything besides the inputs that decides an exported stimulus.
@@ -35,6 +45,11 @@ class ExportSettings:
     Attributes
     ----------
     manipulation : studio.core.manipulate.Manipulation
+    render : "video" (the default: the frame's own pixels warped to the manipulated shape
+        plus the appearance change the model predicts, :mod:`studio.render.compositor`) or
+        "model" (the paper's model-only face). A copy or map without a background video is
+        always drawn model-only on the plain background colour (no pixel of the source
+        person's frame reaches it); the record's ``face`` says which was drawn
     background : "composite" (the face feathered into the source frame), "plain" (the
         face on ``background_colour``) or "video" (the face feathered into frames of
         ``background_video``, e.g. the target person's own video for a map or copy: see
@@ -60,6 +75,7 @@ class ExportSettings:
     """
 
     manipulation: Manipulation = field(default_factory=Manipulation)
+    render: str = "video"
     background: str = "composite"
     background_colour: tuple[int, int, int] = (128, 128, 128)
     background_video: str | None = None
@@ -74,6 +90,8 @@ class ExportSettings:
     def __post_init__(self) -> None:
         s = object.__setattr__
         s(self, "manipulation", Manipulation.coerce(self.manipulation))
+        if self.render not in RENDER_MODES:
+            raise ValueError(f"render must be 'video' or 'model', got {self.render!r}")
         if self.background not in BACKGROUNDS:
             raise ValueError(
                 f"background must be 'composite', 'plain' or 'video', got {self.background!r}"
@@ -121,6 +139,7 @@ class ExportSettings:
     def to_dict(self) -> dict[str, Any]:
         return {
             "manipulation": self.manipulation.to_dict(),
+            "render": self.render,
             "background": self.background,
             "background_colour": list(self.background_colour),
             "background_video": self.background_video,

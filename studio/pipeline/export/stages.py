@@ -1,5 +1,14 @@
-"""The export's threads and queues: a stage thread that records its error, the queue
-end marker, a bounded ``put`` that gives up when the export stops, and the writer."""
+"""The export's threads and queues, built so that no stage can wait forever.
+
+Decoding, rendering and encoding run as three stages connected by bounded queues
+(back-pressure: a fast decoder waits for the renderer, not the memory). :class:`Stages`
+holds what they share: one stop event and the first error. A stage that fails calls
+:meth:`Stages.fail`, which records its error (only the first one counts) and sets the
+stop event; every ``put`` and ``get`` (:meth:`Stages.put`, :meth:`Stages.get`) waits in
+short slices and raises :class:`Stopped` as soon as the event is set, so the other stages
+leave their loops instead of waiting on a queue whose other end is gone. The caller then
+joins the threads (with a timeout) and raises the first error.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +19,94 @@ from pathlib import Path
 from typing import Any
 
 from .settings import ExportSettings
+
+END = object()
+"""The marker a stage puts after its last item."""
+
+_END = END  # the old name
+
+POLL_S = 0.05
+"""How often a waiting ``put``/``get`` checks the stop event, seconds."""
+
+
+class Stopped(Exception):
+    """Raised inside a stage when the export is stopping (another stage failed, or it was
+    cancelled); the stage only has to leave."""
+
+
+class Stages:
+    """The stop event, the first error and the threads of one export."""
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.error: BaseException | None = None
+        self._lock = threading.Lock()
+        self.threads: list[threading.Thread] = []
+
+    def fail(self, error: BaseException) -> None:
+        """Record ``error`` (if it is the first) and stop every stage."""
+        with self._lock:
+            if self.error is None and not isinstance(error, Stopped):
+                self.error = error
+        self.stop.set()
+
+    def start(self, fn: Callable[[], None], name: str) -> threading.Thread:
+        """Run ``fn`` in a daemon thread; an exception it raises stops every stage."""
+
+        def run() -> None:
+            try:
+                fn()
+            except Stopped:
+                pass
+            except BaseException as e:  # noqa: BLE001 - handed to the caller by fail()
+                self.fail(e)
+
+        t = threading.Thread(target=run, name=name, daemon=True)
+        self.threads.append(t)
+        t.start()
+        return t
+
+    def put(self, q: queue.Queue, item: Any) -> None:
+        """``q.put(item)``, raising :class:`Stopped` as soon as the export stops."""
+        while True:
+            if self.stop.is_set():
+                raise Stopped()
+            try:
+                q.put(item, timeout=POLL_S)
+                return
+            except queue.Full:
+                continue
+
+    def get(self, q: queue.Queue) -> Any:
+        """``q.get()``, raising :class:`Stopped` as soon as the export stops."""
+        while True:
+            if self.stop.is_set():
+                raise Stopped()
+            try:
+                return q.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
+
+    def check(self) -> None:
+        """Raise :class:`Stopped` if the export is stopping."""
+        if self.stop.is_set():
+            raise Stopped()
+
+    def wait(self, thread: threading.Thread) -> None:
+        """Wait for ``thread`` to end, raising :class:`Stopped` if the export stops first."""
+        while thread.is_alive():
+            thread.join(POLL_S)
+            if self.stop.is_set() and thread.is_alive():
+                raise Stopped()
+
+    def join(self, timeout: float = 10.0) -> list[threading.Thread]:
+        """Join every thread (sharing ``timeout`` seconds); returns those still alive."""
+        import time
+
+        end = time.monotonic() + timeout
+        for t in self.threads:
+            t.join(max(0.0, end - time.monotonic()))
+        return [t for t in self.threads if t.is_alive()]
 
 
 def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str]):
@@ -23,29 +120,4 @@ def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: l
     return w, w.x264_asm
 
 
-class _Stage(threading.Thread):
-    """A worker thread that records its exception for the main thread to re-raise."""
-
-    def __init__(self, target: Callable[[], None], name: str):
-        super().__init__(name=name, daemon=True)
-        self._fn = target
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        try:
-            self._fn()
-        except BaseException as e:  # noqa: BLE001 - handed to the main thread
-            self.error = e
-
-
-_END = object()
-
-
-def _put(q: queue.Queue, item: Any, stop: threading.Event) -> bool:
-    while not stop.is_set():
-        try:
-            q.put(item, timeout=0.1)
-            return True
-        except queue.Full:
-            continue
-    return False
+__all__ = ["END", "POLL_S", "Stages", "Stopped"]

@@ -4,9 +4,11 @@ For every frame of the source video: the colour appearance parameters of the fra
 tracked shape (:meth:`AAM.project_appearance`), the manipulation
 (:class:`studio.core.manipulate.ManipulationPipeline`: smoothing, delay, transfer, limits,
 gains, fold guard), the manipulated appearance texture and shape synthesised by the output
-model, rendered with feathered compositing into the frame (or onto a plain colour) and
-written as H.264 with the source's audio carried over. Same frame count and rate as the
-source. Frames where tracking failed are written unmodified and flagged.
+model, drawn by :class:`~studio.pipeline.export.frame.FrameRenderer` (the one compositor,
+:mod:`studio.render.compositor`: the frame's own pixels warped to the manipulated shape by
+default, or the model-only face) and written as H.264 with the source's audio carried
+over. Same frame count and rate as the source. Frames where tracking failed are written
+unmodified and flagged (see :mod:`.frame` for a copy or map).
 
 Next to ``OUT.mp4`` the export writes
 
@@ -18,60 +20,43 @@ Next to ``OUT.mp4`` the export writes
 :func:`export_set` runs a condition matrix (e.g. gains x targets) across processes and writes
 one manifest of the outputs.
 
-Decoding, compute/render and encoding run in three threads connected by small queues
-(PyAV releases the GIL while it decodes and encodes; numpy and the GL driver do while they
-work), so on two cores the three stages overlap.
+Decoding, compute/render and encoding run in three threads connected by small bounded
+queues (PyAV releases the GIL while it decodes, converts colours and encodes; numpy, OpenCV
+and the GL driver do while they work), so on two cores the three stages overlap. A stage
+that fails stops the others (:mod:`.stages`): the first error is raised, the partial
+output removed and an older file at the output path left as it was.
 """
 
 from __future__ import annotations
 
-import csv
 import queue
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-import studio
-from studio.core.manipulate import ManipulationPipeline, reference_pose
 from studio.core.model import AAM
-from studio.core.texture import Projector as _Projector
-from studio.core.texture import Texturer as _Texturer
 from studio.core.threads import limit_blas_threads
-from studio.errors import Cancelled
-from studio.io.atomic import atomic_path, write_json_atomic
+from studio.errors import Cancelled, StudioError
+from studio.io.atomic import write_json_atomic
 
-from .inputs import (
-    BackgroundVideo,
-    _load_model,
-    _model_record,
-    _sha256,
-    _track_points,
-    machine_info,
-)
-from .record import _fmt, _params_header
-from .renderers import _make_renderer
+from .frame import FrameRenderer, track_reference
+from .inputs import BackgroundVideo, _load_model, _track_points
+from .record import params_path_of, record_path_of, settings_record, write_params_csv
 from .settings import (
-    EXPORT_FORMAT,
-    EXPORT_VERSION,
     Cancel,
     ExportError,
     ExportResult,
     ExportSettings,
+    ExportWriteError,
     Progress,
 )
-from .stages import _END, _open_writer, _put, _Stage
+from .stages import END, Stages, _open_writer
 
+QUEUE_FRAMES = 4
+"""Frames each queue holds: enough to even out the stages' jitter; at 1080p a frame is 6 MB."""
 
-def _output_reference(pipe: ManipulationPipeline) -> np.ndarray:
-    """The pipeline's reference pose (source frame) in the output model's frame."""
-    from studio.core.manipulate import pose_to_target_frame
-
-    ref = pipe.state.reference_pose
-    al = pipe.state.alignment
-    return ref if al is None else pose_to_target_frame(ref, al)
+JOIN_TIMEOUT_S = 10.0
+"""How long a failed export waits for its stages to leave."""
 
 
 def export_video(
@@ -148,6 +133,7 @@ def _export_video(
     notes: list[str] = []
     reader = VideoReader(video)
     bg: BackgroundVideo | None = None
+    fr: FrameRenderer | None = None
     try:
         n = reader.n_frames
         rate = reader.rate
@@ -155,198 +141,165 @@ def _export_video(
         tp = _track_points(track, n, src.template.n_points)
         if not tp.ok.any():
             notes.append("tracking failed on every frame: the output is the source")
-        ref = None
-        if tp.ok.any():
-            ref = reference_pose(
-                np.stack(
-                    [
-                        src.shape.project(p)[1]
-                        for p in tp.points[tp.ok][:: max(1, tp.ok.sum() // 200)]
-                    ]
-                )
-            )
-        pipe = ManipulationPipeline(src, m, tgt, fps=float(rate), reference=ref)
-        out_model = pipe.output_model
-        n_values = 4 + out_model.n_shape_modes + out_model.n_appearance_modes
-        project = _Projector(src)
-        texturer = _Texturer(out_model)
+        ref = track_reference(src, tp.points, tp.ok)
         if s.background == "video":
+            out_model = tgt if tgt is not None else src
             bg = BackgroundVideo(
                 s.background_video, s.background_track, out_model, s.background_frame
             )
             size = bg.size
-        render = _make_renderer(renderer, out_model, size, notes)
-        rows: list[list[str]] = []
-        failed: list[int] = []
-        stop = threading.Event()
-        q_in: queue.Queue = queue.Queue(maxsize=6)
-        q_out: queue.Queue = queue.Queue(maxsize=6)
+        fr = FrameRenderer(
+            src,
+            s,
+            target_model=tgt,
+            size=size,
+            renderer=renderer,
+            fps=float(rate),
+            reference=ref,
+            background=bg,
+        )
+        notes.extend(fr.notes)
         writer, x264_asm = _open_writer(
             out_path, rate, size, s, video if reader.has_audio else None, notes
         )
-
-        def decode() -> None:
-            for i, _, img in reader.frames():
-                if not _put(q_in, (i, img), stop):
-                    return
-            _put(q_in, _END, stop)
-
-        def encode() -> None:
-            while True:
-                try:
-                    item = q_out.get(timeout=0.1)
-                except queue.Empty:
-                    if stop.is_set():
-                        return
-                    continue
-                if item is _END:
-                    return
-                writer.write(item)
-
-        dec, enc = _Stage(decode, "export-decode"), _Stage(encode, "export-encode")
-        dec.start()
-        enc.start()
-        done = 0
         try:
-            while True:
-                for st in (dec, enc):
-                    if st.error is not None:
-                        raise st.error
-                try:
-                    item = q_in.get(timeout=0.1)
-                except queue.Empty:
-                    if not dec.is_alive() and dec.error is None and q_in.empty():
-                        break
-                    continue
-                if item is _END:
-                    break
-                if cancel is not None and cancel():
-                    raise Cancelled()
-                i, frame = item
-                canvas = frame if bg is None else bg.canvas(i)
-                if tp.ok[i]:
-                    pts = tp.points[i]
-                    p, q = src.shape.project(pts)
-                    lam = project(frame, pts)
-                    o = pipe.step(i, p, lam, q)
-                    if bg is not None:
-                        o.pose = bg.pose(i, o.pose, _output_reference(pipe))
-                        canvas = bg.moved_canvas(i, o.pose)
-                    detail = None
-                    if s.detail > 0:  # no transfer: the output model is the source's
-                        detail = texturer.residual(project.last_values, lam, s.detail)
-                    texture = texturer(o.appearance_params, detail)
-                    dst = out_model.shape_instance(o.shape_params, o.pose)
-                    image = render(texture, dst, canvas, s)
-                    rows.append(
-                        [
-                            str(i),
-                            "1",
-                            *map(_fmt, o.pose),
-                            *map(_fmt, o.shape_params),
-                            *map(_fmt, o.appearance_params),
-                        ]
-                    )
-                else:
-                    image = canvas
-                    failed.append(i)
-                    rows.append([str(i), "0"] + [""] * n_values)
-                if not _put(q_out, image, stop):
-                    break
-                done += 1
-                if progress is not None:
-                    progress(done, n)
-            _put(q_out, _END, stop)
-            enc.join()
-            if enc.error is not None:
-                raise enc.error
-            if dec.error is not None:
-                raise dec.error
+            done, failed, rows = _run_stages(reader, tp, fr, writer, out_path, n, progress, cancel)
             if done < n:
                 notes.append(f"the source decoded only {done} of {n} frames")
-            writer.close()
+            if record:  # before the video replaces an older one, so a failure leaves it
+                _write_params(out_path, fr, rows)
+            _close_writer(writer, out_path)
         except BaseException:
-            stop.set()
-            dec.join(timeout=5)
-            enc.join(timeout=5)
             writer.abort()
             raise
-        finally:
-            render_info = render.info()
-            render.close()
+        render_info = fr.info()
     finally:
+        if fr is not None:
+            fr.close()
         reader.close()
         if bg is not None:
             bg.close()
     seconds = time.perf_counter() - t0
-    record_path = out_path.with_suffix(".json")
-    params_path = out_path.with_name(out_path.stem + ".params.csv")
     result = ExportResult(
         path=out_path,
-        record_path=record_path,
-        params_path=params_path,
+        record_path=record_path_of(out_path),
+        params_path=params_path_of(out_path),
         n_frames=done,
         fps=float(rate),
         failed_frames=failed,
-        renderer=render.name,
+        renderer=fr.renderer_name,
         seconds=seconds,
         notes=notes,
     )
     if record:
-        header = _params_header(out_model.n_shape_modes, out_model.n_appearance_modes)
-        with atomic_path(params_path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
-            w = csv.writer(f)
-            w.writerow(header)
-            w.writerows(rows)
-        rec = {
-            "format": EXPORT_FORMAT,
-            "version": EXPORT_VERSION,
-            "studio_version": studio.__version__,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "output": {
-                "path": str(out_path.resolve()),
-                "sha256": _sha256(out_path),
-                "codec": "h264",
-                "n_frames": done,
-                "fps": float(rate),
-                "rate": f"{rate.numerator}/{rate.denominator}",
-                "size": list(size),
-                "audio": bool(reader.has_audio),
-                "crf": s.crf,
-                "preset": s.preset,
-                "x264_asm": x264_asm,
-            },
-            "source": {
-                "path": str(video.resolve()),
-                "sha256": _sha256(video),
-                "n_frames": n,
-            },
-            "track": {
-                "path": None if tp.path is None else str(tp.path.resolve()),
-                "sha256": _sha256(tp.path),
-                "n_tracked": int(tp.ok.sum()),
-            },
-            "background_video": None
-            if bg is None
-            else {
-                "path": str(bg.path.resolve()),
-                "sha256": _sha256(bg.path),
-                "track": None if bg.track_path is None else str(bg.track_path.resolve()),
-                "track_sha256": _sha256(bg.track_path),
-                "frame": bg.frame,
-            },
-            "model": _model_record(src, src_path),
-            "target_model": _model_record(tgt, tgt_path),
-            "renderer": render.name,
-            "renderer_requested": renderer,
-            "renderer_info": render_info,
-            "settings": s.to_dict(),
-            "frame_count": done,
-            "failed_frames": failed,
-            "params_csv": params_path.name,
-            "seconds": round(seconds, 3),
-            "machine": machine_info(),
-            "notes": notes,
-        }
-        write_json_atomic(record_path, rec)
+        rec = settings_record(
+            result,
+            settings=s,
+            face=fr.face,
+            rate=rate,
+            size=size,
+            audio=bool(reader.has_audio),
+            x264_asm=x264_asm,
+            video=video,
+            n_source=n,
+            track=tp,
+            background=bg,
+            model=(src, src_path),
+            target_model=(tgt, tgt_path),
+            renderer_requested=renderer,
+            renderer_info=render_info,
+        )
+        try:
+            write_json_atomic(result.record_path, rec)
+        except OSError as e:
+            raise ExportWriteError(
+                f"cannot be written ({e.strerror or e})", result.record_path
+            ) from None
     return result
+
+
+def _write_params(out_path: Path, fr: FrameRenderer, rows: list[list[str]]) -> None:
+    path = params_path_of(out_path)
+    try:
+        write_params_csv(path, fr.output_model, rows)
+    except OSError as e:
+        raise ExportWriteError(f"cannot be written ({e.strerror or e})", path) from None
+
+
+def _close_writer(writer, out_path: Path) -> None:
+    try:
+        writer.close()
+    except (StudioError, OSError) as e:
+        raise ExportWriteError(_problem(e), out_path) from None
+
+
+def _problem(e: BaseException) -> str:
+    if isinstance(e, StudioError):
+        return e.problem
+    if isinstance(e, OSError):
+        return f"cannot be written ({e.strerror or e})"
+    return str(e)
+
+
+def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, cancel):
+    """Decode (a thread) -> render (this thread: it owns the GL context) -> encode (a
+    thread), over bounded queues; any stage failing stops all three (see
+    :mod:`.stages`) and the first error is raised. Returns (frames done, failed frame
+    indices, params CSV rows)."""
+    stages = Stages()
+    q_in: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+    q_out: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+    rows: list[list[str]] = []
+    failed: list[int] = []
+    n_values = fr.n_values
+
+    def decode() -> None:
+        for i, _, img in reader.frames():
+            stages.put(q_in, (i, img))
+        stages.put(q_in, END)
+
+    def encode() -> None:
+        while True:
+            item = stages.get(q_out)
+            if item is END:
+                return
+            try:
+                writer.write(item)
+            except (StudioError, OSError) as e:
+                raise ExportWriteError(_problem(e), out_path) from None
+
+    done = 0
+    try:
+        stages.start(decode, "export-decode")
+        enc = stages.start(encode, "export-encode")
+        while True:
+            item = stages.get(q_in)
+            if item is END:
+                break
+            if cancel is not None and cancel():
+                raise Cancelled()
+            i, frame = item
+            ok = i < len(tp.ok) and bool(tp.ok[i])
+            out = fr.render(i, frame, tp.points[i] if ok else None)
+            if out.tracked:
+                rows.append(out.row())
+            else:
+                failed.append(i)
+                rows.append(out.row() + [""] * n_values)
+            stages.put(q_out, out.image)
+            done += 1
+            if progress is not None:
+                progress(done, n)
+        stages.put(q_out, END)
+        stages.wait(enc)
+        stages.check()
+    except BaseException as e:
+        stages.fail(e)
+        stuck = stages.join(JOIN_TIMEOUT_S)
+        if stuck:  # a stage blocked inside a C call: say so rather than wait forever
+            names = ", ".join(t.name for t in stuck)
+            raise ExportError(
+                f"the export stopped but its stage(s) {names} did not end", out_path
+            ) from stages.error
+        raise (stages.error if stages.error is not None else e) from None
+    return done, failed, rows

@@ -1,0 +1,314 @@
+"""One exported frame: tracked points -> manipulated parameters -> composited image.
+
+:class:`FrameRenderer` is the whole per-frame work of an export, in one object, so that the
+export loop (:func:`studio.pipeline.export.export_video`) and the window's preview call the
+same code and the preview shows exactly the exported pixels.
+
+Usage (the export does exactly this, frame by frame)::
+
+    fr = FrameRenderer(model, settings, size=(w, h), fps=25.0,
+                       reference=track_reference(model, points, ok))
+    for i, frame in enumerate(frames):
+        out = fr.render(i, frame, points[i] if ok[i] else None)
+        out.image        # (h, w, 3) uint8: the stimulus frame
+        out.row()        # its row of OUT.params.csv
+    fr.close()
+
+The manipulation is streaming (:class:`studio.core.manipulate.ManipulationPipeline`):
+with smoothing or a delay, frame ``i``'s output depends on the frames rendered before it;
+without them (and with the same ``reference``) every frame depends only on itself, so a
+preview may render any single frame and get the exported pixels. :meth:`reset` starts
+the stream again.
+
+What is drawn (:attr:`FrameRenderer.face`):
+
+``"video"``
+    The canvas frame's own pixels warped from the canvas face's tracked shape to the
+    manipulated shape, plus the appearance change the model predicts
+    (:class:`studio.render.compositor.Compositor` in video mode). The canvas is the
+    source frame for gains, pose gain, offsets and the temporal controls; for a copy or
+    map onto a background video it is the target's frame (moved with the face), with the
+    target's tracked shape and the target model's projection of that frame.
+``"model-only"``
+    The paper's model-only face feathered into the canvas (``render="model"``), or onto
+    the plain background colour. A copy or map without a background video is always
+    model-only on the plain colour: no pixel of the source person's frame is used.
+
+Frames without a tracked face: the canvas unmodified (the source frame, or the
+background video's frame), as before; in a copy or map without a background video, the
+last composited frame (plain colour before the first), so the source's frame never shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from studio.core.manipulate import ManipulationPipeline, reference_pose
+from studio.core.model import AAM
+from studio.core.texture import Projector
+from studio.render.compositor import ComposeOptions, Compositor
+
+from .inputs import BackgroundVideo
+from .settings import ExportSettings
+
+FACES = ("video", "model-only")
+
+
+def track_reference(model: AAM, points: np.ndarray, ok: np.ndarray) -> np.ndarray | None:
+    """The reference pose the pose gain scales about: the median pose of (up to about 200
+    evenly spaced) tracked frames. ``points`` (n_frames, n_points, 2), ``ok`` (n_frames,)
+    bool. None when no frame is tracked."""
+    ok = np.asarray(ok, dtype=bool)
+    if not ok.any():
+        return None
+    sel = np.asarray(points)[ok][:: max(1, int(ok.sum()) // 200)]
+    return reference_pose(np.stack([model.shape.project(p)[1] for p in sel]))
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+@dataclass
+class RenderedFrame:
+    """One output frame and the parameters it was drawn with.
+
+    Attributes
+    ----------
+    index : frame index
+    image : (H, W, 3) uint8 RGB, the stimulus frame (do not modify: it may be the canvas)
+    tracked : whether the frame had a tracked face (else ``image`` is the fallback)
+    pose : (4,) float64 manipulated similarity pose, output model frame -> image; None
+        when not tracked
+    shape_params, appearance_params : manipulated parameters of the output model, sd
+    """
+
+    index: int
+    image: np.ndarray
+    tracked: bool
+    pose: np.ndarray | None = None
+    shape_params: np.ndarray | None = None
+    appearance_params: np.ndarray | None = None
+
+    def row(self) -> list[str]:
+        """The frame's row of ``OUT.params.csv`` (see
+        :func:`studio.pipeline.export.record.params_header`)."""
+        if not self.tracked:
+            return [str(self.index), "0"]
+        return [
+            str(self.index),
+            "1",
+            *map(_fmt, self.pose),
+            *map(_fmt, self.shape_params),
+            *map(_fmt, self.appearance_params),
+        ]
+
+
+class FrameRenderer:
+    """The per-frame renderer of an export (and of the window's preview).
+
+    Parameters
+    ----------
+    model : AAM
+        The source person's model (the track's).
+    settings : ExportSettings (or anything :meth:`ExportSettings.coerce` takes)
+    target_model : AAM, optional
+        The model a copy or map carries the face onto (when the settings name one).
+    size : (width, height)
+        The output frame size: the source's, or the background video's.
+    renderer : "gl" or "cpu" ("gl" falls back to the CPU, noted in :attr:`notes`)
+    fps : frame rate (times for the smoothing filter and the gain ramp)
+    reference : (4,) the source's reference pose for the pose gain
+        (:func:`track_reference` of the track); None takes the first rendered frame's
+    background : BackgroundVideo, optional
+        The canvas video for ``settings.background == "video"`` (the caller opens and
+        closes it).
+    ctx : moderngl.Context, optional
+        A GL context to render in (the window's); by default a standalone EGL one.
+
+    Attributes
+    ----------
+    face : "video" or "model-only", what is drawn (see the module's docstring)
+    output_model : AAM, the model whose parameters are drawn
+    renderer_name : "gl" or "cpu", the renderer actually used
+    notes : list of str, what the user should know (fallbacks, settings that did not apply)
+    """
+
+    def __init__(
+        self,
+        model: AAM,
+        settings: Any = None,
+        *,
+        target_model: AAM | None = None,
+        size: tuple[int, int],
+        renderer: str = "gl",
+        fps: float = 25.0,
+        reference: np.ndarray | None = None,
+        background: BackgroundVideo | None = None,
+        ctx: Any = None,
+    ):
+        s = ExportSettings.coerce(settings)
+        self.settings = s
+        self.notes: list[str] = []
+        transfer = s.manipulation.transfer_target is not None
+        if s.background == "video" and background is None:
+            raise ValueError("background 'video' needs the BackgroundVideo (background=...)")
+        self.background = background if s.background == "video" else None
+        self.pipe = ManipulationPipeline(
+            model, s.manipulation, target_model if transfer else None, fps=fps, reference=reference
+        )
+        self.model = model
+        self.output_model = self.pipe.output_model
+        self.size = (int(size[0]), int(size[1]))
+        self.project = Projector(model)
+        # copy/map drawn on the plain colour: the source's frame is never a canvas
+        self.plain_only = transfer and self.background is None
+        colour_match = s.colour_match
+        if self.plain_only:
+            if s.background == "composite":
+                self.notes.append(
+                    "a copy or map without a background video is drawn model-only on the plain "
+                    "background colour (no pixel of the source person's frame is used)"
+                )
+            if colour_match != "none":
+                self.notes.append("colour matching needs a canvas: not applied")
+                colour_match = "none"
+        video = s.render == "video" and s.background != "plain" and not self.plain_only
+        if s.render == "video" and not video and s.background == "plain":
+            self.notes.append("a plain background has no frame pixels: the face is model-only")
+        self.face = "video" if video else "model-only"
+        plain = s.background == "plain" or self.plain_only
+        self.options = ComposeOptions(
+            mode="video" if video else "model",
+            feather_px=s.feather_px,
+            colour_match=colour_match,
+            background=s.background_colour if plain else None,
+            detail=0.0 if video else s.detail,
+        )
+        # the canvas appearance of a background video: the output model's projection of
+        # each canvas frame under its own track (cached per canvas frame)
+        self._canvas_project = (
+            Projector(self.output_model) if video and self.background is not None else None
+        )
+        self._canvas_lam: dict[int, np.ndarray] = {}
+        self.compositor = Compositor(self.output_model, self.size, renderer, self.options, ctx=ctx)
+        self.notes.extend(self.compositor.notes)
+        self.renderer_name = self.compositor.name
+        self._last: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ info
+    def info(self) -> str:
+        """The compositor in words (mode and GL_RENDERER / CPU)."""
+        return self.compositor.info()
+
+    @property
+    def n_values(self) -> int:
+        """Values per tracked row of the parameters CSV after ``frame, tracked``."""
+        m = self.output_model
+        return 4 + m.n_shape_modes + m.n_appearance_modes
+
+    def reset(self) -> None:
+        """Start the manipulation stream again (smoothing, delay)."""
+        self.pipe.reset()
+        self._last = None
+
+    def _reference_out(self) -> np.ndarray:
+        """The pipeline's reference pose (source frame) in the output model's frame."""
+        from studio.core.manipulate import pose_to_target_frame
+
+        ref = self.pipe.state.reference_pose
+        al = self.pipe.state.alignment
+        return ref if al is None else pose_to_target_frame(ref, al)
+
+    def _plain(self) -> np.ndarray:
+        w, h = self.size
+        return np.broadcast_to(
+            np.asarray(self.settings.background_colour, np.uint8), (h, w, 3)
+        ).copy()
+
+    # ------------------------------------------------------------------ the frame
+    def render(self, i: int, frame: np.ndarray, points: np.ndarray | None) -> RenderedFrame:
+        """Frame ``i`` of the output.
+
+        Parameters
+        ----------
+        i : frame index in the source video (times, the delay, the background frame)
+        frame : (h, w, 3) uint8 RGB, the source frame
+        points : (n_points, 2) float64, the tracked shape in ``frame``, or None where
+            tracking failed
+
+        Returns
+        -------
+        RenderedFrame
+        """
+        bg = self.background
+        if points is None or not np.all(np.isfinite(points)):
+            if self.plain_only:
+                image = self._last if self._last is not None else self._plain()
+            else:
+                image = frame if bg is None else bg.canvas(i)
+            return RenderedFrame(int(i), image, False)
+        pts = np.asarray(points, dtype=np.float64)
+        p, q = self.model.shape.project(pts)
+        lam = self.project(frame, pts)
+        o = self.pipe.step(i, p, lam, q)
+        canvas_points = None
+        canvas_lam = None
+        if self.plain_only:
+            canvas = None
+        elif bg is not None:
+            o.pose = bg.pose(i, o.pose, self._reference_out())
+            canvas = bg.moved_canvas(i, o.pose)
+            if self.face == "video":
+                canvas_points = bg.moved_points(i, o.pose)
+                canvas_lam = self._background_appearance(i)
+        else:
+            canvas = frame
+            canvas_points, canvas_lam = pts, lam
+        dst = self.output_model.shape_instance(o.shape_params, o.pose)
+        if self.face == "video":
+            image = self.compositor.compose(
+                canvas, canvas_points, dst, o.appearance_params, canvas_lam
+            )
+        else:
+            values = self.project.last_values if self.options.detail > 0 else None
+            image = self.compositor.compose(
+                canvas,
+                None,
+                dst,
+                o.appearance_params,
+                canvas_appearance=lam if values is not None else None,
+                canvas_values=values,
+            )
+        if self.plain_only:
+            self._last = image
+        return RenderedFrame(int(i), image, True, o.pose, o.shape_params, o.appearance_params)
+
+    def _background_appearance(self, i: int) -> np.ndarray:
+        """The output model's appearance parameters of the background canvas of frame
+        ``i`` under its tracked shape (cached per canvas frame)."""
+        bg = self.background
+        j = bg.index(i)
+        lam = self._canvas_lam.get(j)
+        if lam is None:
+            lam = self._canvas_project(bg.canvas(i), bg.points(i))
+            if bg.frame is None and len(self._canvas_lam) > 256:
+                self._canvas_lam.clear()
+            self._canvas_lam[j] = lam
+        return lam
+
+    def close(self) -> None:
+        """Free the compositor (GL objects and context)."""
+        self.compositor.close()
+
+    def __enter__(self) -> FrameRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+__all__ = ["FACES", "FrameRenderer", "RenderedFrame", "track_reference"]
