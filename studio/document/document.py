@@ -435,6 +435,7 @@ class Document(EventEmitter):
         self._current_model: str | None = None
         self._selection: tuple[int, ...] = ()
         self._suggested: dict[str, tuple[int, ...]] = {}
+        self._panel_state: dict[str, dict[str, Any]] = {}
         self._path: Path | None = None
         self._revision = 0
         self._model_loader = model_loader
@@ -781,6 +782,33 @@ class Document(EventEmitter):
 
     def clear_selection(self) -> None:
         self.set_selection(())
+
+    def panel_state(self, panel: str) -> dict[str, Any]:
+        """What panel ``panel`` keeps of how it was left (a labelling zoom, the last
+        export's record): view state, saved with the project and restored on opening. A
+        copy; plain JSON values."""
+        return dict(self._panel_state.get(panel, {}))
+
+    def panel_states(self) -> dict[str, dict[str, Any]]:
+        """Every panel's state (for the project file)."""
+        return {k: dict(v) for k, v in self._panel_state.items() if v}
+
+    def set_panel_state(self, panel: str, **values: Any) -> None:
+        """Update panel ``panel``'s state with ``values`` (JSON values; None removes a key).
+        Not undoable, not dirty, no event: the panel that set it is the one that reads it."""
+        import json
+
+        cur = dict(self._panel_state.get(panel, {}))
+        for k, v in values.items():
+            if v is None:
+                cur.pop(k, None)
+            else:
+                json.dumps(v)  # TypeError now, not when the project is saved
+                cur[k] = v
+        if cur:
+            self._panel_state[panel] = cur
+        else:
+            self._panel_state.pop(panel, None)
 
     def _clamp_current_frame(self) -> None:
         self.set_current(self._current_clip, self._current_frame)

@@ -14,6 +14,7 @@ document. Every question it asks goes through :meth:`MainWindow.ask`, which test
 from __future__ import annotations
 
 import logging
+import re
 import time
 from pathlib import Path
 
@@ -650,9 +651,24 @@ class MainWindow(QMainWindow):
             return self.save_as_dialog()
         return self.save_to(doc.path)
 
-    def save_as_dialog(self) -> bool:
+    def save_dialog_start(self) -> Path:
+        """Where *Save As* proposes to save: the project's own file; for an untitled
+        session the folder the session's ``models/`` and ``stimuli/`` go to (beside the
+        first video when it is writable), named after the first clip, so the project, its
+        models and its stimuli stay together."""
+        from studio.qt.panels.model import default_output_dir
+
         doc = self.ctx.document
-        start = str(doc.path or (self._last_dir() / f"untitled{PROJECT_SUFFIX}"))
+        if doc.path is not None:
+            return doc.path
+        if not doc.clips:
+            return self._last_dir() / f"untitled{PROJECT_SUFFIX}"
+        folder = default_output_dir(doc, "models").parent
+        stem = re.sub(r"[^A-Za-z0-9_.\-]+", "_", doc.clips[0].id).strip("_.") or "untitled"
+        return folder / f"{stem}{PROJECT_SUFFIX}"
+
+    def save_as_dialog(self) -> bool:
+        start = str(self.save_dialog_start())
         path, _ = QFileDialog.getSaveFileName(
             self, "Save the project", start, f"Studio projects (*{PROJECT_SUFFIX})"
         )

@@ -5,17 +5,27 @@ panel ignore the mouse wheel unless they have the keyboard focus, so a wheel tur
 scroll the panel scrolls it instead of silently changing whatever value passes under the
 pointer (issue 9: 15 notches over the Parameters panel set a mode offset to -2.25 sd).
 Click a control (or Tab to it) and the wheel changes it as before.
+
+:class:`ResultLine` -- the short result a long job leaves in the panel that ran it ("Built
+model A from 20 frames in 3.1 s: A.model.npz"), with a link to the output, until the next
+run replaces it: the status bar's message is gone before one has read it.
 """
 
 from __future__ import annotations
 
-from PySide6.QtCore import QEvent, QObject, Qt
+import html
+import time
+from pathlib import Path
+
+from PySide6.QtCore import QEvent, QObject, Qt, QUrl
+from PySide6.QtGui import QDesktopServices
 from PySide6.QtWidgets import (
     QAbstractScrollArea,
     QAbstractSlider,
     QAbstractSpinBox,
     QApplication,
     QComboBox,
+    QLabel,
     QScrollBar,
     QWidget,
 )
@@ -79,4 +89,48 @@ def install_wheel_guard() -> WheelGuard:
     return _guard
 
 
-__all__ = ["WheelGuard", "in_scroll_area", "install_wheel_guard"]
+class ResultLine(QLabel):
+    """The last result of a panel's job: ``HH:MM text`` and links to the output file and
+    its folder (clicking one opens it with the desktop's program; ``open_url`` is
+    replaceable in tests). Hidden until the first result."""
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.setWordWrap(True)
+        self.setTextFormat(Qt.TextFormat.RichText)
+        self.setTextInteractionFlags(
+            Qt.TextInteractionFlag.LinksAccessibleByMouse
+            | Qt.TextInteractionFlag.TextSelectableByMouse
+        )
+        self.setFocusPolicy(Qt.FocusPolicy.NoFocus)  # (a link must not take the keys)
+        self.linkActivated.connect(lambda url: self.open_url(QUrl(url)))
+        self.open_url = QDesktopServices.openUrl
+        self.path: Path | None = None
+        self.plain = ""
+        self.setVisible(False)
+
+    def show_result(self, text: str, path: str | Path | None = None, ok: bool = True) -> None:
+        """Show ``text`` (plain), then links to ``path`` and its folder when given."""
+        self.path = None if path is None else Path(path)
+        self.plain = text
+        parts = [f"<span style='color:#888'>{time.strftime('%H:%M')}</span>", html.escape(text)]
+        if self.path is not None:
+            f = QUrl.fromLocalFile(str(self.path)).toString()
+            d = QUrl.fromLocalFile(str(self.path.parent)).toString()
+            parts.append(
+                f"<a href='{html.escape(f)}'>{html.escape(self.path.name)}</a> "
+                f"(<a href='{html.escape(d)}'>folder</a>)"
+            )
+        colour = "" if ok else " style='color:#c0392b'"
+        self.setText(f"<span{colour}>{' '.join(parts)}</span>")
+        self.setToolTip("" if self.path is None else str(self.path))
+        self.setVisible(True)
+
+    def links(self) -> list[str]:
+        """The local files the links open (output, folder)."""
+        if self.path is None:
+            return []
+        return [str(self.path), str(self.path.parent)]
+
+
+__all__ = ["ResultLine", "WheelGuard", "in_scroll_area", "install_wheel_guard"]

@@ -22,6 +22,7 @@ import numpy as np
 from PySide6.QtCore import Qt, QUrl
 from PySide6.QtGui import QColor, QDesktopServices, QFontDatabase
 from PySide6.QtWidgets import (
+    QApplication,
     QColorDialog,
     QComboBox,
     QFileDialog,
@@ -43,6 +44,7 @@ from PySide6.QtWidgets import (
 
 from studio.errors import StudioError
 from studio.qt.panels.parameters import manipulation_summary
+from studio.qt.widgets import ResultLine
 
 SET_FORMAT = "studio-export-set"
 GAIN_FACTORS = {
@@ -58,7 +60,7 @@ GAIN_FACTORS = {
 def export_stimulus_job(
     video: str,
     model: Any,
-    track_points: np.ndarray,
+    track_points: Any,
     out_path: str,
     settings: dict,
     target_model: Any,
@@ -66,7 +68,8 @@ def export_stimulus_job(
     progress: Any = None,
     cancel: Any = None,
 ) -> Any:
-    """Worker-thread job: :func:`studio.pipeline.export.export_video`; returns its result."""
+    """Worker-thread job: :func:`studio.pipeline.export.export_video`; returns its result.
+    ``track_points``: the track CSV the record names (or points, for tests of old calls)."""
     from studio.pipeline.export import ExportSettings, export_video
 
     return export_video(
@@ -99,6 +102,40 @@ def track_points_for_export(track: Any) -> np.ndarray:
     pts = np.array(track.points, dtype=np.float64)
     pts[~np.asarray(track.success, bool)] = np.nan
     return pts
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _show(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, list) and len(v) > 6:
+        return f"[{len(v)} values]"
+    return json.dumps(v) if not isinstance(v, str) else v
+
+
+def settings_differences(settings: dict) -> list[tuple[str, Any, Any]]:
+    """``(name, value, default)`` of every export setting (manipulation fields by their
+    own names) that differs from :class:`~studio.pipeline.export.ExportSettings`'s
+    default; the same fields the record's ``settings`` holds."""
+    from studio.pipeline.export import ExportSettings
+
+    now = _flat(ExportSettings.coerce(settings).to_dict())
+    default = _flat(ExportSettings().to_dict())
+    out = []
+    for k, v in now.items():
+        d = default.get(k)
+        if json.dumps(v, sort_keys=True) != json.dumps(d, sort_keys=True):
+            out.append((k.removeprefix("manipulation."), v, d))
+    return out
 
 
 def parse_gains(text: str) -> list[float]:
@@ -142,6 +179,7 @@ class ExportPanel(QWidget):
         self._colour = (128, 128, 128)
         self._folder: Path | None = None
         self._out_auto = True
+        self._track_file: Path | None = None  # written for the running export
         self.last_result: Any = None
         self.open_url = QDesktopServices.openUrl  # replaceable in tests
         self._build()
@@ -159,6 +197,19 @@ class ExportPanel(QWidget):
         ctx.jobs.finished.connect(self._on_job_ended)
         ctx.jobs.failed.connect(self._on_job_ended)
         self._refresh()
+        self._restore_last_record()
+
+    def _restore_last_record(self) -> None:
+        """Show the record of the session's last export (a reopened project's)."""
+        rec = self.doc.panel_state(self.title).get("record")
+        if not isinstance(rec, str):
+            return
+        path = Path(rec)
+        if not path.is_file():
+            self.record_label.setText(f"The last export's record {path.name} is gone.")
+            return
+        self._show_record(path)
+        self.record_label.setText(f"<b>{path.name}</b>: the record of the last export")
 
     # ------------------------------------------------------------------ layout
     def _build(self) -> None:
@@ -181,6 +232,17 @@ class ExportPanel(QWidget):
         row.addWidget(self.out_edit, 1)
         row.addWidget(browse)
         form.addRow("Save as", row)
+        self.render_combo = QComboBox()
+        self.render_combo.addItem("Video pixels (sharp, as recorded)", "video")
+        self.render_combo.addItem("Model only (the paper's render)", "model")
+        self.render_combo.setToolTip(
+            "Video pixels: the frame's own face warped to the manipulated shape plus the "
+            "appearance change the model predicts (gain 1 gives the source back). Model "
+            "only: the face drawn from the model's appearance. The preview (Tracking "
+            "panel) shows the same."
+        )
+        self.render_combo.currentIndexChanged.connect(self._on_form_changed)
+        form.addRow("Face from", self.render_combo)
         self.renderer_combo = QComboBox()
         self.renderer_combo.addItem("OpenGL (fast; CPU if unavailable)", "gl")
         self.renderer_combo.addItem("CPU (reference)", "cpu")
@@ -190,6 +252,7 @@ class ExportPanel(QWidget):
         self.background_combo.addItem("The video (face composited in)", "composite")
         self.background_combo.addItem("Plain colour (face only)", "plain")
         self.background_combo.currentIndexChanged.connect(self._on_background_changed)
+        self.background_combo.currentIndexChanged.connect(self._on_form_changed)
         self.colour_button = QPushButton()
         self.colour_button.setToolTip("The plain background colour")
         self.colour_button.setFixedWidth(36)
@@ -202,6 +265,13 @@ class ExportPanel(QWidget):
         self.summary_label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
         self.summary_label.setToolTip("The current manipulation (set in the Parameters panel)")
         form.addRow("Manipulation", self.summary_label)
+        self.differences_label = QLabel()
+        self.differences_label.setWordWrap(True)
+        self.differences_label.setTextFormat(Qt.TextFormat.RichText)
+        self.differences_label.setToolTip(
+            "The settings of this export that are not the defaults (the record names every setting)"
+        )
+        form.addRow("Not default", self.differences_label)
         row = QHBoxLayout()
         self.export_button = QPushButton("Export stimulus")
         self.export_button.clicked.connect(self.start_export)
@@ -215,6 +285,8 @@ class ExportPanel(QWidget):
         row.addWidget(self.cancel_button)
         row.addWidget(self.progress, 1)
         form.addRow(row)
+        self.result_line = ResultLine()
+        form.addRow(self.result_line)
         lay.addWidget(box)
 
         # --- a stimulus set
@@ -415,7 +487,12 @@ class ExportPanel(QWidget):
         self.targets_list.clear()
         names = [None] + [n for n in self.doc.models if n != source]
         for n in names:
-            label = f"none: the tracked person ({source or '?'})" if n is None else n
+            if n is None:  # (no "?" for a person not known yet)
+                label = (
+                    f"none: the tracked person ({source})" if source else "none: the tracked person"
+                )
+            else:
+                label = n
             item = QListWidgetItem(label)
             item.setData(Qt.ItemDataRole.UserRole, n)
             item.setFlags(item.flags() | Qt.ItemFlag.ItemIsUserCheckable)
@@ -429,6 +506,27 @@ class ExportPanel(QWidget):
         m = self.doc.manipulation
         text = manipulation_summary(m)
         self.summary_label.setText(text)
+        self._show_differences()
+
+    def _on_form_changed(self, *_: Any) -> None:
+        self._show_differences()
+
+    def _show_differences(self) -> None:
+        """Say, before the export runs, which settings are not the defaults."""
+        try:
+            diff = settings_differences(self.export_settings())
+        except (ValueError, TypeError) as e:
+            self.differences_label.setText(f"<span style='color:#c0392b'>{e}</span>")
+            return
+        if not diff:
+            self.differences_label.setText("<i>none: every setting is the default</i>")
+            return
+        items = [f"<b>{k}</b> {_show(v)} (default {_show(d)})" for k, v, d in diff]
+        self.differences_label.setText("; ".join(items))
+
+    def differences(self) -> list[str]:
+        """The names of the settings that differ from the defaults (what the label says)."""
+        return [k for k, _v, _d in settings_differences(self.export_settings())]
 
     def _update_set_count(self, *_: Any) -> None:
         try:
@@ -500,12 +598,15 @@ class ExportPanel(QWidget):
     def _show_colour(self) -> None:
         r, g, b = self._colour
         self.colour_button.setStyleSheet(f"background-color: rgb({r}, {g}, {b});")
+        if hasattr(self, "differences_label"):
+            self._show_differences()
 
     def export_settings(self) -> dict:
         """The export settings of the form and the document's manipulation, as the dict
         :class:`studio.pipeline.export.ExportSettings` reads."""
         return {
             "manipulation": self.doc.manipulation.to_dict(),
+            "render": self.render_combo.currentData(),
             "background": self.background_combo.currentData(),
             "background_colour": list(self._colour),
         }
@@ -548,6 +649,12 @@ class ExportPanel(QWidget):
                 return
         out.parent.mkdir(parents=True, exist_ok=True)
         self.set_output_path(out)
+        try:  # the record names the track by path and sha256: it must be a file
+            track_file = write_track_file(track, track_path_for(out), clip.fps)
+        except (StudioError, OSError) as e:
+            self.ctx.report_error("Cannot write the track beside the stimulus", e)
+            return
+        self._track_file = track_file
         self.progress.setRange(0, max(1, track.n_frames))
         self.progress.setValue(0)
         self.progress.setVisible(True)
@@ -556,7 +663,7 @@ class ExportPanel(QWidget):
             export_stimulus_job,
             video=str(clip.path),
             model=model,
-            track_points=track_points_for_export(track),
+            track_points=str(track_file),
             out_path=str(out),
             settings=self.export_settings(),
             target_model=target,
@@ -564,9 +671,24 @@ class ExportPanel(QWidget):
             on_done=self._on_exported,
             on_error=lambda e: self.ctx.report_error("Export failed", e),
         )
-        self.export_button.setEnabled(False)
+        # the focus goes to Cancel, not to the next widget of the chain (the file name,
+        # where the next key pressed would edit it) when the button it is on is disabled
+        had_focus = self.export_button.hasFocus()
         self.cancel_button.setEnabled(True)
+        if had_focus:
+            self.cancel_button.setFocus(Qt.FocusReason.OtherFocusReason)
+        self.export_button.setEnabled(False)
         self.ctx.status(f"Exporting {out.name} ...", 3000)
+
+    def _remove_track_file(self) -> None:
+        f, self._track_file = self._track_file, None
+        if f is None:
+            return
+        for p in (Path(f), Path(f"{f}.json")):  # (the CSV and its metadata sidecar)
+            try:
+                p.unlink(missing_ok=True)
+            except OSError:
+                pass
 
     def cancel_export(self) -> None:
         if self._job is not None:
@@ -584,6 +706,14 @@ class ExportPanel(QWidget):
             + notes
         )
         self._show_record(result.record_path)
+        self.doc.set_panel_state(self.title, record=str(Path(result.record_path).resolve()))
+        self.result_line.show_result(
+            f"Exported {result.n_frames} frames in {result.seconds:.1f} s "
+            f"({result.speed:.1f}\u00d7 real time"
+            + (f", {lost} lost frames unmodified" if lost else "")
+            + "):",
+            result.path,
+        )
         self.ctx.status(f"Exported {result.path}")
 
     def _show_record(self, path: Path) -> None:
@@ -798,9 +928,21 @@ class ExportPanel(QWidget):
         if self._job is not None and not self._job.is_running:
             if self._job.cancelled:
                 self.ctx.status("Export cancelled; no file was written")
+                self.result_line.show_result("Export cancelled; no file was written", ok=False)
+            elif self._job.error is not None:
+                self.result_line.show_result(f"Export failed: {self._job.error}", ok=False)
+            if self._job.cancelled or self._job.error is not None:
+                self._remove_track_file()  # no stimulus: nothing refers to it
+            focus_back = self.cancel_button.hasFocus() or QApplication.focusWidget() in (
+                None,
+                self.out_edit,
+            )
             self._job = None
             self.progress.setVisible(False)
             self.cancel_button.setEnabled(False)
+            self._refresh()
+            if focus_back and self.isVisible():
+                self.export_button.setFocus(Qt.FocusReason.OtherFocusReason)
         if self._set_job is not None and not self._set_job.is_running:
             if self._set_job.cancelled:
                 self.ctx.status("Export of the set cancelled (the manifest lists what was done)")
@@ -834,6 +976,13 @@ def _product(conds: dict) -> list[tuple]:
 
     values = [v if isinstance(v, list) else [v] for v in conds.values()]
     return list(itertools.product(*values))
+
+
+def track_path_for(out: Path) -> Path:
+    """Where a window export writes the track it renders from: ``OUT.track.csv`` beside
+    the stimulus (and its record, which names it with its sha256)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.track.csv")
 
 
 def write_track_file(track: Any, path: Path, fps: float) -> Path:

@@ -47,6 +47,7 @@ import pyqtgraph as pg
 from PySide6.QtCore import QPointF, QRectF, QSize, Qt, QTimer, Signal
 from PySide6.QtGui import QColor, QImage, QKeySequence, QPainter, QPen, QPixmap, QShortcut
 from PySide6.QtWidgets import (
+    QApplication,
     QCheckBox,
     QComboBox,
     QDialog,
@@ -68,6 +69,7 @@ from PySide6.QtWidgets import (
 
 from studio.document.commands import SetLandmarks
 from studio.errors import LandmarkFileError, StudioError
+from studio.qt.widgets import ResultLine
 
 # colours (RGB) used on the canvas, the guide and the strip
 C_POINT = (255, 214, 10)  # placed point
@@ -935,6 +937,7 @@ class LabellingPanel(QWidget):
         self._thumb_job = None
         self._busy: set[str] = set()
         self._follow_face = False  # zoomed to the face: stay on it from frame to frame
+        saved = self.doc.panel_state(self.title)  # how the session left the view
         self._build_ui()
         self.canvas.view.sigRangeChangedManually.connect(self._on_manual_zoom)
         for name in (
@@ -951,6 +954,37 @@ class LabellingPanel(QWidget):
             self.doc.connect(name, getattr(self, f"_on_{name}"))
         self._reload_clips()
         self._on_current_clip_changed(None)
+        self._restore_zoom(saved)
+
+    # ------------------------------------------------------------------ the saved zoom
+    def _restore_zoom(self, saved: dict) -> None:
+        """Zoom as the session was left (saved with the project): on the face (following
+        it) or on the saved region of the same clip."""
+        cid = self.doc.current_clip_id
+        if cid is None or saved.get("clip") != cid or self.canvas._image_size is None:
+            return
+        if saved.get("follow_face"):
+            self.zoom_to_face()
+            return
+        r = saved.get("rect")
+        if isinstance(r, list) and len(r) == 4 and all(isinstance(v, int | float) for v in r):
+            x, y, w, h = (float(v) for v in r)
+            if w > 0 and h > 0:
+                self.canvas.view.setRange(QRectF(x, y, w, h), padding=0)
+
+    def _remember_zoom(self, *_args) -> None:
+        """Keep the zoom the user chose (a wheel, a pan, Z, F) in the document's view
+        state, so it is saved with the project."""
+        cid = self.doc.current_clip_id
+        if cid is None or self.canvas._image_size is None:
+            return
+        r = self.canvas.view.targetRect()
+        self.doc.set_panel_state(
+            self.title,
+            clip=cid,
+            follow_face=bool(self._follow_face),
+            rect=[round(r.x(), 2), round(r.y(), 2), round(r.width(), 2), round(r.height(), 2)],
+        )
 
     # ------------------------------------------------------------------ UI
     def _build_ui(self) -> None:
@@ -1068,6 +1102,8 @@ class LabellingPanel(QWidget):
         self.count_label.setWordWrap(True)
         self.count_label.setTextFormat(Qt.TextFormat.RichText)
         sv.addWidget(self.count_label)
+        self.result_line = ResultLine()  # the last suggestion / auto-landmark batch
+        sv.addWidget(self.result_line)
         row = QHBoxLayout()
         self.mesh_box = QCheckBox("Mesh")
         self.mesh_box.setChecked(True)
@@ -1248,16 +1284,29 @@ class LabellingPanel(QWidget):
             self.canvas.fit()
             return
         x0, y0, x1, y1 = region
-        self.canvas.view.setRange(QRectF(x0, y0, x1 - x0, y1 - y0), padding=0)
         self._follow_face = True
+        self.canvas.view.setRange(QRectF(x0, y0, x1 - x0, y1 - y0), padding=0)
+        self._remember_zoom()
 
     def show_whole_frame(self) -> None:
         """Show the whole frame (and stop following the face)."""
         self._follow_face = False
         self.canvas.fit()
+        self._remember_zoom()
+
+    def focus_canvas(self) -> None:
+        """Give the keyboard to the canvas (when the panel is shown and no dialog is
+        open), so the frame and point keys work without a click on the image."""
+        if not self.isVisible() or QApplication.activeModalWidget() is not None:
+            return
+        win = self.window()
+        if QApplication.activeWindow() is None and win is not None:
+            win.activateWindow()
+        self.canvas.setFocus(Qt.FocusReason.OtherFocusReason)
 
     def _on_manual_zoom(self, *_args) -> None:
         self._follow_face = False  # the wheel or a pan: the user's view now
+        self._remember_zoom()
 
     def jump(self, direction: int) -> None:
         """To the previous (-1) / next (+1) labelled or suggested frame."""
@@ -1499,6 +1548,9 @@ class LabellingPanel(QWidget):
             todo = [fr for fr in frames if not self.doc.is_labelled(cid, fr)]
             if todo and self.doc.current_clip_id == cid:
                 self.go_to(todo[0])
+            self.result_line.show_result(
+                f"Suggested {len(frames)} frames ({len(todo)} to label), blue in the strip."
+            )
             if then_auto and todo and self.can_auto_landmark():
                 self.auto_landmark_suggested(cid)
                 return
@@ -1566,6 +1618,7 @@ class LabellingPanel(QWidget):
                 )
             msg += ". Review each (PageDown) and drag the points that are off."
             self.ctx.status(msg, 30000)
+            self.result_line.show_result(msg, ok=not stopped)
             if self.doc.current_clip_id == cid and found:
                 if self.doc.current_frame not in found and not self.doc.is_labelled(
                     cid, self.doc.current_frame
@@ -1581,6 +1634,9 @@ class LabellingPanel(QWidget):
             elif job.cancel_requested:
                 self.ctx.status("Auto-landmarking cancelled")
             self._update_actions()
+            # the review starts now (PageDown, N, drags): the keys go to the canvas, not to
+            # the button that was disabled meanwhile or the status bar's Cancel
+            self.focus_canvas()
 
         return self.ctx.jobs.start(
             "Auto-landmark suggested frames",
@@ -1719,6 +1775,10 @@ class LabellingPanel(QWidget):
 
     def _on_current_frame_changed(self, _ev) -> None:
         self._active = None
+        if _ev is not None and self.canvas._drag is None and self.doc.selection:
+            # a selection belongs to the frame it was made on: kept, the last dragged
+            # point showed red on every other frame (and Delete would un-place it there)
+            self.doc.clear_selection()
         self.frame_spin.blockSignals(True)
         self.frame_spin.setValue(self.doc.current_frame)
         self.frame_spin.blockSignals(False)
@@ -1757,7 +1817,10 @@ class LabellingPanel(QWidget):
         self.frame_spin.setRange(0, max(0, n - 1) if n else 10**9)
         self.frame_spin.setValue(self.doc.current_frame)
         self.frame_spin.blockSignals(False)
-        self.n_label.setText(f"/ {n - 1}" if n else "")
+        # "of N", as the status bar says it: frames 0 to N-1 (the CLI's and the CSV's
+        # 0-based frame numbers)
+        self.n_label.setText(f"of {n}" if n else "")
+        self.n_label.setToolTip(f"frames 0 to {n - 1}" if n else "")
 
     def _load_image(self) -> None:
         cid = self.doc.current_clip_id
@@ -1933,7 +1996,18 @@ class LabellingPanel(QWidget):
 
     def showEvent(self, ev) -> None:  # noqa: N802
         super().showEvent(ev)
-        QTimer.singleShot(0, self.canvas.fit)
+        QTimer.singleShot(0, self._reframe)
+
+    def _reframe(self) -> None:
+        """Frame the canvas again once it has its size: the zoom the session was left
+        with (face, a region), else the whole frame."""
+        saved = self.doc.panel_state(self.title)
+        if saved.get("clip") == self.doc.current_clip_id and (
+            saved.get("follow_face") or saved.get("rect")
+        ):
+            self._restore_zoom(saved)
+        else:
+            self.canvas.fit()
 
 
 def _heading(text: str) -> QLabel:

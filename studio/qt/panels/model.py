@@ -47,6 +47,7 @@ from PySide6.QtWidgets import (
 from studio.core.defaults import DEFAULT_SHAPE_VARIANCE
 from studio.errors import Cancelled, StudioError
 from studio.qt.panels.labelling import training_frames
+from studio.qt.widgets import ResultLine
 
 VIEW_SIZE = 240
 SWEEP_STEPS = 48  # frames per +-3 sd cycle
@@ -393,6 +394,8 @@ class ModelPanel(QWidget):
         self.cancel_btn.clicked.connect(self.cancel_build)
         row.addWidget(self.cancel_btn)
         form.addRow(row)
+        self.result_line = ResultLine()  # the last build's result, with its file
+        form.addRow(self.result_line)
         v.insertWidget(look_at, build)  # building first: it is what a new user needs
         v.addStretch(1)
         self._segmented_toggled(False)
@@ -563,15 +566,21 @@ class ModelPanel(QWidget):
             self.doc.add_model(name, saved, person=person, loaded=model)
             self.doc.set_current_model(name)
             self.name_edit.clear()
+            took = time.monotonic() - started
             self.ctx.status(
-                f"Built model {name} from {len(items)} frames in "
-                f"{time.monotonic() - started:.1f} s; saved to {saved}. "
-                "Next: Track clip in the Tracking panel.",
+                f"Built model {name} from {len(items)} frames in {took:.1f} s; saved to "
+                f"{saved}. Next: Track clip in the Tracking panel.",
                 15000,
+            )
+            self.result_line.show_result(
+                f"Built {name} from {len(items)} frames in {took:.1f} s. Next: Track clip "
+                "(Tracking panel). Saved as",
+                saved,
             )
 
         def failed(exc):
             self._end_build()
+            self.result_line.show_result(f"The build failed: {exc}", ok=False)
             self.ctx.report_error("Building the model failed", exc)
 
         self.build_btn.setEnabled(False)
@@ -607,6 +616,7 @@ class ModelPanel(QWidget):
         if self._job is not None and not self._job.is_running:
             if self._job.cancelled:
                 self.ctx.status("Model build cancelled")
+                self.result_line.show_result("Build cancelled: no model was added", ok=False)
             self._end_build()
 
     def _end_build(self) -> None:

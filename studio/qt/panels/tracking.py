@@ -46,6 +46,7 @@ from PySide6.QtWidgets import (
 from studio.core import manipulate as M
 from studio.document import Track as DocTrack
 from studio.errors import StudioError
+from studio.qt.widgets import ResultLine
 
 FEATHER_PX = 4.0
 """The preview's feather width (the export default)."""
@@ -511,6 +512,7 @@ class TrackingPanel(QWidget):
         self.doc = ctx.document
         self.engine = PreviewEngine(ctx)
         self._job = None
+        self._started = 0.0  # when the tracking job started
         self._dirty: set[str] = set()
         self._frame: np.ndarray | None = None
         self._frame_key: tuple | None = None
@@ -668,6 +670,8 @@ class TrackingPanel(QWidget):
 
         lay = QVBoxLayout(self)
         lay.addLayout(top)
+        self.result_line = ResultLine()  # the last tracking run's result
+        lay.addWidget(self.result_line)
         lay.addWidget(splitter, 1)
         self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
 
@@ -894,7 +898,7 @@ class TrackingPanel(QWidget):
             w.setMaximum(max(0, n - 1))
             w.setValue(self.doc.current_frame)
             w.blockSignals(False)
-        self.frame_total.setText(f"/ {max(0, n - 1)}")
+        self.frame_total.setText(f"of {n}")  # frames 0 to n-1, as the status bar says
         self.frame_slider.setEnabled(n > 0)
         self.play_button.setEnabled(n > 1)
         track = self.current_track()
@@ -1023,6 +1027,7 @@ class TrackingPanel(QWidget):
         clip_id = clip.id
         init = self.doc.get_landmarks(clip_id, 0) if self.doc.is_complete(clip_id, 0) else None
         self.set_playing(False)
+        self._started = time.monotonic()
         self.progress.setRange(0, max(1, clip.n_frames))
         self.progress.setValue(0)
         self.progress.setVisible(True)
@@ -1062,6 +1067,11 @@ class TrackingPanel(QWidget):
             "the gains in the Parameters panel, then Export stimulus.",
             15000,
         )
+        secs = time.monotonic() - self._started if self._started else 0.0
+        self.result_line.show_result(
+            f"Tracked {clip_id} with {track.model}: {track.n_frames} frames in {secs:.1f} s, "
+            f"{n_lost} lost{hint}. Next: the gains (Parameters), then Export."
+        )
 
     def _on_job_progress(self, name: str, done: int, total: int) -> None:
         if self._job is not None and name == self._job.name and self._job.is_running:
@@ -1073,6 +1083,11 @@ class TrackingPanel(QWidget):
             return
         if self._job.cancelled:
             self.ctx.status("Tracking cancelled; the clip's track is unchanged")
+            self.result_line.show_result(
+                "Tracking cancelled; the clip's track is unchanged", ok=False
+            )
+        elif self._job.error is not None:
+            self.result_line.show_result(f"Tracking failed: {self._job.error}", ok=False)
         self._job = None
         try:
             self.ctx.jobs.progress.disconnect(self._on_job_progress)
