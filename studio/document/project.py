@@ -44,7 +44,7 @@ from studio.document.document import (
 )
 from studio.errors import ProjectFileError, StudioError
 from studio.io.atomic import write_bytes_atomic, write_text_atomic
-from studio.io.files import file_sha256
+from studio.io.files import file_sha256, read_npz
 
 PROJECT_FORMAT = "studio-project"
 PROJECT_VERSION = 2
@@ -153,6 +153,7 @@ def snapshot(doc: Document) -> ProjectSnapshot:
                 for c in doc.clips
                 if doc.suggested_frames(c.id)
             },
+            "panels": doc.panel_states(),
         },
     }
     return ProjectSnapshot(meta, arrays, doc.path)
@@ -387,13 +388,8 @@ def _read_arrays(meta: dict, json_path: Path, npz_path: Path) -> dict[str, np.nd
             f"its arrays file {npz_path.name} is missing (it must be beside the project file)",
             json_path,
         )
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except ValueError as e:
-        raise ProjectFileError(f"cannot read the arrays: {e}", npz_path) from None
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise ProjectFileError(f"damaged arrays file: {e}", npz_path) from None
+    # every member's CRC checked; a zlib or zip error names the file (read_npz)
+    return read_npz(data, ProjectFileError, npz_path)
 
 
 _MISSING = object()
@@ -561,6 +557,11 @@ def _restore_view(doc: Document, view: dict, src: Path) -> None:
     if isinstance(sel, list):
         ok = [i for i in sel if isinstance(i, int) and 0 <= i < doc.n_points]
         doc.set_selection(ok)
+    panels = view.get("panels", {})
+    if isinstance(panels, dict):  # (how the panels were left: a zoom, the last export)
+        for name, state in panels.items():
+            if isinstance(name, str) and isinstance(state, dict):
+                doc.set_panel_state(name, **{k: v for k, v in state.items() if isinstance(k, str)})
     suggested = view.get("suggested", {})
     if isinstance(suggested, dict):
         for cid, frames in suggested.items():

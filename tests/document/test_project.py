@@ -272,7 +272,7 @@ def test_pickled_or_reshaped_arrays_are_refused(session, tmp_path):
     bad = dict(arrays)
     bad["clip0.frames"] = np.array([{"run": "code"}, 1], dtype=object)
     rewrite_arrays(bad, pickled=True)
-    with pytest.raises(ProjectFileError, match="cannot read the arrays") as info:
+    with pytest.raises(ProjectFileError, match="object array .*never loaded") as info:
         load_project(path)
     assert info.value.path == n
     bad = dict(arrays)
