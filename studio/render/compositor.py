@@ -7,7 +7,7 @@ Two render modes (:data:`RENDER_MODES`):
 
 ``"video"`` (the default)
     The stimulus is made from the frame's own pixels, at the frame's full resolution: the
-    face is warped (piecewise affine, sharp Catmull-Rom sampling) from its tracked shape to
+    face is warped (piecewise affine, sharp bicubic sampling) from its tracked shape to
     the manipulated shape, and the change of appearance the model predicts (manipulated
     minus tracked, synthesised in the base frame) is added. An outer ring of vertices that
     map to themselves makes the warp continuous into the untouched frame (no seam); where
@@ -215,12 +215,16 @@ class Compositor:
     def _make_gl(self, ctx):
         if self.options.mode == "model":
             return _ModelGL(self.model, self.size, ctx)
-        raise NotImplementedError("video mode is not implemented yet (issue 8, milestone 2)")
+        from studio.render.video_gl import VideoGL
+
+        return VideoGL(self.model, self.size, self.options, self._texturer, ctx)
 
     def _make_cpu(self):
         if self.options.mode == "model":
             return _ModelCPU(self.model, self.size)
-        raise NotImplementedError("video mode is not implemented yet (issue 8, milestone 2)")
+        from studio.core.render_video import VideoRenderer
+
+        return VideoRenderer(self.model, self.size, self.options, self._texturer)
 
     # ------------------------------------------------------------------ use
     def info(self) -> str:
@@ -299,7 +303,7 @@ class Compositor:
             raise ValueError("video mode needs a canvas (the frame's own pixels)")
         src = self._check("canvas_points", canvas_points, (n, 2))
         lam_c = self._check("canvas_appearance", canvas_appearance, (k,))
-        return self._impl(canvas, src, dst, lam, lam_c, self._texturer)
+        return self._impl(canvas, src, dst, lam, lam_c)
 
     def close(self) -> None:
         """Free the renderer (GL objects and context)."""

@@ -110,3 +110,80 @@ def test_model_mode_gl_matches_cpu(scene):
         out_cpu = c.compose(canvas, pts, out_pts, out_lam)
     diff = np.abs(out_gl.astype(int) - out_cpu.astype(int))
     assert diff.max() <= 2  # tests/render/test_gl.py's bound for the 8-bit composite
+
+
+# ---------------------------------------------------------------------------- video mode
+def test_video_mode_is_the_default_and_gain_one_is_the_canvas(scene):
+    model, canvas, pts, lam, values, out_pts, out_lam = scene
+    p, q = model.shape.project(pts)
+    tracked = model.shape_instance(p, q)  # a tracked shape lies in the model's space
+    with Compositor(model, (W, H), renderer="cpu") as comp:
+        assert comp.options.mode == "video" and comp.info().startswith("video")
+        out = comp.compose(canvas, tracked, tracked.copy(), lam, lam.copy())
+        assert np.array_equal(out, canvas) and out is not canvas
+        moved = comp.compose(canvas, tracked, out_pts, out_lam, lam)
+        assert np.abs(moved.astype(int) - canvas).max() > 20
+        with pytest.raises(ValueError, match="canvas"):
+            comp.compose(None, tracked, out_pts, out_lam, lam)
+        with pytest.raises(ValueError, match="canvas_points"):
+            comp.compose(canvas, None, out_pts, out_lam, lam)
+        with pytest.raises(ValueError, match="canvas_appearance"):
+            comp.compose(canvas, tracked, out_pts, out_lam)
+
+
+def test_gl_falls_back_to_the_cpu_with_a_note(scene, monkeypatch):
+    import studio.render.gl as gl
+
+    def fail():
+        raise gl.GLUnavailable("no EGL here")
+
+    monkeypatch.setattr(gl, "create_context", fail)
+    model = scene[0]
+    for mode in RENDER_MODES:
+        with Compositor(model, (W, H), options=ComposeOptions(mode=mode)) as comp:
+            assert comp.name == "cpu"
+            assert comp.notes == ["OpenGL unavailable (no EGL here); rendered on the CPU"]
+
+
+@pytest.fixture(scope="module")
+def gl_ctx():
+    from studio.render.gl import GLUnavailable, create_context
+
+    try:
+        c = create_context()
+    except GLUnavailable as e:
+        pytest.skip(f"no EGL OpenGL context: {e}")
+    yield c
+    c.release()
+
+
+@pytest.mark.gl
+def test_video_mode_gl_matches_the_cpu_oracle(scene, gl_ctx):
+    model, canvas, pts, lam, values, out_pts, out_lam = scene
+    p, q = model.shape.project(pts)
+    tracked = model.shape_instance(p, q)
+    rng = np.random.default_rng(3)
+    cpu = Compositor(model, (W, H), renderer="cpu")
+    gpu = Compositor(model, (W, H), renderer="gl", ctx=gl_ctx)
+    assert gpu.name == "gl"
+    try:
+        same = gpu.compose(canvas, tracked, tracked.copy(), lam, lam.copy())
+        assert np.abs(same.astype(int) - canvas).max() <= 1
+        n_diff = n_px = 0
+        for g in (0.5, 1.5, 2.0, 2.5):
+            pose = q + rng.normal(0, 0.01, 4) * [1, 1, 5, 5]  # pose gain: the face moves
+            dst = model.shape_instance(g * p, pose)
+            lam_out = g * lam + rng.normal(0, 0.3, lam.shape)
+            a = cpu.compose(canvas, tracked, dst, lam_out, lam)
+            b = gpu.compose(canvas, tracked, dst, lam_out, lam)
+            d = np.abs(a.astype(int) - b.astype(int))
+            # measured on llvmpipe: at most one level, in 1 pixel of ~4,500 (8-bit
+            # rounding); a centre within a rounding error of an edge may also pick the
+            # other triangle of the (continuous) warp
+            assert d.max() <= 2
+            n_diff += int((d > 0).any(axis=2).sum())
+            n_px += int((a != canvas).any(axis=2).sum())
+        assert n_px > 5000 and n_diff <= 1e-3 * n_px
+    finally:
+        cpu.close()
+        gpu.close()

@@ -1,0 +1,671 @@
+"""Video-pixel face rendering: the frame's own face warped to the manipulated shape.
+
+The CPU reference (test oracle) of the GL video pass in :mod:`studio.render.video_gl`;
+:class:`studio.render.compositor.Compositor` runs one or the other.
+
+The algorithm
+-------------
+For an output pixel ``x`` inside the face,
+
+    out(x) = I(W_c(W_o^-1(x))) + w_d(x) * dA(W_o^-1(x))
+
+where ``I`` is the canvas frame, ``W_c`` and ``W_o`` the piecewise-affine warps from the
+base frame to the tracked shape (``canvas_points``) and to the manipulated shape
+(``out_points``), and ``dA = A(lambda_out) - A(lambda_canvas)`` the change of appearance
+the model predicts, synthesised in the base frame (it is smooth, so its resolution does
+not matter; it is sampled bilinearly). The frame is sampled with Keys' bicubic kernel at
+``a = CUBIC_A`` (-0.6): a 1080p face shifted by half a pixel keeps 0.999 of its
+fine-detail energy (difference of Gaussians at 1 and 2 px), 0.975 with Catmull-Rom
+(a = -0.5), 0.86 with bilinear sampling (issue 8).
+
+No seam. The model's mesh is extended by a *ring*: its outer boundary pushed out along
+the rays from the outline's centroid by ``RING_FRACTION`` of the face size (plus the
+outline's displacement, so the manipulated outline stays inside the ring), with two
+triangles between each outline edge and the ring. Ring vertices sit at the same place in
+the canvas and the output, so the displacement falls continuously to zero at the ring and
+every pixel outside it is the canvas, untouched. The appearance change fades across the
+ring too: its weight ``w_d`` is 1 on the face and falls to 0 at the ring (smoothstep of
+the linear interpolation), the base-frame position being that of the outline (each ring
+vertex carries its outline vertex's base-frame position).
+
+Pixels the frame does not have. Where the manipulated inner mouth (or an eye) opens wider
+than the frame's, warping stretches the frame's teeth (or iris). There the model's own
+appearance ``A(lambda_out)`` is blended in with the weight
+
+    w_f = smoothstep(FILL_STRETCH[0], FILL_STRETCH[1], s)
+
+of the local stretch ``s``: per vertex of the region, the area of its incident region
+triangles in the output over their area in the canvas (regularised by ``(0.01 face
+size)^2`` so a closed mouth gives a finite ratio), interpolated linearly across each
+region triangle. The weight lives on the region's triangles only (triangle corners carry
+their own attributes), so lips and lids stay video pixels.
+
+Coverage and overlap follow :mod:`studio.core.render_cpu` (pixel centres at integers,
+vertices snapped to 1/256 px, top-left rule, lowest-numbered triangle wins: the face's
+triangles come before the ring's). Per-pixel attributes are interpolated linearly in the
+output triangle, as the GPU does with ``noperspective`` varyings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from studio.core.render_cpu import boundary_edges, rasterise_triangles, signed_areas
+from studio.core.template import face_size
+
+if TYPE_CHECKING:  # pragma: no cover
+    from studio.core.model import AAM
+    from studio.core.template import Template
+    from studio.core.texture import Texturer
+
+CUBIC_A = -0.6
+"""The bicubic kernel's parameter (Keys 1981). The fine-detail energy (difference of
+Gaussians at 1 and 2 px, grey) of a 1080p face crop (speaker-e) shifted by 0.5 / 0.25 /
+0.1 px keeps 0.975 / 0.985 / - with a = -0.5 (Catmull-Rom), 0.999 / 0.999 / 1.000 with
+-0.6, 1.035 / 1.019 / - with -0.75 (OpenCV's; it sharpens); Lanczos-3 keeps 1.004 / 1.001
+at 36 taps instead of 16, bilinear 0.86 / 0.89."""
+
+RING_FRACTION = 0.2
+"""How far the ring lies outside the face outline, as a fraction of the face size."""
+
+FILL_STRETCH = (1.15, 1.8)
+"""The stretch (area ratio output/canvas) at which the fill starts and where it is full."""
+
+FILL_REGULARISER = 0.01
+"""The stretch's areas get ``(FILL_REGULARISER * face size)**2`` added."""
+
+EDGE_FADE = 0.06
+"""The appearance change fades to 0 over this fraction of the base face size inside the
+base mesh's border (:class:`AppearanceChange`)."""
+
+MIN_CAVITY_PIXELS = 40
+"""Fewer canvas pixels inside the inner lips than this: the cavity colour is the model's."""
+
+TAP_MARGIN = 3
+"""Pixels a bicubic sample can reach beyond its position (taps at -1..+2), rounded up."""
+
+
+# ---------------------------------------------------------------------------- sampling
+def cubic_weights(t: np.ndarray, a: float = None) -> tuple[np.ndarray, ...]:
+    """The four weights of Keys' cubic convolution kernel (parameter ``a``, default
+    :data:`CUBIC_A`) for taps -1, 0, 1, 2 at fractions ``t``."""
+    a = CUBIC_A if a is None else a
+    t2 = t * t
+    t3 = t2 * t
+    return (
+        a * (t3 - 2.0 * t2 + t),
+        (a + 2.0) * t3 - (a + 3.0) * t2 + 1.0,
+        -(a + 2.0) * t3 + (2.0 * a + 3.0) * t2 - a * t,
+        a * (t2 - t3),
+    )
+
+
+def sample_cubic(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bicubic samples (Keys' kernel, ``a = CUBIC_A``) of ``image`` at ``(x, y)``, pixel
+    centres at integers, tap indices clamped to the image (edge pixels repeated).
+
+    Parameters
+    ----------
+    image : (H, W, C) float32
+    x, y : (n,) float64
+
+    Returns
+    -------
+    (n, C) float32 (not clipped: the kernel overshoots a little at edges)
+    """
+    h, w = image.shape[:2]
+    flat = image.reshape(h * w, -1)
+    fx = np.floor(x)
+    fy = np.floor(y)
+    wx = cubic_weights(x - fx)
+    wy = cubic_weights(y - fy)
+    ix = fx.astype(np.intp)
+    iy = fy.astype(np.intp)
+    cols = [np.clip(ix + k, 0, w - 1) for k in (-1, 0, 1, 2)]
+    out = np.zeros((len(x), flat.shape[1]), np.float64)
+    for j, dy in enumerate((-1, 0, 1, 2)):
+        row = np.clip(iy + dy, 0, h - 1) * w
+        acc = np.zeros_like(out)
+        for i in range(4):
+            acc += wx[i][:, None] * flat[row + cols[i]]
+        out += wy[j][:, None] * acc
+    return out.astype(np.float32)
+
+
+def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`studio.core.render_cpu.sample_bilinear` (texel centres at integers, edge
+    texels repeated)."""
+    from studio.core.render_cpu import sample_bilinear as _bilinear
+
+    return _bilinear(image, x, y)
+
+
+def smoothstep(t: np.ndarray) -> np.ndarray:
+    """``3 t^2 - 2 t^3`` of ``t`` clipped to [0, 1]."""
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+# ---------------------------------------------------------------------------- the mesh
+def boundary_loop(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(k,) int32: the vertices of the mesh's outer boundary in order (of the loops the
+    boundary edges form, the one enclosing the largest area in ``points``)."""
+    edges = boundary_edges(triangles)
+    if len(edges) == 0:
+        raise ValueError("the mesh has no boundary")
+    nbrs: dict[int, list[int]] = {}
+    for a, b in edges:
+        nbrs.setdefault(int(a), []).append(int(b))
+        nbrs.setdefault(int(b), []).append(int(a))
+    seen: set[int] = set()
+    best, best_area = None, -1.0
+    for start in nbrs:
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        prev, cur = -1, start
+        while True:
+            nxt = [v for v in nbrs[cur] if v != prev and (v not in seen or v == start)]
+            if not nxt or nxt[0] == start:
+                break
+            prev, cur = cur, nxt[0]
+            loop.append(cur)
+            seen.add(cur)
+        p = points[loop]
+        area = 0.5 * abs(
+            float(np.dot(p[:, 0], np.roll(p[:, 1], -1)) - np.dot(p[:, 1], np.roll(p[:, 0], -1)))
+        )
+        if area > best_area:
+            best, best_area = loop, area
+    return np.asarray(best, dtype=np.int32)
+
+
+def fill_regions(template: Template, exclude: np.ndarray | None = None) -> list[np.ndarray]:
+    """The triangle sets (each (k,) int32) whose interiors the frame may lack: the inner
+    mouth and each eye (triangles with all three vertices in the template's
+    ``mouth_inner``, ``right_eye`` or ``left_eye`` point group), less ``exclude``."""
+    tri = template.triangles
+    out = []
+    for g in ("mouth_inner", "right_eye", "left_eye"):
+        pts = template.groups.get(g) if getattr(template, "groups", None) else None
+        if pts is None or len(pts) < 3:
+            continue
+        inside = np.isin(tri, np.asarray(pts)).all(axis=1)
+        if exclude is not None:
+            inside[exclude] = False
+        if inside.any():
+            out.append(np.nonzero(inside)[0].astype(np.int32))
+    return out
+
+
+def _strip(x: list[int], y: list[int]) -> list[list[int]]:
+    """Triangles between two vertex chains of equal length sharing their end points."""
+    n = len(x)
+    out = [[x[0], x[1], y[1]]]
+    for k in range(1, n - 2):
+        out += [[x[k], x[k + 1], y[k + 1]], [x[k], y[k + 1], y[k]]]
+    out.append([x[n - 2], x[n - 1], y[n - 2]])
+    return out
+
+
+class MouthStrips:
+    """The inner mouth as rigid teeth and a dark gap (see the module docstring).
+
+    The inner-lip polygon of an 8-point ``mouth_inner`` group in iBUG order (corners at
+    positions 0 and 4, upper lip 1-3, lower lip 7-5) is cut along each upper/lower pair
+    into three strips: the upper one follows the upper lip without stretching, the lower
+    one the lower lip, and the gap between them, where the output opens wider than the
+    canvas, is the oral cavity (drawn in the cavity colour). Where the output opens less,
+    the strips keep their height and the middle of the canvas's opening is left out.
+    """
+
+    def __init__(self, template: Template, base_points: np.ndarray, first_vertex: int):
+        g = np.asarray(template.groups["mouth_inner"], dtype=np.int64)
+        self.corners = (int(g[0]), int(g[4]))
+        self.upper = g[[1, 2, 3]]
+        self.lower = g[[7, 6, 5]]
+        inner = np.isin(template.triangles, g).all(axis=1)
+        self.replaced = np.nonzero(inner)[0].astype(np.int32)  # the template's own
+        a = first_vertex + np.arange(3)  # below the upper lip
+        b = first_vertex + 3 + np.arange(3)  # above the lower lip
+        c = first_vertex + 6 + np.arange(3)  # the middle of the gap
+        c0, c4 = self.corners
+        up = [c0, *self.upper.tolist(), c4]
+        ach = [c0, *a.tolist(), c4]
+        bch = [c0, *b.tolist(), c4]
+        cch = [c0, *c.tolist(), c4]
+        lo = [c0, *self.lower.tolist(), c4]
+        self.upper_tris = np.asarray(_strip(up, ach), np.int32)
+        self.gap_tris = np.asarray(_strip(ach, cch) + _strip(cch, bch), np.int32)
+        self.lower_tris = np.asarray(_strip(bch, lo), np.int32)
+        self.middle = c  # the vertices where the gap is all cavity
+        self.n_vertices = 9
+        bp = np.asarray(base_points, np.float64)
+        self.sign = 1.0
+        if self._opening(bp, 1.0).sum() < 0:
+            self.sign = -1.0
+
+    @staticmethod
+    def applies(template: Template) -> bool:
+        g = template.groups.get("mouth_inner") if getattr(template, "groups", None) else None
+        return g is not None and len(g) == 8
+
+    def _normal(self, p: np.ndarray, sign: float) -> np.ndarray:
+        v = p[self.corners[1]] - p[self.corners[0]]
+        n = np.array([-v[1], v[0]]) * sign
+        return n / max(float(np.linalg.norm(n)), 1e-9)
+
+    def _opening(self, p: np.ndarray, sign: float) -> np.ndarray:
+        n = self._normal(p, sign)
+        return (p[self.lower] - p[self.upper]) @ n
+
+    def vertices(
+        self, src: np.ndarray, dst: np.ndarray, base: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The nine strip vertices (3 below the upper lip, 3 above the lower, 3 between
+        them) in the canvas, the output and the base frame, each (9, 2) float64."""
+        o_c = np.maximum(self._opening(src, self.sign), 0.0)
+        o_d = np.maximum(self._opening(dst, self.sign), 0.0)
+        h = np.minimum(o_c, o_d)  # twice each strip's height (across the mouth), px
+        u, lo = self.upper, self.lower
+
+        def cut(p: np.ndarray, o: np.ndarray) -> np.ndarray:
+            # the two points a strip's height from each lip, on the segment between them
+            t = np.where(o > 1e-9, h / (2.0 * np.maximum(o, 1e-9)), 0.5)[:, None]
+            a = p[u] + t * (p[lo] - p[u])
+            b = p[lo] - t * (p[lo] - p[u])
+            return np.concatenate([a, b, 0.5 * (a + b)])
+
+        s = cut(src, o_c)
+        d = cut(dst, o_d)
+        b = cut(base, o_c)  # the base frame follows the canvas's fractions
+        return s, d, b
+
+
+def cavity_colour(
+    canvas: np.ndarray, canvas_points: np.ndarray, strips: MouthStrips, fallback: np.ndarray
+) -> np.ndarray:
+    """(3,) float64 in [0, 1]: the colour of the oral cavity, the mean of the darkest
+    quarter of the canvas's pixels inside its inner-lip polygon (``fallback`` when it holds
+    fewer than ``MIN_CAVITY_PIXELS``)."""
+    import cv2
+
+    c0, c4 = strips.corners
+    poly = canvas_points[[c0, *strips.upper.tolist(), c4, *strips.lower[::-1].tolist()]]
+    x0, y0 = np.floor(poly.min(0)).astype(int)
+    x1, y1 = np.ceil(poly.max(0)).astype(int) + 1
+    h, w = canvas.shape[:2]
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return np.asarray(fallback, np.float64)
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillPoly(mask, [np.round((poly - [x0, y0]) * 16).astype(np.int32)], 1, shift=4)
+    px = canvas[y0:y1, x0:x1][mask.astype(bool)]
+    if len(px) < MIN_CAVITY_PIXELS:
+        return np.asarray(fallback, np.float64)
+    lum = px.astype(np.float64) @ [0.299, 0.587, 0.114]
+    k = max(1, len(px) // 4)
+    dark = px[np.argpartition(lum, k - 1)[:k]]
+    return dark.mean(0) / 255.0
+
+
+@dataclass(frozen=True)
+class VideoMesh:
+    """One frame's extended mesh, unindexed (three corners per triangle), as both
+    renderers draw it.
+
+    Attributes
+    ----------
+    dst : (n_tri, 3, 2) float64, corner positions in the output frame (px)
+    src : (n_tri, 3, 2) float64, corner positions in the canvas (px)
+    base : (n_tri, 3, 2) float64, corner positions in the base frame (texels)
+    weight : (n_tri, 3, 3) float64, per corner: the appearance-change weight (before the
+        smoothstep), the fill weight (the model's own appearance), the cavity weight
+    cavity : (3,) float64 in [0, 1], the cavity colour (RGB)
+    """
+
+    dst: np.ndarray
+    src: np.ndarray
+    base: np.ndarray
+    weight: np.ndarray
+    cavity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def box(self, size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+        """(x0, y0, x1, y1), exclusive ends: every output pixel centre the mesh can cover,
+        clipped to a (width, height) frame; None when it misses the frame."""
+        return _box(self.dst.reshape(-1, 2), size, 0)
+
+    def source_box(self, size: tuple[int, int]) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1): the canvas pixels the samples can reach (taps included),
+        clipped to the frame (never empty: a sample outside reads the edge)."""
+        b = _box(self.src.reshape(-1, 2), size, TAP_MARGIN)
+        if b is None:  # entirely outside: clamp to the nearest edge pixels
+            p = self.src.reshape(-1, 2)
+            x = int(np.clip(np.floor(p[:, 0].mean()), 0, size[0] - 1))
+            y = int(np.clip(np.floor(p[:, 1].mean()), 0, size[1] - 1))
+            return x, y, x + 1, y + 1
+        return b
+
+
+def _box(p: np.ndarray, size: tuple[int, int], margin: int) -> tuple[int, int, int, int] | None:
+    w, h = size
+    x0 = max(0, int(np.floor(p[:, 0].min())) - margin)
+    y0 = max(0, int(np.floor(p[:, 1].min())) - margin)
+    x1 = min(w, int(np.ceil(p[:, 0].max())) + 1 + margin)
+    y1 = min(h, int(np.ceil(p[:, 1].max())) + 1 + margin)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
+
+
+class RingMesh:
+    """A model's mesh extended by the ring and the mouth strips (see the module
+    docstring), made once per model; :meth:`frame` gives one frame's :class:`VideoMesh`.
+
+    Parameters
+    ----------
+    model : AAM
+        Its template's triangles and groups, the base frame's points, the mean appearance
+        (the cavity colour when the canvas shows no mouth interior).
+    fill : bool
+        Fill what the frame lacks (the mouth's gap, stretched eyes); else the plain warp.
+    """
+
+    def __init__(self, model: AAM, fill: bool = True):
+        template = model.template
+        tri = np.asarray(template.triangles, dtype=np.int32)
+        base_pts = np.asarray(model.base.base_points, dtype=np.float64)
+        n = len(base_pts)
+        self.n_points = n
+        use_strips = fill and MouthStrips.applies(template)
+        self.strips = MouthStrips(template, base_pts, n) if use_strips else None
+        n_extra = 0 if self.strips is None else self.strips.n_vertices
+        loop = boundary_loop(tri, base_pts)
+        k = len(loop)
+        ring = n + n_extra + np.arange(k)  # ring vertex i sits outside loop[i]
+        nxt = np.roll(np.arange(k), -1)
+        quads_a = np.stack([loop, loop[nxt], ring[nxt]], axis=1)
+        quads_b = np.stack([loop, ring[nxt], ring], axis=1)
+        keep = np.ones(len(tri), bool)
+        parts = []
+        kinds = []  # 0 face, 1 upper/lower strip, 2 gap, 3 ring
+        if self.strips is not None:
+            keep[self.strips.replaced] = False
+        face = tri[keep]
+        parts.append(face)
+        kinds.append(np.zeros(len(face), np.int8))
+        if self.strips is not None:
+            st = self.strips
+            for t, kind in ((st.upper_tris, 1), (st.gap_tris, 2), (st.lower_tris, 1)):
+                parts.append(t)
+                kinds.append(np.full(len(t), kind, np.int8))
+        parts += [quads_a, quads_b]
+        kinds += [np.full(k, 3, np.int8), np.full(k, 3, np.int8)]
+        self.triangles = np.concatenate(parts).astype(np.int32)
+        self.kind = np.concatenate(kinds)
+        self.n_template_kept = int(keep.sum())
+        self.template_index = np.nonzero(keep)[0]  # template triangle of each kept one
+        self.loop = loop
+        self.ring_first = n + n_extra
+        self.base_points = base_pts
+        self.regions = []  # eyes (and the mouth without strips): indices into face
+        if fill:
+            exclude = None if self.strips is None else self.strips.replaced
+            remap = -np.ones(len(tri), np.int64)
+            remap[keep] = np.arange(int(keep.sum()))
+            for r in fill_regions(template, exclude):
+                self.regions.append(remap[r])
+        self.template_triangles = tri
+        self.cavity_fallback = np.array([0.2, 0.08, 0.08])
+        if self.strips is not None:
+            self.cavity_fallback = _model_cavity(model, self.strips)
+
+    def ring_points(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """(k, 2) float64: the ring for a canvas shape ``src`` and output shape ``dst``."""
+        b = src[self.loop]
+        c = b.mean(axis=0)
+        ray = b - c
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+        disp = np.linalg.norm(dst[self.loop] - b, axis=1, keepdims=True)
+        return b + ray * (RING_FRACTION * face_size(src) + disp)
+
+    def stretch_weights(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """(n_template_kept, 3) float64: the fill weight at each corner of each kept
+        template triangle (0 outside the fill regions)."""
+        out = np.zeros((self.n_template_kept, 3))
+        if not self.regions:
+            return out
+        eps = (FILL_REGULARISER * face_size(src)) ** 2
+        tri = self.triangles[: self.n_template_kept]
+        a_src = np.abs(signed_areas(src, tri))
+        a_dst = np.abs(signed_areas(dst, tri))
+        lo, hi = FILL_STRETCH
+        for region in self.regions:
+            t = tri[region]
+            num = np.zeros(self.n_points)
+            den = np.zeros(self.n_points)
+            np.add.at(num, t.reshape(-1), np.repeat(a_dst[region], 3))
+            np.add.at(den, t.reshape(-1), np.repeat(a_src[region], 3))
+            st = (num + eps) / (den + eps)
+            out[region] = smoothstep((st[t] - lo) / (hi - lo))
+        return out
+
+    def frame(
+        self,
+        canvas_points: np.ndarray,
+        out_points: np.ndarray,
+        canvas: np.ndarray | None = None,
+    ) -> VideoMesh:
+        """The extended mesh for one frame: the tracked and the manipulated shape
+        ((n_points, 2) float64 each, canvas pixels), and the canvas (for the cavity
+        colour; the model's when None)."""
+        src = np.asarray(canvas_points, dtype=np.float64)
+        dst = np.asarray(out_points, dtype=np.float64)
+        ring = self.ring_points(src, dst)
+        base = self.base_points
+        src_x, dst_x, base_x = [src], [dst], [base]
+        if self.strips is not None:
+            s, d, b = self.strips.vertices(src, dst, base)
+            src_x.append(s)
+            dst_x.append(d)
+            base_x.append(b)
+        loop_base = base[self.loop]
+        src_all = np.concatenate([*src_x, ring])
+        dst_all = np.concatenate([*dst_x, ring])
+        base_all = np.concatenate([*base_x, loop_base])
+        t = self.triangles
+        weight = np.zeros((len(t), 3, 3))
+        # appearance change: on the face; not on the teeth or the gap (they are the
+        # frame's or the cavity's); across the ring from 1 at the outline to 0
+        weight[self.kind == 0, :, 0] = 1.0
+        ring = self.kind == 3
+        weight[ring, :, 0] = (t[ring] < self.ring_first).astype(np.float64)
+        weight[: self.n_template_kept, :, 1] = self.stretch_weights(src, dst)
+        if self.strips is not None:  # the cavity: 0 at the gap's edges, 1 in its middle
+            gap = self.kind == 2
+            weight[gap, :, 2] = np.isin(t[gap], self.strips.middle)
+        cavity = self.cavity_fallback
+        if self.strips is not None and canvas is not None:
+            cavity = cavity_colour(canvas, src, self.strips, self.cavity_fallback)
+        return VideoMesh(
+            dst=dst_all[t], src=src_all[t], base=base_all[t], weight=weight, cavity=cavity
+        )
+
+
+def _model_cavity(model: AAM, strips: MouthStrips) -> np.ndarray:
+    """The model's mean appearance inside the inner mouth: the mean of its darkest quarter."""
+    app = model.appearance
+    base = model.base
+    img = np.asarray(app.image(None), np.float64)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.shape[-1] == 1:
+        img = np.repeat(img, 3, axis=-1)
+    tri_of_pixel = base.tri_index
+    inside = np.isin(tri_of_pixel, strips.replaced)
+    if not inside.any():
+        return np.array([0.2, 0.08, 0.08])
+    px = img[base.pixels[inside, 0], base.pixels[inside, 1]]
+    lum = px @ [0.299, 0.587, 0.114]
+    k = max(1, len(px) // 4)
+    return np.clip(px[np.argpartition(lum, k - 1)[:k]].mean(0), 0.0, 1.0)
+
+
+# ---------------------------------------------------------------------------- rendering
+def edge_fade(mask: np.ndarray, band: float) -> np.ndarray:
+    """(hb, wb) float32: 1 inside the base-frame ``mask`` farther than ``band`` texels from
+    its border, falling (smoothstep of the distance) to 0 at the border, 0 outside."""
+    import cv2
+
+    m = np.asarray(mask).astype(np.uint8)
+    d = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return smoothstep((d - 0.5) / max(band, 1e-6)).astype(np.float32)
+
+
+class AppearanceChange:
+    """The base-frame textures of the video pass, for one output model.
+
+    The appearance change ``A(lambda_out) - A(lambda_canvas)`` is faded to 0 over a band
+    of ``EDGE_FADE`` of the base face size inside the base mesh's border: the model's
+    border texels mix face and background (jaw against the neck, brows against the
+    forehead), so their change is noise, and the ring carries no change outward.
+
+    Parameters
+    ----------
+    texturer : Texturer
+        The output model's (:class:`studio.core.texture.Texturer`).
+    mask : (hb, wb) bool
+        The base frame's mask.
+    band : float
+        Width of the fade, texels.
+    """
+
+    def __init__(self, texturer: Texturer, mask: np.ndarray, band: float):
+        self.texturer = texturer
+        fade = edge_fade(mask, band)
+        k = texturer.modes.shape[0]
+        c = texturer.shape[-1]
+        modes = texturer.modes.reshape(k, *texturer.shape[:2], c) * fade[None, :, :, None]
+        self.modes = np.ascontiguousarray(modes.reshape(k, -1), np.float32)
+        self.shape = texturer.shape
+        self.fade = fade
+
+    def __call__(
+        self, out_appearance: np.ndarray, canvas_appearance: np.ndarray, with_fill: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The change ((hb, wb, 3) float32, faded, not clipped) and, when ``with_fill``,
+        the model's own texture ``A(out)`` (clipped to [0, 1]), else None."""
+        d = np.asarray(out_appearance, np.float32) - np.asarray(canvas_appearance, np.float32)
+        if len(d):
+            delta = (d @ self.modes).reshape(self.shape)
+        else:
+            delta = np.zeros(self.shape, np.float32)
+        fill = self.texturer(out_appearance) if with_fill else None
+        if delta.shape[-1] == 1:  # a grey model changes the three channels alike
+            delta = np.repeat(delta, 3, axis=-1)
+            fill = None if fill is None else np.repeat(fill, 3, axis=-1)
+        return np.ascontiguousarray(delta, np.float32), fill
+
+
+def render_video(
+    canvas: np.ndarray,
+    mesh: VideoMesh,
+    delta: np.ndarray,
+    fill: np.ndarray | None = None,
+) -> np.ndarray:
+    """The video pass on the CPU.
+
+    Parameters
+    ----------
+    canvas : (H, W, 3) uint8 RGB
+    mesh : VideoMesh
+    delta : (hb, wb, 3) float32
+        The appearance change in the base frame (:class:`AppearanceChange`).
+    fill : (hb, wb, 3) float32, optional
+        The model's own appearance, blended in by the fill weights; None skips the fill.
+
+    Returns
+    -------
+    (H, W, 3) uint8: the canvas outside the mesh, exactly.
+    """
+    h, w = canvas.shape[:2]
+    out = canvas.copy()
+    box = mesh.box((w, h))
+    if box is None:
+        return out
+    x0, y0, x1, y1 = box
+    n_tri = len(mesh.dst)
+    verts = (mesh.dst - [x0, y0]).reshape(-1, 2)  # integer offsets keep the snapping
+    tri = np.arange(3 * n_tri, dtype=np.int32).reshape(n_tri, 3)
+    labels = rasterise_triangles(verts, tri, (y1 - y0, x1 - x0))
+    ys, xs = np.nonzero(labels >= 0)
+    if len(xs) == 0:
+        return out
+    t = labels[ys, xs]
+    # barycentric coordinates of each pixel centre in its output triangle
+    corners = mesh.dst - [x0, y0]  # (n_tri, 3, 2)
+    m = np.concatenate([corners.transpose(0, 2, 1), np.ones((n_tri, 1, 3))], axis=1)
+    inv = np.zeros_like(m)
+    ok = np.abs(np.linalg.det(m)) > 1e-12
+    inv[ok] = np.linalg.inv(m[ok])
+    p = np.stack([xs.astype(np.float64), ys.astype(np.float64), np.ones(len(xs))], axis=1)
+    bary = np.einsum("nij,nj->ni", inv[t], p)  # (n, 3)
+
+    def interp(attr: np.ndarray) -> np.ndarray:
+        return np.einsum("nk,nkc->nc", bary, attr[t])
+
+    sx0, sy0, sx1, sy1 = mesh.source_box((w, h))
+    crop = canvas[sy0:sy1, sx0:sx1].astype(np.float32) * np.float32(1.0 / 255.0)
+    src = interp(mesh.src)
+    base = interp(mesh.base)
+    wgt = interp(mesh.weight)
+    v = sample_cubic(crop, src[:, 0] - sx0, src[:, 1] - sy0).astype(np.float64)
+    wd = smoothstep(wgt[:, 0])
+    v += wd[:, None] * sample_bilinear(delta, base[:, 0], base[:, 1])
+    if fill is not None:
+        wf = np.clip(wgt[:, 1], 0.0, 1.0)
+        on = wf > 0
+        if on.any():
+            f = sample_bilinear(fill, base[on, 0], base[on, 1])
+            v[on] = v[on] * (1.0 - wf[on, None]) + f * wf[on, None]
+    wc = smoothstep(wgt[:, 2])
+    on = wc > 0
+    if on.any():
+        v[on] = v[on] * (1.0 - wc[on, None]) + mesh.cavity[None, :] * wc[on, None]
+    vals = np.clip(np.floor(np.clip(v, 0.0, 1.0) * 255.0 + 0.5), 0, 255).astype(np.uint8)
+    out[ys + y0, xs + x0] = vals
+    return out
+
+
+class VideoRenderer:
+    """Video mode on the CPU, for :class:`studio.render.compositor.Compositor`.
+
+    ``__call__(canvas, canvas_points, out_points, out_appearance, canvas_appearance,
+    texturer)`` returns the output frame (H, W, 3) uint8.
+    """
+
+    name = "cpu"
+
+    def __init__(self, model: AAM, size: tuple[int, int], options, texturer: Texturer) -> None:
+        self.size = (int(size[0]), int(size[1]))
+        self.fill = bool(options.fill)
+        self.mesh = RingMesh(model, fill=self.fill)
+        self.change = AppearanceChange(
+            texturer, model.base.mask, EDGE_FADE * face_size(model.base.base_points)
+        )
+
+    def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
+        mesh = self.mesh.frame(src, dst, canvas)
+        use_fill = self.fill and bool((mesh.weight[..., 1] > 0).any())
+        delta, fill = self.change(lam, lam_c, use_fill)
+        return render_video(canvas, mesh, delta, fill)
+
+    def close(self) -> None:
+        pass
+
+    def info(self) -> str:
+        return "studio.core.render_video"

@@ -1,0 +1,196 @@
+"""The video pass on the GPU (moderngl): :mod:`studio.core.render_video` is its oracle.
+
+Per frame: the extended mesh (face + ring, three vertices per triangle, ~10 KB) is
+uploaded; only the face's box is touched otherwise: the part of the canvas the samples can
+reach goes into a sampling texture, the part under the output box into the colour target
+(the pixels the mesh does not cover keep it), the appearance change (and, when the fill
+is used, the model's own texture) into two small float textures of the base frame's size;
+one draw, and the output box is read back. The rest of the output frame is a copy of the
+canvas made on the CPU.
+
+Shaders: ``resources/shaders/video.vert.glsl``, ``video.frag.glsl`` (with
+``cubic.glsl`` and ``bilinear.glsl``). The target is 8-bit, so the result differs
+from the CPU oracle's rounding by at most a level (and where a pixel centre lies within a
+rounding error of a triangle edge the two may pick different triangles of a continuous
+warp).
+
+moderngl is imported lazily.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from studio.core.render_video import (
+    CUBIC_A,
+    EDGE_FADE,
+    AppearanceChange,
+    RingMesh,
+    VideoMesh,
+)
+from studio.core.template import face_size
+from studio.render.gl import _make_current, _set, create_context, load_shader
+
+if TYPE_CHECKING:  # pragma: no cover
+    from studio.core.model import AAM
+    from studio.core.texture import Texturer
+
+
+class VideoGL:
+    """Video mode with moderngl, for :class:`studio.render.compositor.Compositor`.
+
+    Parameters
+    ----------
+    model : AAM
+    size : (width, height)
+    options : ComposeOptions
+    texturer : Texturer
+        The output model's.
+    ctx : moderngl.Context, optional
+        Default: a standalone EGL context (released by :meth:`close`); raises
+        :class:`studio.render.gl.GLUnavailable` when none can be made.
+    """
+
+    name = "gl"
+
+    def __init__(self, model: AAM, size: tuple[int, int], options, texturer: Texturer, ctx=None):
+        import moderngl
+
+        self._mgl = moderngl
+        self.size = (int(size[0]), int(size[1]))
+        self.fill = bool(options.fill)
+        self.mesh = RingMesh(model, fill=self.fill)
+        self.change = AppearanceChange(
+            texturer, model.base.mask, EDGE_FADE * face_size(model.base.base_points)
+        )
+        self._own_ctx = ctx is None
+        self.ctx = create_context() if ctx is None else ctx
+        _make_current(self.ctx)
+        c = self.ctx
+        self.prog = c.program(
+            vertex_shader=load_shader("video.vert.glsl"),
+            fragment_shader=load_shader("video.frag.glsl"),
+        )
+        n_vert = 3 * len(self.mesh.triangles)
+        self.n_triangles = len(self.mesh.triangles)
+        self.vbo = c.buffer(reserve=n_vert * 9 * 4)
+        self.vao = c.vertex_array(
+            self.prog,
+            [(self.vbo, "2f 2f 2f 3f", "in_pos", "in_src", "in_base", "in_weight")],
+            skip_errors=True,
+        )
+        w, h = self.size
+        nearest = (moderngl.NEAREST, moderngl.NEAREST)
+        self.canvas_tex = c.texture((w, h), 3)
+        self.canvas_tex.filter = nearest
+        self.target_tex = c.texture((w, h), 3)
+        self.depth = c.depth_renderbuffer((w, h))
+        self.fbo = c.framebuffer([self.target_tex], self.depth)
+        self.depth_fbo = c.framebuffer(depth_attachment=self.depth)
+        hb, wb = self.change.shape[:2]
+        self.delta_tex = c.texture((wb, hb), 3, dtype="f4")
+        self.fill_tex = c.texture((wb, hb), 3, dtype="f4")
+        for t in (self.delta_tex, self.fill_tex):
+            t.filter = nearest
+        _set(self.prog, "u_canvas", 0)
+        _set(self.prog, "u_delta", 1)
+        _set(self.prog, "u_fill", 2)
+        _set(self.prog, "u_n_triangles", float(self.n_triangles))
+        _set(self.prog, "u_cubic_a", float(CUBIC_A))
+        self.fill_tex.write(np.zeros((hb, wb, 3), np.float32).tobytes())
+
+    @property
+    def gl_renderer(self) -> str:
+        return str(self.ctx.info.get("GL_RENDERER", "unknown"))
+
+    def info(self) -> str:
+        return self.gl_renderer
+
+    def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
+        mesh = self.mesh.frame(src, dst, canvas)
+        use_fill = self.fill and bool((mesh.weight[..., 1] > 0).any())
+        delta, fill = self.change(lam, lam_c, use_fill)
+        return self.draw(canvas, mesh, delta, fill)
+
+    def draw(
+        self,
+        canvas: np.ndarray,
+        mesh: VideoMesh,
+        delta: np.ndarray,
+        fill: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """:func:`studio.core.render_video.render_video` on the GPU (same arguments)."""
+        mgl = self._mgl
+        _make_current(self.ctx)
+        h, w = canvas.shape[:2]
+        if (w, h) != self.size:
+            raise ValueError(f"canvas must be {self.size[1]}x{self.size[0]}, got {w}x{h}")
+        out = canvas.copy()
+        box = mesh.box((w, h))
+        if box is None:
+            return out
+        x0, y0, x1, y1 = box
+        bw, bh = x1 - x0, y1 - y0
+        sx0, sy0, sx1, sy1 = mesh.source_box((w, h))
+        sw, sh = sx1 - sx0, sy1 - sy0
+        v = np.empty((len(mesh.dst), 3, 9), np.float32)
+        v[..., 0:2] = mesh.dst - [x0, y0]
+        v[..., 2:4] = mesh.src - [sx0, sy0]
+        v[..., 4:6] = mesh.base
+        v[..., 6:9] = mesh.weight
+        self.vbo.write(v.tobytes())
+        self.canvas_tex.write(
+            np.ascontiguousarray(canvas[sy0:sy1, sx0:sx1]).tobytes(), viewport=(0, 0, sw, sh)
+        )
+        self.target_tex.write(
+            np.ascontiguousarray(canvas[y0:y1, x0:x1]).tobytes(), viewport=(0, 0, bw, bh)
+        )
+        self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
+        if fill is not None:
+            self.fill_tex.write(np.ascontiguousarray(fill, np.float32).tobytes())
+        _set(self.prog, "u_use_fill", 1 if fill is not None else 0)
+        _set(self.prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
+        _set(self.prog, "u_src_size", (sw, sh))
+        _set(self.prog, "u_box_size", (float(bw), float(bh)))
+        self.canvas_tex.use(location=0)
+        self.delta_tex.use(location=1)
+        self.fill_tex.use(location=2)
+        fbo = self.fbo
+        fbo.use()
+        fbo.viewport = (0, 0, bw, bh)
+        self.ctx.disable(mgl.BLEND)
+        self.ctx.disable(mgl.CULL_FACE)
+        # clear only the depth: the colour target holds the canvas box already
+        self.depth_fbo.viewport = (0, 0, w, h)
+        self.depth_fbo.clear(depth=1.0, viewport=(0, 0, bw, bh))
+        fbo.use()
+        self.ctx.enable(mgl.DEPTH_TEST)
+        self.ctx.depth_func = "<"
+        self.vao.render(mgl.TRIANGLES)
+        self.ctx.disable(mgl.DEPTH_TEST)
+        data = fbo.read(viewport=(0, 0, bw, bh), components=3, alignment=1)
+        out[y0:y1, x0:x1] = np.frombuffer(data, np.uint8).reshape(bh, bw, 3)
+        return out
+
+    def close(self) -> None:
+        if self.ctx is None:
+            return
+        _make_current(self.ctx)
+        for o in (
+            self.vao,
+            self.vbo,
+            self.prog,
+            self.fbo,
+            self.depth_fbo,
+            self.depth,
+            self.target_tex,
+            self.canvas_tex,
+            self.delta_tex,
+            self.fill_tex,
+        ):
+            o.release()
+        if self._own_ctx:
+            self.ctx.release()
+        self.ctx = None

@@ -1,0 +1,293 @@
+"""The video-pixel renderer's CPU oracle (studio.core.render_video) against independent
+computations on synthetic canvases."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from studio.core import render_video as rv
+from studio.core.render_cpu import rasterise_triangles
+from studio.core.texture import Texturer
+
+W, H = 360, 300
+OFFSET = np.array([110.0, 80.0])  # the face in the canvas: the base frame moved by this
+
+
+def _keys(x: np.ndarray) -> np.ndarray:
+    """Keys' cubic convolution kernel, from its piecewise definition."""
+    a = rv.CUBIC_A
+    x = np.abs(x)
+    return np.where(
+        x <= 1,
+        (a + 2) * x**3 - (a + 3) * x**2 + 1,
+        np.where(x < 2, a * x**3 - 5 * a * x**2 + 8 * a * x - 4 * a, 0.0),
+    )
+
+
+def _shifted(img: np.ndarray, tx: float, ty: float) -> np.ndarray:
+    """img sampled at (x - tx, y - ty) by separable Keys convolution (edges repeated)."""
+    out = img.astype(np.float64)
+    for axis, t in ((1, tx), (0, ty)):
+        i0 = int(np.floor(-t))
+        f = -t - i0
+        pad = [(0, 0)] * out.ndim
+        pad[axis] = (4, 4)
+        p = np.pad(out, pad, mode="edge")
+        n = out.shape[axis]
+        acc = np.zeros_like(out)
+        for k in (-1, 0, 1, 2):
+            sl = [slice(None)] * out.ndim
+            sl[axis] = slice(4 + i0 + k, 4 + i0 + k + n)
+            acc += _keys(k - f) * p[tuple(sl)]
+        out = acc
+    return out
+
+
+def _dog_energy(grey: np.ndarray, mask: np.ndarray) -> float:
+    g = grey.astype(np.float64)
+    d = cv2.GaussianBlur(g, (0, 0), 1.0) - cv2.GaussianBlur(g, (0, 0), 2.0)
+    return float((d[mask] ** 2).mean())
+
+
+@pytest.fixture(scope="module")
+def canvas():
+    """Camera-like fine texture: noise blurred at 1 px on a gradient."""
+    rng = np.random.default_rng(5)
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (H, W, 3)).astype(np.float32), (0, 0), 1.0)
+    ramp = np.linspace(0.3, 0.7, W, dtype=np.float32)[None, :, None]
+    img = np.clip(ramp + 0.12 * noise / noise.std(), 0, 1)
+    return np.round(img * 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def setup(synthetic_model):
+    model = synthetic_model
+    src = model.base.base_points + OFFSET
+    return model, src, rv.RingMesh(model), Texturer(model)
+
+
+def _render(setup, canvas, dst, lam_out=None, lam_c=None, fill=True):
+    model, src, ring, tex = setup
+    k = model.n_appearance_modes
+    lam_out = np.zeros(k) if lam_out is None else lam_out
+    lam_c = np.zeros(k) if lam_c is None else lam_c
+    mesh = ring.frame(src, dst, canvas)
+    change = rv.AppearanceChange(
+        tex, model.base.mask, rv.EDGE_FADE * rv.face_size(model.base.base_points)
+    )
+    use_fill = fill and bool((mesh.weight[..., 1] > 0).any())
+    delta, fill_tex = change(lam_out, lam_c, use_fill)
+    return rv.render_video(canvas, mesh, delta, fill_tex), mesh
+
+
+def _inside(points: np.ndarray, triangles: np.ndarray, erode: int = 0) -> np.ndarray:
+    m = (rasterise_triangles(points, triangles, (H, W)) >= 0).astype(np.uint8)
+    if erode:
+        m = cv2.erode(m, np.ones((2 * erode + 1, 2 * erode + 1), np.uint8))
+    return m.astype(bool)
+
+
+def test_bicubic_sampling_is_keys_kernel(canvas):
+    img = canvas.astype(np.float32)
+    for tx, ty in ((0.5, 0.0), (0.25, -0.75), (-1.3, 2.6)):
+        yy, xx = np.mgrid[10 : H - 10, 10 : W - 10]
+        got = rv.sample_cubic(img, xx.ravel() - tx, yy.ravel() - ty)
+        expect = _shifted(img, tx, ty)[10 : H - 10, 10 : W - 10].reshape(-1, 3)
+        assert np.abs(got - expect).max() < 1e-3
+
+
+def test_gain_one_is_the_canvas_exactly(setup, canvas):
+    model, src, _, _ = setup
+    lam = np.linspace(-1, 1, model.n_appearance_modes)
+    out, _ = _render(setup, canvas, src.copy(), lam, lam.copy())
+    assert np.array_equal(out, canvas)
+
+
+def test_translation_inside_is_the_shifted_frame_and_outside_untouched(setup, canvas):
+    model, src, _, _ = setup
+    t = np.array([0.5, 0.25])
+    out, mesh = _render(setup, canvas, src + t)
+    # deep inside the face every triangle moves rigidly: out(x) = canvas(x - t)
+    inner = _inside(src, model.template.triangles, erode=4)
+    expect = np.clip(np.floor(_shifted(canvas / 255.0, *t) * 255 + 0.5), 0, 255)
+    assert np.abs(out[inner].astype(int) - expect[inner]).max() <= 1
+    assert (out[inner] == expect[inner]).mean() > 0.99
+    # outside the ring the canvas, untouched
+    ring_mask = _inside(mesh.dst.reshape(-1, 2), np.arange(mesh.dst.size // 2).reshape(-1, 3))
+    assert np.array_equal(out[~ring_mask], canvas[~ring_mask])
+    assert (~ring_mask).sum() > 0.3 * W * H
+
+
+def _mouth(model):
+    g = model.template.groups["mouth_inner"]
+    return np.nonzero(np.isin(model.template.triangles, g).all(axis=1))[0]
+
+
+def test_a_fractional_shift_keeps_the_fine_detail(setup, canvas):
+    model, src, _, _ = setup
+    out, _ = _render(setup, canvas, src + [0.5, 0.5])
+    inner = _inside(src, model.template.triangles, erode=6)
+    grey = lambda a: a.astype(np.float64) @ [0.299, 0.587, 0.114]  # noqa: E731
+    ratio = _dog_energy(grey(out), inner) / _dog_energy(grey(canvas), inner)
+    assert 0.99 <= ratio <= 1.03
+    # what bilinear sampling would have kept (why the kernel is bicubic)
+    bil = cv2.warpAffine(
+        canvas, np.float64([[1, 0, 0.5], [0, 1, 0.5]]), (W, H), flags=cv2.INTER_LINEAR
+    )
+    assert _dog_energy(grey(bil), inner) / _dog_energy(grey(canvas), inner) < 0.92
+
+
+def test_no_seam_when_the_face_moves_against_the_head(setup, canvas):
+    """Pose-gain-like motion (the face shifted by 4% and scaled by 5%): the displacement
+    and the appearance change fall to zero continuously; no step in value or detail."""
+    model, src, ring, _ = setup
+    c = src.mean(0)
+    dst = c + (src - c) * 1.05 + 0.04 * rv.face_size(src) * np.array([1.0, 0.5])
+    k = model.n_appearance_modes
+    out, mesh = _render(setup, canvas, dst, np.full(k, 0.8), np.zeros(k))
+    cover = _inside(mesh.dst.reshape(-1, 2), np.arange(mesh.dst.size // 2).reshape(-1, 3))
+    assert np.array_equal(out[~cover], canvas[~cover])
+    # distance to the warped region's border, inside and outside
+    d_in = cv2.distanceTransform(cover.astype(np.uint8), cv2.DIST_L2, 5)
+    d_out = cv2.distanceTransform((~cover).astype(np.uint8), cv2.DIST_L2, 5)
+    band_in = (d_in > 1) & (d_in <= 6)
+    band_out = (d_out > 1) & (d_out <= 6)
+    # no step in value: across the border the output's mean colour changes as the
+    # canvas's does (a colour step would add to it)
+    step_out = out[band_in].mean(0) - out[band_out].mean(0)
+    step_canvas = canvas[band_in].mean(0) - canvas[band_out].mean(0)
+    assert np.abs(step_out - step_canvas).max() < 1.5  # levels; the means carry ~0.5 of noise
+    grey = lambda a: a.astype(np.float64) @ [0.299, 0.587, 0.114]  # noqa: E731
+    e_in = _dog_energy(grey(out), band_in)
+    e_out = _dog_energy(grey(out), band_out)
+    e_ref = _dog_energy(grey(canvas), band_in)
+    assert 0.95 <= e_in / e_ref <= 1.05
+    assert 0.9 <= e_in / e_out <= 1.1
+    # the manipulation is large inside (the test has teeth)
+    inner = _inside(src, model.template.triangles, erode=3)
+    assert np.abs(out.astype(float) - canvas)[inner].mean() > 5
+
+
+def test_the_appearance_change_is_added_in_the_base_frame(setup, canvas):
+    model, src, _, _ = setup
+    k = model.n_appearance_modes
+    lo = np.linspace(-1.0, 1.0, k)
+    lc = np.linspace(0.5, -0.2, k)
+    out, _ = _render(setup, canvas, src.copy(), lo, lc)
+    # expected: the canvas plus the model's change, where the edge fade is 1 (farther
+    # than the band from the base mesh's border), outside the mouth's strips
+    delta = model.appearance.image(lo) - model.appearance.image(lc)  # (hb, wb, c)
+    band = rv.EDGE_FADE * rv.face_size(model.base.base_points)
+    dist = cv2.distanceTransform(model.base.mask.astype(np.uint8), cv2.DIST_L2, 5)
+    deep = dist > band + 2
+    mouth = rasterise_triangles(
+        model.base.base_points, model.template.triangles[_mouth(model)], model.base.shape
+    )
+    deep &= cv2.dilate((mouth >= 0).astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
+    rows, cols = np.nonzero(deep)
+    ox, oy = OFFSET.astype(int)
+    got = out[rows + oy, cols + ox].astype(float)
+    base = canvas[rows + oy, cols + ox] / 255.0
+    expect = np.clip(np.floor(np.clip(base + delta[rows, cols], 0, 1) * 255 + 0.5), 0, 255)
+    assert len(rows) > 1000
+    assert np.abs(got - expect).max() <= 1
+    assert np.abs(delta[rows, cols]).max() > 10 / 255  # the change is visible
+
+
+def _mouth_scene(setup, canvas, open_px):
+    """A canvas whose inner mouth holds a unique stripe pattern, and a manipulated shape
+    with the lower inner lip moved down by ``open_px``."""
+    model, src, _, _ = setup
+    g = model.template.groups["mouth_inner"]
+    img = canvas.copy()
+    poly = src[[g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7]]]
+    m = np.zeros((H, W), np.uint8)
+    cv2.fillPoly(m, [np.round(poly * 16).astype(np.int32)], 1, shift=4)
+    yy, xx = np.mgrid[0:H, 0:W]
+    stripes = np.where((yy // 2) % 2 == 0, 250, 30).astype(np.uint8)  # teeth-like rows
+    img[m.astype(bool)] = stripes[m.astype(bool), None]
+    dst = src.copy()
+    lower = [g[5], g[6], g[7]]
+    dst[lower, 1] += open_px
+    # the outer lower lip and the chin follow
+    dst[[55, 56, 57, 58, 59], 1] += open_px
+    dst[[5, 6, 7, 8, 9, 10, 11], 1] += 0.5 * open_px
+    return img, dst, m.astype(bool)
+
+
+def test_the_mouth_opened_past_the_frame_does_not_stretch_its_teeth(setup, canvas):
+    model, src, ring, _ = setup
+    g = model.template.groups["mouth_inner"]
+    o_c = float(np.mean(src[[g[7], g[6], g[5]], 1] - src[[g[1], g[2], g[3]], 1]))
+    assert o_c > 3  # the synthetic mean face's mouth is a little open
+    img, dst, _ = _mouth_scene(setup, canvas, 2.0 * o_c)
+    out, mesh = _render(setup, img, dst)
+    # the strip below the upper lip is the canvas's, not stretched: under the middle of
+    # the upper lip, the rows of stripes just below it are the canvas's rows
+    x = int(round(src[g[2], 0]))
+    y_u = src[g[2], 1]
+    rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + o_c / 2)) - 1)
+    assert len(rows) >= 2
+    assert (np.abs(out[rows, x].astype(int) - img[rows, x]) <= 2).mean() >= 0.9
+    # the middle of the gap is the cavity colour, the darkest quarter of the interior
+    mid = 0.5 * (dst[g[2]] + dst[g[6]])
+    cav = np.round(mesh.cavity * 255)
+    assert np.allclose(cav, [30, 30, 30], atol=0.5)
+    assert np.abs(out[int(round(mid[1])), int(round(mid[0]))].astype(float) - cav).max() <= 1
+    # and no output pixel of the gap's middle third holds a bright stripe
+    gap = np.abs(np.arange(H)[:, None] - mid[1]) < o_c / 3
+    gap = gap & (np.abs(np.arange(W)[None, :] - mid[0]) < 0.3 * abs(src[g[4], 0] - src[g[0], 0]))
+    assert out[gap].max() < 120
+
+
+def test_cavity_colour_is_the_darkest_quarter(setup, canvas):
+    model, src, ring, _ = setup
+    img, _, m = _mouth_scene(setup, canvas, 0.0)
+    ys, xs = np.nonzero(m)
+    img[ys, xs] = (200, 180, 160)
+    dark = np.arange(len(ys)) % 5 == 0  # a fifth of the interior: the darkest quarter
+    img[ys[dark], xs[dark]] = (40, 10, 20)  # is all of it and some of the rest
+    col = rv.cavity_colour(img, src, ring.strips, np.zeros(3))
+    n = len(ys) // 4
+    expect = dark.sum() * np.array([40, 10, 20]) + (n - dark.sum()) * np.array([200, 180, 160])
+    assert np.allclose(col * 255, expect / n, atol=0.5 + 200 * 0.02)
+    # a closed mouth: the fallback
+    shut = src.copy()
+    g = model.template.groups["mouth_inner"]
+    shut[g, 1] = src[g, 1].mean()
+    assert np.array_equal(rv.cavity_colour(img, shut, ring.strips, np.ones(3)), np.ones(3))
+
+
+def test_stretched_eyes_blend_in_the_model(setup, canvas):
+    model, src, ring, tex = setup
+    dst = src.copy()
+    for eye in ("right_eye", "left_eye"):
+        e = model.template.groups[eye]
+        c = src[e].mean(0)
+        dst[e, 1] = c[1] + (src[e, 1] - c[1]) * 2.5  # eyes opened 2.5x wider
+    mesh = ring.frame(src, dst, canvas)
+    w = mesh.weight[..., 1]
+    assert w.max() == pytest.approx(1.0)
+    eye_tris = np.isin(model.template.triangles, model.template.groups["right_eye"]).all(axis=1)
+    assert eye_tris.sum() > 0
+    # only eye triangles carry the fill
+    kept = ring.template_index
+    is_eye = np.isin(
+        model.template.triangles[kept],
+        np.concatenate([model.template.groups["right_eye"], model.template.groups["left_eye"]]),
+    ).all(axis=1)
+    assert (w[: len(kept)][~is_eye] == 0).all()
+    assert (w[len(kept) :] == 0).all()
+    # equal shapes: no fill
+    assert (ring.frame(src, src, canvas).weight[..., 1] == 0).all()
+
+
+def test_boundary_loop_walks_the_outline(synthetic_model):
+    t = synthetic_model.template
+    loop = rv.boundary_loop(t.triangles, synthetic_model.base.base_points)
+    assert sorted(loop.tolist()) == sorted(t.outline.tolist())
+    # consecutive vertices share a boundary edge
+    edges = {tuple(sorted(e)) for e in rv.boundary_edges(t.triangles).tolist()}
+    assert all(tuple(sorted((a, b))) in edges for a, b in zip(loop, np.roll(loop, -1)))
