@@ -216,3 +216,16 @@ def test_the_export_panel_says_which_settings_are_not_the_defaults(session_windo
     doc.reset_manipulation()
     panel.background_combo.setCurrentIndex(0)
     assert panel.differences() == []
+
+
+def test_the_user_guide_gives_the_panels_defaults(window):
+    """The guide's build defaults are the Model panel's (it said 95 % for the shape)."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[2] / "docs" / "user-guide.md").read_text()
+    guide = " ".join(text.split())
+    panel = window.panels["Model"]
+    shape, app = round(panel.shape_var.value()), round(panel.app_var.value())
+    assert f"{shape} % of the shape variance" in guide
+    assert f"{app} % of the appearance variance" in guide
+    assert f"base size {panel.base_size.value()} px" in guide
