@@ -1,6 +1,7 @@
 """Live mode speed: fps, drops and capture-to-render latency of the live loop.
 
 Usage: .venv/bin/python bench/bench_live.py [--frames 200] [--gain 1.3]
+                                            [--hd PATH] [--hd-frames 300] [--hd-only]
                                             [--webcam PATH] [--webcam-frames 375]
                                             [--screenshots DIR]
 
@@ -27,6 +28,15 @@ written into the repository). ``--screenshots DIR`` then opens the control and p
 windows on it (run under ``xvfb-run -a -s "-screen 0 1600x1000x24"``) and saves a grab of
 each window mid-session.
 
+``--hd PATH`` (default ``../shared/data/video/speaker-f.mp4``, 1280 x 720; a synthetic
+720p talking face when it is absent) is issue 8's live acceptance: the clip played as a
+camera at its frame rate, a model from 20 auto-labelled frames (as above), shape and
+appearance gain 1.3, in model mode (the model-only face on the plain background, the
+default) and in video mode (the camera's own pixels warped to the manipulated shape), both
+GL: p50 / p95 / p99 capture-to-render latency, drops, and the first four frames' latency
+and whether frame 0 was rendered (the warm-up runs before the source starts). Target p95
+<= 30 ms, 0 drops. ``--hd-only`` runs just that.
+
 The machine it ran on is printed first (platform, CPU, cores, load, GL_RENDERER).
 """
 
@@ -45,6 +55,7 @@ from _machine import gl_renderer, print_machine
 
 ROOT = Path(__file__).resolve().parents[1]
 WEBCAM = ROOT.parent / "shared" / "data" / "video" / "webcam-c.mp4"
+HD = ROOT.parent / "shared" / "data" / "video" / "speaker-f.mp4"
 CACHE = (
     Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "stimulus-studio" / "bench"
 )
@@ -177,6 +188,73 @@ def run_one(path, model, init, gain, renderer="gl", cls=None, max_frames=None):
         s.close()
 
 
+def run_modes(path, model, init, gain, max_frames=None):
+    """Model mode and video mode on ``path`` (GL); per mode the summary and the
+    (frame index, latency ms) of every rendered frame."""
+    from studio.pipeline.live import LiveSession
+
+    out = []
+    for mode in ("model", "video"):
+        seen: list[tuple[int, float]] = []
+        s = LiveSession(
+            str(path),
+            model,
+            settings={**_settings(gain), "render": mode},
+            renderer="gl",
+            init_points=init,
+            monitor_sinks=[lambda m, seen=seen: seen.append((m.frame_index, m.latency_ms))],
+        )
+        try:
+            summary = s.run(max_frames)
+        finally:
+            s.close()
+        out.append((mode, summary, seen, s.warm_up_ms))
+    return out
+
+
+def hd_table(label: str, runs) -> None:
+    print(f"{label}, paced as a camera, gain 1.3 (target: p95 <= 30 ms, 0 drops)")
+    table([(f"{mode} mode (GL)", s) for mode, s, _, _ in runs])
+    for mode, _s, seen, warm in runs:
+        first = ", ".join(f"{i}: {ms:.1f}" for i, ms in seen[:4])
+        f0 = "rendered" if seen and seen[0][0] == 0 else "NOT rendered"
+        print(
+            f"{mode} mode: frame 0 {f0}; first frames (index: latency ms) {first}; "
+            f"fitter warm-up {warm:.0f} ms"
+        )
+    print()
+
+
+def synthetic_hd(directory: Path, n_frames: int = 250):
+    """A synthetic 1280 x 720 talking face (the studio's synthetic face over a moving
+    background), its model from 12 frames with exact landmarks, and frame 0's landmarks."""
+    from studio.core.builder import build_aam
+    from studio.core.synthetic import make_training_set
+    from studio.io.synthvideo import synth_frame
+    from studio.io.video import VideoWriter
+
+    w, h, fps = 1280, 720, 25.0
+    _, _, _, face = make_training_set(2, seed=1)
+    k = len(face.mode_names)
+    frames, pts = [], []
+    for i in range(n_frames):
+        t = i / fps
+        p = np.zeros(k)
+        p[0] = 0.5 * max(0.0, np.sin(2 * np.pi * 3.0 * t))
+        p[1] = 0.4 * np.sin(2 * np.pi * 0.5 * t)
+        centre = (w / 2 + 20 * np.sin(2 * np.pi * 0.3 * t), h / 2 + 8 * np.sin(2 * np.pi * 0.2 * t))
+        pt = face.shape(p, 0.45 * h, 2.0 * np.sin(2 * np.pi * 0.25 * t), centre)
+        frames.append(face.render(pt, (h, w), background=synth_frame(i, w, h)))
+        pts.append(pt)
+    path = directory / "synthetic-720p.mp4"
+    with VideoWriter(path, fps=fps, width=w, height=h) as wr:
+        for f in frames:
+            wr.write(f)
+    idx = np.linspace(0, n_frames - 1, 12).astype(int)
+    model = build_aam([frames[i] for i in idx], [pts[i] for i in idx], face.template)
+    return path, model, pts[0]
+
+
 def run_two(paths, model, init, gain):
     from studio.pipeline.live import LiveSession
 
@@ -274,9 +352,26 @@ def main() -> int:
     ap.add_argument("--screenshots", type=Path, metavar="DIR")
     ap.add_argument("--screenshot-frame", type=int, default=150)
     ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument("--hd", type=Path, default=HD if HD.exists() else None)
+    ap.add_argument("--hd-frames", type=int, default=300, help="frames of it to run")
+    ap.add_argument("--hd-only", action="store_true", help="run only the 720p comparison")
     args = ap.parse_args()
 
     print_machine(("GL_RENDERER", gl_renderer()))
+    if args.hd is not None and args.hd.exists():
+        from studio.io.video import probe
+
+        model, init = webcam_model(args.hd)
+        info = probe(args.hd)
+        label = f"{args.hd.name}: {info.width}x{info.height} at {info.fps:g} fps"
+        hd_table(label, run_modes(args.hd, model, init, args.gain, args.hd_frames))
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            path, model, init = synthetic_hd(Path(tmp))
+            label = "synthetic 1280x720 talking face at 25 fps (no shared video here)"
+            hd_table(label, run_modes(path, model, init, args.gain, args.hd_frames))
+    if args.hd_only:
+        return 0
     if not args.skip_synthetic:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)

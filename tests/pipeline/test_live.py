@@ -900,3 +900,49 @@ def _preroll(src, k):
         return orig(timeout)
 
     return latest
+
+
+def test_a_failing_stage_stops_the_session_and_is_reported_once(synthetic_model, clip, tmp_path):
+    """The log's disk fills up mid-session: the session's thread ends, the source is
+    stopped, on_finished still runs and the summary names that first error."""
+    frames, pts = clip
+    src = ListSource(frames)
+    s = _session(synthetic_model, frames, pts, source=src, log_path=tmp_path / "full.csv")
+    s._own_source = True  # stop it as the session's own camera would be stopped
+    write = s.log.write
+
+    def full_after_3(mon):
+        if s.log.rows >= 3:
+            raise OSError(28, "No space left on device")
+        write(mon)
+
+    s.log.write = full_after_3
+    done = []
+    s.start(on_finished=done.append)
+    assert s.join(10.0)
+    assert len(done) == 1 and src.stopped
+    summary = done[0]
+    assert summary.frames == 4 and "No space left on device" in summary.error
+    assert sum("the session stopped" in n for n in s.notes) == 1
+
+
+def test_stop_is_answered_without_waiting_for_the_frame_timeout(synthetic_model, clip):
+    """A camera that delivers nothing: stop() ends the loop at once, not after the
+    frame timeout (counts of the source's waits, not times)."""
+    frames, pts = clip
+
+    class Silent(ListSource):
+        running = True
+
+        def latest(self, timeout=None):
+            self.waits = getattr(self, "waits", 0) + 1
+            time.sleep(min(timeout or 0.0, 0.1))
+            return None
+
+    src = Silent(frames)
+    s = _session(synthetic_model, frames, pts, source=src, frame_timeout=3600.0)
+    s.start()
+    time.sleep(0.3)
+    s.stop()
+    assert s.join(5.0)  # (an unsliced wait would have held it for the hour)
+    assert 2 <= src.waits and s.frames == 0

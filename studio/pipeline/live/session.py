@@ -314,6 +314,8 @@ class LiveSession:
         self.lost_frames = 0
         self.held_frames = 0
         self.error: VideoError | None = None
+        #: the first error that ended a :meth:`start`-ed session's thread (not a source's)
+        self.failure: BaseException | None = None
         self.ended = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -480,17 +482,29 @@ class LiveSession:
             raise RuntimeError("the session was already started")
 
         def target() -> None:
-            summary = None
+            # Whatever fails (a frame, the log, the close) ends the thread, stops the
+            # source and is reported once, as the first error; on_finished always runs.
             try:
-                summary = self.run(max_frames)
+                self.run(max_frames)
+            except Exception as e:  # noqa: BLE001 - reported in the summary
+                self._fail(e)
             finally:
-                self.close()
+                try:
+                    self.close()
+                except Exception as e:  # noqa: BLE001
+                    self._fail(e)
                 if on_finished is not None:
-                    on_finished(summary if summary is not None else self.summary())
+                    on_finished(self.summary())
 
         self._thread = threading.Thread(target=target, name="LiveSession", daemon=True)
         self._thread.start()
         return self._thread
+
+    def _fail(self, e: BaseException) -> None:
+        if self.failure is None:
+            self.failure = e
+            self._note_once(f"the session stopped: {type(e).__name__}: {e}")
+        self._stop.set()
 
     def join(self, timeout: float | None = None) -> bool:
         if self._thread is not None:
@@ -621,7 +635,7 @@ class LiveSession:
             raise RuntimeError("the session is closed")
         self.begin()
         try:
-            frame = self.source.latest(self.frame_timeout if timeout is None else timeout)
+            frame = self._next_frame(self.frame_timeout if timeout is None else timeout)
         except VideoError as e:
             self.error = e
             self.ended = True
@@ -632,6 +646,18 @@ class LiveSession:
                 self.ended = True
             return None
         return self._process(frame)
+
+    def _next_frame(self, timeout: float) -> CapturedFrame | None:
+        """The source's newest frame, waiting up to ``timeout`` s in short slices that
+        check :meth:`stop` (a stop is answered within 0.1 s, not at the timeout)."""
+        deadline = time.perf_counter() + max(0.0, float(timeout))
+        while True:
+            remaining = deadline - time.perf_counter()
+            frame = self.source.latest(max(0.0, min(0.1, remaining)))
+            if frame is not None or remaining <= 0.1 or self._stop.is_set():
+                return frame
+            if getattr(self.source, "ended", False) or not getattr(self.source, "running", True):
+                return None
 
     def _time(self, frame: CapturedFrame) -> float:
         clock = self._clock
@@ -865,9 +891,16 @@ class LiveSession:
             render_ms=percentiles(self._ren),
             renderer=self.renderer_info,
             ended=self.ended,
-            error=None if self.error is None else str(self.error),
+            error=self._error_text(),
             notes=list(self.notes),
         )
+
+    def _error_text(self) -> str | None:
+        if self.error is not None:
+            return str(self.error)
+        if self.failure is not None:
+            return f"{type(self.failure).__name__}: {self.failure}"
+        return None
 
     def record(self) -> dict[str, Any]:
         """What the session was, for the record beside the log (``LOG.csv.json``): the
