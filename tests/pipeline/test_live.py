@@ -946,3 +946,36 @@ def test_stop_is_answered_without_waiting_for_the_frame_timeout(synthetic_model,
     s.stop()
     assert s.join(5.0)  # (an unsliced wait would have held it for the hour)
     assert 2 <= src.waits and s.frames == 0
+
+
+@pytest.mark.parametrize("renderer", ["cpu", pytest.param("gl", marks=pytest.mark.gl)])
+def test_the_boxed_model_render_equals_the_whole_frame_render(synthetic_model, clip, renderer):
+    """The model-only face drawn in a box round the face and pasted onto the background
+    is the whole-frame compositor's image: faces in the middle, at the frame's edges
+    (partly outside), and one that outgrows the box."""
+    from studio.pipeline.live.rendering import BoxedCompositor, compose_options
+    from studio.render.compositor import Compositor
+
+    _, pts = clip
+    m = synthetic_model
+    opts = compose_options("model", 4.0, (10, 20, 30))
+    full = Compositor(m, (W, H), renderer, opts)
+    boxed = BoxedCompositor(m, (W, H), renderer, opts, headroom=1.2)
+    if renderer == "gl" and full.name != "gl":
+        pytest.skip("no OpenGL context here")
+    rng = np.random.default_rng(3)
+    p, q = m.shape.project(pts[0])
+    c = pts[0].mean(0)
+    cases = [pts[0], pts[0] + [-c[0] + 10, 0], pts[0] + [W - c[0] - 5, H - c[1] - 8]]
+    cases.append((pts[0] - c) * 1.5 + c)  # grows past the box (headroom 1.2)
+    for k, dst in enumerate(cases):
+        lam = rng.normal(0, 0.5, m.n_appearance_modes)
+        a = full.compose(None, None, dst, lam).astype(int)
+        b = boxed.compose(None, None, dst, lam).astype(int)
+        assert b.shape == (H, W, 3)
+        assert np.abs(a - b).max() <= 1, (k, np.abs(a - b).max())
+        assert (a != [10, 20, 30]).any(axis=2).sum() > 500  # a face was drawn
+    assert boxed.remade == 1 and "outgrew" in boxed.notes[-1]
+    assert boxed.box[0] * boxed.box[1] < W * H
+    full.close()
+    boxed.close()

@@ -67,3 +67,99 @@ class Identity:
         for c in self.compositors.values():
             c.close()
         self.compositors = {}
+
+
+class BoxedCompositor:
+    """Model mode drawn in a box round the face only, pasted onto the plain background.
+
+    The model-only face on a plain background is background outside the face, so it is
+    drawn by a :class:`~studio.render.compositor.Compositor` the size of a box round the
+    face (its bounding box plus the feather and a margin, with ``headroom`` to spare for
+    the face growing and moving) instead of the whole frame, and pasted into a copy of
+    the background frame: the same pixels (the mesh is only translated by whole pixels),
+    a fraction of the work and of the read-back at 720p. When the face outgrows the box
+    the box is made anew, larger (one slow frame, noted).
+
+    Same ``compose`` call as the compositor's, with ``canvas=None`` (model mode only).
+    """
+
+    def __init__(
+        self,
+        model: AAM,
+        size: tuple[int, int],
+        renderer: str,
+        options: Any,
+        ctx: Any = None,
+        headroom: float = 1.6,
+    ):
+        if options.mode != "model" or options.background is None:
+            raise ValueError("the boxed compositor draws the model-only face on a colour")
+        self.model = model
+        self.size = (int(size[0]), int(size[1]))
+        self.renderer = renderer
+        self.options = options
+        self.ctx = ctx
+        self.headroom = float(headroom)
+        self.margin = int(np.ceil(2 * options.feather_px)) + 4
+        w, h = self.size
+        self.background = np.empty((h, w, 3), np.uint8)
+        self.background[:] = np.asarray(options.background, np.uint8)
+        self.notes: list[str] = []
+        self._inner: Any = None
+        self.box: tuple[int, int] = (0, 0)
+        self.name = renderer
+        self.remade = 0
+
+    def _fit_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        from studio.render.compositor import Compositor
+
+        need = hi - lo + 2 * self.margin
+        if self._inner is not None and need[0] <= self.box[0] and need[1] <= self.box[1]:
+            return
+        w, h = self.size
+        bw = min(w, int(np.ceil(need[0] * self.headroom / 16.0)) * 16)
+        bh = min(h, int(np.ceil(need[1] * self.headroom / 16.0)) * 16)
+        if self._inner is not None:
+            self._inner.close()
+            self.remade += 1
+            self.notes.append(
+                f"the face outgrew its render box; made anew at {bw}x{bh} (one slow frame)"
+            )
+        self._inner = Compositor(self.model, (bw, bh), self.renderer, self.options, ctx=self.ctx)
+        self.notes += [n for n in self._inner.notes if n not in self.notes]
+        self.name = self._inner.name
+        self.box = (bw, bh)
+
+    def compose(
+        self,
+        canvas: np.ndarray | None,
+        canvas_points: np.ndarray | None,
+        out_points: np.ndarray,
+        out_appearance: np.ndarray,
+        canvas_appearance: np.ndarray | None = None,
+        canvas_values: np.ndarray | None = None,
+    ) -> np.ndarray:
+        if canvas is not None:
+            raise ValueError("the boxed compositor draws onto the plain background only")
+        dst = np.asarray(out_points, dtype=np.float64)
+        if not np.all(np.isfinite(dst)):
+            raise ValueError("out_points contains NaN or inf")
+        lo, hi = dst.min(0), dst.max(0)
+        self._fit_box(lo, hi)
+        w, h = self.size
+        bw, bh = self.box
+        # the box centred on the face, inside the frame, at whole pixels
+        x0 = int(np.clip(np.floor((lo[0] + hi[0] - bw) / 2), 0, w - bw))
+        y0 = int(np.clip(np.floor((lo[1] + hi[1] - bh) / 2), 0, h - bh))
+        face = self._inner.compose(None, None, dst - np.array([x0, y0], np.float64), out_appearance)
+        out = self.background.copy()
+        out[y0 : y0 + bh, x0 : x0 + bw] = face
+        return out
+
+    def info(self) -> str:
+        return "" if self._inner is None else self._inner.info()
+
+    def close(self) -> None:
+        if self._inner is not None:
+            self._inner.close()
+            self._inner = None

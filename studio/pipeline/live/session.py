@@ -93,7 +93,12 @@ from studio.pipeline.live.frames import (
     percentiles,
 )
 from studio.pipeline.live.log import SessionLog
-from studio.pipeline.live.rendering import Identity, compose_options, project_appearance_cropped
+from studio.pipeline.live.rendering import (
+    BoxedCompositor,
+    Identity,
+    compose_options,
+    project_appearance_cropped,
+)
 from studio.pipeline.live.schedule import Schedule, ScheduleError, default_conditions
 from studio.pipeline.live.settings import (
     VIDEO_REFUSED,
@@ -389,7 +394,9 @@ class LiveSession:
                     self.notes.append(f"OpenGL unavailable ({e}); rendering on the CPU")
                     self.renderer_kind = kind = "cpu"
             assert self._size is not None
-            comp = Compositor(
+            # the model-only face in a box round the face (the same pixels, less work)
+            make = BoxedCompositor if mode == "model" else Compositor
+            comp = make(
                 ident.state.output_model,
                 self._size,
                 kind,
@@ -805,7 +812,10 @@ class LiveSession:
             if key != (None, None):  # the structural guarantee, whatever the caller
                 raise RuntimeError(VIDEO_REFUSED)
             return comp.compose(frame, points, dst, lam2, canvas_appearance=app)
-        return comp.compose(None, None, dst, lam2)
+        img = comp.compose(None, None, dst, lam2)
+        for n in getattr(comp, "notes", ()):
+            self._note_once(n)
+        return img
 
     @staticmethod
     def _video_allowed(sf: SettingsFrame) -> bool:
