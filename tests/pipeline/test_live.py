@@ -404,6 +404,13 @@ def test_log_has_a_row_per_rendered_frame(synthetic_model, clip, tmp_path):
     src = ListSource(frames, skip=skip)
     log = tmp_path / "run" / "live.csv"
     s = _session(synthetic_model, frames, pts, lost={7}, source=src, log_path=log)
+    fit = s.tracker.step
+
+    def slow_fit(image):  # every fit takes at least 3 ms: fit_ms must show it, in ms
+        time.sleep(0.003)
+        return fit(image)
+
+    s.tracker.step = slow_fit
     got, _, summary = _run(s)
     assert log.exists() and not log.with_name("live.csv.part").exists()
     with open(log, encoding="utf-8") as f:
@@ -420,7 +427,11 @@ def test_log_has_a_row_per_rendered_frame(synthetic_model, clip, tmp_path):
         cap, ren = float(r["capture_ts"]), float(r["render_ts"])
         assert cap == pytest.approx(pf.capture_ts, abs=1e-6) and ren >= cap
         assert float(r["latency_ms"]) == pytest.approx((ren - cap) * 1e3, abs=2e-3)
-        assert float(r["fit_ms"]) >= 0 and float(r["render_ms"]) >= 0
+        # the fit and the render happen between capture and render: both inside the
+        # latency (the log rounds each to 1 us)
+        fit_ms, render_ms = float(r["fit_ms"]), float(r["render_ms"])
+        assert fit_ms >= 3.0 and render_ms >= 0.0
+        assert fit_ms + render_ms <= float(r["latency_ms"]) + 3e-3
         assert r["shape_gain"] == "1" and r["target"] == "" and r["transfer"] == "copy"
     assert summary.latency_ms["p50"] <= summary.latency_ms["p95"] <= summary.latency_ms["p99"]
 
