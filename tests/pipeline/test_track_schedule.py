@@ -134,3 +134,32 @@ def test_timestamps_follow_the_video_rate(synth, tmp_path, fps):
     back = T.read_track_csv(csv)
     np.testing.assert_allclose(back.timestamps, expect, rtol=0, atol=1e-6)
     assert back.meta["fps"] == pytest.approx(float(fps), rel=1e-6)
+
+
+# ---------------------------------------------------------------------------- timing
+class _Clock:
+    """A fake ``time`` module for track.py: ``perf_counter`` advances 7 ms per call."""
+
+    def __init__(self):
+        self.t = 100.0
+        self.strftime = __import__("time").strftime
+
+    def perf_counter(self):
+        self.t += 0.007
+        return self.t
+
+
+def test_fit_ms_is_the_frame_time_in_milliseconds(synth, monkeypatch):
+    """With a clock that advances 7 ms between reads, a step that reads it on entry and
+    once when done reports exactly 7 ms: fitted, lost, and waiting frames alike."""
+    model, face = synth
+    pts = face.shape(np.zeros(5), 144.0, 0.0, (180.0, 144.0))
+    tracker = T.Tracker(model, init_points=pts, detector="haar")
+    monkeypatch.setattr(tracker, "_try_detection", lambda g, t, near=None: (None, "none"))
+    monkeypatch.setattr(T, "time", _Clock())
+    img = face.render(pts, (H, W))[..., 1]
+    blank = np.full((H, W), 60, np.uint8)
+    steps = [tracker.step(img), tracker.step(img)] + [tracker.step(blank) for _ in range(8)]
+    assert steps[0].success and steps[1].success and steps[-1].lost
+    assert any(s.reason == "lost (detector waiting)" for s in steps)
+    assert [s.fit_ms for s in steps] == pytest.approx([7.0] * len(steps), abs=1e-9)
