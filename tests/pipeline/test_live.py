@@ -630,6 +630,7 @@ def test_session_record_beside_the_log(synthetic_model, clip, tmp_path):
     assert rec["summary"]["frames"] == 5 and rec["summary"]["lost"] == 1
     assert rec["schedule"]["timeline"][0]["set"] == {"shape_gain": 1.2}
     assert rec["initial_settings"]["shape_gain"] == 1.0 and "up" in rec["conditions"]
+    assert rec["initial_settings"]["render"] == "model" and rec["video_render_used"] is False
 
 
 def test_appearance_from_the_face_crop_equals_the_whole_frame(synthetic_model, clip):

@@ -949,6 +949,8 @@ class LiveSession:
             "feather_px": self.feather_px,
             "limit_sd": self.limit_sd,
             "renderer": self.renderer_info,
+            "video_render_used": self.video_render_used(),
+            "warm_up_ms": self.warm_up_ms,
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
             "summary": dataclasses.asdict(self.summary()),
         }
