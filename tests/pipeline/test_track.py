@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import cv2
 import numpy as np
@@ -76,9 +77,11 @@ def test_follows_a_talking_face(synth, background, tmp_path):
     truth = [talking(face, i) for i in range(40)]
     video = write_video(tmp_path / "talk.mp4", face, background, truth)
     calls = []
+    t0 = time.perf_counter()
     track = track_video(
         video, model, init_points=truth[0], progress=lambda d, t: calls.append((d, t))
     )
+    wall_ms = 1e3 * (time.perf_counter() - t0)
     assert isinstance(track, Track) and track.n_frames == 40 and track.complete
     assert track.success.all()
     err = errors(track, truth)
@@ -92,7 +95,8 @@ def test_follows_a_talking_face(synth, background, tmp_path):
     assert track.appearance_params.shape == (40, model.fit_levels[-1].appearance.n_modes)
     assert calls[-1] == (40, 40) and all(a[0] < b[0] for a, b in zip(calls, calls[1:]))
     assert track.meta["video_frames"] == 40 and track.meta["n_success"] == 40
-    assert np.all(track.fit_ms > 0)
+    # per-frame times in ms, within the run's own wall time (exact: test_track_schedule)
+    assert np.all(track.fit_ms > 0) and track.fit_ms.sum() <= wall_ms
 
 
 def test_video_without_a_face(synth, background, tmp_path):
