@@ -1,16 +1,15 @@
 // Video pass: the canvas sampled (bicubic, Keys) where the manipulated face's pixel comes
 // from, plus the model's appearance change (faded across the ring), blended with the
-// model's own appearance where the inner mouth or an eye is stretched (fill weight).
+// model's own appearance where an eye is stretched (fill weight) and with the cavity
+// colour in the mouth's gap (cavity weight).
 #version 330
-#include "bilinear.glsl"
 #include "cubic.glsl"
 
-uniform sampler2D u_canvas;   // the canvas's source box, RGB8
-uniform ivec2 u_src_size;     // its size (the texture may be larger)
+uniform sampler2D u_canvas;   // the canvas (its source box written), RGBA8, frame-sized
 uniform sampler2D u_delta;    // appearance change, base frame, RGB32F
 uniform sampler2D u_fill;     // the model's own appearance, base frame, RGB32F
 uniform int u_use_fill;
-uniform vec3 u_cavity;      // the oral cavity colour
+uniform vec3 u_cavity;        // the oral cavity colour
 
 noperspective in vec2 v_src;
 noperspective in vec2 v_base;
@@ -18,14 +17,16 @@ noperspective in vec3 v_weight;
 out vec4 f_colour;
 
 void main() {
-    vec3 c = sample_cubic(u_canvas, v_src, u_src_size);
+    vec3 c = sample_cubic(u_canvas, v_src);
     float wd = clamp(v_weight.x, 0.0, 1.0);
     wd = wd * wd * (3.0 - 2.0 * wd);
-    c += wd * sample_bilinear(u_delta, v_base);
+    if (wd > 0.0) {
+        c += wd * sample_linear(u_delta, v_base);
+    }
     if (u_use_fill != 0) {
         float wf = clamp(v_weight.y, 0.0, 1.0);
         if (wf > 0.0) {
-            c = c * (1.0 - wf) + sample_bilinear(u_fill, v_base) * wf;
+            c = c * (1.0 - wf) + sample_linear(u_fill, v_base) * wf;
         }
     }
     float wc = clamp(v_weight.z, 0.0, 1.0);

@@ -3,17 +3,17 @@
 // Depth grows with the triangle index, so with the depth test LESS the lowest-numbered
 // triangle wins where triangles overlap, as in the oracle.
 //
-// Positions are relative to the output box; image x maps to window x + 0.5 (pixel centres
+// Image x maps to window x + 0.5 (pixel centres
 // at integers) and image row y to window row y, so a framebuffer read returns image rows
 // top to bottom.
 #version 330
 
-layout(location = 0) in vec2 in_pos;     // output position, px, relative to the box
-layout(location = 1) in vec2 in_src;     // canvas position, px, relative to the source box
+layout(location = 0) in vec2 in_pos;     // output position, px
+layout(location = 1) in vec2 in_src;     // canvas position, px (texel coordinates)
 layout(location = 2) in vec2 in_base;    // base-frame position, texels
 layout(location = 3) in vec3 in_weight;  // (appearance-change, fill, cavity) weights
 
-uniform vec2 u_box_size;
+uniform vec2 u_frame_size;
 uniform float u_n_triangles;
 
 invariant gl_Position;
@@ -22,7 +22,7 @@ noperspective out vec2 v_base;
 noperspective out vec3 v_weight;
 
 void main() {
-    vec2 ndc = (in_pos + 0.5) / u_box_size * 2.0 - 1.0;
+    vec2 ndc = (in_pos + 0.5) / u_frame_size * 2.0 - 1.0;
     float depth = (float(gl_VertexID / 3) + 0.5) / u_n_triangles * 2.0 - 1.0;
     gl_Position = vec4(ndc, depth, 1.0);
     v_src = in_src;

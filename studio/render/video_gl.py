@@ -1,18 +1,20 @@
 """The video pass on the GPU (moderngl): :mod:`studio.core.render_video` is its oracle.
 
-Per frame: the extended mesh (face + ring, three vertices per triangle, ~10 KB) is
-uploaded; only the face's box is touched otherwise: the part of the canvas the samples can
-reach goes into a sampling texture, the part under the output box into the colour target
-(the pixels the mesh does not cover keep it), the appearance change (and, when the fill
-is used, the model's own texture) into two small float textures of the base frame's size;
-one draw, and the output box is read back. The rest of the output frame is a copy of the
-canvas made on the CPU.
+Per frame: the extended mesh (face, mouth strips, ring; three vertices per triangle,
+~20 KB) is uploaded; of the frame only the face's box is touched: the region holding the
+output box and the canvas pixels the samples reach is converted to RGBA (OpenCV) and
+written, at its place, into the sampled texture and into the colour target (pixels the
+mesh does not cover keep it); the appearance change (and, when an eye is stretched, the
+model's own texture) goes into small float textures of the base frame's size; one draw,
+and the output box is read back. The rest of the output frame is a copy of the canvas
+made on the CPU.
 
-Shaders: ``resources/shaders/video.vert.glsl``, ``video.frag.glsl`` (with
-``cubic.glsl`` and ``bilinear.glsl``). The target is 8-bit, so the result differs
-from the CPU oracle's rounding by at most a level (and where a pixel centre lies within a
-rounding error of a triangle edge the two may pick different triangles of a continuous
-warp).
+Shaders: ``resources/shaders/video.vert.glsl`` and ``video.frag.glsl`` (with
+``cubic.glsl``). The sampling uses the texture unit's bilinear filtering (the bicubic
+kernel in 9 bilinear fetches, the base-frame textures in one), which quantises the
+fractions to 1/256 on GPUs, and the target is 8-bit: the result differs from the CPU
+oracle by a level or two (and where a pixel centre lies within a rounding error of a
+triangle edge the two may pick different triangles of the continuous warp).
 
 moderngl is imported lazily.
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from studio.core.render_video import (
@@ -82,10 +85,13 @@ class VideoGL:
             skip_errors=True,
         )
         w, h = self.size
-        nearest = (moderngl.NEAREST, moderngl.NEAREST)
-        self.canvas_tex = c.texture((w, h), 3)
-        self.canvas_tex.filter = nearest
-        self.target_tex = c.texture((w, h), 3)
+        linear = (moderngl.LINEAR, moderngl.LINEAR)
+        # RGBA8: llvmpipe uploads and reads RGBA8 ~10x faster than RGB8 (a 860x760 box:
+        # 0.4 / 0.2 ms against 3.6 / 10 ms); OpenCV converts in ~1 ms
+        self.canvas_tex = c.texture((w, h), 4)
+        self.canvas_tex.filter = linear
+        self.canvas_tex.repeat_x = self.canvas_tex.repeat_y = False
+        self.target_tex = c.texture((w, h), 4)
         self.depth = c.depth_renderbuffer((w, h))
         self.fbo = c.framebuffer([self.target_tex], self.depth)
         self.depth_fbo = c.framebuffer(depth_attachment=self.depth)
@@ -93,7 +99,8 @@ class VideoGL:
         self.delta_tex = c.texture((wb, hb), 3, dtype="f4")
         self.fill_tex = c.texture((wb, hb), 3, dtype="f4")
         for t in (self.delta_tex, self.fill_tex):
-            t.filter = nearest
+            t.filter = linear
+            t.repeat_x = t.repeat_y = False
         _set(self.prog, "u_canvas", 0)
         _set(self.prog, "u_delta", 1)
         _set(self.prog, "u_fill", 2)
@@ -134,44 +141,44 @@ class VideoGL:
         x0, y0, x1, y1 = box
         bw, bh = x1 - x0, y1 - y0
         sx0, sy0, sx1, sy1 = mesh.source_box((w, h))
-        sw, sh = sx1 - sx0, sy1 - sy0
+        # one region holding both boxes goes, at its place in the frame, into the sampled
+        # texture and into the colour target (the pixels the mesh does not cover keep it)
+        ux0, uy0 = min(x0, sx0), min(y0, sy0)
+        ux1, uy1 = max(x1, sx1), max(y1, sy1)
+        region = cv2.cvtColor(canvas[uy0:uy1, ux0:ux1], cv2.COLOR_RGB2RGBA).tobytes()
+        view = (ux0, uy0, ux1 - ux0, uy1 - uy0)
+        self.canvas_tex.write(region, viewport=view)
+        self.target_tex.write(region, viewport=view)
         v = np.empty((len(mesh.dst), 3, 9), np.float32)
-        v[..., 0:2] = mesh.dst - [x0, y0]
-        v[..., 2:4] = mesh.src - [sx0, sy0]
+        v[..., 0:2] = mesh.dst
+        v[..., 2:4] = mesh.src
         v[..., 4:6] = mesh.base
         v[..., 6:9] = mesh.weight
         self.vbo.write(v.tobytes())
-        self.canvas_tex.write(
-            np.ascontiguousarray(canvas[sy0:sy1, sx0:sx1]).tobytes(), viewport=(0, 0, sw, sh)
-        )
-        self.target_tex.write(
-            np.ascontiguousarray(canvas[y0:y1, x0:x1]).tobytes(), viewport=(0, 0, bw, bh)
-        )
         self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
         if fill is not None:
             self.fill_tex.write(np.ascontiguousarray(fill, np.float32).tobytes())
         _set(self.prog, "u_use_fill", 1 if fill is not None else 0)
         _set(self.prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
-        _set(self.prog, "u_src_size", (sw, sh))
-        _set(self.prog, "u_box_size", (float(bw), float(bh)))
+        _set(self.prog, "u_frame_size", (float(w), float(h)))
         self.canvas_tex.use(location=0)
         self.delta_tex.use(location=1)
         self.fill_tex.use(location=2)
-        fbo = self.fbo
-        fbo.use()
-        fbo.viewport = (0, 0, bw, bh)
         self.ctx.disable(mgl.BLEND)
         self.ctx.disable(mgl.CULL_FACE)
-        # clear only the depth: the colour target holds the canvas box already
+        # clear only the depth, only in the box: the colour target holds the canvas
         self.depth_fbo.viewport = (0, 0, w, h)
-        self.depth_fbo.clear(depth=1.0, viewport=(0, 0, bw, bh))
+        self.depth_fbo.clear(depth=1.0, viewport=(x0, y0, bw, bh))
+        fbo = self.fbo
         fbo.use()
+        fbo.viewport = (0, 0, w, h)
         self.ctx.enable(mgl.DEPTH_TEST)
         self.ctx.depth_func = "<"
         self.vao.render(mgl.TRIANGLES)
         self.ctx.disable(mgl.DEPTH_TEST)
-        data = fbo.read(viewport=(0, 0, bw, bh), components=3, alignment=1)
-        out[y0:y1, x0:x1] = np.frombuffer(data, np.uint8).reshape(bh, bw, 3)
+        data = fbo.read(viewport=(x0, y0, bw, bh), components=4, alignment=1)
+        rgba = np.frombuffer(data, np.uint8).reshape(bh, bw, 4)
+        out[y0:y1, x0:x1] = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
         return out
 
     def close(self) -> None:

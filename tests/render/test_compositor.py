@@ -177,12 +177,15 @@ def test_video_mode_gl_matches_the_cpu_oracle(scene, gl_ctx):
             a = cpu.compose(canvas, tracked, dst, lam_out, lam)
             b = gpu.compose(canvas, tracked, dst, lam_out, lam)
             d = np.abs(a.astype(int) - b.astype(int))
-            # measured on llvmpipe: at most one level, in 1 pixel of ~4,500 (8-bit
-            # rounding); a centre within a rounding error of an edge may also pick the
+            # the GL pass filters with the texture unit (8-bit fractions and results on
+            # llvmpipe): measured, half the changed pixels one level off, a few in 10,000
+            # two levels; a centre within a rounding error of an edge may also pick the
             # other triangle of the (continuous) warp
             assert d.max() <= 2
-            n_diff += int((d > 0).any(axis=2).sum())
-            n_px += int((a != canvas).any(axis=2).sum())
+            changed = (a != canvas).any(axis=2)
+            n_diff += int((d > 1).any(axis=2).sum())
+            n_px += int(changed.sum())
+            assert d[changed].mean() <= 0.5
         assert n_px > 5000 and n_diff <= 1e-3 * n_px
     finally:
         cpu.close()
