@@ -1,49 +1,91 @@
-"""Qt and GL stay out of the core: import every headless package with PySide6, pyqtgraph
-and moderngl blocked (napari's import-linter contract, as a test)."""
+"""The layering of STYLE.md, checked by import-linter (napari's contracts, as a test).
 
-import pkgutil
-import subprocess
-import sys
-from pathlib import Path
-
-import studio
-
-HEADLESS = ["studio.core", "studio.io", "studio.document", "studio.pipeline", "studio.cli"]
-
-SCRIPT = r"""
-import importlib, importlib.abc, pkgutil, sys
-
-BLOCKED = ("PySide6", "pyqtgraph", "moderngl", "shiboken6")
-
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED:
-            raise ImportError(f"headless import of {name} is forbidden")
-        return None
-
-sys.meta_path.insert(0, Block())
-import studio
-failed = []
-for pkg_name in %r:
-    pkg = importlib.import_module(pkg_name)
-    for info in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
-        try:
-            importlib.import_module(info.name)
-        except ImportError as e:
-            failed.append(f"{info.name}: {e}")
-print("\n".join(failed))
-sys.exit(1 if failed else 0)
+The contracts live in pyproject.toml ([tool.importlinter]): core <- io, render <- document
+<- pipeline <- cli, qt; PySide6/shiboken6/pyqtgraph only under studio.qt; moderngl only
+in studio.render. ``lint-imports`` runs them in .ci/run too; here they run in the suite,
+and a contract that must break on today's code shows the linter really sees the imports
+(a linter that found no module would keep every contract).
 """
 
+from __future__ import annotations
 
-def test_headless_packages_import_without_qt_or_gl():
-    r = subprocess.run(
-        [sys.executable, "-c", SCRIPT % (HEADLESS,)], capture_output=True, text=True, timeout=120
-    )
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LINT = Path(sys.executable).with_name("lint-imports")
+
+
+def _lint(config: Path | None = None) -> subprocess.CompletedProcess:
+    cmd = [str(LINT)] + ([] if config is None else ["--config", str(config)])
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_the_layering_contracts_are_kept():
+    r = _lint()
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "3 kept, 0 broken" in r.stdout
 
 
-def test_every_headless_module_was_found():
-    root = Path(studio.__file__).parent
-    mods = [m.name for m in pkgutil.walk_packages([str(root / "core")], "studio.core.")]
-    assert "studio.core.fitter" in mods or "studio.core.builder" in mods
+def test_the_contracts_are_the_layering_of_style():
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]
+    contracts = {c["name"]: c for c in cfg["importlinter"]["contracts"]}
+    layers = next(c for c in contracts.values() if c["type"] == "layers")["layers"]
+    assert layers == [
+        "studio.cli",
+        "studio.qt",
+        "studio.pipeline",
+        "studio.document",
+        "studio.io | studio.render",
+        "studio.core",
+    ]
+    forbidden = [c for c in contracts.values() if c["type"] == "forbidden"]
+    qt = next(c for c in forbidden if "PySide6" in c["forbidden_modules"])
+    assert set(qt["source_modules"]) >= {
+        "studio.core",
+        "studio.io",
+        "studio.render",
+        "studio.document",
+        "studio.pipeline",
+        "studio.cli",
+    }
+    assert {"pyqtgraph", "shiboken6"} <= set(qt["forbidden_modules"])
+    gl = next(c for c in forbidden if c["forbidden_modules"] == ["moderngl"])
+    assert "studio.render" not in gl["source_modules"] and "studio.qt" in gl["source_modules"]
+
+
+def test_the_linter_sees_the_real_imports(tmp_path):
+    """Contracts that today's code breaks: studio.render imports moderngl and studio.qt
+    imports PySide6 and studio.pipeline; the linter must report all three."""
+    cfg = tmp_path / "broken.toml"
+    cfg.write_text(
+        """
+[tool.importlinter]
+root_package = "studio"
+include_external_packages = true
+
+[[tool.importlinter.contracts]]
+name = "render without moderngl"
+type = "forbidden"
+source_modules = ["studio.render"]
+forbidden_modules = ["moderngl"]
+
+[[tool.importlinter.contracts]]
+name = "qt without PySide6"
+type = "forbidden"
+source_modules = ["studio.qt"]
+forbidden_modules = ["PySide6"]
+
+[[tool.importlinter.contracts]]
+name = "pipeline above qt"
+type = "layers"
+layers = ["studio.pipeline", "studio.qt"]
+""",
+        encoding="utf-8",
+    )
+    r = _lint(cfg)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "0 kept, 3 broken" in r.stdout
+    assert "studio.render.gl -> moderngl" in r.stdout
