@@ -434,6 +434,8 @@ def _array(
         raise ProjectFileError(f"the array {key!r} must be bool, got {a.dtype}", npz_path)
     if np.dtype(dtype) != np.bool_ and a.dtype.kind not in "biuf":
         raise ProjectFileError(f"the array {key!r} must be numeric, got {a.dtype}", npz_path)
+    if np.dtype(dtype).kind in "iu" and a.dtype.kind not in "biu":
+        raise ProjectFileError(f"the array {key!r} must be whole numbers, got {a.dtype}", npz_path)
     return a.astype(dtype, copy=False)
 
 
