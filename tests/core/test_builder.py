@@ -36,7 +36,13 @@ def test_appearance_reconstructs_training_frames(synthetic_set, synthetic_model)
 def test_segmented_model_has_one_pca_per_segment(synthetic_segmented_model, synthetic_set):
     m = synthetic_segmented_model
     names = m.appearance.segment_names
-    assert len(names) == len(m.template.segments) or len(names) >= 1
+    # one PCA per template segment, in the template's order (iBUG-68: skin, eyes, nose,
+    # mouth), each over exactly the base-frame pixels of its own triangles
+    assert tuple(names) == tuple(m.template.segments) and len(names) == 4
+    for s in m.appearance.segments:
+        own = np.flatnonzero(np.isin(m.base.tri_index, m.template.segments[s.name]))
+        np.testing.assert_array_equal(np.sort(s.pixel_index), own)
+        assert s.pca.mean.shape == (len(own) * m.appearance.channels,)
     idx = np.concatenate([s.pixel_index for s in m.appearance.segments])
     assert len(idx) == m.base.n_pixels and len(np.unique(idx)) == m.base.n_pixels
     B = m.appearance.basis()

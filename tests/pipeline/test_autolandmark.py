@@ -10,11 +10,19 @@ from studio.pipeline import autolandmark
 
 
 def test_suits_only_the_ibug68_template():
-    from studio.core.synthetic import face_template
+    """The predictor's 68 points in iBUG order suit the iBUG-68 template (and only
+    templates of that name and size): not 68 points of another order, nor a template that
+    keeps the iBUG name with other points."""
+    from studio.core.synthetic import face_layout
+    from studio.core.template import delaunay_template
 
     assert autolandmark.suits_template(load_template("ibug68"))
-    t = face_template()
-    assert autolandmark.suits_template(t) == (t.n_points == 68 and t.name.startswith("ibug"))
+    layout = face_layout()
+    assert autolandmark.suits_template(delaunay_template(layout, name="iBUG68-retriangulated"))
+    assert not autolandmark.suits_template(delaunay_template(layout, name="custom"))
+    assert not autolandmark.suits_template(delaunay_template(layout, name="my-68-points"))
+    assert not autolandmark.suits_template(delaunay_template(layout[:51], name="ibug51"))
+    assert not autolandmark.suits_template(delaunay_template(layout[17:], name="ibug68"))
     assert "non-commercial" in autolandmark.LICENCE_NOTE
 
 
