@@ -357,3 +357,106 @@ def test_a_shape_beyond_the_chi_square_point_is_tracked(synth, background):
         assert st.success, st.reason
         assert np.linalg.norm(st.points - pts, axis=1).mean() < 1.5
     assert np.sum(st.shape_params**2) > chi2.ppf(0.9999, k)
+
+
+# ------------------------------------------------------------------ frame counts, streaming
+def _write_edit_list_video(path, face, background, shapes, hidden=2):
+    """An MP4 whose first ``hidden`` frames an edit list hides (pts < 0): the header counts
+    every sample, fewer frames decode (how phone and web videos over-promise)."""
+    from fractions import Fraction
+
+    import av
+
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=FPS, options={"preset": "veryfast", "crf": "18"})
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        tb = Fraction(1, FPS)
+        s.codec_context.time_base = tb
+        for i, pts in enumerate(shapes):
+            f = av.VideoFrame.from_ndarray(face.render(pts, (H, W), background), format="rgb24")
+            f.pts, f.time_base = i - hidden, tb
+            for p in s.encode(f):
+                c.mux(p)
+        for p in s.encode(None):
+            c.mux(p)
+    with av.open(str(path)) as c:
+        return c.streams.video[0].frames, sum(1 for _ in c.decode(video=0))
+
+
+def test_a_header_over_promising_frames_is_a_note_and_no_frame_is_dropped(
+    synth, background, tmp_path
+):
+    from studio.pipeline.track import track_video_to_csv
+
+    model, face = synth
+    truth = [talking(face, i) for i in range(24)]
+    video = tmp_path / "phone.mp4"
+    header, decoded = _write_edit_list_video(video, face, background, truth)
+    assert (header, decoded) == (24, 22)  # PyAV's own count is the reference
+    track = track_video(video, model, init_points=truth[2])
+    assert track.n_frames == 22 and list(track.frame_index) == list(range(22))
+    assert not track.truncated and track.complete and track.meta["problem"] is None
+    assert track.meta["header_frames"] == 24 and track.meta["decoded_frames"] == 22
+    assert "promises 24 frames; the file holds 22" in track.meta["video_note"]
+    assert errors(track, truth[2:]).max() < 1.0
+    run = track_video_to_csv(video, model, tmp_path / "p.csv", init_points=truth[2])
+    assert run.n_frames == 22 and run.complete and run.meta["video_note"]
+    back = read_track_csv(tmp_path / "p.csv")
+    assert back.n_frames == 22 and back.meta["video_note"] == track.meta["video_note"]
+
+
+def test_streamed_csv_is_the_csv_of_the_track(synth, background, tmp_path):
+    from studio.pipeline.track import track_video_to_csv
+
+    model, face = synth
+    truth = [talking(face, i) for i in range(12)]
+    truth[5] = None  # a lost frame: empty fields
+    video = write_video(tmp_path / "s.mp4", face, background, truth)
+    track = track_video(video, model, init_points=truth[0], prefetch=0)
+    write_track_csv(tmp_path / "whole.csv", track, model)
+    run = track_video_to_csv(video, model, tmp_path / "stream.csv", init_points=truth[0])
+    assert (tmp_path / "stream.csv").read_bytes() == (tmp_path / "whole.csv").read_bytes()
+    assert run.n_frames == 12 and run.n_success == int(track.success.sum()) == 11
+    side = json.loads((tmp_path / "stream.csv.json").read_text())
+    assert side["csv"] == "stream.csv" and side["model"]["n_points"] == 68
+
+
+def test_streamed_csv_cancelled_or_failing_leaves_the_previous_file(synth, background, tmp_path):
+    from studio.errors import Cancelled
+    from studio.pipeline.track import track_video_to_csv
+
+    model, face = synth
+    truth = [talking(face, i) for i in range(10)]
+    video = write_video(tmp_path / "c.mp4", face, background, truth)
+    out = tmp_path / "t.csv"
+    out.write_bytes(b"previous,good\n")
+    (tmp_path / "t.csv.json").write_bytes(b'{"previous": 1}')
+    calls = []
+    with pytest.raises(Cancelled):
+        track_video_to_csv(video, model, out, init_points=truth[0],
+                           cancel=lambda: calls.append(1) or len(calls) > 4)  # fmt: skip
+
+    def boom(done, total):
+        raise RuntimeError("progress display failed")
+
+    with pytest.raises(RuntimeError):
+        track_video_to_csv(video, model, out, init_points=truth[0], progress=boom)
+    assert out.read_bytes() == b"previous,good\n"
+    assert (tmp_path / "t.csv.json").read_bytes() == b'{"previous": 1}'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.mp4", "t.csv", "t.csv.json"]
+
+
+def test_rows_grow_past_the_expected_count(synth):
+    from studio.pipeline.track import TrackStep, _Rows
+
+    model, _ = synth
+    n, k = model.shape.n_points, model.n_shape_modes
+    rows = _Rows(n, k, 0)
+    rows.reserve(2)  # fewer than will come: the count is the decoder's, not the estimate
+    for i in range(37):
+        st = TrackStep(np.full((n, 2), float(i)), True, 0.01, 0.1, np.full(k, i / 10),
+                       np.array([0.0, 0.0, i, i]), np.zeros(0), 1.0)  # fmt: skip
+        rows.add(i, i / FPS, st)
+    t = rows.track({"x": 1}, appearance=False)
+    assert t.n_frames == 37 and list(t.frame_index) == list(range(37))
+    assert np.array_equal(t.points[:, 0, 0], np.arange(37.0)) and t.appearance_params is None
