@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +123,30 @@ def labelled_images(folder: Path, template=None) -> tuple[list[str], list[Path],
     return stems, [images[s] for s in stems], [marks[s] for s in stems]
 
 
+def check_training_frame(image_path: Path, image: np.ndarray, points: np.ndarray) -> None:
+    """A training frame's landmarks must span an area and lie (mostly) inside its image;
+    else a :class:`~studio.core.builder.BuildError` naming the landmark file."""
+    from studio.core.builder import BuildError
+
+    pts_path = image_path.with_suffix(".pts")
+    span = points.max(0) - points.min(0)
+    if not np.all(span > 1.0):
+        raise BuildError(
+            f"its points span {span[0]:.3g} x {span[1]:.3g} pixels: they are all at one place "
+            "or on one line",
+            pts_path,
+        )
+    h, w = image.shape[:2]
+    x, y = points[:, 0], points[:, 1]
+    outside = (x < -0.5) | (y < -0.5) | (x > w - 0.5) | (y > h - 0.5)
+    if outside.mean() > 0.25:
+        raise BuildError(
+            f"{int(outside.sum())} of its {len(points)} points lie outside the image "
+            f"{image_path.name} ({w}x{h}); are they for another image, or 0-based?",
+            pts_path,
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     from studio.cli.progress import ProgressLine
     from studio.core.builder import BuildError, build_aam
@@ -133,26 +158,42 @@ def run(args: argparse.Namespace) -> int:
     stems, paths, shapes = labelled_images(folder)
     if not stems:
         raise BuildError("no labelled images (an image needs <stem>.pts beside it)", folder)
+    if len(stems) < 2:
+        raise BuildError(
+            f"only one labelled image ({paths[0].name}); a model needs at least 2", folder
+        )
     counts = {len(s) for s in shapes}
-    if len(counts) > 1:
+    if len(counts) > 1:  # (read_landmark_folder names the odd file first)
         raise BuildError(f"the landmark files have different point counts {sorted(counts)}", folder)
     template = choose_template(args.template, shapes)
     t0 = time.perf_counter()
     images = [read_image(p) for p in paths]
+    for path, image, pts in zip(paths, images, shapes):
+        check_training_frame(path, image, pts)
     bar = ProgressLine("building")
     try:
-        model = build_aam(
-            images,
-            shapes,
-            template,
-            shape_variance=args.shape_variance,
-            appearance_variance=args.appearance_variance,
-            segmented=args.segments,
-            base_size=args.base_size,
-            person=args.person,
-            names=[p.name for p in paths],
-            progress=bar,
-        )
+        with warnings.catch_warnings():
+            # numerical warnings of degenerate data end in the BuildError below; a user sees
+            # one line either way
+            warnings.simplefilter("ignore", RuntimeWarning)
+            model = build_aam(
+                images,
+                shapes,
+                template,
+                shape_variance=args.shape_variance,
+                appearance_variance=args.appearance_variance,
+                segmented=args.segments,
+                base_size=args.base_size,
+                person=args.person,
+                names=[p.name for p in paths],
+                progress=bar,
+            )
+    except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError) as e:
+        raise BuildError(
+            f"no model can be built from these landmarks ({type(e).__name__}: {e}); are "
+            "the landmark files right?",
+            folder,
+        ) from None
     finally:
         bar.close()
     save_model(args.output, model)

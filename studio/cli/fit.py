@@ -30,8 +30,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="OUT_DIR",
         help="folder for the fitted <stem>.pts and fits.csv",
     )
-    p.add_argument("--iterations", type=int, default=30, help="iterations per level (30)")
+    p.add_argument("--iterations", type=_positive, default=30, help="iterations per level (30)")
     return p
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {v}")
+    return v
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,7 +61,14 @@ def run(args: argparse.Namespace) -> int:
         raise LandmarkFileError("no images with a <stem>.pts starting shape", args.in_dir)
     fitter = ProjectOutFitter(model, n_iterations=args.iterations)
     out = args.output
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise LandmarkFileError("is a file, not a folder for the fitted landmarks", out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        from studio.io.atomic import write_error
+
+        raise write_error(out, e) from None
     rows = ["stem,iterations,converged,residual,ms"]
     bar = ProgressLine("fitting", "images")
     n_conv = 0

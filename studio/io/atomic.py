@@ -71,6 +71,9 @@ _WHY = {
     errno.EROFS: "the file system is read-only",
     errno.EACCES: "no permission to write there",
     errno.EPERM: "no permission to write there",
+    errno.EISDIR: "a folder of that name is in the way",
+    errno.EEXIST: "a file is in the way of its folder",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
 }
 
 

@@ -203,3 +203,122 @@ def test_a_project_path_opens_the_window(monkeypatch, tmp_path):
     project = tmp_path / "s.studio.json"
     assert cli_main.main([str(project)]) == 0
     assert seen["project"] == str(project)
+
+
+# ------------------------------------------------------------------ failure paths: one line
+def _labelled_copy(train, dst, change):
+    """A copy of the training folder with ``change(stem, points) -> points`` applied."""
+    import shutil
+
+    dst.mkdir()
+    for p in sorted(train.glob("frame*.png")):
+        shutil.copy(p, dst / p.name)
+        pts = change(p.stem, read_landmarks(train / f"{p.stem}.pts"))
+        if pts is not None:
+            write_landmarks(dst / f"{p.stem}.pts", pts)
+    return dst
+
+
+def _one_line(capsys, status, got, *words):
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert got == status and len(err) == 1, err
+    assert err[0].startswith("studio: ") and "Traceback" not in err[0]
+    for w in words:
+        assert w in err[0], (w, err[0])
+    return err[0]
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda s, p: p if s == "frame0" else None, ["only one labelled image (frame0.png)"]),
+        (lambda s, p: p[:-1] if s == "frame3" else p, ["frame3.pts: has 67 points, but 11"]),
+        (lambda s, p: np.full_like(p, 7.0) if s == "frame2" else p, ["frame2.pts", "one place"]),
+        (lambda s, p: p + 1000 if s == "frame5" else p, ["frame5.pts", "outside the image"]),
+    ],
+)
+def test_build_bad_training_data_names_the_file(data, tmp_path, capsys, change, words):
+    _, train, *_ = data
+    folder = _labelled_copy(train, tmp_path / "t", change)
+    status = main(["build", str(folder), "-o", str(tmp_path / "m.npz")])
+    _one_line(capsys, 2, status, *words)
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_outputs_in_the_way_are_one_line_with_status_1(data, tmp_path, capsys):
+    root, train, test, tshapes, video, vshapes = data
+    (tmp_path / "folder.npz").mkdir()
+    (tmp_path / "afile").write_text("x")
+    status = main(["build", str(train), "-o", str(tmp_path / "folder.npz"), "--base-size", "48"])
+    _one_line(capsys, 1, status, "folder.npz: cannot be written", "folder")
+    capsys.readouterr()
+    model = tmp_path / "m.npz"
+    assert main(["build", str(train), "-o", str(model), "--base-size", "48"]) == 0
+    capsys.readouterr()
+    status = main(["track", str(video), "-m", str(model), "-o", str(tmp_path / "afile" / "t.csv")])
+    _one_line(capsys, 1, status, "afile/t.csv: cannot be written")
+    status = main(["fit", "-m", str(model), str(test), "-o", str(tmp_path / "afile")])
+    _one_line(capsys, 2, status, "afile: is a file, not a folder")
+
+
+def test_main_turns_every_failure_into_one_line(monkeypatch, capsys):
+    import errno
+
+    from studio.cli import main as cli_main
+    from studio.errors import FileWriteError
+
+    def fake(exc):
+        def run(args):
+            raise exc
+
+        return run
+
+    cases = [
+        (OSError(errno.ENOSPC, "No space left on device", "/data/out.csv"), 1,
+         "/data/out.csv: No space left on device"),
+        (FileWriteError("cannot be written (x)", "/d/m.npz", errno.EFBIG), 1, "/d/m.npz"),
+        (KeyboardInterrupt(), 130, "studio: interrupted"),
+        (MemoryError(), 1, "out of memory"),
+        (ZeroDivisionError("division by zero"), 1, "internal error (ZeroDivisionError"),
+    ]  # fmt: skip
+    real = cli_main._main
+    for exc, status, words in cases:
+        monkeypatch.setattr(cli_main, "_main", lambda argv, e=exc: fake(e)(argv))
+        _one_line(capsys, status, cli_main.main(["track"]), words)
+    monkeypatch.setattr(cli_main, "_main", real)
+
+
+def test_track_header_over_promising_is_a_note_not_a_failure(data, tmp_path, capsys):
+    """An MP4 whose edit list hides its first 2 frames: the header counts 17, 15 decode."""
+    from fractions import Fraction
+
+    import av
+
+    root, train, test, tshapes, video, vshapes = data
+    with av.open(str(video)) as src:
+        frames = [f.to_ndarray(format="rgb24") for f in src.decode(video=0)]
+    phone = tmp_path / "phone.mp4"
+    with av.open(str(phone), "w") as c:
+        s = c.add_stream("libx264", rate=25, options={"preset": "veryfast"})
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.time_base = Fraction(1, 25)
+        for i, img in enumerate([frames[0], frames[0], *frames]):
+            f = av.VideoFrame.from_ndarray(img, format="rgb24")
+            f.pts, f.time_base = i - 2, Fraction(1, 25)
+            for p in s.encode(f):
+                c.mux(p)
+        for p in s.encode(None):
+            c.mux(p)
+    model = tmp_path / "m.npz"
+    assert main(["build", str(train), "-o", str(model), "--base-size", "48"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "t.csv"
+    argv = ["track", str(phone), "-m", str(model), "--init", str(root / "first.pts"), "-o"]
+    assert main([*argv, str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "tracked 15 frames" in cap.out
+    assert cap.err.strip() == (
+        f"studio: note: {phone}: the header promises 17 frames; the file holds 15 (2 more are "
+        "hidden by its edit list)"
+    )
+    assert read_track_csv(out).n_frames == 15
