@@ -81,6 +81,13 @@ EDGE_FADE = 0.06
 """The appearance change fades to 0 over this fraction of the base face size inside the
 base mesh's border (:class:`AppearanceChange`)."""
 
+SPLIT_RANGE = (0.2, 0.8)
+"""Where the mouth's strips may meet, as fractions of the way from upper to lower lip."""
+
+SPLIT_SAMPLES = 33
+SPLIT_SOFTNESS = 0.03
+"""The soft minimum's temperature, in luminance (0..1), for :meth:`MouthStrips.split`."""
+
 MIN_CAVITY_PIXELS = 40
 """Fewer canvas pixels inside the inner lips than this: the cavity colour is the model's."""
 
@@ -217,10 +224,14 @@ class MouthStrips:
 
     The inner-lip polygon of an 8-point ``mouth_inner`` group in iBUG order (corners at
     positions 0 and 4, upper lip 1-3, lower lip 7-5) is cut along each upper/lower pair
-    into three strips: the upper one follows the upper lip without stretching, the lower
-    one the lower lip, and the gap between them, where the output opens wider than the
-    canvas, is the oral cavity (drawn in the cavity colour). Where the output opens less,
-    the strips keep their height and the middle of the canvas's opening is left out.
+    into strips that meet at the darkest point of the canvas between the lips
+    (:meth:`split`: where the teeth meet, or the shadow under the upper teeth of an open
+    mouth): the upper one (the upper teeth, fixed to the skull) follows the upper lip
+    without stretching, the lower one (the tongue and the lower teeth, which move with
+    the jaw) the lower lip, and the gap between them, where the output opens wider than
+    the canvas, is the oral cavity: the canvas's line where the strips meet, stretched,
+    blending into the cavity colour towards the gap's middle. Where the output opens
+    less, the strips keep their height and the canvas around that line is left out.
     """
 
     def __init__(self, template: Template, base_points: np.ndarray, first_vertex: int):
@@ -263,21 +274,68 @@ class MouthStrips:
         n = self._normal(p, sign)
         return (p[self.lower] - p[self.upper]) @ n
 
+    def split(self, canvas: np.ndarray | None, src: np.ndarray) -> np.ndarray:
+        """(3,) float64: where the upper and the lower strips meet in the canvas, as a
+        fraction of the way from the upper lip to the lower (the same for the three
+        pairs): the darkest line across the canvas's mouth (teeth meet at a dark line;
+        under the upper teeth of an open mouth lies its shadow), averaged along the
+        mouth's width so a gap between two teeth does not count, within
+        ``SPLIT_RANGE``; a soft minimum (temperature ``SPLIT_SOFTNESS`` in luminance) so
+        that it moves smoothly from frame to frame. 0.5 without a canvas or with the
+        mouth (nearly) closed."""
+        out = np.full(3, 0.5)
+        o = self._opening(src, self.sign)
+        if canvas is None or o.mean() < 4.0:
+            return out
+        import cv2
+
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        up, low = src[self.upper], src[self.lower]  # (3, 2) each
+        rows = up[None] + t[:, None, None] * (low - up)[None]  # (n_t, 3, 2)
+        # along each line across the mouth, 7 points per segment between the three pairs
+        s = np.linspace(0.0, 1.0, 7)[:-1]
+        pts = [
+            rows[:, k][:, None] + s[None, :, None] * (rows[:, k + 1] - rows[:, k])[:, None]
+            for k in range(2)
+        ]
+        pts = np.concatenate([*pts, rows[:, 2][:, None]], axis=1)  # (n_t, 13, 2)
+        xy = pts.astype(np.float32).reshape(1, -1, 2)
+        rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        lum = rgb.reshape(len(t), -1, 3).astype(np.float64) @ [0.299, 0.587, 0.114]
+        prof = lum.mean(axis=1) / 255.0
+        for _ in range(2):
+            prof = np.convolve(np.pad(prof, 1, mode="edge"), [0.25, 0.5, 0.25], "valid")
+        lo, hi = SPLIT_RANGE
+        keep = (t >= lo) & (t <= hi)
+        v = prof[keep]
+        w = np.exp(-(v - v.min()) / SPLIT_SOFTNESS)
+        out[:] = float((w * t[keep]).sum() / w.sum())
+        return out
+
     def vertices(
-        self, src: np.ndarray, dst: np.ndarray, base: np.ndarray
+        self,
+        src: np.ndarray,
+        dst: np.ndarray,
+        base: np.ndarray,
+        canvas: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The nine strip vertices (3 below the upper lip, 3 above the lower, 3 between
         them) in the canvas, the output and the base frame, each (9, 2) float64."""
         o_c = np.maximum(self._opening(src, self.sign), 0.0)
         o_d = np.maximum(self._opening(dst, self.sign), 0.0)
-        h = np.minimum(o_c, o_d)  # twice each strip's height (across the mouth), px
+        h = np.minimum(o_c, o_d)  # the strips' heights together (across the mouth), px
+        f = self.split(canvas, src)
+        h_u = f * h
+        h_l = h - h_u
         u, lo = self.upper, self.lower
 
         def cut(p: np.ndarray, o: np.ndarray) -> np.ndarray:
-            # the two points a strip's height from each lip, on the segment between them
-            t = np.where(o > 1e-9, h / (2.0 * np.maximum(o, 1e-9)), 0.5)[:, None]
-            a = p[u] + t * (p[lo] - p[u])
-            b = p[lo] - t * (p[lo] - p[u])
+            # the points a strip's height from each lip, on the segment between them
+            safe = np.maximum(o, 1e-9)
+            t_u = np.where(o > 1e-9, h_u / safe, 0.5)[:, None]
+            t_l = np.where(o > 1e-9, h_l / safe, 0.5)[:, None]
+            a = p[u] + t_u * (p[lo] - p[u])
+            b = p[lo] - t_l * (p[lo] - p[u])
             return np.concatenate([a, b, 0.5 * (a + b)])
 
         s = cut(src, o_c)
@@ -469,7 +527,7 @@ class RingMesh:
         base = self.base_points
         src_x, dst_x, base_x = [src], [dst], [base]
         if self.strips is not None:
-            s, d, b = self.strips.vertices(src, dst, base)
+            s, d, b = self.strips.vertices(src, dst, base, canvas)
             src_x.append(s)
             dst_x.append(d)
             base_x.append(b)

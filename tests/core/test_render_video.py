@@ -228,15 +228,18 @@ def test_the_mouth_opened_past_the_frame_does_not_stretch_its_teeth(setup, canva
     # the upper lip, the rows of stripes just below it are the canvas's rows
     x = int(round(src[g[2], 0]))
     y_u = src[g[2], 1]
-    rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + o_c / 2)) - 1)
+    f = ring.strips.split(img, src)[1]  # where the strips meet, a fraction of the opening
+    assert rv.SPLIT_RANGE[0] <= f <= rv.SPLIT_RANGE[1]
+    rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + f * o_c)) - 1)
     assert len(rows) >= 2
     assert (np.abs(out[rows, x].astype(int) - img[rows, x]) <= 2).mean() >= 0.9
     # the middle of the gap is the cavity colour, the darkest quarter of the interior
-    mid = 0.5 * (dst[g[2]] + dst[g[6]])
+    middle = mesh.dst[mesh.weight[..., 2] == 1.0]  # the gap's middle line, in the output
+    mid = middle[np.argmin(np.abs(middle[:, 0] - dst[g[2], 0]))]
     cav = np.round(mesh.cavity * 255)
     assert np.allclose(cav, [30, 30, 30], atol=0.5)
-    assert np.abs(out[int(round(mid[1])), int(round(mid[0]))].astype(float) - cav).max() <= 1
-    # and no output pixel of the gap's middle third holds a bright stripe
+    assert np.abs(out[int(round(mid[1])), int(round(mid[0]))].astype(float) - cav).max() <= 8
+    # and no output pixel around the gap's middle holds a bright stripe
     gap = np.abs(np.arange(H)[:, None] - mid[1]) < o_c / 3
     gap = gap & (np.abs(np.arange(W)[None, :] - mid[0]) < 0.3 * abs(src[g[4], 0] - src[g[0], 0]))
     assert out[gap].max() < 120
@@ -291,3 +294,24 @@ def test_boundary_loop_walks_the_outline(synthetic_model):
     # consecutive vertices share a boundary edge
     edges = {tuple(sorted(e)) for e in rv.boundary_edges(t.triangles).tolist()}
     assert all(tuple(sorted((a, b))) in edges for a, b in zip(loop, np.roll(loop, -1)))
+
+
+def test_the_strips_meet_at_the_darkest_line_across_the_mouth(synthetic_model):
+    """Teeth (bright) meeting at a dark line 35% of the way down, with dark gaps between
+    the teeth that must not count: the split lands on the line."""
+    model = synthetic_model
+    ring = rv.RingMesh(model)
+    g = model.template.groups["mouth_inner"]
+    src = model.base.base_points * 4 + [40, 30]  # a big mouth, 4x the base frame
+    h, w = int(src[:, 1].max()) + 40, int(src[:, 0].max()) + 40
+    img = np.full((h, w, 3), 235, np.uint8)
+    up, low = src[[g[1], g[2], g[3]]], src[[g[7], g[6], g[5]]]
+    line = up + 0.35 * (low - up)
+    for a, b in zip(line[:-1], line[1:]):
+        cv2.line(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), (20,) * 3, 3)
+    x0, x1 = int(src[g[0], 0]), int(src[g[4], 0])
+    for x in range(x0, x1, 9):  # vertical gaps between teeth
+        img[:, x : x + 2] = 25
+    f = ring.strips.split(img, src)
+    assert np.allclose(f, 0.35, atol=0.04)
+    assert np.array_equal(ring.strips.split(None, src), np.full(3, 0.5))
