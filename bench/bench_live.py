@@ -189,8 +189,8 @@ def run_one(path, model, init, gain, renderer="gl", cls=None, max_frames=None):
 
 
 def run_modes(path, model, init, gain, max_frames=None):
-    """Model mode and video mode on ``path`` (GL); per mode the summary and the
-    (frame index, latency ms) of every rendered frame."""
+    """Model mode and video mode on ``path`` (GL); per mode the summary, the (frame
+    index, latency, fit, render ms) of every rendered frame and the fitter's warm-up."""
     from studio.pipeline.live import LiveSession
 
     out = []
@@ -202,25 +202,33 @@ def run_modes(path, model, init, gain, max_frames=None):
             settings={**_settings(gain), "render": mode},
             renderer="gl",
             init_points=init,
-            monitor_sinks=[lambda m, seen=seen: seen.append((m.frame_index, m.latency_ms))],
+            monitor_sinks=[
+                lambda m, seen=seen: seen.append(
+                    (m.frame_index, m.latency_ms, m.fit_ms, m.render_ms)
+                )
+            ],
         )
+        cpu0, wall0 = time.process_time(), time.perf_counter()
         try:
             summary = s.run(max_frames)
         finally:
             s.close()
-        out.append((mode, summary, seen, s.warm_up_ms))
+        cpu = (time.process_time() - cpu0) / max(1, summary.captured)
+        share = (time.process_time() - cpu0) / max(1e-9, time.perf_counter() - wall0)
+        out.append((mode, summary, seen, s.warm_up_ms, cpu, share))
     return out
 
 
 def hd_table(label: str, runs) -> None:
     print(f"{label}, paced as a camera, gain 1.3 (target: p95 <= 30 ms, 0 drops)")
-    table([(f"{mode} mode (GL)", s) for mode, s, _, _ in runs])
-    for mode, _s, seen, warm in runs:
-        first = ", ".join(f"{i}: {ms:.1f}" for i, ms in seen[:4])
+    table([(f"{r[0]} mode (GL)", r[1]) for r in runs])
+    for mode, _s, seen, warm, cpu, share in runs:
+        first = ", ".join(f"{i}: {ms:.0f} ({f:.0f}+{r:.0f})" for i, ms, f, r in seen[:4])
         f0 = "rendered" if seen and seen[0][0] == 0 else "NOT rendered"
         print(
-            f"{mode} mode: frame 0 {f0}; first frames (index: latency ms) {first}; "
-            f"fitter warm-up {warm:.0f} ms"
+            f"{mode} mode: frame 0 {f0}; first frames (index: latency (fit+render) ms) {first}; "
+            f"fitter warm-up {warm:.0f} ms; process CPU {1e3 * cpu:.0f} ms per captured frame "
+            f"(decode, fit, render, all threads), {share:.2f} cores on average"
         )
     print()
 

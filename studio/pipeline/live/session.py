@@ -588,7 +588,8 @@ class LiveSession:
         face = None
         for key in list(self._identities):
             try:
-                img = self._draw(key, values, zeros_p, zeros_a, pose, "model")
+                for _ in range(2):  # (llvmpipe finishes some first-use work at the 2nd)
+                    img = self._draw(key, values, zeros_p, zeros_a, pose, "model")
                 if key == (None, None):
                     face = img
             except Exception as e:  # noqa: BLE001 - the frames will report it again
@@ -599,9 +600,10 @@ class LiveSession:
         points = self.model.shape_instance(zeros_p, pose)
         if self.video_render_used():
             try:
-                self._draw(
-                    (None, None), values, zeros_p, zeros_a, pose, "video", face, points, zeros_a
-                )
+                for _ in range(2):
+                    self._draw(
+                        (None, None), values, zeros_p, zeros_a, pose, "video", face, points, zeros_a
+                    )
             except Exception as e:  # noqa: BLE001
                 self._note_once(
                     f"warm-up of the video-pixel render failed ({type(e).__name__}: {e})"
