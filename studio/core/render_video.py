@@ -274,6 +274,19 @@ class MouthStrips:
         n = self._normal(p, sign)
         return (p[self.lower] - p[self.upper]) @ n
 
+    def uncross(self, points: np.ndarray) -> np.ndarray:
+        """``points`` with each upper/lower pair whose lips cross (the lower inner lip above
+        the upper, as fits and gains give for pressed lips) moved to its midpoint: lips that
+        cross are drawn touching, so the lips' triangles do not fold over each other."""
+        o = self._opening(points, self.sign)
+        if (o >= 0).all():
+            return points
+        out = points.copy()
+        for k in np.nonzero(o < 0)[0]:
+            i, j = self.upper[k], self.lower[k]
+            out[i] = out[j] = 0.5 * (points[i] + points[j])
+        return out
+
     def split(self, canvas: np.ndarray | None, src: np.ndarray) -> np.ndarray:
         """(3,) float64: where the upper and the lower strips meet in the canvas, as a
         fraction of the way from the upper lip to the lower (the same for the three
@@ -523,6 +536,9 @@ class RingMesh:
         colour; the model's when None)."""
         src = np.asarray(canvas_points, dtype=np.float64)
         dst = np.asarray(out_points, dtype=np.float64)
+        if self.strips is not None:
+            src = self.strips.uncross(src)
+            dst = self.strips.uncross(dst)
         ring = self.ring_points(src, dst)
         base = self.base_points
         src_x, dst_x, base_x = [src], [dst], [base]

@@ -315,3 +315,24 @@ def test_the_strips_meet_at_the_darkest_line_across_the_mouth(synthetic_model):
     f = ring.strips.split(img, src)
     assert np.allclose(f, 0.35, atol=0.04)
     assert np.array_equal(ring.strips.split(None, src), np.full(3, 0.5))
+
+
+def test_crossed_lips_are_drawn_touching(setup, canvas):
+    model, src, ring, _ = setup
+    g = model.template.groups["mouth_inner"]
+    crossed = src.copy()
+    up, low = [g[1], g[2], g[3]], [g[7], g[6], g[5]]
+    mid = 0.5 * (src[up, 1] + src[low, 1])
+    crossed[up, 1] = mid + 2.0  # the upper inner lip below the lower
+    crossed[low, 1] = mid - 2.0
+    fixed = ring.strips.uncross(crossed)
+    assert np.allclose(fixed[up], fixed[low])
+    assert np.allclose(fixed[up, 1], mid)
+    assert (ring.strips._opening(fixed, ring.strips.sign) >= 0).all()
+    assert ring.strips.uncross(src) is src  # nothing crossed: untouched
+    # a crossed canvas shape at gain 1 is still the canvas, exactly
+    _, _, rm, tex = setup
+    out = rv.render_video(
+        canvas, rm.frame(crossed, crossed.copy(), canvas), np.zeros((*tex.shape[:2], 3), np.float32)
+    )
+    assert np.array_equal(out, canvas)
