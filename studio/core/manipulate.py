@@ -3,14 +3,25 @@
 Everything here is a pure function of parameter vectors (in units of the training standard
 deviation, as everywhere in the public API) plus a few small stateful filters for streams.
 
-* **Gains** (paper eq. 4, 5): ``p' = alpha * p`` for shape, ``lambda' = beta * lambda`` for
-  appearance; per-mode gain vectors multiply the global gain and per-mode offsets (sd) are
-  added (the sliders). A separate pose gain scales the head movement about a reference pose
-  (log scale, rotation, translation), independently of expression.
-* **Limits**: each mode is clamped to ``+-limit_sd``; optionally the whole vector is also
-  pulled back onto the ellipsoid that holds as much probability as ``+-limit_sd`` does in one
-  dimension (a chi-square radius). A fold guard shrinks the shape parameters toward the
-  mean until no triangle is flipped or collapsed and the inner lips do not cross.
+* **Gains** (paper eq. 4, 5): ``p' = n + alpha * (p - n)`` for shape, ``lambda' = beta *
+  lambda`` for appearance; per-mode gain vectors multiply the global gain and per-mode
+  offsets (sd) are added (the sliders). The shape gain scales about the *neutral* face ``n``
+  (:func:`neutral_shape_params`: the mean shape with its inner lips closed, the smallest
+  change of the mean in sd that closes them), not the mean itself as in the paper: the mean
+  of a talking face has a half-open mouth, so about the mean a gain above 1 drives every
+  closed mouth through closed, where the fold guard stops it, and a mouth movement of 1.5
+  times came out 1.22-1.34 times (``gain_reference="mean"`` keeps the paper's; measured in
+  docs/benchmarks.md, "Gains that do what they say"). A separate pose gain scales the head
+  movement about a reference pose (log scale, rotation, translation), independently of
+  expression.
+* **Limits**: each mode of the face as tracked is clamped to ``+-limit_sd``, and after the
+  gains to that interval joined with its image under the gains (:func:`gain_limits`), so a
+  gain is never flattened by the limit it was applied within (at 1.5 the old ``+-limit_sd``
+  after the gains clipped a third of a clip's frames, exactly its largest movements);
+  optionally the whole vector is also pulled back onto the ellipsoid that holds as much
+  probability as ``+-limit_sd`` does in one dimension (a chi-square radius, widened the same
+  way after the gains). A fold guard shrinks the shape parameters toward the neutral face
+  until no triangle is flipped or collapsed and the inner lips do not cross.
 * **Copy** (eq. 6): the source's deviations from *its* mean applied to the target's mean,
   ``s = s0_target + (s_source - s0_source)`` and ``A = A0_target + (A_source - A0_source)``
   (:func:`copy_model` builds the AAM that renders that).
@@ -60,6 +71,9 @@ from studio.core.warp import BaseFrame
 from studio.errors import TemplateError
 
 TRANSFER_MODES = ("copy", "map")
+GAIN_REFERENCES = ("neutral", "mean")
+"""What the shape gain scales about: the neutral face (:func:`neutral_shape_params`, the
+default) or the model mean (the paper's eq. 4)."""
 
 # ============================================================================ gains
 
@@ -81,17 +95,66 @@ def apply_gains(
     gain: float = 1.0,
     mode_gains: Sequence[float] | np.ndarray | None = None,
     mode_offsets: Sequence[float] | np.ndarray | None = None,
+    reference: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Exaggerate or attenuate parameters (paper eq. 4, 5).
+    """Exaggerate or attenuate parameters (paper eq. 4, 5) about ``reference``.
 
-    ``params' = gain * mode_gains * params + mode_offsets``. ``mode_gains`` (default 1) and
-    ``mode_offsets`` (sd, default 0) shorter than ``params`` are padded with 1 and 0.
+    ``params' = reference + gain * mode_gains * (params - reference) + mode_offsets``.
+    ``mode_gains`` (default 1) and ``mode_offsets`` (sd, default 0) shorter than ``params``
+    are padded with 1 and 0; ``reference`` (sd) defaults to the mean, 0 (the paper's form).
 
-    params : (n_modes,) float64 in sd -> (n_modes,) float64 in sd
+    params, reference : (n_modes,) float64 in sd -> (n_modes,) float64 in sd
     """
     p = np.asarray(params, dtype=np.float64)
     n = p.shape[-1]
-    return float(gain) * mode_vector(mode_gains, n, 1.0) * p + mode_vector(mode_offsets, n, 0.0)
+    g = float(gain) * mode_vector(mode_gains, n, 1.0)
+    off = mode_vector(mode_offsets, n, 0.0)
+    if reference is None:
+        return g * p + off
+    r = np.asarray(reference, dtype=np.float64)
+    return p + (g - 1.0) * (p - r) + off  # this form keeps gain 1 exact
+
+
+def gain_limits(
+    limit_sd: float,
+    gain: float,
+    mode_gains: Sequence[float] | np.ndarray | None,
+    n_modes: int,
+    reference: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each (n_modes,): the per-mode limits after the gains.
+
+    The interval ``[-limit_sd, limit_sd]`` joined with its image under the gain about
+    ``reference`` (:func:`apply_gains` without offsets): every face within ``+-limit_sd``
+    before the gains is inside it after them, so the limit after the gains bounds the
+    offsets (the sliders), never the gain itself; at gain 1 it is ``+-limit_sd``.
+    """
+    L = float(limit_sd)
+    g = float(gain) * mode_vector(mode_gains, n_modes, 1.0)
+    r = np.zeros(n_modes) if reference is None else np.asarray(reference, dtype=np.float64)
+    a, b = r + g * (-L - r), r + g * (L - r)
+    return np.minimum(-L, np.minimum(a, b)), np.maximum(L, np.maximum(a, b))
+
+
+def limit_after_gains(
+    params: np.ndarray,
+    limit_sd: float,
+    joint_limit: bool | float,
+    gain: float,
+    mode_gains: Sequence[float] | np.ndarray | None = None,
+    reference: np.ndarray | None = None,
+) -> np.ndarray:
+    """The limits after the gains: each mode clamped to :func:`gain_limits`; with
+    ``joint_limit``, the vector's length to the radius of :func:`limit_params` times
+    ``max(1, |gain * mode_gain|)`` (largest over the modes)."""
+    p = np.asarray(params, dtype=np.float64)
+    lo, hi = gain_limits(limit_sd, gain, mode_gains, len(p), reference)
+    p = np.clip(p, lo, hi)
+    if joint_limit is False or (isinstance(joint_limit, (bool, np.bool_)) and not joint_limit):
+        return p
+    w = float(np.max(np.abs(float(gain) * mode_vector(mode_gains, len(p), 1.0)), initial=1.0))
+    radius = chi2_radius(len(p), limit_sd) if joint_limit is True else float(joint_limit)
+    return limit_joint(p, radius * max(1.0, w))
 
 
 def segment_mode_gains(appearance: AppearanceModel, gains: Mapping[str, float]) -> np.ndarray:
@@ -161,9 +224,11 @@ def apply_pose_gain(
 # ============================================================================ limits
 
 
-def clamp_params(params: np.ndarray, limit_sd: float = 3.0) -> np.ndarray:
-    """Each mode limited to ``+-limit_sd``: (n_modes,) -> (n_modes,)."""
-    return np.clip(np.asarray(params, dtype=np.float64), -float(limit_sd), float(limit_sd))
+def clamp_params(params: np.ndarray, limit_sd: float | np.ndarray = 3.0) -> np.ndarray:
+    """Each mode limited to ``+-limit_sd`` (one number, or (n_modes,) per mode):
+    (n_modes,) -> (n_modes,)."""
+    lim = np.asarray(limit_sd, dtype=np.float64)
+    return np.clip(np.asarray(params, dtype=np.float64), -lim, lim)
 
 
 def _gammainc_lower(a: float, x: float) -> float:
@@ -362,13 +427,16 @@ def unfold_shape_params(
     guard: FoldGuard,
     allowed: tuple[np.ndarray, np.ndarray] | None = None,
     iterations: int = 20,
+    toward: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
-    """Shrink ``shape_params`` toward the mean until the model-frame shape is unfolded.
+    """Shrink ``shape_params`` toward ``toward`` (the mean by default) until the
+    model-frame shape is unfolded.
 
-    Bisection on the factor ``t`` in [0, 1] of ``t * shape_params`` (the mean, t = 0, is
-    unfolded by construction); returns the parameters and ``t`` (1.0 when nothing was
-    folded). The result is always unfolded; it is within ``2**-iterations`` of the largest
-    unfolded factor on the bisection's path.
+    Bisection on the factor ``t`` in [0, 1] of ``r + t * (shape_params - r)`` with ``r =
+    toward`` (which must be unfolded: the mean is by construction, the neutral face of
+    :func:`neutral_shape_params` is checked where it is made); returns the parameters and
+    ``t`` (1.0 when nothing was folded). The result is always unfolded; it is within
+    ``2**-iterations`` of the largest unfolded factor on the bisection's path.
 
     ``allowed`` (masks from :meth:`FoldGuard.problems`) names folds to tolerate, e.g. those
     already in the tracked face: a manipulation should not make a face worse, but a face
@@ -377,14 +445,64 @@ def unfold_shape_params(
     p = np.asarray(shape_params, dtype=np.float64)
     if not guard.is_folded(shape.instance(p), allowed):
         return p.copy(), 1.0
+    r = np.zeros_like(p) if toward is None else np.asarray(toward, dtype=np.float64)
+    d = p - r
     lo, hi = 0.0, 1.0
     for _ in range(int(iterations)):
         mid = 0.5 * (lo + hi)
-        if guard.is_folded(shape.instance(mid * p), allowed):
+        if guard.is_folded(shape.instance(r + mid * d), allowed):
             hi = mid
         else:
             lo = mid
-    return lo * p, lo
+    return r + lo * d, lo
+
+
+def neutral_shape_params(shape: ShapeModel, template: Template) -> np.ndarray:
+    """(n_modes,) sd: the neutral face the shape gain scales about.
+
+    The mean shape with its inner lips closed: moved along the direction that closes the
+    inner lips of :func:`lip_pairs_for` most per sd (the minimum-norm direction of their
+    average gap, the least unlikely change of the mean) until they meet, i.e. until the
+    first pair touches (upper lip at the lower one's model-frame height), or, when the
+    lips overlap in the mean, until the last overlapping pair parts; then back toward the
+    mean as far as the fold guard needs (:func:`unfold_shape_params`: lips that touch
+    collapse the inner-mouth triangles of a mean whose mouth is open, which the guard
+    counts as folded, so they stop a fraction of a pixel apart). A template without inner
+    lips, or a model whose modes do not move them, has the mean (zeros) as its neutral
+    face.
+
+    Why not the mean: the mean of a talking face's training frames has a half-open mouth,
+    and a gain above 1 about it sends each closed mouth through closed (where the fold
+    guard stops it), so the mouth's movement grows less than the gain; about a closed
+    mouth it grows by the gain. Each pair's gap is linear in the parameters, ``gap_k(p) =
+    gap_k(0) + J_k p``; with ``j`` the mean of the ``J_k`` and ``d = j / |j|^2`` (one unit
+    of average gap), the neutral face is ``t d`` with ``t = min_k -gap_k(0) / (J_k d)``
+    over the pairs that ``d`` closes. One direction, not one constraint per pair: the
+    pairs of a mean need not close together along the model's modes (closing each exactly
+    can take tens of sd of unrelated modes).
+    """
+    k = shape.n_modes
+    pairs = lip_pairs_for(template)
+    out = np.zeros(k)
+    if k == 0 or not len(pairs):
+        return out
+    mean = np.asarray(shape.mean, dtype=np.float64)
+    gap0 = mean[pairs[:, 0], 1] - mean[pairs[:, 1], 1]  # upper minus lower y: < 0 open
+    C = shape.components.reshape(k, -1, 2) * shape.sd[:, None, None]  # per sd
+    J = C[:, pairs[:, 0], 1].T - C[:, pairs[:, 1], 1].T  # (n_pairs, k)
+    j = J.mean(0)
+    jj = float(j @ j)
+    fs = float((mean.max(0) - mean.min(0)).mean())
+    if jj <= (1e-9 * fs) ** 2:
+        return out
+    d = j / jj
+    rate = J @ d  # each pair's gap per unit of d (1 on average)
+    closing = rate > 1e-6
+    if not closing.any():
+        return out
+    t = float(np.min(-gap0[closing] / rate[closing]))
+    n, _ = unfold_shape_params(shape, t * d, FoldGuard.for_model(shape, template))
+    return n
 
 
 # ============================================================================ copy and map
@@ -924,7 +1042,14 @@ class Manipulation:
     Attributes
     ----------
     shape_gain, appearance_gain : float
-        alpha and beta of eq. 4, 5: 0 gives the mean, 1 the tracked face, 2 doubles.
+        alpha and beta of eq. 4, 5: 1 gives the tracked face, 2 doubles every deviation
+        from the reference, 0 gives the reference: the neutral face for the shape (see
+        ``gain_reference``), the mean for the appearance.
+    gain_reference : "neutral" or "mean"
+        What the shape gain scales about: the neutral face (:func:`neutral_shape_params`,
+        the mean with the inner lips closed; the default) or the model mean (the paper's
+        eq. 4; settings records written before this setting existed were made about the
+        mean: give "mean" to reproduce them exactly).
     pose_gain : float
         Gain on head movement about the reference pose (:func:`apply_pose_gain`).
     shape_mode_gains, appearance_mode_gains : (k,) float64
@@ -934,7 +1059,8 @@ class Manipulation:
         Per-mode offsets in sd added after the gains (missing modes 0; kept without
         trailing 0s).
     limit_sd : float
-        Each mode is clamped to +-limit_sd (before and after the gains).
+        Each mode is clamped to +-limit_sd before the gains and after them to that
+        interval joined with its image under the gains (:func:`gain_limits`).
     joint_limit : bool or float
         Also limit the vector's Mahalanobis length: True for :func:`chi2_radius`, a number
         for that radius in sd.
@@ -965,6 +1091,7 @@ class Manipulation:
     smoothing: Smoothing | None = None
     delay_frames: int = 0
     ramp: Ramp | None = None
+    gain_reference: str = "neutral"
 
     ARRAY_FIELDS = (
         "shape_mode_gains",
@@ -993,6 +1120,10 @@ class Manipulation:
         s(self, "joint_limit", j)
         if self.transfer_mode not in TRANSFER_MODES:
             raise ValueError(f"transfer_mode must be 'copy' or 'map', got {self.transfer_mode!r}")
+        if self.gain_reference not in GAIN_REFERENCES:
+            raise ValueError(
+                f"gain_reference must be 'neutral' or 'mean', got {self.gain_reference!r}"
+            )
         if self.transfer_target is not None:
             s(self, "transfer_target", str(self.transfer_target))
         s(self, "smoothing", _as_setting(Smoothing, self.smoothing))
@@ -1076,6 +1207,9 @@ class ManipulationState:
     reference_pose : (4,) pose the pose gain scales about (source frame), or None for the
         source model's median training pose
     time_s : the frame's time (for the ramp); set per frame
+    shape_reference : (n_shape_modes of ``output_model``,) sd, the neutral face
+        (:func:`neutral_shape_params` of ``output_model``) the shape gain scales about when
+        the settings' ``gain_reference`` is "neutral"; None for the mean always
     """
 
     output_model: AAM
@@ -1085,6 +1219,7 @@ class ManipulationState:
     source_guard: FoldGuard
     reference_pose: np.ndarray | None = None
     time_s: float = 0.0
+    shape_reference: np.ndarray | None = None
 
 
 def prepare(
@@ -1123,7 +1258,10 @@ def prepare(
     guard = FoldGuard.for_model(out.shape, out.template)
     source_guard = guard if out is model else FoldGuard.for_model(model.shape, model.template)
     ref = None if reference is None else np.asarray(reference, dtype=np.float64)
-    return ManipulationState(out, tr, alignment, guard, source_guard, ref)
+    shape_ref = neutral_shape_params(out.shape, out.template)
+    return ManipulationState(
+        out, tr, alignment, guard, source_guard, ref, shape_reference=shape_ref
+    )
 
 
 def _ramped(m: Manipulation, t: float) -> float:
@@ -1141,9 +1279,12 @@ def manipulate_frame(
     """Manipulate one frame's parameters; a pure function of its arguments.
 
     Order: pose gain (source frame, about ``state.reference_pose``) -> transfer (map:
-    ``R p``; copy: parameters unchanged, the output model renders them) -> clamp -> gains
-    (times the ramp at ``state.time_s``) -> clamp -> fold guard (folds already present in
-    the tracked face are tolerated, so gain 1 leaves an in-limit face as tracked).
+    ``R p``; copy: parameters unchanged, the output model renders them) -> clamp to
+    ``+-limit_sd`` -> gains (times the ramp at ``state.time_s``; the shape's about
+    ``state.shape_reference``) -> clamp to :func:`gain_limits` (the joint limit widened
+    with the gain) -> fold guard (toward the
+    shape reference; folds already present in the tracked face are tolerated, so gain 1
+    leaves an in-limit face as tracked).
 
     Parameters
     ----------
@@ -1176,13 +1317,15 @@ def manipulate_frame(
     p = limit_params(p, k, j)
     lam = limit_params(lam, k, j)
     r = _ramped(m, state.time_s)
-    p = apply_gains(p, m.shape_gain * r, m.shape_mode_gains, m.shape_mode_offsets)
-    lam = apply_gains(
-        lam, m.appearance_gain * r, m.appearance_mode_gains, m.appearance_mode_offsets
-    )
-    p = limit_params(p, k, j)
-    lam = limit_params(lam, k, j)
-    p, _ = unfold_shape_params(state.output_model.shape, p, state.guard, allowed)
+    ref = state.shape_reference if m.gain_reference == "neutral" else None
+    if ref is not None:  # within the limits itself, so the fold guard's way back is too
+        ref = limit_params(ref, k, j) if len(ref) == len(p) else None
+    g_shape, g_app = m.shape_gain * r, m.appearance_gain * r
+    p = apply_gains(p, g_shape, m.shape_mode_gains, m.shape_mode_offsets, ref)
+    lam = apply_gains(lam, g_app, m.appearance_mode_gains, m.appearance_mode_offsets)
+    p = limit_after_gains(p, k, j, g_shape, m.shape_mode_gains, ref)
+    lam = limit_after_gains(lam, k, j, g_app, m.appearance_mode_gains)
+    p, _ = unfold_shape_params(state.output_model.shape, p, state.guard, allowed, toward=ref)
     return p, lam, q
 
 

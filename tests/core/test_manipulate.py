@@ -469,7 +469,9 @@ def test_manipulate_frame_identity_and_gains(model_a, set_a):
         if np.all(np.abs(p) <= 3) and np.all(np.abs(lm) <= 3):
             assert np.array_equal(out[0], p) and np.array_equal(out[1], lm)
         assert np.array_equal(out[2], q)
-    s = M.Manipulation(shape_gain=0.5, appearance_gain=0.25)
+    # the paper's eq. 4 (about the mean; the default scales the shape about the neutral
+    # face, tests/core/test_gain_fidelity.py)
+    s = M.Manipulation(shape_gain=0.5, appearance_gain=0.25, gain_reference="mean")
     p, lm, q = P[2], lam[2], Q[2]
     out = M.manipulate_frame(model_a, p, lm, q, s, state)
     assert np.array_equal(out[0], 0.5 * p) and np.array_equal(out[1], 0.25 * lm)
@@ -490,8 +492,10 @@ def test_pipeline_delay_ramp_and_transfer(model_a, model_b, set_a):
         assert np.array_equal(b[i].pose, a[i].pose)  # the head is not delayed
     ramp = M.ManipulationPipeline(model_a, M.Manipulation(ramp=M.Ramp(0.0, 1.0, 0.5, 0.2)), fps=10)
     r = [ramp.step(i, P[i] * 0.1, lam[i] * 0.1, Q[i]) for i in range(10)]
-    assert np.array_equal(r[0].shape_params, np.zeros(5))
-    assert np.array_equal(r[2].shape_params, np.zeros(5))
+    # ramp at 0: the shape is the neutral face (the gain's reference), the appearance the mean
+    n = M.neutral_shape_params(model_a.shape, model_a.template)
+    assert np.allclose(r[0].shape_params, n, rtol=0, atol=1e-12)
+    assert np.allclose(r[2].shape_params, n, rtol=0, atol=1e-12)
     assert np.allclose(r[8].shape_params, P[8] * 0.1, atol=0)
     # copy and map output the target frame's pose: the target face sits where the source was
     for mode in ("copy", "map"):
