@@ -1,142 +1,189 @@
-"""Benchmark the stimulus export: 512x512 at 25 fps, GL vs CPU renderer.
+"""Benchmark the stimulus export on HD video against libx264 alone (issue 8, point 6).
 
-Makes a synthetic source clip (a talking synthetic face over the synthetic test background,
-with a tone), its model and an exact track in a temporary folder, then times
+For each shared clip (default ``speaker-e.mp4``, 1080p, and ``speaker-f.mp4``, 720p):
 
-* each stage alone per frame: decode, compute (projection + manipulation + texture),
-  render (GL and CPU), encode;
-* the whole threaded export with each renderer, as multiples of real time.
+1. a model from 20 auto-labelled frames and the clip's track, made by ``studio build`` and
+   ``studio track`` with every option at its default (dlib's 68 landmarks through
+   :mod:`studio.pipeline.autolandmark`, as bench/realdata.py does), cached in
+   ``--cache`` (``/tmp/realism-cache/<clip>/``, shared with the realism benchmark);
+2. **decode alone**: every frame decoded to RGB (kept in memory for the next steps);
+3. **libx264 alone**: those frames encoded by :class:`studio.io.video.VideoWriter` with the
+   export's settings (crf, preset, pinned CPU flags; the RGB -> yuv420p conversion
+   included, as the export must do it too);
+4. **the export**: :func:`studio.pipeline.export.export_video` at shape gain 1.5 with every
+   other setting at its default (``render="video"``), from the file;
+5. **the stages alone**, one after the other in one thread, ms per frame: projection of the
+   frame onto the appearance model, the manipulation, the compositor.
 
-Usage: ``.venv/bin/python bench/bench_export.py [--frames 250] [--size 512]
-[--preset veryfast] [--renderers gl,cpu]``. The target is at least 3x real time on 2 cores.
+Printed: fps of each, the export's real-time factor and its speed over libx264 alone's
+(targets: >= 0.8 at 1080p, >= 1.5x real time at 720p), and the machine (the load average
+matters: the machine is shared).
+
+Usage: ``.venv/bin/python bench/bench_export.py [--clips speaker-e,speaker-f]
+[--renderer gl] [--cache DIR]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
-from _machine import load_average, print_machine
+import realdata as R
+from _machine import gl_renderer, load_average, print_machine
 
-from studio.core.builder import build_aam
-from studio.core.synthetic import SyntheticFace, make_training_set
 from studio.core.threads import limit_blas_threads
-from studio.io.model_file import save_model
-from studio.io.synthvideo import synth_frame, write_test_audio
-from studio.io.video import VideoReader, VideoWriter
+from studio.io.video import VideoReader, VideoWriter, x264_asm_flags
 from studio.pipeline import export as E
 
-
-def make_source(d: Path, n: int, size: int, fps: int = 25) -> tuple[Path, Path, Path]:
-    face = SyntheticFace.create(0)
-    images, shapes, _, _ = make_training_set(20, seed=1, face=face)
-    model = build_aam(images, shapes, face.template, shape_modes=5, person="bench")
-    save_model(d / "model.npz", model)
-    audio = write_test_audio(d / "tone.m4a", duration=n / fps)
-    pts = []
-    face_px = min(0.45 * size, 180.0)  # the synthetic renderer's remap limit caps the size
-    with VideoWriter(d / "src.mp4", fps, size, size, audio_from=audio, preset="veryfast") as w:
-        for i in range(n):
-            p = 0.9 * np.sin(np.arange(5) * 1.3 + i * 0.35)
-            s = face.shape(
-                p,
-                scale=face_px,
-                rotation_deg=4 * np.sin(i / 9),
-                centre=(size / 2 + 10 * np.sin(i / 13), size / 2 + 6 * np.cos(i / 11)),
-            )
-            w.write(face.render(s, (size, size), background=synth_frame(i % 4096, size, size)))
-            pts.append(s)
-    np.save(d / "track.npy", np.asarray(pts))
-    return d / "src.mp4", d / "model.npz", d / "track.npy"
+STUDIO = [sys.executable, "-m", "studio.cli.main"]
 
 
-def stage_times(src: Path, model_path: Path, track_path: Path, preset: str, renderers) -> dict:
-    from studio.core.manipulate import ManipulationPipeline
+def model_and_track(clip: str, cache: Path) -> tuple[Path, Path]:
+    """The clip's default model and track, made once (as bench_realism does)."""
+    d = cache / clip
+    model = d / f"{clip}.default.model.npz"
+    track = d / f"{clip}.default.track.csv"
+    video = R.VIDEO_DIR / f"{clip}.mp4"
+    if model.exists() and track.exists():
+        return model, track
+    d.mkdir(parents=True, exist_ok=True)
+    frames, _ = R.read_frames(video)
+    landmarks = R.dlib_landmarks(frames, d / "dlib.npy")
+    train = d / "train"
+    train.mkdir(exist_ok=True)
+    from studio.io.landmarks import write_landmarks
+
+    for i in R.training_frames(landmarks):
+        name = f"{clip}_{i:04d}"
+        cv2.imwrite(str(train / f"{name}.png"), cv2.cvtColor(frames[i], cv2.COLOR_RGB2BGR))
+        write_landmarks(train / f"{name}.pts", landmarks[i])
+    del frames
+    for cmd in (
+        [*STUDIO, "build", str(train), "-o", str(model), "--person", clip],
+        [*STUDIO, "track", str(video), "-m", str(model), "-o", str(track)],
+    ):
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return model, track
+
+
+def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: int) -> dict:
+    """ms per frame of projection, manipulation and compositing, each alone."""
+    from studio.core.texture import Projector
     from studio.io.model_file import load_model
+    from studio.pipeline.track import read_track_csv
 
     model = load_model(model_path)
-    track = np.load(track_path)
-    out = {}
+    pts = np.asarray(read_track_csv(track_path).points, dtype=np.float64)
+    ok = np.flatnonzero(np.all(np.isfinite(pts.reshape(len(pts), -1)), axis=1))
+    ok = ok[ok < len(frames)][:k]
+    h, w = frames[0].shape[:2]
+    s = E.ExportSettings(manipulation={"shape_gain": 1.5})
+    fr = E.FrameRenderer(model, s, size=(w, h), renderer=renderer, fps=25.0, reference=None)
+    proj = fr.project
+    out: dict[str, float] = {}
     with limit_blas_threads(1):
         t = time.perf_counter()
-        with VideoReader(src) as r:
-            frames = [img for _, _, img in r.frames()]
-        n = len(frames)
-        out["decode"] = (time.perf_counter() - t) / n
-        proj, tex = E._Projector(model), E._Texturer(model)
-        pipe = ManipulationPipeline(model, {"shape_gain": 1.5}, fps=25)
-        textures, dsts = [], []
+        lams = [proj(frames[i], pts[i]) for i in ok]
+        out["projection"] = (time.perf_counter() - t) / len(ok)
         t = time.perf_counter()
-        for i, f in enumerate(frames):
-            p, q = model.shape.project(track[i])
-            o = pipe.step(i, p, proj(f, track[i]), q)
-            textures.append(tex(o.appearance_params))
-            dsts.append(model.shape_instance(o.shape_params, o.pose))
-        out["compute"] = (time.perf_counter() - t) / n
-        s = E.ExportSettings()
-        h, w = frames[0].shape[:2]
-        rendered = frames
-        for name in renderers:
-            notes: list[str] = []
-            r = E._make_renderer(name, model, (w, h), notes)
-            if r.name != name:
-                out[f"render_{name}"] = None
-                continue
-            k = min(n, 100)
-            t = time.perf_counter()
-            rendered = [r(textures[i], dsts[i], frames[i], s) for i in range(k)]
-            out[f"render_{name}"] = (time.perf_counter() - t) / k
-            r.close()
-        with tempfile.TemporaryDirectory() as d:
-            t = time.perf_counter()
-            wr, _ = E._open_writer(
-                Path(d) / "enc.mp4", 25, (w, h), s.replace(preset=preset), None, []
-            )
-            with wr:
-                for i in range(n):
-                    wr.write(rendered[i % len(rendered)])
-            out["encode"] = (time.perf_counter() - t) / n
+        outs = []
+        for i, lam in zip(ok, lams):
+            p, q = model.shape.project(pts[i])
+            outs.append(fr.pipe.step(int(i), p, lam, q))
+        out["manipulation"] = (time.perf_counter() - t) / len(ok)
+        t = time.perf_counter()
+        for i, lam, o in zip(ok, lams, outs):
+            dst = model.shape_instance(o.shape_params, o.pose)
+            fr.compositor.compose(frames[i], pts[i], dst, o.appearance_params, lam)
+        out["compositor"] = (time.perf_counter() - t) / len(ok)
+    out["compositor_name"] = fr.info()
+    fr.close()
+    # the old projector (the whole frame shrunk) for comparison
+    old = Projector(model)
+    t = time.perf_counter()
+    for i in ok:
+        old(frames[i], pts[i])
+    out["projection (whole frame)"] = (time.perf_counter() - t) / len(ok)
     return out
+
+
+def bench_clip(clip: str, args) -> None:
+    video = R.VIDEO_DIR / f"{clip}.mp4"
+    model, track = model_and_track(clip, args.cache)
+    s = E.ExportSettings(manipulation={"shape_gain": 1.5})
+    with VideoReader(video) as r:
+        rate, size = r.rate, (r.width, r.height)
+        t, c = time.perf_counter(), time.process_time()
+        frames = [img for _, _, img in r.frames()]
+        t_dec, c_dec = time.perf_counter() - t, time.process_time() - c
+    n = len(frames)
+    fps = float(rate)
+    print(f"{clip}: {size[0]}x{size[1]} @ {fps:g} fps, {n} frames; crf {s.crf}, preset {s.preset}")
+    print(f"  decode alone        {n / t_dec:7.1f} fps  (CPU {1e3 * c_dec / n:6.1f} ms/frame)")
+    with tempfile.TemporaryDirectory() as td:
+        d = Path(td)
+        t, c = time.perf_counter(), time.process_time()
+        with VideoWriter(d / "x264.mp4", rate, *size, crf=s.crf, preset=s.preset) as wr:
+            for img in frames:
+                wr.write(img)
+        t_enc, c_enc = time.perf_counter() - t, time.process_time() - c
+        x264_fps = n / t_enc
+        print(
+            f"  libx264 alone       {x264_fps:7.1f} fps  ({x264_fps / fps:4.2f}x real time; "
+            f"CPU {1e3 * c_enc / n:6.1f} ms/frame)"
+        )
+        st = stage_times(frames, model, track, args.renderer, min(n, args.stage_frames))
+        del frames
+        c = time.process_time()
+        res = E.export_video(
+            video, model, track, d / "export.mp4", s, renderer=args.renderer, record=False
+        )
+        c_exp = time.process_time() - c
+        exp_fps = res.n_frames / res.seconds
+        print(
+            f"  export              {exp_fps:7.1f} fps  ({res.speed:4.2f}x real time; "
+            f"{exp_fps / x264_fps:4.2f} of libx264 alone; renderer {res.renderer}, "
+            f"{res.n_frames} frames; CPU {1e3 * c_exp / res.n_frames:6.1f} ms/frame)"
+        )
+        print(
+            f"  CPU time of libx264 alone over the export's: {c_enc / c_exp:4.2f} (on an idle "
+            f"machine both keep the cores busy, so this predicts the speed ratio)"
+        )
+        if res.n_frames != n:
+            print(f"  (the export wrote {res.n_frames} frames)")
+    print("  stages alone, one thread (ms per frame):")
+    for k in ("projection", "projection (whole frame)", "manipulation", "compositor"):
+        print(f"    {k:26s} {1e3 * st[k]:7.2f}")
+    print(f"    compositor: {st['compositor_name']}")
+    print(f"    decode {1e3 * t_dec / n:7.2f}   encode (libx264 + colour) {1e3 * t_enc / n:7.2f}")
+    if res.notes:
+        print(f"  notes: {res.notes}")
+    print()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=250)
-    ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--preset", default=E.ExportSettings().preset)
-    ap.add_argument("--renderers", default="gl,cpu")
+    ap.add_argument("--clips", default="speaker-e,speaker-f")
+    ap.add_argument("--renderer", default="gl", choices=("gl", "cpu"))
+    ap.add_argument("--stage-frames", type=int, default=40)
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache"))
     args = ap.parse_args()
-    renderers = [r.strip() for r in args.renderers.split(",") if r.strip()]
+    if not R.VIDEO_DIR.exists():
+        raise SystemExit(f"no shared videos at {R.VIDEO_DIR}")
     import av
 
-    print_machine(("pyav", av.__version__), ("x264 CPU flags", E.x264_asm_flags()))
-    with tempfile.TemporaryDirectory() as td:
-        d = Path(td)
-        t = time.perf_counter()
-        src, model, track = make_source(d, args.frames, args.size)
-        print(
-            f"source: {args.frames} frames {args.size}x{args.size} @25 fps "
-            f"(made in {time.perf_counter() - t:.1f} s)"
-        )
-        st = stage_times(src, model, track, args.preset, renderers)
-        print("per-frame stage times, each alone (ms):")
-        for k, v in st.items():
-            print(f"  {k:12s} {'n/a' if v is None else f'{1e3 * v:7.2f}'}")
-        for name in renderers:
-            s = E.ExportSettings(manipulation={"shape_gain": 1.5}, preset=args.preset)
-            res = E.export_video(src, model, track, d / f"out_{name}.mp4", s, renderer=name)
-            print(
-                f"export renderer={name:3s} (used {res.renderer}) preset={args.preset}: "
-                f"{res.seconds:6.2f} s for {res.n_frames / res.fps:.1f} s of video = "
-                f"{res.speed:4.2f}x real time ({res.n_frames / res.seconds:5.1f} fps)"
-                + (f"  notes: {res.notes}" if res.notes else "")
-            )
-    print(
-        f"load average at the end: {load_average()} (other jobs on the 2 cores slow every figure)"
+    print_machine(
+        ("pyav", av.__version__), ("x264 CPU flags", x264_asm_flags()), ("gl", gl_renderer())
     )
+    for clip in [c.strip() for c in args.clips.split(",") if c.strip()]:
+        bench_clip(clip, args)
+    print(f"load average at the end: {load_average()} (other jobs on the cores slow every figure)")
 
 
 if __name__ == "__main__":

@@ -265,3 +265,24 @@ def test_cli_render_option(data, capsys):
         main(argv)
     assert e.value.code == 2
     assert "photo" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- projection
+def test_face_box_projector_agrees_with_the_whole_frame(data):
+    """A face larger than the model's base frame is shrunk from its box, not the whole
+    frame: the same appearance parameters to 2e-3 sd (the box's corner aligned with the
+    area filter's grid), where an unaligned box is off by far more."""
+    d, _ = data
+    a = load_model(d / "A.npz")
+    frame = _frames(d / "src.mp4")[1]
+    pts = np.load(d / "src.npy")[1]
+    big = cv2.resize(frame, None, fx=3.3, fy=3.3, interpolation=cv2.INTER_CUBIC)
+    bpts = (pts + 0.5) * 3.3 - 0.5
+    bpts = bpts + [37.0, 21.0]  # the face away from the frame's corner
+    big = np.pad(big, ((21, 40), (37, 50), (0, 0)), mode="edge")
+    want = a.project_appearance(big, bpts)
+    got = E.FaceBoxProjector(a)(big, bpts)
+    assert np.abs(got - want).max() < 2e-3
+    unaligned = E.FaceBoxProjector(a)
+    unaligned.ALIGN_SEARCH_PX = 0
+    assert np.abs(unaligned(big, bpts) - want).max() > 5 * np.abs(got - want).max()

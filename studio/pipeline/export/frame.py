@@ -68,6 +68,64 @@ def track_reference(model: AAM, points: np.ndarray, ok: np.ndarray) -> np.ndarra
     return reference_pose(np.stack([model.shape.project(p)[1] for p in sel]))
 
 
+class FaceBoxProjector(Projector):
+    """:class:`studio.core.texture.Projector` that, when the face must be shrunk to the
+    model's size first (a face larger than the model's base frame: every HD video), shrinks
+    only the face's box instead of the whole frame.
+
+    A 1080p frame converted to float and shrunk with INTER_AREA costs the export more than
+    everything else it does on the CPU (50-80 ms per frame on the shared machine); the
+    face's box is a tenth of it. INTER_AREA averages source pixel ``x`` into shrunk pixel
+    ``u`` over ``[u / f, (u + 1) / f)``, so a box starting at column ``x0`` gives the same
+    shrunk pixels as the whole frame when ``x0 * f`` is an integer. The box's corner is
+    chosen (up to :attr:`ALIGN_SEARCH_PX` further out) where ``x0 * f`` is nearest an
+    integer; the remaining misalignment is a few thousandths of a shrunk pixel, and the
+    appearance parameters agree with the whole frame's to about 1e-3 sd
+    (tests/pipeline/test_export_render.py). Cutting the box without aligning it moved them
+    by up to 0.13 sd on speaker-e (5 grey levels at the worst texture pixel).
+    """
+
+    ALIGN_SEARCH_PX = 96
+
+    def _aligned(self, lo: int, f: float) -> int:
+        """The start ``x0`` in ``[lo - ALIGN_SEARCH_PX, lo]`` (and >= 0) with ``x0 * f``
+        nearest an integer (0 is exact)."""
+        if lo <= 0:
+            return 0
+        cand = np.arange(max(0, lo - self.ALIGN_SEARCH_PX), lo + 1)
+        ph = cand * f
+        err = np.abs(ph - np.round(ph))
+        return int(cand[np.argmin(err)])
+
+    def __call__(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
+        import cv2
+
+        from studio.core.template import face_size
+        from studio.core.warp import sample_points
+
+        pts = np.asarray(points, dtype=np.float64)
+        fs = face_size(pts)
+        f = self.face_size / max(fs, 1e-6)
+        if f >= 0.75:  # no shrinking: the base class already converts only the box
+            return super().__call__(image, pts)
+        h, w = image.shape[:2]
+        m = int(np.ceil(2.0 / f)) + 2  # bilinear neighbours of the samples, in source px
+        x0 = self._aligned(int(np.clip(np.floor(pts[:, 0].min()) - m, 0, w)), f)
+        y0 = self._aligned(int(np.clip(np.floor(pts[:, 1].min()) - m, 0, h)), f)
+        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + m + 1, 0, w))
+        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + m + 1, 0, h))
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return super().__call__(image, pts)
+        box = image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / 255.0)
+        small = cv2.resize(box, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        # (x - x0 + 0.5) f - 0.5: the whole frame's shrunk coordinates minus x0 f
+        pts = (pts - [x0, y0] + 0.5) * f - 0.5
+        xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
+        vals = sample_points(small, xy.astype(np.float32, copy=False))
+        self.last_values = vals
+        return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
 
@@ -163,7 +221,7 @@ class FrameRenderer:
         self.model = model
         self.output_model = self.pipe.output_model
         self.size = (int(size[0]), int(size[1]))
-        self.project = Projector(model)
+        self.project = FaceBoxProjector(model)
         # copy/map drawn on the plain colour: the source's frame is never a canvas
         self.plain_only = transfer and self.background is None
         colour_match = s.colour_match
@@ -191,7 +249,7 @@ class FrameRenderer:
         # the canvas appearance of a background video: the output model's projection of
         # each canvas frame under its own track (cached per canvas frame)
         self._canvas_project = (
-            Projector(self.output_model) if video and self.background is not None else None
+            FaceBoxProjector(self.output_model) if video and self.background is not None else None
         )
         self._canvas_lam: dict[int, np.ndarray] = {}
         self.compositor = Compositor(self.output_model, self.size, renderer, self.options, ctx=ctx)
