@@ -46,6 +46,7 @@ __all__ = [
     "EngineOptions",
     "SlurmOptions",
     "default_workers",
+    "local_cluster",
     "make_slurm_cluster",
     "open_client",
     "run_jobs",
@@ -53,6 +54,21 @@ __all__ = [
 
 Progress = Callable[[int, int], None]
 Cancel = Callable[[], bool]
+
+
+#: The environment Dask's nanny gives each worker process it starts. Dask's default sets
+#: ``MALLOC_TRIM_THRESHOLD_=65536`` (glibc then gives freed memory back to the system, and
+#: maps it again, for every frame-sized array): an export in a worker took 1.5 times the CPU
+#: time it takes in a plain process (1.4 s against 0.9 s for a 30-frame clip, and the same
+#: 1.4 s with the variable set in a plain process; 256 MiB gives 0.9 s again). The
+#: one-thread caps stay: N single-threaded processes use N cores.
+WORKER_ENVIRON = {
+    "MALLOC_TRIM_THRESHOLD_": 1 << 28,
+    "OMP_NUM_THREADS": 1,
+    "MKL_NUM_THREADS": 1,
+    "OPENBLAS_NUM_THREADS": 1,
+}
+_ENVIRON_KEY = "distributed.nanny.pre-spawn-environ"
 
 
 def default_workers() -> int:
@@ -102,13 +118,16 @@ class SlurmOptions:
 
     def cluster_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``dask_jobqueue.SLURMCluster``."""
+        # the workers' nanny reads its pre-spawn environment from the node's Dask config;
+        # this variable is merged into it (see WORKER_ENVIRON)
+        environ = f'export DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON="{WORKER_ENVIRON}"'
         kw: dict[str, Any] = {
             "cores": int(self.cores),
             "processes": int(self.processes or self.cores),
             "memory": self.memory,
             "walltime": self.walltime,
             "job_extra_directives": list(self.job_extra),
-            "job_script_prologue": list(self.prologue),
+            "job_script_prologue": [environ, *self.prologue],
         }
         for name in ("queue", "account", "python", "local_directory", "log_directory"):
             v = getattr(self, name)
@@ -168,11 +187,28 @@ def make_slurm_cluster(options: SlurmOptions, scale: bool = True):
     return cluster
 
 
+def local_cluster(n_workers: int):
+    """The ``distributed.LocalCluster`` the engine starts for ``workers=N``: N worker
+    processes of one thread each, started with :data:`WORKER_ENVIRON`, no dashboard port
+    of its own. Close it (or use it as a context manager) when done."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set({_ENVIRON_KEY: dict(WORKER_ENVIRON)}):
+        return LocalCluster(
+            n_workers=int(n_workers),
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",
+            silence_logs=logging.ERROR,
+        )
+
+
 @contextlib.contextmanager
 def open_client(options: EngineOptions) -> Iterator[Any]:
     """A ``distributed.Client`` for ``options`` (not for serial runs); the cluster it
     started, if any, is closed on exit."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if options.serial:
         raise BatchError("a serial run (workers=0) uses no Dask client")
@@ -189,13 +225,7 @@ def open_client(options: EngineOptions) -> Iterator[Any]:
             if options.cluster == "slurm":
                 cluster = make_slurm_cluster(options.slurm)
             else:
-                cluster = LocalCluster(
-                    n_workers=int(options.workers or default_workers()),
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=":0",
-                    silence_logs=logging.ERROR,
-                )
+                cluster = local_cluster(int(options.workers or default_workers()))
             client = Client(cluster)
         try:
             yield client

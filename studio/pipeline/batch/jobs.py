@@ -239,8 +239,9 @@ def execute(
 ) -> dict:
     """Run one job (or skip it when its stamped output is current); never raises for the
     job's own errors. Returns the job's manifest entry: ``status`` ("ok", "skipped",
-    "failed", "cancelled"), ``error``, ``seconds``, ``worker``, ``output_sha256``,
-    ``job_sha256`` (the fingerprint) and the runner's extra fields.
+    "failed", "cancelled"), ``error``, ``seconds`` (wall time), ``cpu_seconds`` (the
+    process's CPU time meanwhile), ``worker``, ``output_sha256``, ``job_sha256`` (the
+    fingerprint) and the runner's extra fields.
 
     ``cancel_event`` names a Dask ``Event`` that cancels the job when set (polled by the
     runner through the pipeline's own cancel callback); ``cancel`` is a plain callback
@@ -248,6 +249,7 @@ def execute(
     """
     job = job if isinstance(job, Job) else Job.from_dict(job)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     entry: dict[str, Any] = {
         "worker": worker_name(),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -262,14 +264,14 @@ def execute(
         if stamp is not None and stamp.get("job") == fp and out.is_file():
             if file_hash(out) == stamp.get("output_sha256"):
                 entry.update(status="skipped", output_sha256=stamp["output_sha256"])
-                return _finish(entry, t0)
+                return _finish(entry, t0, c0)
         if cancel is not None and cancel():
             raise Cancelled()
         extra = dict(_runner(job.runner)(job, hashes, cancel) or {})
         sha = file_hash(out)
         if extra.get("status", "ok") != "ok":  # e.g. a partial track: written, not stamped
             entry.update(extra, output_sha256=sha)
-            return _finish(entry, t0)
+            return _finish(entry, t0, c0)
         _write_stamp(
             rec,
             {
@@ -289,10 +291,13 @@ def execute(
         entry.update(status="failed", error=str(e))
     except Exception as e:  # noqa: BLE001 - one job's failure must not stop the batch
         entry.update(status="failed", error=f"{type(e).__name__}: {e}")
-    return _finish(entry, t0)
+    return _finish(entry, t0, c0)
 
 
-def _finish(entry: dict, t0: float) -> dict:
+def _finish(entry: dict, t0: float, c0: float) -> dict:
     entry["seconds"] = round(time.perf_counter() - t0, 3)
+    # CPU time of the whole process while the job ran (its threads, and in a Dask worker
+    # the worker's own few): the cost of a job whatever else loads the machine
+    entry["cpu_seconds"] = round(time.process_time() - c0, 3)
     entry["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     return entry
