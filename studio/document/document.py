@@ -33,6 +33,7 @@ Events (listeners get one :class:`~studio.document.events.Event`; its info as at
 ``history_changed``         (can_undo / undo_text ... may have changed)
 ``path_changed``            ``path``
 ``suggested_frames_changed`` ``clip_id``
+``panel_state_changed``     ``panel`` (a panel's saved view state, e.g. the export form)
 ==========================  ===========================================================
 
 The people are derived (:attr:`Document.people`): the persons named by clips and models;
@@ -409,6 +410,7 @@ class Document(EventEmitter):
         "history_changed",
         "path_changed",
         "suggested_frames_changed",
+        "panel_state_changed",
     )
 
     def __init__(
@@ -795,7 +797,8 @@ class Document(EventEmitter):
 
     def set_panel_state(self, panel: str, **values: Any) -> None:
         """Update panel ``panel``'s state with ``values`` (JSON values; None removes a key).
-        Not undoable, not dirty, no event: the panel that set it is the one that reads it."""
+        Not undoable, not dirty; ``panel_state_changed`` on a real change (the preview
+        follows the export form's render choice through it)."""
         import json
 
         cur = dict(self._panel_state.get(panel, {}))
@@ -805,10 +808,13 @@ class Document(EventEmitter):
             else:
                 json.dumps(v)  # TypeError now, not when the project is saved
                 cur[k] = v
+        if cur == self._panel_state.get(panel, {}):
+            return
         if cur:
             self._panel_state[panel] = cur
         else:
             self._panel_state.pop(panel, None)
+        self.emit("panel_state_changed", panel=panel)
 
     def _clamp_current_frame(self) -> None:
         self.set_current(self._current_clip, self._current_frame)

@@ -54,7 +54,9 @@ def test_auto_landmark_suggested_frames_is_one_job_and_one_undo_step(window, lab
     assert doc.labelled_frames(cid) == (8,)
 
 
-def test_a_cancelled_batch_keeps_the_frames_it_did(window, labelling, demo_clip, monkeypatch):
+def test_a_cancelled_batch_keeps_the_frames_it_did(
+    window, labelling, demo_clip, monkeypatch, qtbot
+):
     import studio.qt.panels.labelling as lab_mod
 
     panel, cid = labelling
@@ -75,7 +77,8 @@ def test_a_cancelled_batch_keeps_the_frames_it_did(window, labelling, demo_clip,
     monkeypatch.setattr(type(panel), "can_auto_landmark", lambda self: True)
     panel.set_suggested(cid, [5, 9, 30])
     job = panel.auto_landmark_suggested()
-    QTest.qWait(300)  # the status bar shows the job (after 250 ms)
+    # the status bar shows the job (after 250 ms; later on a busy machine)
+    qtbot.waitUntil(window.job_status.isVisible, timeout=10000)
     assert window.job_status.isVisible() and "Auto-landmark" in window.job_status.label.text()
     QTest.mouseClick(window.job_status.cancel, Qt.MouseButton.LeftButton)  # its Cancel
     assert window.ctx.jobs.wait_all(30) and job.cancel_requested

@@ -145,7 +145,7 @@ def test_preview_updates_live_while_dragging(qtbot, panel, panel_ctx):
     images = [preview.manipulated_view.image.copy()]
     slider = panel.shape_gain.slider
     slider.setSliderDown(True)
-    for v in (150, 200, 250):
+    for v in (120, 140, 160):  # (gains past ~1.9 reach the 3 sd limit on this face)
         slider.setSliderPosition(v)
         qtbot.waitUntil(lambda: not preview._render_timer.isActive())  # one event-loop pass
         images.append(preview.manipulated_view.image.copy())
@@ -159,7 +159,7 @@ def test_preview_updates_live_while_dragging(qtbot, panel, panel_ctx):
             None,
             25.0,
         )
-        print("P", v, np.round(out[1], 3), type(preview.engine._renderers[(176, 144)]).__name__)
+        assert out is not None and abs(out[0].n_shape_modes - len(out[1])) == 0
     slider.setSliderDown(False)
     for a, b in zip(images, images[1:]):
         assert np.abs(a.astype(int) - b).sum() > 100  # each step of the drag was shown

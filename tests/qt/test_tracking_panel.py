@@ -66,7 +66,20 @@ def test_manipulated_preview_follows_the_gain(panel, panel_ctx):
     original = panel.original_view.image.copy()
     # gain 1, no transfer: the manipulated view is exactly the re-rendered one
     np.testing.assert_array_equal(panel.manipulated_view.image, rerendered)
-    assert np.abs(rerendered.astype(int) - original).max() > 0  # it is a re-rendering
+    # from the video's pixels (the default), gain 1 gives back the frame ...
+    assert np.abs(rerendered.astype(int) - original).max() <= 1
+    assert "video pixels" in panel.manipulated_view.title.text
+    # ... and the model-only face is a re-rendering (the Export panel's choice too)
+    doc.set_panel_state("Export", render="model")
+    panel.render_now()
+    assert panel.render_combo.currentData() == "model"
+    model_only = panel.rerendered_view.image.copy()
+    assert np.abs(model_only.astype(int) - original).max() > 20
+    np.testing.assert_array_equal(panel.manipulated_view.image, model_only)
+    panel.render_combo.setCurrentIndex(panel.render_combo.findData("video"))
+    assert doc.panel_state("Export")["render"] == "video"
+    panel.render_now()
+    np.testing.assert_array_equal(panel.rerendered_view.image, rerendered)
 
     doc.set_manipulation(shape_gain=2.5)
     panel.render_now()
@@ -91,12 +104,13 @@ def test_transfer_to_another_identity_changes_the_preview(panel, panel_ctx):
     panel.render_now()
     assert np.abs(panel.manipulated_view.image.astype(int) - own).sum() > 1000
     # the map's transfer is prepared once per model pair and reused
-    states = dict(panel.engine._states)
+    transfers = dict(panel.engine._transfers)
+    assert transfers  # the map's and the copy's
     doc.set_manipulation(transfer_mode="map")
     doc.set_manipulation(shape_gain=1.5)
     panel.render_now()
-    assert {k: v[1] for k, v in panel.engine._states.items()}.items() >= {
-        k: v[1] for k, v in states.items()
+    assert {k: v[2] for k, v in panel.engine._transfers.items()}.items() >= {
+        k: v[2] for k, v in transfers.items()
     }.items()
 
 
@@ -143,7 +157,7 @@ def test_playback_advances_at_the_clip_rate_and_pauses(panel, panel_ctx, qtbot):
     doc = panel_ctx.document
     panel.play_button.click()
     assert panel._play_timer.interval() == 40  # 25 fps
-    qtbot.waitUntil(lambda: doc.current_frame >= 4, timeout=5000)
+    qtbot.waitUntil(lambda: len(panel._shown_times) >= 3, timeout=5000)
     assert "showing" in panel.fps_label.text()
     panel.play_button.click()
     assert not panel._play_timer.isActive()
@@ -231,10 +245,10 @@ def test_zoom_to_face_frames_the_tracked_face(panel, panel_ctx):
 
 def test_the_manipulated_view_names_the_settings(panel, panel_ctx):
     doc = panel_ctx.document
-    assert panel.manipulated_view.title.text == "Manipulated (α 1, β 1)"
+    assert panel.manipulated_view.title.text == "Manipulated (α 1, β 1; video pixels)"
     doc.set_manipulation(shape_gain=2.0, transfer_target="B", transfer_mode="map")
     panel.render_now()
-    assert panel.manipulated_view.title.text == "Manipulated (α 2, β 1, map onto B)"
+    assert panel.manipulated_view.title.text == "Manipulated (α 2, β 1, map onto B; model only)"
 
 
 def test_track_clip_starts_from_the_labelled_first_frame(panel, panel_ctx, qtbot, monkeypatch):
@@ -255,3 +269,32 @@ def test_track_clip_starts_from_the_labelled_first_frame(panel, panel_ctx, qtbot
     qtbot.waitUntil(lambda: panel.job is None, timeout=10000)
     np.testing.assert_array_equal(seen["init"], first)
     assert doc.tracks["clip"].n_frames == N_FRAMES  # a cancelled job changes nothing
+
+
+def test_playback_keeps_the_clip_rate_by_dropping_frames(panel, panel_ctx):
+    """A tick that comes late (a slow render) shows the frame the clip's clock says is
+    due, not the next one: the clip plays at 25 fps however slow the preview is."""
+    doc = panel_ctx.document
+    now = [100.0]
+    panel.clock = lambda: now[0]
+    doc.set_current_frame(2)
+    panel.set_playing(True)
+    assert panel._play_timer.isActive()
+    now[0] += 0.039  # not yet the next frame's time
+    panel._on_play_tick()
+    assert doc.current_frame == 2
+    now[0] += 0.002  # 41 ms: frame 3 is due
+    panel._on_play_tick()
+    assert doc.current_frame == 3 and panel._dropped == 0
+    now[0] += 4 * 0.04  # the render of frame 3 took 160 ms: frame 7 is due
+    panel._on_play_tick()
+    assert doc.current_frame == 7 and panel._dropped == 3
+    n = doc.clip("clip").n_frames
+    now[0] += (n - 7 + 1) * 0.04 + 0.001  # past the end: it loops round
+    panel._on_play_tick()
+    assert doc.current_frame == 1
+    panel._shown_times.extend([0.0, 0.1, 0.2, 0.3])  # 10 frames a second shown
+    panel._update_fps_label()
+    assert panel.fps_label.text().startswith("showing 10.0 fps, ")
+    assert "dropped to keep time" in panel.fps_label.text()
+    panel.set_playing(False)

@@ -54,6 +54,50 @@ GAIN_FACTORS = {
 }
 
 
+FORM_PANEL = "Export"
+"""The panel state (``Document.panel_state``) holding the export form's choices the
+preview shares: ``render``, ``renderer``, ``background``, ``background_colour``."""
+
+FORM_DEFAULTS: dict[str, Any] = {
+    "render": "video",
+    "renderer": "gl",
+    "background": "composite",
+    "background_colour": [128, 128, 128],
+}
+_FORM_CHOICES = {
+    "render": ("video", "model"),
+    "renderer": ("gl", "cpu"),
+    "background": ("composite", "plain"),
+}
+
+
+def form_options(doc: Any) -> dict[str, Any]:
+    """The export form's choices of the session (its defaults where unset or invalid):
+    what the export panel exports with and the Tracking panel's preview shows."""
+    st = doc.panel_state(FORM_PANEL)
+    out = dict(FORM_DEFAULTS)
+    for k, allowed in _FORM_CHOICES.items():
+        if st.get(k) in allowed:
+            out[k] = st[k]
+    c = st.get("background_colour")
+    if isinstance(c, list) and len(c) == 3 and all(isinstance(v, int) and 0 <= v <= 255 for v in c):
+        out["background_colour"] = list(c)
+    return out
+
+
+def export_settings_of(doc: Any) -> dict:
+    """The export settings of the session: its manipulation and the export form's choices,
+    as the dict :class:`studio.pipeline.export.ExportSettings` reads. The export and the
+    preview both take their settings from here."""
+    o = form_options(doc)
+    return {
+        "manipulation": doc.manipulation.to_dict(),
+        "render": o["render"],
+        "background": o["background"],
+        "background_colour": list(o["background_colour"]),
+    }
+
+
 # ============================================================================ jobs (worker side)
 
 
@@ -176,7 +220,6 @@ class ExportPanel(QWidget):
         self.doc = ctx.document
         self._job = None
         self._set_job = None
-        self._colour = (128, 128, 128)
         self._folder: Path | None = None
         self._out_auto = True
         self._track_file: Path | None = None  # written for the running export
@@ -191,6 +234,7 @@ class ExportPanel(QWidget):
             "current_model_changed",
             "clips_changed",
             "path_changed",
+            "panel_state_changed",
         ):
             self.doc.connect(name, getattr(self, f"_on_{name}"))
         ctx.jobs.progress.connect(self._on_job_progress)
@@ -241,18 +285,19 @@ class ExportPanel(QWidget):
             "only: the face drawn from the model's appearance. The preview (Tracking "
             "panel) shows the same."
         )
-        self.render_combo.currentIndexChanged.connect(self._on_form_changed)
+        self.render_combo.currentIndexChanged.connect(self._on_form_edited)
         form.addRow("Face from", self.render_combo)
         self.renderer_combo = QComboBox()
         self.renderer_combo.addItem("OpenGL (fast; CPU if unavailable)", "gl")
         self.renderer_combo.addItem("CPU (reference)", "cpu")
+        self.renderer_combo.currentIndexChanged.connect(self._on_form_edited)
         form.addRow("Renderer", self.renderer_combo)
         row = QHBoxLayout()
         self.background_combo = QComboBox()
         self.background_combo.addItem("The video (face composited in)", "composite")
         self.background_combo.addItem("Plain colour (face only)", "plain")
         self.background_combo.currentIndexChanged.connect(self._on_background_changed)
-        self.background_combo.currentIndexChanged.connect(self._on_form_changed)
+        self.background_combo.currentIndexChanged.connect(self._on_form_edited)
         self.colour_button = QPushButton()
         self.colour_button.setToolTip("The plain background colour")
         self.colour_button.setFixedWidth(36)
@@ -386,7 +431,7 @@ class ExportPanel(QWidget):
         row.addWidget(self.open_folder_button)
         vl.addLayout(row)
         lay.addWidget(box, 1)
-        self._show_colour()
+        self._show_form()
         self._on_background_changed()
 
     # ------------------------------------------------------------------ document -> view
@@ -508,8 +553,41 @@ class ExportPanel(QWidget):
         self.summary_label.setText(text)
         self._show_differences()
 
-    def _on_form_changed(self, *_: Any) -> None:
+    @property
+    def _colour(self) -> tuple[int, int, int]:
+        r, g, b = form_options(self.doc)["background_colour"]
+        return (r, g, b)
+
+    def _on_form_edited(self, *_: Any) -> None:
+        """A combo of the form changed: the session's form state follows (the preview
+        reads it too)."""
+        self.doc.set_panel_state(
+            FORM_PANEL,
+            render=self.render_combo.currentData(),
+            renderer=self.renderer_combo.currentData(),
+            background=self.background_combo.currentData(),
+        )
         self._show_differences()
+
+    def _on_panel_state_changed(self, event) -> None:
+        if event.panel == FORM_PANEL:
+            self._show_form()
+
+    def _show_form(self) -> None:
+        """Show the session's form state in the combos (without echoing it back)."""
+        o = form_options(self.doc)
+        for combo, key in (
+            (self.render_combo, "render"),
+            (self.renderer_combo, "renderer"),
+            (self.background_combo, "background"),
+        ):
+            i = combo.findData(o[key])
+            if i >= 0 and i != combo.currentIndex():
+                combo.blockSignals(True)
+                combo.setCurrentIndex(i)
+                combo.blockSignals(False)
+        self._on_background_changed()
+        self._show_colour()
 
     def _show_differences(self) -> None:
         """Say, before the export runs, which settings are not the defaults."""
@@ -592,8 +670,11 @@ class ExportPanel(QWidget):
     def _choose_colour(self) -> None:
         c = QColorDialog.getColor(QColor(*self._colour), self, "Background colour")
         if c.isValid():
-            self._colour = (c.red(), c.green(), c.blue())
-            self._show_colour()
+            self.set_colour((c.red(), c.green(), c.blue()))
+
+    def set_colour(self, rgb: tuple[int, int, int]) -> None:
+        """The plain background's colour (kept in the session's form state)."""
+        self.doc.set_panel_state(FORM_PANEL, background_colour=[int(v) for v in rgb])
 
     def _show_colour(self) -> None:
         r, g, b = self._colour
@@ -604,12 +685,7 @@ class ExportPanel(QWidget):
     def export_settings(self) -> dict:
         """The export settings of the form and the document's manipulation, as the dict
         :class:`studio.pipeline.export.ExportSettings` reads."""
-        return {
-            "manipulation": self.doc.manipulation.to_dict(),
-            "render": self.render_combo.currentData(),
-            "background": self.background_combo.currentData(),
-            "background_colour": list(self._colour),
-        }
+        return export_settings_of(self.doc)
 
     # ------------------------------------------------------------------ one stimulus
     def _model_arg(self, name: str) -> Any:

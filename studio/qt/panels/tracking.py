@@ -6,23 +6,25 @@ are the document's. It redraws in ``_on_<thing>_changed`` and coalesces every re
 one per event-loop iteration (a zero-interval single-shot timer), so a slider drag in the
 Parameters panel costs one render per value however many events it emits.
 
-The preview computes a frame exactly as the export does (:mod:`studio.pipeline.export`):
-shape parameters and pose projected from the tracked points, the reference pose for the
-pose gain from the tracked poses, the manipulation by
-:func:`studio.core.manipulate.manipulate_frame`, the output model's texture and shape
-rendered with feathered compositing into the frame. Everything that does not change when a
-gain changes (the projected parameters of every frame, the temporally filtered parameters,
-the copy/map transfer for a model pair) is computed once and cached, so a gain change costs
-one ``manipulate_frame`` (well under a millisecond) and one render.
+The preview shows exactly the exported pixels: each view renders through the export's own
+per-frame renderer (:class:`studio.pipeline.export.frame.FrameRenderer`, the one compositor
+in :mod:`studio.render.compositor`) with the settings the Export panel would export with
+(:func:`studio.qt.panels.export.export_settings_of`: the manipulation, the render mode --
+"video pixels" or "model only", one choice shared with the Export panel --, the background
+and the renderer), from the track's points as the export reads them from the track file.
+A gain change costs one new manipulation pipeline (the copy/map transfer of a model pair
+is prepared once) and one render; smoothing and a delay are stepped over the frames before
+the shown one, as the export steps them.
+
+Playback keeps the clip's rate: each tick shows the frame the clip's clock says is due, so
+a render slower than the frame time drops frames (the rate reached and the frames dropped
+are shown) instead of playing the clip in slow motion.
 """
 
 from __future__ import annotations
 
-import contextlib
-import math
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -30,6 +32,7 @@ import pyqtgraph as pg
 from PySide6.QtCore import QPointF, Qt, QTimer
 from PySide6.QtWidgets import (
     QCheckBox,
+    QComboBox,
     QHBoxLayout,
     QLabel,
     QProgressBar,
@@ -43,13 +46,10 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from studio.core import manipulate as M
 from studio.document import Track as DocTrack
 from studio.errors import StudioError
+from studio.qt.panels.export import FORM_PANEL, export_settings_of, form_options
 from studio.qt.widgets import ResultLine
-
-FEATHER_PX = 4.0
-"""The preview's feather width (the export default)."""
 
 LOST_BRUSH = (220, 50, 50, 110)
 MESH_PEN_OK = (80, 230, 120, 200)
@@ -138,250 +138,250 @@ def track_clip_job(
 # ============================================================================ the preview engine
 
 
-@dataclass
-class TrackInputs:
-    """The source model's parameters of every frame of one track (what the export feeds
-    the manipulation), computed once per track.
-
-    ok : (n_frames,) bool, frames with a usable fit
-    shape_params : (n_frames, n_shape_modes) sd (zeros where not ok)
-    pose : (n_frames, 4) similarity (zeros where not ok)
-    appearance_params : (n_frames, n_appearance_modes) sd, or None when the track does not
-        carry the model's colour appearance parameters (they are then projected per frame)
-    reference : (4,) reference pose for the pose gain, or None when no frame is ok
-    """
-
-    ok: np.ndarray
-    shape_params: np.ndarray
-    pose: np.ndarray
-    appearance_params: np.ndarray | None
-    reference: np.ndarray | None
-
-
-def track_inputs(track: DocTrack, model: Any) -> TrackInputs:
-    """Project a track's points onto ``model`` (as :func:`studio.pipeline.export.export_video`
-    does) and take its reference pose the same way."""
-    pts = np.asarray(track.points, dtype=np.float64)
+def track_points(track: DocTrack) -> tuple[np.ndarray, np.ndarray]:
+    """``(points, ok)`` of a document track as the export reads them: the points the track
+    file written for a window export holds (4 decimals of a pixel,
+    :func:`studio.pipeline.track.write_track_csv`), NaN-free rows where ``ok``."""
+    pts = np.round(np.asarray(track.points, dtype=np.float64), 4)
     n = len(pts)
     ok = np.asarray(track.success, dtype=bool) & np.all(np.isfinite(pts.reshape(n, -1)), axis=1)
-    P = np.zeros((n, model.n_shape_modes))
-    Q = np.zeros((n, 4))
-    for i in np.flatnonzero(ok):
-        P[i], Q[i] = model.shape.project(pts[i])
-    ref = None
-    if ok.any():
-        idx = np.flatnonzero(ok)[:: max(1, int(ok.sum()) // 200)]
-        ref = M.reference_pose(Q[idx])
-    lam = None
-    A = np.asarray(track.appearance_params, dtype=np.float64)
-    if A.ndim == 2 and A.shape == (n, model.n_appearance_modes) and np.all(np.isfinite(A[ok])):
-        lam = A
-    return TrackInputs(ok, P, Q, lam, ref)
+    return pts, ok
 
 
-def temporal_inputs(
-    inputs: TrackInputs, model: Any, smoothing: Any, delay_frames: int, fps: float
-) -> TrackInputs:
-    """The inputs after the manipulation's one-euro smoothing and delay, over the whole
-    track: what :meth:`studio.core.manipulate.ManipulationPipeline.step` feeds
-    ``manipulate_frame`` when it is run from frame 0 (lost frames are not stepped).
+class _Stream:
+    """One :class:`~studio.pipeline.export.frame.FrameRenderer` and where its manipulation
+    stream is: frames stepped so far (smoothing and the delay make frame ``i`` depend on
+    the frames before it; the export steps every tracked frame from 0)."""
 
-    Without appearance parameters in the track only shape and pose are filtered.
-    """
-    if smoothing is None and not delay_frames:
-        return inputs
-    P, Q = inputs.shape_params.copy(), inputs.pose.copy()
-    L = None if inputs.appearance_params is None else inputs.appearance_params.copy()
-    filters = (
-        None
-        if smoothing is None
-        else [
-            M.OneEuroFilter(smoothing.min_cutoff, smoothing.beta, smoothing.d_cutoff)
-            for _ in range(3)
-        ]
-    )
-    delay = M.Delay(int(delay_frames))
-    ok = np.flatnonzero(inputs.ok)
-    if len(ok) == 0:
-        return inputs
-    ref = inputs.reference if inputs.reference is not None else inputs.pose[ok[0]]
-    face_px = max(1e-6, math.exp(M.pose_to_log(ref)[0]) * model.face_size)
-
-    def units(q: np.ndarray) -> np.ndarray:
-        v = M.pose_to_log(q)
-        v[2:] /= face_px
-        return v
-
-    def from_units(v: np.ndarray) -> np.ndarray:
-        v = v.copy()
-        v[2:] *= face_px
-        return M.pose_from_log(v)
-
-    for i in ok:
-        t = i / float(fps)
-        p = P[i]
-        lam = None if L is None else L[i]
-        q = Q[i]
-        if filters is not None:
-            p = filters[0](p, t)
-            if lam is not None:
-                lam = filters[1](lam, t)
-            q = from_units(filters[2](units(q), t))
-        p, lam = delay.push(int(i), (p, lam))
-        P[i], Q[i] = p, q
-        if L is not None:
-            L[i] = lam
-    return TrackInputs(inputs.ok, P, Q, L, inputs.reference)
-
-
-def current(renderer: Any) -> contextlib.AbstractContextManager:
-    """Make a GL renderer's context current for a block (a no-op for the CPU renderer).
-
-    Several GL contexts live in the GUI thread (every panel that renders has its own
-    standalone context), and creating or releasing one changes which is current; a draw
-    or readback in the wrong one fails or returns stale pixels, so every use is wrapped."""
-    gl = getattr(renderer, "ctx", None)
-    return gl if gl is not None and hasattr(gl, "__enter__") else contextlib.nullcontext()
+    def __init__(self, fr: Any, key: tuple):
+        self.fr = fr
+        self.key = key
+        self.manip: Any = None  # the document's Manipulation the pipeline was made for
+        self.last = -1  # last frame index stepped
 
 
 class PreviewEngine:
-    """Computes the re-rendered and the manipulated image of a frame; no widgets.
+    """The exported pixels of a frame, for the preview; no widgets.
 
-    Caches (all small): the :class:`TrackInputs` of the last tracks, their temporally
-    filtered version for the current smoothing/delay, the manipulation state (output model,
-    copy model or map transfer, fold guards) per model pair and mode, one renderer per
-    frame size. ``renders`` counts renders (for tests and the fps display).
+    Each view renders through the export's own per-frame renderer,
+    :class:`studio.pipeline.export.frame.FrameRenderer`, built with the settings the export
+    would use (:func:`studio.qt.panels.export.export_settings_of`: the manipulation and the
+    export form's render mode, background and renderer), from the track's points as the
+    export reads them (:func:`track_points`). So the manipulated view is the exported frame
+    (up to the video coding), in either render mode.
+
+    Caches: one FrameRenderer per view and (model, target, render options, frame size);
+    its manipulation pipeline is remade when the document's manipulation changes (a copy
+    or map's transfer is prepared once per model pair and passed in, ``_transfers``); the
+    track's reference pose per track. With smoothing or a delay the stream is stepped from
+    the last frame it saw (or from frame 0 after a jump back), as the export steps it.
+    ``renders`` counts rendered frames.
     """
 
     def __init__(self, ctx: Any):
         self.ctx = ctx
-        self._inputs: OrderedDict[int, tuple[DocTrack, Any, TrackInputs]] = OrderedDict()
-        self._temporal: tuple[tuple, TrackInputs] | None = None
-        self._states: OrderedDict[tuple, tuple[tuple, M.ManipulationState]] = OrderedDict()
-        self._renderers: dict[tuple[int, int], Any] = {}
-        self._mesh_of: dict[tuple[int, int], int] = {}
-        self._core: tuple[Any, M.Manipulation] | None = None
-        self._projected: tuple[tuple, np.ndarray] | None = None
+        self._streams: dict[str, _Stream] = {}
+        self._transfers: OrderedDict[tuple, Any] = OrderedDict()
+        self._refs: tuple[Any, Any, Any] | None = None  # (track, model, reference)
+        self._lam: dict[tuple, np.ndarray] = {}
         self.renders = 0
+        self.notes: list[str] = []
 
     # ------------------------------------------------------------------ caches
-    def inputs(self, track: DocTrack, model: Any) -> TrackInputs:
-        key = id(track)
-        hit = self._inputs.get(key)
-        if hit is not None and hit[0] is track and hit[1] is model:
-            self._inputs.move_to_end(key)
+    def reference(self, track: DocTrack, model: Any) -> np.ndarray | None:
+        """The pose gain's reference pose of ``track`` (the export's
+        :func:`~studio.pipeline.export.frame.track_reference`)."""
+        from studio.pipeline.export.frame import track_reference
+
+        if self._refs is None or self._refs[0] is not track or self._refs[1] is not model:
+            pts, ok = track_points(track)
+            self._refs = (track, model, track_reference(model, pts, ok))
+        return self._refs[2]
+
+    def _transfer(self, model: Any, manip: Any, target: Any) -> Any:
+        if manip.transfer_target is None or target is None:
+            return None
+        key = (id(model), id(target), manip.transfer_mode)
+        hit = self._transfers.get(key)
+        if hit is not None and hit[0] is model and hit[1] is target:
+            self._transfers.move_to_end(key)
             return hit[2]
-        ti = track_inputs(track, model)
-        self._inputs[key] = (track, model, ti)
-        while len(self._inputs) > 4:
-            self._inputs.popitem(last=False)
-        return ti
+        return None
 
-    def filtered(self, track: DocTrack, model: Any, manip: Any, fps: float) -> TrackInputs:
-        base = self.inputs(track, model)
-        sm, d = manip.smoothing, manip.delay_frames
-        if sm is None and not d:
-            return base
-        key = (id(track), id(model), sm, d, float(fps))
-        if self._temporal is not None and self._temporal[0] == key:
-            return self._temporal[1]
-        out = temporal_inputs(base, model, sm, d, fps)
-        self._temporal = (key, out)
-        return out
+    def _keep_transfer(self, model: Any, manip: Any, target: Any, transfer: Any) -> None:
+        if manip.transfer_target is None or target is None or transfer is None:
+            return
+        self._transfers[(id(model), id(target), manip.transfer_mode)] = (model, target, transfer)
+        while len(self._transfers) > 6:
+            self._transfers.popitem(last=False)
 
-    def core_settings(self, manip: Any) -> M.Manipulation:
-        """The core's Manipulation for the document's (converted once per change)."""
-        if self._core is None or self._core[0] is not manip:
-            self._core = (manip, M.Manipulation.coerce(manip))
-        return self._core[1]
+    def stream(
+        self,
+        view: str,
+        model: Any,
+        settings: dict,
+        manip: Any,
+        target: Any,
+        size: tuple[int, int],
+        fps: float,
+        reference: np.ndarray | None,
+        renderer: str,
+    ) -> _Stream:
+        """The FrameRenderer of ``view`` for these inputs, its pipeline on ``manip``."""
+        from studio.core.manipulate import ManipulationPipeline
+        from studio.pipeline.export.frame import FrameRenderer
+        from studio.pipeline.export.settings import ExportSettings
 
-    def state(self, model: Any, manip: Any, target: Any) -> M.ManipulationState:
-        """The prepared manipulation state for ``model`` and the settings' transfer: built
-        once per (model, target, mode); a map's transfer matrix is computed only then."""
-        has_target = manip.transfer_target is not None
+        s = ExportSettings.coerce(settings)
+        transfer = manip.transfer_target is not None
         key = (
             id(model),
-            manip.transfer_target if has_target else None,
-            id(target) if has_target else None,
-            manip.transfer_mode if has_target else None,
+            id(target) if transfer else None,
+            (manip.transfer_target, manip.transfer_mode) if transfer else None,
+            s.render,
+            s.background,
+            tuple(s.background_colour),
+            s.feather_px,
+            s.colour_match,
+            s.detail,
+            tuple(size),
+            float(fps),
+            None if reference is None else tuple(np.round(reference, 12)),
+            renderer,
         )
-        hit = self._states.get(key)
-        if hit is not None and hit[0][0] is model and (not has_target or hit[0][1] is target):
-            self._states.move_to_end(key)
-            return hit[1]
-        settings = M.Manipulation(
-            transfer_target=manip.transfer_target if has_target else None,
-            transfer_mode=manip.transfer_mode,
+        st = self._streams.get(view)
+        if st is not None and st.key == key:
+            if st.manip is not manip:  # a gain, an offset ...: a new pipeline, same drawing
+                st.fr.settings = s
+                st.fr.pipe = ManipulationPipeline(
+                    model,
+                    s.manipulation,
+                    target if transfer else None,
+                    fps=fps,
+                    reference=reference,
+                    transfer=self._transfer(model, manip, target),
+                )
+                self._keep_transfer(model, manip, target, st.fr.pipe.state.transfer)
+                st.manip, st.last = manip, -1
+            return st
+        if st is not None:
+            st.fr.close()
+        fr = FrameRenderer(
+            model,
+            s,
+            target_model=target if transfer else None,
+            size=size,
+            renderer=renderer,
+            fps=fps,
+            reference=reference,
         )
-        st = M.prepare(model, settings, target if has_target else None)
-        self._states[key] = ((model, target), st)
-        while len(self._states) > 6:
-            self._states.popitem(last=False)
+        cached = self._transfer(model, manip, target)
+        if cached is not None:  # (the same transfer, remade: use the first one)
+            fr.pipe = ManipulationPipeline(
+                model, s.manipulation, target, fps=fps, reference=reference, transfer=cached
+            )
+        self._keep_transfer(model, manip, target, fr.pipe.state.transfer)
+        for n in fr.notes:
+            if n not in self.notes:
+                self.notes.append(n)
+        st = _Stream(fr, key)
+        st.manip = manip
+        self._streams[view] = st
         return st
 
-    def renderer(self, width: int, height: int) -> Any:
-        key = (int(width), int(height))
-        r = self._renderers.get(key)
-        if r is None:
-            for old in self._renderers.values():  # one frame size at a time
-                with current(old):
-                    old.release()
-            self._renderers.clear()
-            self._mesh_of.clear()
-            r = self.ctx.renderer(*key)
-            self._renderers[key] = r
-        return r
-
     def release(self) -> None:
-        for r in self._renderers.values():
+        for st in self._streams.values():
             try:
-                with current(r):
-                    r.release()
+                st.fr.close()
             except Exception:  # noqa: BLE001 - shutting down
                 pass
-        self._renderers.clear()
-        self._mesh_of.clear()
+        self._streams.clear()
 
     # ------------------------------------------------------------------ rendering
-    def _draw(self, out_model: Any, p, lam, q, frame: np.ndarray) -> np.ndarray:
-        h, w = frame.shape[:2]
-        r = self.renderer(w, h)
-        tex = out_model.appearance_image(lam)
-        dst = out_model.shape_instance(p, q)
-        with current(r):
-            if self._mesh_of.get((w, h)) != id(out_model):
-                r.set_mesh(out_model.base.base_points, out_model.template.triangles)
-                self._mesh_of[(w, h)] = id(out_model)
-            r.set_texture(tex, out_model.base.mask)
-            self.renders += 1
-            return r.render_composited(dst, frame, feather_px=FEATHER_PX)
+    def _appearance(self, fr: Any, track: DocTrack, j: int, pts: np.ndarray) -> np.ndarray:
+        """Frame ``j``'s appearance parameters: the track's own (the tracking job projects
+        every frame as the export does; equal to float32 precision), else projected from
+        the decoded frame (cached per track and frame)."""
+        A = np.asarray(track.appearance_params, dtype=np.float64)
+        n = fr.model.n_appearance_modes
+        if A.ndim == 2 and A.shape[1] == n and j < len(A) and np.all(np.isfinite(A[j])):
+            return A[j]
+        key = (id(track), id(fr.model), int(j))
+        lam = self._lam.get(key)
+        if lam is None:
+            clip = self.ctx.document.current_clip
+            frame = self.ctx.video(clip.id).read(int(j))
+            lam = fr.project(frame, pts)
+            if len(self._lam) > 2048:
+                self._lam.clear()
+            self._lam[key] = lam
+        return lam
 
-    def frame_params(
-        self, ti: TrackInputs, model: Any, track: DocTrack, i: int, frame: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if ti.appearance_params is not None:
-            lam = ti.appearance_params[i]
-        else:  # the re-rendered and the manipulated view need the same projection
-            key = (id(track), id(model), int(i), id(frame))
-            if self._projected is None or self._projected[0] != key:
-                self._projected = (key, model.project_appearance(frame, track.points[i]))
-            lam = self._projected[1]
-        return ti.shape_params[i], lam, ti.pose[i]
+    def _catch_up(self, st: _Stream, track: DocTrack, i: int, pts, ok) -> None:
+        """Step the stream's manipulation over the tracked frames before ``i`` it has not
+        seen (what the export did before frame ``i``), without drawing them."""
+        s = st.fr.settings.manipulation
+        if s.smoothing is None and not s.delay_frames:
+            return  # every frame depends only on itself
+        if i <= st.last:
+            st.fr.reset()
+            st.last = -1
+        fr = st.fr
+        for j in range(st.last + 1, i):
+            if ok[j]:
+                p, q = fr.model.shape.project(pts[j])
+                fr.pipe.step(j, p, self._appearance(fr, track, j, pts[j]), q)
+        st.last = i - 1
+
+    def render(
+        self,
+        view: str,
+        model: Any,
+        track: DocTrack,
+        i: int,
+        frame: np.ndarray,
+        settings: dict,
+        manip: Any,
+        target: Any,
+        fps: float,
+        renderer: str = "gl",
+    ) -> Any:
+        """Frame ``i`` as the export renders it with ``settings``: a
+        :class:`~studio.pipeline.export.frame.RenderedFrame`."""
+        pts, ok = track_points(track)
+        h, w = frame.shape[:2]
+        ref = self.reference(track, model)
+        st = self.stream(view, model, settings, manip, target, (w, h), fps, ref, renderer)
+        if i < len(ok) and ok[i]:
+            self._catch_up(st, track, i, pts, ok)
+            out = st.fr.render(int(i), frame, pts[i])
+            st.last = max(st.last, int(i))
+        else:
+            out = st.fr.render(int(i), frame, None)
+        self.renders += 1
+        return out
 
     def rerendered(
-        self, model: Any, track: DocTrack, i: int, frame: np.ndarray, limit_sd: float = 3.0
+        self,
+        model: Any,
+        track: DocTrack,
+        i: int,
+        frame: np.ndarray,
+        settings: dict,
+        renderer: str = "gl",
+        fps: float = 25.0,
     ) -> np.ndarray | None:
-        """Frame ``i`` with the tracked face re-rendered at gain 1 (None for a lost frame)."""
-        ti = self.inputs(track, model)
-        if not ti.ok[i]:
+        """Frame ``i`` re-rendered at gain 1 in the settings' render mode (None for a
+        lost frame)."""
+        from studio.core.manipulate import Manipulation
+
+        pts, ok = track_points(track)
+        if i >= len(ok) or not ok[i]:
             return None
-        st = self.state(model, M.Manipulation(), None)
-        st.reference_pose = ti.reference
-        st.time_s = 0.0
-        p, lam, q = self.frame_params(ti, model, track, i, frame)
-        settings = M.Manipulation(limit_sd=limit_sd)
-        p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, settings, st)
-        return self._draw(st.output_model, p2, lam2, q2, frame)
+        manip = Manipulation(limit_sd=settings["manipulation"].get("limit_sd", 3.0))
+        s = dict(settings, manipulation=manip.to_dict())
+        out = self.render("rerendered", model, track, i, frame, s, manip, None, fps, renderer)
+        return out.image
 
     def manipulated_params(
         self,
@@ -392,19 +392,17 @@ class PreviewEngine:
         manip: Any,
         target: Any,
         fps: float,
+        settings: dict | None = None,
+        renderer: str = "gl",
     ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray] | None:
-        """``(output_model, shape_params, appearance_params, pose)`` of frame ``i`` with the
-        document's settings ``manip`` (what the export writes to ``OUT.params.csv``), or
-        None for a lost frame."""
-        ti = self.filtered(track, model, manip, fps)
-        if not ti.ok[i]:
+        """``(output_model, shape_params, appearance_params, pose)`` of frame ``i`` (what
+        the export writes to ``OUT.params.csv``), or None for a lost frame."""
+        s = settings if settings is not None else {"manipulation": manip.to_dict()}
+        out = self.render("manipulated", model, track, i, frame, s, manip, target, fps, renderer)
+        if not out.tracked:
             return None
-        st = self.state(model, manip, target)
-        st.reference_pose = ti.reference
-        st.time_s = i / float(fps)
-        p, lam, q = self.frame_params(ti, model, track, i, frame)
-        p2, lam2, q2 = M.manipulate_frame(model, p, lam, q, self.core_settings(manip), st)
-        return st.output_model, p2, lam2, q2
+        st = self._streams["manipulated"]
+        return st.fr.output_model, out.shape_params, out.appearance_params, out.pose
 
     def manipulated(
         self,
@@ -415,10 +413,13 @@ class PreviewEngine:
         manip: Any,
         target: Any,
         fps: float,
+        settings: dict | None = None,
+        renderer: str = "gl",
     ) -> np.ndarray | None:
-        """Frame ``i`` manipulated with the document's settings ``manip`` (None when lost)."""
-        out = self.manipulated_params(model, track, i, frame, manip, target, fps)
-        return None if out is None else self._draw(*out, frame)
+        """Frame ``i`` as exported with ``settings`` (None when lost)."""
+        s = settings if settings is not None else {"manipulation": manip.to_dict()}
+        out = self.render("manipulated", model, track, i, frame, s, manip, target, fps, renderer)
+        return out.image if out.tracked else None
 
 
 # ============================================================================ widgets
@@ -513,6 +514,10 @@ class TrackingPanel(QWidget):
         self.engine = PreviewEngine(ctx)
         self._job = None
         self._started = 0.0  # when the tracking job started
+        self.clock = time.perf_counter  # the playback clock (replaceable in tests)
+        self._play_start: tuple[float, int] = (0.0, 0)
+        self._dropped = 0  # frames skipped by the playback to keep the clip's rate
+        self._play_pos = 0  # frames since the start of playback (not wrapped)
         self._dirty: set[str] = set()
         self._frame: np.ndarray | None = None
         self._frame_key: tuple | None = None
@@ -538,8 +543,10 @@ class TrackingPanel(QWidget):
             "model_loaded",
             "current_model_changed",
             "template_changed",
+            "panel_state_changed",
         ):
             self.doc.connect(name, getattr(self, f"_on_{name}"))
+        self._show_render_mode()
         ctx.jobs.finished.connect(self._on_job_ended)
         ctx.jobs.failed.connect(self._on_job_ended)
         self.destroyed.connect(self.engine.release)
@@ -576,11 +583,22 @@ class TrackingPanel(QWidget):
             "all three views together)"
         )
         self.zoom_check.toggled.connect(lambda _: self.apply_zoom())
+        self.render_combo = QComboBox()
+        self.render_combo.addItem("Video pixels", "video")
+        self.render_combo.addItem("Model only", "model")
+        self.render_combo.setToolTip(
+            "What the face is drawn from, as in the export (the Export panel's “Face from”: "
+            "the same choice): the frame's own pixels warped to the manipulated shape, or "
+            "the model's appearance alone"
+        )
+        self.render_combo.currentIndexChanged.connect(self._on_render_chosen)
         top.addWidget(self.track_button)
         top.addWidget(self.cancel_button)
         top.addWidget(self.progress)
         top.addSpacing(12)
         top.addWidget(self.info_label, 1)
+        top.addWidget(QLabel("Face from"))
+        top.addWidget(self.render_combo)
         top.addWidget(self.zoom_check)
         top.addWidget(self.mesh_check)
 
@@ -695,6 +713,21 @@ class TrackingPanel(QWidget):
     def _on_manipulation_changed(self, event) -> None:
         self._schedule("manip", "title")
 
+    def _on_render_chosen(self, _index: int) -> None:
+        self.doc.set_panel_state(FORM_PANEL, render=self.render_combo.currentData())
+
+    def _show_render_mode(self) -> None:
+        i = self.render_combo.findData(form_options(self.doc)["render"])
+        if i >= 0 and i != self.render_combo.currentIndex():
+            self.render_combo.blockSignals(True)
+            self.render_combo.setCurrentIndex(i)
+            self.render_combo.blockSignals(False)
+
+    def _on_panel_state_changed(self, event) -> None:
+        if event.panel == FORM_PANEL:  # the export form's render mode, background ...
+            self._show_render_mode()
+            self._schedule("render", "title")
+
     def _on_clips_changed(self, event) -> None:
         self._schedule("frame", "plot", "controls")
 
@@ -744,7 +777,7 @@ class TrackingPanel(QWidget):
             self.apply_zoom()
         if dirty & {"title", "controls"}:
             self._update_title()
-        if dirty & {"frame", "manip", "overlay"}:
+        if dirty & {"frame", "manip", "overlay", "render"}:
             try:
                 self._update_views(dirty)
                 self._last_error = ""
@@ -800,8 +833,10 @@ class TrackingPanel(QWidget):
             return
         lost = not bool(track.success[i])
         m = self.doc.manipulation
-        if "frame" in dirty:
-            img = self.engine.rerendered(model, track, i, frame, m.limit_sd)
+        settings = export_settings_of(self.doc)  # what the Export panel exports with
+        renderer = form_options(self.doc)["renderer"]
+        if dirty & {"frame", "render"}:
+            img = self.engine.rerendered(model, track, i, frame, settings, renderer, clip.fps)
             self.rerendered_view.set_image(
                 frame if img is None else img, "Lost frame\n(shown unmodified)" if lost else ""
             )
@@ -810,7 +845,9 @@ class TrackingPanel(QWidget):
             if m.transfer_target not in self.doc.models:
                 raise KeyError(f"the transfer target “{m.transfer_target}” is not in the session")
             target = self.ctx.model(m.transfer_target)
-        img = self.engine.manipulated(model, track, i, frame, m, target, clip.fps)
+        img = self.engine.manipulated(
+            model, track, i, frame, m, target, clip.fps, settings, renderer
+        )
         self.manipulated_view.set_image(
             frame if img is None else img, "Lost frame\n(shown unmodified)" if lost else ""
         )
@@ -939,8 +976,13 @@ class TrackingPanel(QWidget):
             parts.append("per-mode")
         if m.smoothing is not None or m.delay_frames or m.ramp is not None:
             parts.append("over time")
+        o = form_options(self.doc)
+        # (as FrameRenderer decides: a copy or map without a background video, or a plain
+        # background, is drawn model-only)
+        video = o["render"] == "video" and o["background"] != "plain" and m.transfer_target is None
+        face = "video pixels" if video else "model only"
         self.manipulated_view.title.setText(
-            f"Manipulated ({', '.join(parts)})", color=(230, 230, 230), size="11pt"
+            f"Manipulated ({', '.join(parts)}; {face})", color=(230, 230, 230), size="11pt"
         )
 
     def _update_fps_label(self) -> None:
@@ -949,7 +991,10 @@ class TrackingPanel(QWidget):
         t = self._shown_times
         if self._play_timer.isActive() and len(t) >= 3 and t[-1] > t[0]:
             shown = (len(t) - 1) / (t[-1] - t[0])
-            self.fps_label.setText(f"showing {shown:.1f} fps · {fps}")
+            drop = ""
+            if clip is not None and shown < 0.95 * clip.fps:
+                drop = f", {self._dropped} dropped to keep time"
+            self.fps_label.setText(f"showing {shown:.1f} fps{drop} · {fps}")
         else:
             self.fps_label.setText(fps)
 
@@ -987,6 +1032,11 @@ class TrackingPanel(QWidget):
         clip = self.doc.current_clip
         if playing and clip is not None:
             self._shown_times.clear()
+            # the clip's clock: frame = start + elapsed * fps; a tick that comes late (a
+            # slow render) skips the frames it missed instead of slowing the clip down
+            self._play_start = (self.clock(), self.doc.current_frame)
+            self._play_pos = self.doc.current_frame
+            self._dropped = 0
             self._play_timer.setInterval(max(1, int(round(1000.0 / clip.fps))))
             self._play_timer.start()
             self.play_button.setIcon(self._icon_pause)
@@ -1002,13 +1052,21 @@ class TrackingPanel(QWidget):
         self._update_fps_label()
 
     def _on_play_tick(self) -> None:
+        """Show the frame the clip's clock says is due: ``start + elapsed * fps`` (looping).
+        When rendering a frame takes longer than the clip's frame time the frames it
+        missed are skipped (counted in ``_dropped``): the clip plays at its own rate."""
         clip = self.doc.current_clip
         if clip is None:
             self.set_playing(False)
             return
-        n = self.frame_slider.maximum() + 1
-        nxt = self.doc.current_frame + 1
-        self.doc.set_current_frame(0 if nxt >= n else nxt)
+        n = max(1, self.frame_slider.maximum() + 1)
+        t0, f0 = self._play_start
+        pos = f0 + int((self.clock() - t0) * clip.fps + 1e-6)
+        if pos <= self._play_pos:
+            return  # an early tick: the frame shown is still the due one
+        self._dropped += pos - self._play_pos - 1
+        self._play_pos = pos
+        self.doc.set_current_frame(pos % n)
 
     # ------------------------------------------------------------------ tracking job
     def start_tracking(self) -> None:
