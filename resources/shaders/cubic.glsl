@@ -1,8 +1,9 @@
-// Included by the video pass: bicubic sampling with Keys' kernel (parameter u_cubic_a), as
-// studio.core.render_video.sample_cubic does it (pixel centres at integer coordinates,
-// edge pixels repeated), in 9 bilinear fetches instead of 16 texel fetches: along each
-// axis the two middle taps have positive weights, so one bilinear fetch between them,
-// weighted by their sum, gives both (the outer taps are fetched at texel centres).
+// Included by the video pass: bicubic sampling with Keys' kernel (parameter u_cubic_a) on
+// the 4x4 neighbourhood less its corners, normalised, as studio.core.render_video.
+// sample_cubic does it (pixel centres at integer coordinates, edge pixels repeated), in 5
+// bilinear fetches: along each axis the two middle taps have positive weights, so one
+// bilinear fetch between them, weighted by their sum, gives both; the middle 2x2 is one
+// fetch, each of the four outer pairs another (the outer taps at texel centres).
 // The texture must use LINEAR filtering and CLAMP_TO_EDGE. GPUs quantise the bilinear
 // fraction (8 bits: 1/256 px), far below a level on any edge.
 uniform float u_cubic_a;
@@ -21,21 +22,22 @@ vec3 sample_cubic(sampler2D tex, vec2 p) {
     vec2 f = floor(p);
     vec4 wx = cubic_weights(p.x - f.x);
     vec4 wy = cubic_weights(p.y - f.y);
-    vec3 sx = vec3(wx.x, wx.y + wx.z, wx.w);  // weights of the three fetch columns
-    vec3 sy = vec3(wy.x, wy.y + wy.z, wy.w);
-    vec3 cx = vec3(f.x - 1.0, f.x + wx.z / sx.y, f.x + 2.0) + 0.5;  // their centres
-    vec3 cy = vec3(f.y - 1.0, f.y + wy.z / sy.y, f.y + 2.0) + 0.5;
+    vec2 s12 = vec2(wx.y + wx.z, wy.y + wy.z);  // the middle taps' weights together
     vec2 inv = 1.0 / vec2(textureSize(tex, 0));
-    cx *= inv.x;
-    cy *= inv.y;
-    vec3 acc = vec3(0.0);
-    for (int j = 0; j < 3; ++j) {
-        vec3 row = sx.x * texture(tex, vec2(cx.x, cy[j])).rgb
-                 + sx.y * texture(tex, vec2(cx.y, cy[j])).rgb
-                 + sx.z * texture(tex, vec2(cx.z, cy[j])).rgb;
-        acc += sy[j] * row;
-    }
-    return acc;
+    vec2 c12 = (f + vec2(wx.z, wy.z) / s12 + 0.5) * inv;  // between the middle taps
+    vec2 c0 = (f - 0.5) * inv;                            // the outer taps' centres
+    vec2 c3 = (f + 2.5) * inv;
+    float w_c = s12.x * s12.y;
+    float w_l = wx.x * s12.y;
+    float w_r = wx.w * s12.y;
+    float w_t = s12.x * wy.x;
+    float w_b = s12.x * wy.w;
+    vec3 acc = w_c * texture(tex, c12).rgb
+             + w_l * texture(tex, vec2(c0.x, c12.y)).rgb
+             + w_r * texture(tex, vec2(c3.x, c12.y)).rgb
+             + w_t * texture(tex, vec2(c12.x, c0.y)).rgb
+             + w_b * texture(tex, vec2(c12.x, c3.y)).rgb;
+    return acc / (w_c + w_l + w_r + w_t + w_b);
 }
 
 // Bilinear sampling by the texture unit (LINEAR filtering, CLAMP_TO_EDGE), texel centres

@@ -13,10 +13,10 @@ where ``I`` is the canvas frame, ``W_c`` and ``W_o`` the piecewise-affine warps 
 base frame to the tracked shape (``canvas_points``) and to the manipulated shape
 (``out_points``), and ``dA = A(lambda_out) - A(lambda_canvas)`` the change of appearance
 the model predicts, synthesised in the base frame (it is smooth, so its resolution does
-not matter; it is sampled bilinearly). The frame is sampled with Keys' bicubic kernel at
-``a = CUBIC_A`` (-0.6): a 1080p face shifted by half a pixel keeps 0.999 of its
-fine-detail energy (difference of Gaussians at 1 and 2 px), 0.975 with Catmull-Rom
-(a = -0.5), 0.86 with bilinear sampling (issue 8).
+not matter; it is sampled bilinearly). The frame is sampled with a bicubic kernel (Keys'
+at ``a = CUBIC_A``, on the 4x4 neighbourhood less its corners, :func:`sample_cubic`): a
+1080p face shifted by half a pixel keeps 1.005 of its fine-detail energy (difference of
+Gaussians at 1 and 2 px); Catmull-Rom keeps 0.975, bilinear sampling 0.86 (issue 8).
 
 No seam. The model's mesh is extended by a *ring*: its outer boundary pushed out along
 the rays from the outline's centroid by ``RING_FRACTION`` of the face size (plus the
@@ -61,12 +61,14 @@ if TYPE_CHECKING:  # pragma: no cover
     from studio.core.template import Template
     from studio.core.texture import Texturer
 
-CUBIC_A = -0.6
-"""The bicubic kernel's parameter (Keys 1981). The fine-detail energy (difference of
-Gaussians at 1 and 2 px, grey) of a 1080p face crop (speaker-e) shifted by 0.5 / 0.25 /
-0.1 px keeps 0.975 / 0.985 / - with a = -0.5 (Catmull-Rom), 0.999 / 0.999 / 1.000 with
--0.6, 1.035 / 1.019 / - with -0.75 (OpenCV's; it sharpens); Lanczos-3 keeps 1.004 / 1.001
-at 36 taps instead of 16, bilinear 0.86 / 0.89."""
+CUBIC_A = -0.55
+"""The bicubic kernel's parameter (Keys 1981), for the cross kernel of
+:func:`sample_cubic`. The fine-detail energy (difference of Gaussians at 1 and 2 px, grey)
+of a 1080p face crop (speaker-e) shifted by 0.5 / 0.25 px keeps 1.005 / 1.002 with the
+cross kernel at a = -0.55 (0.990 / 0.993 at -0.5, 1.021 / 1.010 at -0.6); the full 4x4
+kernel keeps 0.975 / 0.985 at a = -0.5 (Catmull-Rom), 0.999 / 0.999 at -0.6 and 1.035 /
+1.019 at -0.75 (OpenCV's); Lanczos-3 1.004 / 1.001 at 36 taps, bilinear 0.86 / 0.89. The
+cross kernel costs the GL pass 5 bilinear fetches instead of 9 (the 4x4 kernel) or 16."""
 
 RING_FRACTION = 0.2
 """How far the ring lies outside the face outline, as a fraction of the face size."""
@@ -111,8 +113,10 @@ def cubic_weights(t: np.ndarray, a: float = None) -> tuple[np.ndarray, ...]:
 
 
 def sample_cubic(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bicubic samples (Keys' kernel, ``a = CUBIC_A``) of ``image`` at ``(x, y)``, pixel
-    centres at integers, tap indices clamped to the image (edge pixels repeated).
+    """Bicubic samples of ``image`` at ``(x, y)``: Keys' kernel (``a = CUBIC_A``) on the
+    12 taps of the 4x4 neighbourhood that are not its corners, normalised by their weight
+    (the *cross* kernel the GL pass computes in 5 bilinear fetches). Pixel centres at
+    integers, tap indices clamped to the image (edge pixels repeated).
 
     Parameters
     ----------
@@ -133,13 +137,16 @@ def sample_cubic(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     iy = fy.astype(np.intp)
     cols = [np.clip(ix + k, 0, w - 1) for k in (-1, 0, 1, 2)]
     out = np.zeros((len(x), flat.shape[1]), np.float64)
+    total = np.zeros(len(x))
     for j, dy in enumerate((-1, 0, 1, 2)):
         row = np.clip(iy + dy, 0, h - 1) * w
-        acc = np.zeros_like(out)
         for i in range(4):
-            acc += wx[i][:, None] * flat[row + cols[i]]
-        out += wy[j][:, None] * acc
-    return out.astype(np.float32)
+            if i in (0, 3) and j in (0, 3):
+                continue  # the corners
+            wij = wx[i] * wy[j]
+            out += wij[:, None] * flat[row + cols[i]]
+            total += wij
+    return (out / total[:, None]).astype(np.float32)
 
 
 def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -635,7 +642,7 @@ class AppearanceChange:
         the model's own texture ``A(out)`` (clipped to [0, 1]), else None."""
         d = np.asarray(out_appearance, np.float32) - np.asarray(canvas_appearance, np.float32)
         if len(d):
-            delta = (d @ self.modes).reshape(self.shape)
+            delta = np.einsum("k,kn->n", d, self.modes).reshape(self.shape)  # no BLAS pool
         else:
             delta = np.zeros(self.shape, np.float32)
         fill = self.texturer(out_appearance) if with_fill else None

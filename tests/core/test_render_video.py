@@ -27,22 +27,22 @@ def _keys(x: np.ndarray) -> np.ndarray:
 
 
 def _shifted(img: np.ndarray, tx: float, ty: float) -> np.ndarray:
-    """img sampled at (x - tx, y - ty) by separable Keys convolution (edges repeated)."""
-    out = img.astype(np.float64)
-    for axis, t in ((1, tx), (0, ty)):
-        i0 = int(np.floor(-t))
-        f = -t - i0
-        pad = [(0, 0)] * out.ndim
-        pad[axis] = (4, 4)
-        p = np.pad(out, pad, mode="edge")
-        n = out.shape[axis]
-        acc = np.zeros_like(out)
-        for k in (-1, 0, 1, 2):
-            sl = [slice(None)] * out.ndim
-            sl[axis] = slice(4 + i0 + k, 4 + i0 + k + n)
-            acc += _keys(k - f) * p[tuple(sl)]
-        out = acc
-    return out
+    """img sampled at (x - tx, y - ty) with Keys' kernel on the 4x4 neighbourhood less
+    its corners, normalised (edges repeated), summed tap by tap."""
+    out = np.zeros(img.shape, np.float64)
+    total = 0.0
+    ix, iy = int(np.floor(-tx)), int(np.floor(-ty))
+    fx, fy = -tx - ix, -ty - iy
+    p = np.pad(img.astype(np.float64), ((4, 4), (4, 4), (0, 0)), mode="edge")
+    h, w = img.shape[:2]
+    for j in (-1, 0, 1, 2):
+        for i in (-1, 0, 1, 2):
+            if i in (-1, 2) and j in (-1, 2):
+                continue
+            wij = _keys(i - fx) * _keys(j - fy)
+            out += wij * p[4 + iy + j : 4 + iy + j + h, 4 + ix + i : 4 + ix + i + w]
+            total += wij
+    return out / total
 
 
 def _dog_energy(grey: np.ndarray, mask: np.ndarray) -> float:
