@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from PySide6.QtCore import Qt
+from PySide6.QtCore import QPoint, Qt
 from PySide6.QtTest import QTest
 from PySide6.QtWidgets import QApplication
 
@@ -229,3 +229,46 @@ def test_the_user_guide_gives_the_panels_defaults(window):
     assert f"{shape} % of the shape variance" in guide
     assert f"{app} % of the appearance variance" in guide
     assert f"base size {panel.base_size.value()} px" in guide
+
+
+def test_one_point_moves_on_every_selected_frame_in_one_step(window, labelling, demo_clip):
+    panel, cid = labelling
+    doc = window.document
+    for f in (3, 6, 9, 12):
+        doc.set_landmarks(cid, f, demo_clip.points[f])
+    doc.set_current_frame(6)
+    strip = panel.strip
+    strip.resize(800, strip.height())
+
+    def click(f, mod):
+        x = int(round(strip.x_of(f)))
+        QTest.mouseClick(strip, Qt.MouseButton.LeftButton, mod, QPoint(x, 10))
+
+    # Ctrl-click 3 and 9: with the current frame 6, three frames (12 is not selected)
+    click(3, Qt.KeyboardModifier.ControlModifier)
+    click(9, Qt.KeyboardModifier.ControlModifier)
+    assert panel.selected_frames() == [3, 6, 9]
+    assert doc.current_frame == 9 and "3 frames selected" in panel.frames_label.text()
+    n_steps = len(doc.undo_stack)
+    canvas = panel.canvas
+    p = tuple(demo_clip.points[9][8])
+    assert canvas.press(p)
+    for k in range(1, 6):
+        canvas.drag((p[0], p[1] + k))  # five mouse moves, 5 px down
+    canvas.release()
+    assert len(doc.undo_stack) == n_steps + 1
+    assert doc.undo_stack.undo_text == "Move point 8 on 3 frames"
+    for f in (3, 6, 9):
+        moved = doc.get_landmarks(cid, f)
+        expect = np.array(demo_clip.points[f], float)
+        expect[8, 1] += 5
+        np.testing.assert_allclose(moved, expect, atol=1e-9)  # only point 8, by 5 px
+    np.testing.assert_array_equal(doc.get_landmarks(cid, 12), demo_clip.points[12])
+    doc.undo()
+    for f in (3, 6, 9):
+        np.testing.assert_array_equal(doc.get_landmarks(cid, f), demo_clip.points[f])
+    # a plain click in the strip ends the selection; Ctrl+Shift+A selects every labelled
+    click(12, Qt.KeyboardModifier.NoModifier)
+    assert panel.selected_frames() == [] and not panel.frames_label.isVisible()
+    panel.select_labelled_frames()
+    assert panel.selected_frames() == [3, 6, 9, 12]

@@ -24,6 +24,10 @@ A                auto-landmark this frame (dlib's 68-point predictor, when insta
 G / C            fit from / copy the nearest labelled frame
 N                the next suggested frame still to label (wrapping round)
 Z                zoom to the face (F: the whole frame)
+Ctrl+Shift+A     select every labelled frame in the strip (Ctrl-click, Shift-click there
+                 select frames): a point dragged then moves by the same amount on each
+                 selected frame, one undo step (the chin point above a beard, everywhere)
+R                review: step through the suggested frames worst first (see below)
 
 *Suggest frames...* picks frames that cover the clip and (with the predictor installed)
 auto-landmarks them all in one go, one undo step; *Auto-landmark suggested frames* does the
@@ -499,12 +503,21 @@ class LandmarkCanvas(pg.GraphicsView):
         idx = list(sel) if hit in sel and len(sel) > 1 else [hit]
         if hit not in sel:
             self.doc.set_selection([hit])
-        text = f"Move point {hit}" if len(idx) == 1 else f"Move {len(idx)} points"
+        # the same points of the other frames selected in the strip move by the same
+        # amount (where they are placed): one point shifted on every suggested frame
+        starts = {f: np.array(pts[idx], float)}
+        for g in self.panel.selected_frames():
+            other = self.doc.get_landmarks(cid, g)
+            if g != f and other is not None and np.all(np.isfinite(other[idx])):
+                starts[g] = np.array(other[idx], float)
+        what = f"point {hit}" if len(idx) == 1 else f"{len(idx)} points"
+        text = f"Move {what}" + (f" on {len(starts)} frames" if len(starts) > 1 else "")
         self._drag = {
             "clip": cid,
             "frame": f,
             "idx": idx,
-            "start": np.array(pts[idx], float),
+            "start": starts[f],
+            "starts": starts,
             "origin": np.array(xy, float),
         }
         self.doc.begin_stroke(text)
@@ -514,11 +527,14 @@ class LandmarkCanvas(pg.GraphicsView):
         d = self._drag
         if d is None:
             return
-        new = d["start"] + (np.array(xy, float) - d["origin"])
-        if len(d["idx"]) == 1:
-            self.doc.move_point(d["clip"], d["frame"], d["idx"][0], new[0])
-        else:
-            self.doc.move_points(d["clip"], d["frame"], d["idx"], new)
+        delta = np.array(xy, float) - d["origin"]
+        with self.doc.batch():  # (the views redraw once per mouse move)
+            for f, start in d["starts"].items():
+                new = start + delta
+                if len(d["idx"]) == 1:
+                    self.doc.move_point(d["clip"], f, d["idx"][0], new[0])
+                else:
+                    self.doc.move_points(d["clip"], f, d["idx"], new)
 
     def release(self) -> None:
         if self._drag is not None:
@@ -672,7 +688,8 @@ class FrameStrip(QWidget):
         self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
         self.setToolTip(
             "Click or drag to go to a frame. Green: labelled; orange: partly "
-            "labelled; blue: suggested."
+            "labelled; blue: suggested. Ctrl-click: select frames, Shift-click: a range; "
+            "a point dragged then moves on every selected frame."
         )
 
     def n_frames(self) -> int:
@@ -731,18 +748,31 @@ class FrameStrip(QWidget):
             x = self.x_of(f)
             c = C_COMPLETE if doc.is_complete(cid, f) else C_PARTIAL
             p.fillRect(QRectF(x - 2, y0 + 4, 5, self.MARK_H - 8), QColor(*c))
+        sel = self.panel.selected_frames()
+        if len(sel) > 1:  # the frames a drag moves points on: a yellow bar above each
+            for f in sel:
+                x = self.x_of(f)
+                p.fillRect(QRectF(x - 2, y0 - 4, 5, 4), QColor(255, 214, 10))
         x = self.x_of(doc.current_frame)
         p.setPen(QPen(QColor(255, 59, 48), 2))
         p.drawLine(QPointF(x, 0), QPointF(x, self.height()))
 
     def mousePressEvent(self, ev) -> None:  # noqa: N802
         if ev.button() == Qt.MouseButton.LeftButton:
-            self.panel.go_to(self.frame_at(ev.position().x()))
+            f = self.frame_at(ev.position().x())
+            mods = ev.modifiers()
+            if mods & Qt.KeyboardModifier.ControlModifier:
+                self.panel.toggle_frame_selected(f)
+            elif mods & Qt.KeyboardModifier.ShiftModifier:
+                self.panel.select_frame_range(self.panel.doc.current_frame, f)
+            else:
+                self.panel.select_frames([])
+            self.panel.go_to(f)
 
     def mouseMoveEvent(self, ev) -> None:  # noqa: N802
         f = self.frame_at(ev.position().x())
         self.setToolTip(f"frame {f}")
-        if ev.buttons() & Qt.MouseButton.LeftButton:
+        if ev.buttons() & Qt.MouseButton.LeftButton and not ev.modifiers():
             self.panel.go_to(f)
 
 
@@ -937,6 +967,7 @@ class LabellingPanel(QWidget):
         self._thumb_job = None
         self._busy: set[str] = set()
         self._follow_face = False  # zoomed to the face: stay on it from frame to frame
+        self._frames: set[int] = set()  # frames selected in the strip (a view helper)
         saved = self.doc.panel_state(self.title)  # how the session left the view
         self._build_ui()
         self.canvas.view.sigRangeChangedManually.connect(self._on_manual_zoom)
@@ -1102,6 +1133,12 @@ class LabellingPanel(QWidget):
         self.count_label.setWordWrap(True)
         self.count_label.setTextFormat(Qt.TextFormat.RichText)
         sv.addWidget(self.count_label)
+        self.frames_label = QLabel("")
+        self.frames_label.setWordWrap(True)
+        self.frames_label.setTextFormat(Qt.TextFormat.RichText)
+        self.frames_label.setStyleSheet("color: #ffd60a;")
+        self.frames_label.setVisible(False)
+        sv.addWidget(self.frames_label)
         self.result_line = ResultLine()  # the last suggestion / auto-landmark batch
         sv.addWidget(self.result_line)
         row = QHBoxLayout()
@@ -1176,6 +1213,7 @@ class LabellingPanel(QWidget):
         key(Qt.Key.Key_Return, self.accept_prediction, c)
         key(Qt.Key.Key_Enter, self.accept_prediction, c)
         key("Ctrl+A", self._select_all, c)
+        key("Ctrl+Shift+A", self.select_labelled_frames)
         key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
         key(Qt.Key.Key_F, self.show_whole_frame, c)
         key(Qt.Key.Key_Z, self.zoom_to_face, c)
@@ -1228,6 +1266,52 @@ class LabellingPanel(QWidget):
             if guess is not None:
                 return guess
         return predict_point(pts, nxt, self.doc.template.reference_points)
+
+    # ------------------------------------------------------------------ frames selected
+    def selected_frames(self) -> list[int]:
+        """The frames selected in the strip (with the current one, when any are): a point
+        dragged on the canvas moves by the same amount on each of them, one undo step."""
+        if not self._frames:
+            return []
+        return sorted(self._frames | {self.doc.current_frame})
+
+    def select_frames(self, frames) -> None:
+        """Select these frames of the current clip in the strip (``[]``: none)."""
+        clip = self.doc.current_clip
+        n = clip.n_frames if clip is not None else 0
+        self._frames = {int(f) for f in frames if 0 <= int(f) and (not n or int(f) < n)}
+        self.strip.update()
+        self._update_frame_selection_label()
+
+    def toggle_frame_selected(self, frame: int) -> None:
+        cur = set(self.selected_frames()) or {self.doc.current_frame}
+        cur ^= {int(frame)}
+        self.select_frames(cur)
+
+    def select_frame_range(self, a: int, b: int) -> None:
+        lo, hi = sorted((int(a), int(b)))
+        self.select_frames(set(self._frames) | set(range(lo, hi + 1)))
+
+    def select_labelled_frames(self) -> None:
+        """Select every labelled frame of the clip (Ctrl+Shift+A): to shift a point on all
+        of them at once (e.g. the auto-landmarker's chin above a beard)."""
+        cid = self.doc.current_clip_id
+        if cid is not None:
+            self.select_frames(self.doc.labelled_frames(cid))
+            n = len(self.selected_frames())
+            self.ctx.status(
+                f"{n} frames selected: a point dragged now moves on all of them (one undo "
+                "step); a click in the strip ends it"
+            )
+
+    def _update_frame_selection_label(self) -> None:
+        n = len(self.selected_frames())
+        self.frames_label.setText(
+            f"<b>{n} frames selected</b>: a drag moves the point on each (click the strip to end)"
+            if n > 1
+            else ""
+        )
+        self.frames_label.setVisible(n > 1)
 
     # ------------------------------------------------------------------ actions
     def go_to(self, frame: int) -> None:
@@ -1768,6 +1852,9 @@ class LabellingPanel(QWidget):
     def _on_current_clip_changed(self, _ev) -> None:
         self._reload_clips()
         self._active = None
+        self._frames = set()
+        if hasattr(self, "frames_label"):
+            self._update_frame_selection_label()
         self._update_header()
         self.strip.thumbs = []
         self._start_thumbnails()
