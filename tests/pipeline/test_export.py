@@ -108,7 +108,8 @@ def _export(data, name, settings=None, **kw):
 def exported(data):
     # crf 0: lossless H.264, so a passed-through frame is the source up to the colour
     # conversion
-    s = E.ExportSettings(manipulation={"shape_gain": 2.0}, crf=0)
+    # the paper's gain about the mean (the default scales about the neutral face)
+    s = E.ExportSettings(manipulation={"shape_gain": 2.0, "gain_reference": "mean"}, crf=0)
     return _export(data, "gain2.mp4", s)
 
 
@@ -187,11 +188,15 @@ def test_settings_record_and_params(data, exported):
     assert len(header) == 6 + 5 + 8
     assert [int(r[0]) for r in body] == list(range(N))
     assert body[FAILED][1] == "0" and all(r[1] == "1" for i, r in enumerate(body) if i != FAILED)
-    # the recorded shape parameters are the gain times the tracked ones (inside the limits)
+    # the recorded shape parameters are the gain times the tracked ones (within +-3 sd, and
+    # the limit after a gain of 2 about the mean is +-6 sd), or, where that folds the mesh,
+    # the fold guard's step back toward the mean along the same line
     model = load_model(d / "A.npz")
     p, _ = model.shape.project(read_track_csv(d / "track.csv").points[0])
+    assert np.abs(p).max() < 3
     got = np.array([float(v) for v in body[0][6:11]])
-    assert np.allclose(got, np.clip(2.0 * p, -3, 3), atol=1e-9)
+    c = float(got @ p / (p @ p))
+    assert np.allclose(got, c * p, atol=1e-9) and 1.0 < c <= 2.0
 
 
 def test_reproduce_gives_the_same_video(data, exported):
@@ -276,7 +281,7 @@ def test_gl_renderer_agrees_with_cpu(data, exported):
     res = _export(
         data,
         "gain2_gl.mp4",
-        E.ExportSettings(manipulation={"shape_gain": 2.0}, crf=0),
+        E.ExportSettings(manipulation={"shape_gain": 2.0, "gain_reference": "mean"}, crf=0),
         renderer="gl",
     )
     assert res.renderer == "gl"

@@ -171,8 +171,11 @@ def test_the_first_error_is_the_one_raised(data, monkeypatch):
 
 
 def test_a_writer_that_fails_on_close_keeps_the_old_output(data, monkeypatch):
+    """The older stimulus, its parameters and its record stay together."""
     d = data
     out = _old_output(d, "close.mp4")
+    (d / "close.params.csv").write_bytes(OLD + b"params")
+    (d / "close.json").write_bytes(OLD + b"record")
 
     def close(self):
         self.abort()
@@ -180,9 +183,11 @@ def test_a_writer_that_fails_on_close_keeps_the_old_output(data, monkeypatch):
 
     monkeypatch.setattr(VideoWriter, "close", close)
     err = _run_watched(lambda: _export(d, out))
-    assert isinstance(err, E.ExportWriteError), err
+    assert isinstance(err, E.ExportWriteError) and isinstance(err, OSError), err
     assert out.read_bytes() == OLD
-    assert _leftovers(d, "close.mp4") == []
+    assert (d / "close.params.csv").read_bytes() == OLD + b"params"
+    assert (d / "close.json").read_bytes() == OLD + b"record"
+    assert _leftovers(d, "close.mp4") == [] and _leftovers(d, "close.params.csv") == []
 
 
 # ---------------------------------------------------------------------------- disk full

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from studio.core.manipulate import Manipulation
-from studio.errors import StudioError
+from studio.errors import FileWriteError, StudioError
 
 EXPORT_FORMAT = "studio-export"
 EXPORT_VERSION = 2
@@ -31,11 +31,10 @@ class ExportError(StudioError):
     a malformed settings or set file."""
 
 
-class ExportWriteError(ExportError):
+class ExportWriteError(ExportError, FileWriteError):
     """Writing an output failed part-way (e.g. the disk is full); the partial output was
-    removed and a previous file at that path left untouched. The CLI exits with status 1."""
-
-    exit_status = 1
+    removed and a previous file at that path left untouched. A
+    :class:`~studio.errors.FileWriteError` too: the CLI exits with status 1."""
 
 
 @dataclass(frozen=True, eq=False)

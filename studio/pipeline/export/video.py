@@ -29,6 +29,8 @@ output removed and an older file at the output path left as it was.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import queue
 import time
 from pathlib import Path
@@ -37,7 +39,7 @@ from typing import Any
 from studio.core.model import AAM
 from studio.core.threads import limit_blas_threads
 from studio.errors import Cancelled, StudioError
-from studio.io.atomic import write_json_atomic
+from studio.io.atomic import atomic_path
 
 from .frame import FrameRenderer, track_reference
 from .inputs import BackgroundVideo, _load_model, _track_points
@@ -166,64 +168,69 @@ def _export_video(
             done, failed, rows = _run_stages(reader, tp, fr, writer, out_path, n, progress, cancel)
             if done < n:
                 notes.append(f"the source decoded only {done} of {n} frames")
-            if record:  # before the video replaces an older one, so a failure leaves it
-                _write_params(out_path, fr, rows)
-            _close_writer(writer, out_path)
+            result = ExportResult(
+                path=out_path,
+                record_path=record_path_of(out_path),
+                params_path=params_path_of(out_path),
+                n_frames=done,
+                fps=float(rate),
+                failed_frames=failed,
+                renderer=fr.renderer_name,
+                seconds=0.0,
+                notes=notes,
+            )
+            if not record:
+                _close_writer(writer, out_path)
+            else:
+                # the parameters go to a temporary file first and replace an older one
+                # only once the video has replaced its own: a failure leaves the older
+                # stimulus, its parameters and its record together
+                with _atomic(result.params_path) as tmp_params:
+                    write_params_csv(tmp_params, fr.output_model, rows)
+                    _close_writer(writer, out_path)
+                    result.seconds = time.perf_counter() - t0
+                    rec = settings_record(
+                        result,
+                        settings=s,
+                        face=fr.face,
+                        rate=rate,
+                        size=size,
+                        audio=bool(reader.has_audio),
+                        x264_asm=x264_asm,
+                        video=video,
+                        n_source=n,
+                        track=tp,
+                        background=bg,
+                        model=(src, src_path),
+                        target_model=(tgt, tgt_path),
+                        renderer_requested=renderer,
+                        renderer_info=fr.info(),
+                    )
+                    with _atomic(result.record_path) as tmp_record:
+                        tmp_record.write_text(json.dumps(rec, indent=2) + "\n", encoding="utf-8")
         except BaseException:
             writer.abort()
             raise
-        render_info = fr.info()
     finally:
         if fr is not None:
             fr.close()
         reader.close()
         if bg is not None:
             bg.close()
-    seconds = time.perf_counter() - t0
-    result = ExportResult(
-        path=out_path,
-        record_path=record_path_of(out_path),
-        params_path=params_path_of(out_path),
-        n_frames=done,
-        fps=float(rate),
-        failed_frames=failed,
-        renderer=fr.renderer_name,
-        seconds=seconds,
-        notes=notes,
-    )
-    if record:
-        rec = settings_record(
-            result,
-            settings=s,
-            face=fr.face,
-            rate=rate,
-            size=size,
-            audio=bool(reader.has_audio),
-            x264_asm=x264_asm,
-            video=video,
-            n_source=n,
-            track=tp,
-            background=bg,
-            model=(src, src_path),
-            target_model=(tgt, tgt_path),
-            renderer_requested=renderer,
-            renderer_info=render_info,
-        )
-        try:
-            write_json_atomic(result.record_path, rec)
-        except OSError as e:
-            raise ExportWriteError(
-                f"cannot be written ({e.strerror or e})", result.record_path
-            ) from None
+    result.seconds = time.perf_counter() - t0
     return result
 
 
-def _write_params(out_path: Path, fr: FrameRenderer, rows: list[list[str]]) -> None:
-    path = params_path_of(out_path)
+@contextlib.contextmanager
+def _atomic(path: Path):
+    """:func:`studio.io.atomic.atomic_path` whose write errors are :class:`ExportWriteError`."""
     try:
-        write_params_csv(path, fr.output_model, rows)
+        with atomic_path(path) as tmp:
+            yield tmp
+    except ExportWriteError:
+        raise
     except OSError as e:
-        raise ExportWriteError(f"cannot be written ({e.strerror or e})", path) from None
+        raise ExportWriteError(_problem(e), path) from None
 
 
 def _close_writer(writer, out_path: Path) -> None:
