@@ -295,35 +295,26 @@ def _json_clean(obj: Any) -> Any:
     return obj
 
 
-def read_track_csv(path: str | Path) -> Track:
-    """Read a track CSV written by :func:`write_track_csv` (and its sidecar, when present).
-
-    Raises
-    ------
-    TrackFileError
-        Missing file, not a track CSV, or a damaged row (naming the line and the problem).
-    """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise TrackFileError("no such track file", path) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise TrackFileError(f"cannot read the track file ({e})", path) from None
-    rows = list(csv.reader(text.splitlines()))
-    if not rows or [c.strip() for c in rows[0][:4]] != _FIXED:
+def _read_rows(reader, path: Path) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """The checked rows of a track CSV as ``(N, columns)`` float64 (NaN for empty fields),
+    read as a stream (blocks of rows, not a list of every line), and ``(n, k, m)``."""
+    first = next(reader, None)
+    if first is None or [c.strip() for c in first[:4]] != _FIXED:
         raise TrackFileError(
             "not a track CSV (the first line must start with frame,timestamp,success,residual)",
             path,
             1,
         )
-    header = [c.strip() for c in rows[0]]
+    header = [c.strip() for c in first]
     n = sum(1 for c in header if c.startswith("x_"))
     k = sum(1 for c in header if c.startswith("p_"))
     m = sum(1 for c in header if c.startswith("a_"))
     want = _csv_header(n, k, m)
     if header != want:
-        bad = next((i for i, (a, b) in enumerate(zip(header, want)) if a != b), len(want))
+        bad = next(
+            (i for i, (a, b) in enumerate(zip(header, want)) if a != b),
+            min(len(header), len(want)),
+        )
         got = header[bad] if bad < len(header) else "(end of line)"
         exp = want[bad] if bad < len(want) else "(end of line)"
         raise TrackFileError(
@@ -331,12 +322,18 @@ def read_track_csv(path: str | Path) -> Track:
             path,
             1,
         )
-    body = [(i + 2, r) for i, r in enumerate(rows[1:]) if r and any(c.strip() for c in r)]
-    N = len(body)
-    data = np.full((N, len(want)), np.nan)
-    for j, (line, r) in enumerate(body):
-        if len(r) != len(want):
-            raise TrackFileError(f"has {len(r)} fields, the header has {len(want)}", path, line)
+    width = len(want)
+    blocks: list[np.ndarray] = []
+    block = np.full((_READ_BLOCK, width), np.nan)
+    j = 0
+    prev_frame = None
+    for r in reader:
+        line = reader.line_num
+        if not r or not any(c.strip() for c in r):
+            continue
+        if len(r) != width:
+            raise TrackFileError(f"has {len(r)} fields, the header has {width}", path, line)
+        row = block[j]
         for c, tok in enumerate(r):
             tok = tok.strip()
             if not tok:
@@ -351,17 +348,54 @@ def read_track_csv(path: str | Path) -> Track:
                 ) from None
             if not math.isfinite(v):  # a missing value is an empty field, never NaN/inf
                 raise TrackFileError(f"{want[c]!r} is not finite: {tok[:20]!r}", path, line)
-            data[j, c] = v
-        if data[j, 2] not in (0.0, 1.0):
+            row[c] = v
+        if row[2] not in (0.0, 1.0):
             raise TrackFileError(f"success must be 0 or 1, not {r[2].strip()!r}", path, line)
-        if data[j, 0] != int(data[j, 0]) or data[j, 0] < 0:
+        if row[0] != int(row[0]) or row[0] < 0:
             raise TrackFileError(f"frame must be a whole number >= 0: {r[0]!r}", path, line)
-        if j and data[j, 0] <= data[j - 1, 0]:
+        if prev_frame is not None and row[0] <= prev_frame:
             raise TrackFileError(
-                f"frame {int(data[j, 0])} does not follow frame {int(data[j - 1, 0])}",
-                path,
-                line,
+                f"frame {int(row[0])} does not follow frame {int(prev_frame)}", path, line
             )
+        prev_frame = row[0]
+        j += 1
+        if j == _READ_BLOCK:
+            blocks.append(block)
+            block = np.full((_READ_BLOCK, width), np.nan)
+            j = 0
+    blocks.append(block[:j])
+    data = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+    return data, (n, k, m)
+
+
+_READ_BLOCK = 4096  # rows parsed into one array before the next is started
+
+
+def read_track_csv(path: str | Path) -> Track:
+    """Read a track CSV written by :func:`write_track_csv` (and its sidecar, when present).
+
+    Raises
+    ------
+    TrackFileError
+        Missing file, not a track CSV, or a damaged row (naming the line and the problem).
+    """
+    path = Path(path)
+    try:
+        f = open(path, encoding="utf-8-sig", newline="")  # noqa: SIM115 - closed below
+    except FileNotFoundError:
+        raise TrackFileError("no such track file", path) from None
+    except OSError as e:
+        raise TrackFileError(f"cannot read the track file ({e})", path) from None
+    try:
+        with f:
+            data, (n, k, m) = _read_rows(csv.reader(f), path)
+    except UnicodeDecodeError as e:
+        raise TrackFileError(f"cannot read the track file ({e})", path) from None
+    except OSError as e:
+        raise TrackFileError(f"cannot read the track file ({e.strerror or e})", path) from None
+    except csv.Error as e:
+        raise TrackFileError(f"not a track CSV ({e})", path) from None
+    N = len(data)
     o = 4
     xs, ys = data[:, o : o + n], data[:, o + n : o + 2 * n]
     o += 2 * n

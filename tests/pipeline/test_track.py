@@ -460,3 +460,18 @@ def test_rows_grow_past_the_expected_count(synth):
     t = rows.track({"x": 1}, appearance=False)
     assert t.n_frames == 37 and list(t.frame_index) == list(range(37))
     assert np.array_equal(t.points[:, 0, 0], np.arange(37.0)) and t.appearance_params is None
+
+
+def test_csv_reader_streams_in_blocks(synth, tmp_path, monkeypatch):
+    """Rows are parsed block by block (not as a list of every line): across block
+    boundaries the track reads back exactly as the one-block read does."""
+    from studio.pipeline import track_csv
+
+    model, _ = synth
+    path = write_track_csv(tmp_path / "b.csv", _small_track(model, n=23, lost=(4, 16)), model)
+    whole = read_track_csv(path)
+    monkeypatch.setattr(track_csv, "_READ_BLOCK", 5)
+    parts = read_track_csv(path)
+    for name in ("points", "success", "residual", "shape_params", "pose", "timestamps"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
+    assert parts.n_frames == 23 and list(parts.frame_index) == list(range(10, 33))
