@@ -143,17 +143,24 @@ def _settings(gain: float) -> dict:
 
 def no_render_session_class():
     from studio.pipeline.live import LiveSession
+    from studio.pipeline.live.rendering import FaceRenderer
+
+    class TrackOnlyFaces(FaceRenderer):
+        """Manipulates; the participant image is the plain background."""
+
+        def draw(self, key, values, p, lam, q, *rest):
+            self.manipulate(self.identity(key), values, p, lam, q)
+            w, h = self.size
+            img = np.empty((h, w, 3), np.uint8)
+            img[:] = np.asarray(self.background, np.uint8)
+            return img
 
     class TrackOnly(LiveSession):
         """Tracks and manipulates; the participant image is the plain background."""
 
-        def _draw(self, key, values, p, lam, q):
-            ident = self._identity(key)
-            self._manipulate(ident, values, p, lam, q)
-            w, h = self._size
-            img = np.empty((h, w, 3), np.uint8)
-            img[:] = np.asarray(self.background, np.uint8)
-            return img
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.faces.__class__ = TrackOnlyFaces
 
     return TrackOnly
 

@@ -1,5 +1,9 @@
 """Live mode: track a face from a camera, manipulate it and re-render it, frame by frame.
 
+(About 840 lines, most of them the loop's documentation: what the participant sees is
+drawn in :mod:`.rendering`; the settings, the schedule, the log and the sources are their
+own modules.)
+
 One frame of a :class:`LiveSession`:
 
 1. the newest frame from the source (:class:`studio.io.camera.CameraSource` captures in its
@@ -76,10 +80,7 @@ import numpy as np
 
 from studio.core.manipulate import (
     TRANSFER_MODES,
-    Manipulation,
     Transfer,
-    manipulate_frame,
-    prepare,
 )
 from studio.core.model import AAM
 from studio.core.threads import acquire_blas_limit, release_blas_limit
@@ -94,17 +95,15 @@ from studio.pipeline.live.frames import (
 )
 from studio.pipeline.live.log import SessionLog
 from studio.pipeline.live.rendering import (
-    BoxedCompositor,
+    FaceRenderer,
     Identity,
-    compose_options,
     project_appearance_cropped,
+    video_allowed,
 )
 from studio.pipeline.live.schedule import Schedule, ScheduleError, default_conditions
 from studio.pipeline.live.settings import (
-    VIDEO_REFUSED,
     LiveSettings,
     LiveValues,
-    SettingsFrame,
     _target_name,
     implied_changes,
 )
@@ -267,7 +266,6 @@ class LiveSession:
         else:
             self.conditions = default_conditions(list(self.targets))
 
-        self.renderer_kind = renderer
         self.background = tuple(int(c) for c in background)
         self.feather_px = float(feather_px)
         self.limit_sd = float(limit_sd)
@@ -285,13 +283,21 @@ class LiveSession:
         self.tracker = tracker
         self._init_points = None if init_points is None else np.asarray(init_points, np.float64)
 
-        # the manipulation states of every identity the session may show (the copy model
-        # and the map are computed here, not mid-session)
-        self._reference_pose: np.ndarray | None = None
-        self._identity_lock = threading.Lock()
-        self._identities: dict[tuple[str | None, str | None], Identity] = {}
+        # what the participant sees; the manipulation states of every face the session
+        # may show (the copy model and the map are computed here, not mid-session)
+        self.faces = FaceRenderer(
+            self.model,
+            self.targets,
+            renderer=renderer,
+            background=self.background,
+            feather_px=self.feather_px,
+            limit_sd=self.limit_sd,
+            transfer=self._transfer_cache,
+            init_points=self._init_points,
+            note=self._note_once,
+        )
         for key in self._identity_keys():
-            self._identity(key)
+            self.faces.identity(key)
 
         _load_detector(getattr(self.tracker, "detector", None))
         self.source, self._own_source = open_source(source, pace)
@@ -304,8 +310,6 @@ class LiveSession:
         self.log = SessionLog(log_path) if log_path is not None else None
 
         # per-frame state (the session's thread)
-        self._gl_ctx = None
-        self._size: tuple[int, int] | None = None
         self._last_good: ParticipantFrame | None = None
         self._last_pose: np.ndarray | None = None
         self._t0: float | None = None
@@ -346,29 +350,13 @@ class LiveSession:
                 keys.add((t, ch.get("transfer", "copy")))
         return sorted(keys, key=lambda k: (k[0] or "", k[1] or ""))
 
-    def _identity(self, key: tuple[str | None, str | None]) -> Identity:
-        ident = self._identities.get(key)
-        if ident is not None:
-            return ident
-        with self._identity_lock:  # the GUI thread may prepare one while frames run
-            return self._make_identity(key)
+    @property
+    def _identities(self) -> dict[tuple[str | None, str | None], Identity]:
+        return self.faces.identities
 
-    def _make_identity(self, key: tuple[str | None, str | None]) -> Identity:
-        ident = self._identities.get(key)
-        if ident is None:
-            target, mode = key
-            if target is None:
-                state = prepare(self.model, Manipulation(limit_sd=self.limit_sd))
-            else:
-                self._check_target(target)
-                m = Manipulation(limit_sd=self.limit_sd, transfer_target=target, transfer_mode=mode)
-                state = prepare(self.model, m, self.targets[target], transfer=self._transfer_cache)
-                if mode == "map" and self._transfer_cache is None:
-                    self._transfer_cache = state.transfer
-            state.reference_pose = self._reference_pose
-            ident = Identity(key, state)
-            self._identities = {**self._identities, key: ident}  # readers see old or new
-        return ident
+    def _draw(self, key, values: LiveValues, p, lam, q, *args) -> np.ndarray:
+        """One face's image (:meth:`FaceRenderer.draw`)."""
+        return self.faces.draw(key, values, p, lam, q, *args)
 
     def video_render_used(self) -> bool:
         """Whether the initial settings, a condition or the schedule use ``render="video"``
@@ -379,40 +367,14 @@ class LiveSession:
             changes += [e.changes for e in self.schedule.timeline]
         return any(ch.get("render") == "video" for ch in changes)
 
-    def _compositor_for(self, ident: Identity, mode: str):
-        comp = ident.compositors.get(mode)
-        if comp is None:
-            from studio.render.compositor import Compositor
-
-            kind = self.renderer_kind
-            if kind == "gl" and self._gl_ctx is None:
-                from studio.render.gl import GLUnavailable, create_context
-
-                try:
-                    self._gl_ctx = create_context()
-                except GLUnavailable as e:
-                    self.notes.append(f"OpenGL unavailable ({e}); rendering on the CPU")
-                    self.renderer_kind = kind = "cpu"
-            assert self._size is not None
-            # the model-only face in a box round the face (the same pixels, less work)
-            make = BoxedCompositor if mode == "model" else Compositor
-            comp = make(
-                ident.state.output_model,
-                self._size,
-                kind,
-                compose_options(mode, self.feather_px, self.background),
-                ctx=self._gl_ctx if kind == "gl" else None,
-            )
-            for n in comp.notes:
-                self._note_once(n)
-            ident.compositors[mode] = comp
-        return comp
-
     @property
     def renderer_info(self) -> str:
-        if self.renderer_kind == "gl" and self._gl_ctx is not None:
-            return "gl: " + str(self._gl_ctx.info.get("GL_RENDERER", "unknown"))
-        return self.renderer_kind
+        return self.faces.info
+
+    @property
+    def renderer_kind(self) -> str:
+        """ "gl" or "cpu" (after a fallback)."""
+        return self.faces.kind
 
     # ---------------------------------------------------------------- control (any thread)
     def apply_condition(
@@ -454,15 +416,12 @@ class LiveSession:
             if target
             else (None, None)
         )
-        if key not in self._identities:
-            self._identity(key)  # (computed on the caller's thread, not mid-frame)
+        self.faces.identity(key)  # (made on the caller's thread, not mid-frame)
         self.settings.request(changes, d, name or "", origin="hotkey" if name else "api")
 
     def reset_reference_pose(self) -> None:
         """Take the next tracked pose as the reference the pose gain scales about."""
-        self._reference_pose = None
-        for ident in self._identities.values():
-            ident.state.reference_pose = None
+        self.faces.set_reference_pose(None)
 
     def stop(self) -> None:
         """Ask :meth:`run` to finish after the current frame (any thread)."""
@@ -576,15 +535,12 @@ class LiveSession:
         synthetic frame of that size; on the calling thread, which must be the one that
         runs the frames. Nothing is sent to the sinks. (The face detector is loaded when
         the session is made.)"""
-        size = (int(size[0]), int(size[1]))
-        if self._size != size:
-            self._release_renderers()
-            self._size = size
+        self.faces.resize(size)
         sf = self.settings.value_at(0.0)
         values = sf.values.replace(target=None, render="model")
         zeros_p = np.zeros(self.model.n_shape_modes)
         zeros_a = np.zeros(self.model.n_appearance_modes)
-        pose = self._default_pose()
+        pose = self.faces.default_pose()
         face = None
         for key in list(self._identities):
             try:
@@ -595,7 +551,7 @@ class LiveSession:
             except Exception as e:  # noqa: BLE001 - the frames will report it again
                 self._note_once(f"warm-up of the renderer failed ({type(e).__name__}: {e})")
         if face is None:
-            w, h = size
+            w, h = self.faces.size
             face = np.full((h, w, 3), 128, np.uint8)
         points = self.model.shape_instance(zeros_p, pose)
         if self.video_render_used():
@@ -681,7 +637,7 @@ class LiveSession:
     def _process(self, frame: CapturedFrame) -> MonitorFrame:
         rgb = frame.rgb
         h, w = rgb.shape[:2]
-        if self._size != (w, h):
+        if self.faces.size != (w, h):
             self.warm_up((w, h))
         sf = self.settings.advance(self._time(frame))
         for e in sf.events:
@@ -706,12 +662,10 @@ class LiveSession:
         image = None
         if not lost:
             try:
-                if self._reference_pose is None:
-                    self._reference_pose = pose.copy()
-                    for ident in self._identities.values():
-                        ident.state.reference_pose = pose.copy()
+                if self.faces.reference_pose is None:
+                    self.faces.set_reference_pose(pose)
                 app = project_appearance_cropped(self.model, rgb, points)
-                image, mode = self._render(sf, shape_params, app, pose, rgb, points)
+                image, mode = self.faces.render(sf, shape_params, app, pose, rgb, points)
                 self._last_pose = pose
             except Exception as e:  # noqa: BLE001 - hold the last good frame instead
                 self._note_once(f"rendering failed ({type(e).__name__}: {e}); holding the output")
@@ -719,10 +673,10 @@ class LiveSession:
         held = image is None
         if held:
             last = self._last_good
-            if last is not None and (last.render == "model" or self._video_allowed(sf)):
+            if last is not None and (last.render == "model" or video_allowed(sf)):
                 image, mode = last.image, last.render
             else:  # never a video-pixel frame again once a copy or map is in force
-                image, mode = self._neutral(sf), "model"
+                image, mode = self.faces.neutral(sf, self._last_pose), "model"
         out = ParticipantFrame(
             image,
             frame.index,
@@ -779,104 +733,6 @@ class LiveSession:
     def _note_once(self, text: str) -> None:
         if text not in self.notes:
             self.notes.append(text)
-
-    def _manipulate(self, ident: Identity, values: LiveValues, p, lam, q):
-        m = Manipulation(
-            shape_gain=values.shape_gain,
-            appearance_gain=values.appearance_gain,
-            pose_gain=values.pose_gain,
-            limit_sd=self.limit_sd,
-            transfer_target=ident.key[0],
-            transfer_mode=ident.key[1] or "copy",
-        )
-        return manipulate_frame(self.model, p, lam, q, m, ident.state)
-
-    def _draw(
-        self,
-        key,
-        values: LiveValues,
-        p,
-        lam,
-        q,
-        mode: str = "model",
-        frame: np.ndarray | None = None,
-        points: np.ndarray | None = None,
-        app: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """One identity's image. ``mode="model"``: the face on the plain background (no
-        camera pixel is an input); ``"video"`` (the own face only): ``frame``'s face,
-        tracked at ``points`` with appearance ``app``, warped to the manipulated shape."""
-        ident = self._identity(key)
-        p2, lam2, q2 = self._manipulate(ident, values, p, lam, q)
-        dst = ident.state.output_model.shape_instance(p2, q2)
-        comp = self._compositor_for(ident, mode)
-        if mode == "video":
-            if key != (None, None):  # the structural guarantee, whatever the caller
-                raise RuntimeError(VIDEO_REFUSED)
-            return comp.compose(frame, points, dst, lam2, canvas_appearance=app)
-        img = comp.compose(None, None, dst, lam2)
-        for n in getattr(comp, "notes", ()):
-            self._note_once(n)
-        return img
-
-    @staticmethod
-    def _video_allowed(sf: SettingsFrame) -> bool:
-        """The video-pixel render only for the own face, with no cross-fade to or from a
-        target in progress."""
-        return sf.values.target is None and sf.fade_from is None
-
-    def _render(
-        self,
-        sf: SettingsFrame,
-        p,
-        lam,
-        q,
-        frame: np.ndarray | None = None,
-        points: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, str]:
-        """The participant image (read-only, sharing no memory with the camera frame)
-        and how it was drawn ("model" or "video")."""
-        mode = "video" if sf.values.render == "video" and self._video_allowed(sf) else "model"
-        if mode == "video" and frame is None:
-            mode = "model"
-        img = self._draw(sf.values.identity, sf.values, p, lam, q, mode, frame, points, lam)
-        if sf.fade_from is not None and sf.fade < 1.0:
-            other = self._draw(sf.fade_from, sf.values, p, lam, q)
-            blend = other.astype(np.float32) * (1.0 - sf.fade) + img.astype(np.float32) * sf.fade
-            img = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
-        if frame is not None and np.may_share_memory(img, frame):
-            img = img.copy()
-        img.flags.writeable = False
-        return img, mode
-
-    def _neutral(self, sf: SettingsFrame) -> np.ndarray:
-        """The mean face at the last known pose (or the initial / a centred pose), drawn
-        model-only."""
-        pose = self._last_pose
-        if pose is None:
-            pose = self._default_pose()
-        zeros_p = np.zeros(self.model.n_shape_modes)
-        zeros_a = np.zeros(self.model.n_appearance_modes)
-        try:
-            return self._render(sf, zeros_p, zeros_a, pose)[0]
-        except Exception as e:  # noqa: BLE001 - even then: a blank canvas, not the camera
-            self._note_once(f"neutral rendering failed ({type(e).__name__}: {e})")
-            assert self._size is not None
-            img = np.empty((self._size[1], self._size[0], 3), np.uint8)
-            img[:] = np.asarray(self.background, np.uint8)
-            img.flags.writeable = False
-            return img
-
-    def _default_pose(self) -> np.ndarray:
-        if self._init_points is not None:
-            return self.model.shape.project(self._init_points)[1]
-        assert self._size is not None
-        w, h = self._size
-        mean = self.model.shape.mean
-        c = mean - mean.mean(0)
-        size = float((c.max(0) - c.min(0)).mean())
-        pts = c * (0.45 * min(w, h) / max(size, 1e-6)) + np.array([(w - 1) / 2, (h - 1) / 2])
-        return self.model.shape.project(pts)[1]
 
     def recent_fps(self) -> float:
         """Rendered frames per second over the last 30 frames."""
@@ -961,10 +817,6 @@ class LiveSession:
         """Frames the source dropped since the session began (not the pre-roll)."""
         return int(getattr(self.source, "dropped", 0)) - self._base_dropped
 
-    def _release_renderers(self) -> None:
-        for ident in self._identities.values():
-            ident.release()
-
     def close(self) -> None:
         """Stop the source (if the session opened it), finish the log, free the renderer.
         Call from the thread that ran the frames (GL objects belong to it)."""
@@ -981,10 +833,7 @@ class LiveSession:
                 if self.log is not None:
                     self.log.close(self.record())
             finally:
-                self._release_renderers()
-                if self._gl_ctx is not None:
-                    self._gl_ctx.release()
-                    self._gl_ctx = None
+                self.faces.release()
                 if self._blas_held:
                     self._blas_held = False
                     release_blas_limit()
