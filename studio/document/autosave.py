@@ -37,8 +37,8 @@ from studio.document.project import (
     snapshot,
     write_snapshot,
 )
-from studio.errors import ProjectFileError
-from studio.io.atomic import write_json_atomic
+from studio.errors import FileWriteError, ProjectFileError
+from studio.io.atomic import write_error, write_json_atomic
 
 AUTOSAVE_SUFFIX = ".autosave.json"
 LOCK_SUFFIX = ".lock"
@@ -193,11 +193,19 @@ class Autosaver:
         self.on_error = on_error
         self.last_error: BaseException | None = None
         self.n_saved = 0
-        self.directory.mkdir(parents=True, exist_ok=True)
         self.json_path = self.directory / f"{self.session_id}{AUTOSAVE_SUFFIX}"
         self.npz_path = project_paths(self.json_path)[1]
         self.lock_path = self.directory / f"{self.session_id}{LOCK_SUFFIX}"
-        write_json_atomic(self.lock_path, _lock_info())
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.lock_path, _lock_info())
+        except OSError as e:
+            # an autosave folder that cannot be written (a full disk, no permission) must
+            # not stop the session: the failure is reported, and each tick tries again
+            self.last_error = e if isinstance(e, FileWriteError) else write_error(self.directory, e)
+            if on_error is not None:
+                with contextlib.suppress(Exception):
+                    on_error(self.last_error)
         # a recovered document is dirty already: autosave it at the first tick
         self._saved_revision: int | None = None if document.dirty else document.revision
         self._last_tick = -float("inf") if document.dirty else clock()
@@ -309,6 +317,12 @@ class Autosaver:
                     self._cond.notify_all()
 
     def _write(self, snap: ProjectSnapshot) -> None:
+        if not self.lock_path.exists():  # (its first write failed)
+            try:
+                self.directory.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise write_error(self.directory, e) from None
+            write_json_atomic(self.lock_path, _lock_info())
         recovery = {
             "session_id": self.session_id,
             "project_path": None if snap.project_path is None else str(snap.project_path),
