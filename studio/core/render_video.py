@@ -112,6 +112,18 @@ def cubic_weights(t: np.ndarray, a: float = None) -> tuple[np.ndarray, ...]:
     )
 
 
+def _rows(image: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """``image`` (H, W, C) as one element per pixel (a void view), for fast gathers:
+    ``np.take`` of whole rows is ~5x faster than fancy indexing an (N, C) array."""
+    h, w = image.shape[:2]
+    flat = np.ascontiguousarray(image).reshape(h * w, -1)
+    return flat.view(np.dtype((np.void, flat.strides[0]))).ravel(), h, w
+
+
+def _gather(rows: np.ndarray, idx: np.ndarray, dtype, c: int) -> np.ndarray:
+    return np.take(rows, idx).view(dtype).reshape(len(idx), c)
+
+
 def sample_cubic(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bicubic samples of ``image`` at ``(x, y)``: Keys' kernel (``a = CUBIC_A``) on the
     12 taps of the 4x4 neighbourhood that are not its corners, normalised by their weight
@@ -120,41 +132,59 @@ def sample_cubic(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    image : (H, W, C) float32
+    image : (H, W, C) float32 or uint8
     x, y : (n,) float64
 
     Returns
     -------
-    (n, C) float32 (not clipped: the kernel overshoots a little at edges)
+    (n, C) float32 in the image's units (not clipped: the kernel overshoots a little)
     """
-    h, w = image.shape[:2]
-    flat = image.reshape(h * w, -1)
+    rows, h, w = _rows(image)
+    c = image.shape[2]
     fx = np.floor(x)
     fy = np.floor(y)
-    wx = cubic_weights(x - fx)
-    wy = cubic_weights(y - fy)
+    wx = [v.astype(np.float32) for v in cubic_weights(x - fx)]
+    wy = [v.astype(np.float32) for v in cubic_weights(y - fy)]
     ix = fx.astype(np.intp)
     iy = fy.astype(np.intp)
     cols = [np.clip(ix + k, 0, w - 1) for k in (-1, 0, 1, 2)]
-    out = np.zeros((len(x), flat.shape[1]), np.float64)
-    total = np.zeros(len(x))
+    out = np.zeros((len(x), c), np.float32)
+    total = np.zeros(len(x), np.float32)
     for j, dy in enumerate((-1, 0, 1, 2)):
         row = np.clip(iy + dy, 0, h - 1) * w
         for i in range(4):
             if i in (0, 3) and j in (0, 3):
                 continue  # the corners
             wij = wx[i] * wy[j]
-            out += wij[:, None] * flat[row + cols[i]]
+            px = _gather(rows, row + cols[i], image.dtype, c)
+            out += wij[:, None] * px
             total += wij
-    return (out / total[:, None]).astype(np.float32)
+    return out / total[:, None]
 
 
 def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """:func:`studio.core.render_cpu.sample_bilinear` (texel centres at integers, edge
-    texels repeated)."""
-    from studio.core.render_cpu import sample_bilinear as _bilinear
+    """Bilinear samples of ``image`` at ``(x, y)`` (texel centres at integers, edge
+    texels repeated), as :func:`studio.core.render_cpu.sample_bilinear` computes them.
 
-    return _bilinear(image, x, y)
+    image : (Hb, Wb, C) float32; x, y : (n,) float64. Returns (n, C) float32.
+    """
+    rows, hb, wb = _rows(image)
+    c = image.shape[2]
+    x = np.clip(x, 0.0, wb - 1.0)
+    y = np.clip(y, 0.0, hb - 1.0)
+    x0 = np.minimum(np.floor(x).astype(np.intp), max(wb - 2, 0))
+    y0 = np.minimum(np.floor(y).astype(np.intp), max(hb - 2, 0))
+    x1 = np.minimum(x0 + 1, wb - 1)
+    y1 = np.minimum(y0 + 1, hb - 1)
+    fx = (x - x0).astype(np.float32)[:, None]
+    fy = (y - y0).astype(np.float32)[:, None]
+
+    def at(yy, xx):
+        return _gather(rows, yy * wb + xx, image.dtype, c)
+
+    top = at(y0, x0) * (1.0 - fx) + at(y0, x1) * fx
+    bot = at(y1, x0) * (1.0 - fx) + at(y1, x1) * fx
+    return top * (1.0 - fy) + bot * fy
 
 
 def smoothstep(t: np.ndarray) -> np.ndarray:
@@ -687,24 +717,25 @@ def render_video(
     if len(xs) == 0:
         return out
     t = labels[ys, xs]
-    # barycentric coordinates of each pixel centre in its output triangle
+    # per triangle, the affine map from the output pixel to its attributes (canvas
+    # position, base-frame position, weights): attrs (n_tri, 7, 3) @ inverse corners
     corners = mesh.dst - [x0, y0]  # (n_tri, 3, 2)
     m = np.concatenate([corners.transpose(0, 2, 1), np.ones((n_tri, 1, 3))], axis=1)
     inv = np.zeros_like(m)
     ok = np.abs(np.linalg.det(m)) > 1e-12
     inv[ok] = np.linalg.inv(m[ok])
-    p = np.stack([xs.astype(np.float64), ys.astype(np.float64), np.ones(len(xs))], axis=1)
-    bary = np.einsum("nij,nj->ni", inv[t], p)  # (n, 3)
-
-    def interp(attr: np.ndarray) -> np.ndarray:
-        return np.einsum("nk,nkc->nc", bary, attr[t])
+    attrs = np.concatenate([mesh.src, mesh.base, mesh.weight], axis=2)  # (n_tri, 3, 7)
+    maps = np.ascontiguousarray(attrs.transpose(0, 2, 1) @ inv)  # (n_tri, 7, 3)
+    rows = maps.reshape(n_tri, -1).view(np.dtype((np.void, 21 * 8))).ravel()
+    mp = np.take(rows, t).view(np.float64).reshape(len(t), 7, 3)
+    fx = xs.astype(np.float64)[:, None]
+    fy = ys.astype(np.float64)[:, None]
+    val = mp[:, :, 0] * fx + mp[:, :, 1] * fy + mp[:, :, 2]  # (n, 7)
+    src, base, wgt = val[:, 0:2], val[:, 2:4], val[:, 4:7]
 
     sx0, sy0, sx1, sy1 = mesh.source_box((w, h))
-    crop = canvas[sy0:sy1, sx0:sx1].astype(np.float32) * np.float32(1.0 / 255.0)
-    src = interp(mesh.src)
-    base = interp(mesh.base)
-    wgt = interp(mesh.weight)
-    v = sample_cubic(crop, src[:, 0] - sx0, src[:, 1] - sy0).astype(np.float64)
+    crop = canvas[sy0:sy1, sx0:sx1]
+    v = sample_cubic(crop, src[:, 0] - sx0, src[:, 1] - sy0) * np.float32(1.0 / 255.0)
     wd = smoothstep(wgt[:, 0])
     v += wd[:, None] * sample_bilinear(delta, base[:, 0], base[:, 1])
     if fill is not None:
