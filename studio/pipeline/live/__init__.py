@@ -7,7 +7,8 @@ The package's parts (the session's loop is described in :mod:`.session`):
 - :mod:`.frames`: :class:`ParticipantFrame`, :class:`MonitorFrame`, :class:`LiveSummary`;
 - :mod:`.log`: :class:`SessionLog` (one CSV row per frame) and :func:`read_log`;
 - :mod:`.sources`: :class:`FrameSource` and how a source is opened;
-- :mod:`.rendering`: drawing the participant image;
+- :mod:`.rendering`: drawing the participant image (``FaceRenderer``: the faces, their
+  compositors by render mode, cross-fades, the neutral face);
 - :mod:`.session`: :class:`LiveSession`, the loop;
 - :mod:`.virtualcam`: :class:`VirtualCameraSink`.
 """

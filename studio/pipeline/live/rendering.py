@@ -4,8 +4,9 @@ Each way the face can be shown (:class:`Identity`: the own face, or a target by 
 has one :class:`~studio.render.compositor.Compositor` per render mode it uses, all at the
 source's frame size and on the session's one GL context. ``"model"`` (the default) draws
 the output model's face on the plain background (``canvas=None``: no camera pixel is an
-input); ``"video"`` (own face only) warps the camera frame's face to the manipulated shape
-and adds the model's change of appearance.
+input; drawn in a box round the face, :class:`BoxedCompositor`); ``"video"`` (own face
+only) warps the camera frame's face to the manipulated shape and adds the model's change of
+appearance. :class:`FaceRenderer` holds the faces and draws each frame.
 """
 
 from __future__ import annotations
