@@ -1153,6 +1153,9 @@ class VideoWriter:
         a video made from a later part of the source.
     preset : str
         libx264 speed preset (``"ultrafast"`` .. ``"veryslow"``).
+    rotation : int
+        Display rotation in degrees written into the file (as a phone's video carries it:
+        pass :attr:`VideoReader.rotation` of the source); the frames are stored as given.
 
     Attributes
     ----------
@@ -1190,6 +1193,7 @@ class VideoWriter:
         audio_start: float = 0.0,
         preset: str = "medium",
         reproducible: bool = True,
+        rotation: int = 0,
     ):
         self.path = Path(path)
         fmt = _OUTPUT_FORMATS.get(self.path.suffix.lower())
@@ -1227,6 +1231,10 @@ class VideoWriter:
             cc.color_primaries = _AVCOL_SMPTE170M
             cc.color_trc = _AVCOL_SMPTE170M
             cc.color_range = _AVCOL_RANGE_MPEG
+            if rotation % 360:
+                # the display rotation players apply (a phone video's tag, carried over so
+                # the stimulus plays upright as its source does); frames stay as given
+                stream.set_display_rotation(int(rotation))
             self._stream = stream
             if self._audio is not None:
                 self._audio.add_stream(self._container)

@@ -101,3 +101,20 @@ def test_rotation_and_odd_size_are_reported(awkward):
     with VideoReader(awkward["odd_size"]) as r:
         assert (r.width, r.height) == (161, 121)
         assert r.read(5).shape == (121, 161, 3)
+
+
+@pytest.mark.parametrize("rotation", [90, -90, 180])
+def test_writer_carries_a_rotation_tag(tmp_path, rotation):
+    from studio.io.video import VideoWriter
+
+    out = tmp_path / "r.mp4"
+    with VideoWriter(out, 25, W, H, rotation=rotation) as w:
+        for i in range(3):
+            w.write(synth_frame(i, W, H))
+    with VideoReader(out) as r:
+        assert r.rotation % 360 == rotation % 360 and (r.width, r.height) == (W, H)
+        assert [read_frame_code(img) for _, _, img in r.frames()] == [0, 1, 2]
+    with VideoWriter(tmp_path / "u.mp4", 25, W, H) as w:
+        w.write(synth_frame(0, W, H))
+    with VideoReader(tmp_path / "u.mp4") as r:
+        assert r.rotation == 0
