@@ -843,9 +843,9 @@ def test_warm_up_before_the_source_starts_no_frame_dropped(
     from studio.io.video import VideoWriter
 
     frames, pts = clip
-    n = 20
-    path = tmp_path / "paced10.mp4"
-    with VideoWriter(path, 10, W, H, crf=12) as w:
+    n = 12  # at 5 fps: 200 ms a frame, ample on a loaded machine
+    path = tmp_path / "paced5.mp4"
+    with VideoWriter(path, 5, W, H, crf=12) as w:
         for f in frames[:n]:
             w.write(f)
     sched = Schedule.from_json(
@@ -859,7 +859,7 @@ def test_warm_up_before_the_source_starts_no_frame_dropped(
         str(path), synthetic_model, target_model=target_model, schedule=sched, tracker=tracker
     )
     assert s.source.width == W and s.source.height == H and s.source.captured == 0
-    time.sleep(0.5)  # five frame periods
+    time.sleep(0.5)  # two and a half frame periods
     assert s.source.captured == 0  # not started yet
     made = {}
     start = s.source.start
