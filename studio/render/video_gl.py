@@ -34,7 +34,8 @@ from studio.core.render_video import (
     VideoMesh,
 )
 from studio.core.template import face_size
-from studio.render.gl import _make_current, _set, create_context, load_shader
+from studio.render import gl as _gl
+from studio.render.gl import _make_current, _set, load_shader
 
 if TYPE_CHECKING:  # pragma: no cover
     from studio.core.model import AAM
@@ -69,7 +70,7 @@ class VideoGL:
             texturer, model.base.mask, EDGE_FADE * face_size(model.base.base_points)
         )
         self._own_ctx = ctx is None
-        self.ctx = create_context() if ctx is None else ctx
+        self.ctx = _gl.create_context() if ctx is None else ctx  # looked up at call time
         _make_current(self.ctx)
         c = self.ctx
         self.prog = c.program(

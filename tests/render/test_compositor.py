@@ -190,3 +190,23 @@ def test_video_mode_gl_matches_the_cpu_oracle(scene, gl_ctx):
     finally:
         cpu.close()
         gpu.close()
+
+
+@pytest.mark.parametrize("renderer", ["cpu", pytest.param("gl", marks=pytest.mark.gl)])
+def test_video_mode_with_the_face_half_out_of_the_frame(scene, renderer):
+    model, canvas, pts, lam, values, out_pts, out_lam = scene
+    p, q = model.shape.project(pts)
+    tracked = model.shape_instance(p, q)
+    shift = np.array([-tracked[:, 0].mean(), H - tracked[:, 1].mean()])  # centre on a corner
+    edge, moved = tracked + shift, out_pts + shift
+    with Compositor(model, (W, H), renderer=renderer) as comp:
+        if comp.name != renderer:
+            pytest.skip(f"no EGL OpenGL context: {comp.notes}")
+        same = comp.compose(canvas, edge, edge.copy(), lam, lam.copy())
+        assert np.abs(same.astype(int) - canvas).max() <= (0 if renderer == "cpu" else 1)
+        out = comp.compose(canvas, edge, moved, out_lam, lam)
+        changed = (out != canvas).any(axis=2)
+        assert changed.sum() > 200  # the visible quarter of the face is manipulated
+        assert not changed[: H // 3, W // 2 :].any()  # far from the corner: untouched
+        gone = comp.compose(canvas, edge - [400, 0], moved - [400, 0], out_lam, lam)
+        assert np.array_equal(gone, canvas)  # a face wholly outside: the canvas
