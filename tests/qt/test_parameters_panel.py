@@ -136,6 +136,32 @@ def test_reset_is_one_undo_step_and_double_click_resets_a_slider(panel, panel_ct
     assert doc.manipulation.mode_offsets("shape", 1)[0] == 0.0
 
 
+def test_the_appearance_gain_control_drives_the_document(qtbot, panel, panel_ctx):
+    """beta: its spin box and a sweep of its slider set document.manipulation's
+    appearance_gain (and nothing else), one undo step per sweep."""
+    doc = panel_ctx.document
+    panel.appearance_gain.spin.setValue(0.4)
+    assert doc.manipulation.appearance_gain == 0.4 and doc.manipulation.shape_gain == 1.0
+    assert panel.appearance_gain.slider.value() == 40
+    n = len(doc.undo_stack)
+    seen = []
+    slider = panel.appearance_gain.slider
+    slider.setSliderDown(True)
+    for v in (60, 85, 130, 175):
+        slider.setSliderPosition(v)
+        seen.append(doc.manipulation.appearance_gain)
+    slider.setSliderDown(False)
+    assert seen == [0.6, 0.85, 1.3, 1.75]
+    assert panel.appearance_gain.spin.value() == 1.75
+    assert doc.manipulation.shape_gain == 1.0 and doc.manipulation.pose_gain == 1.0
+    assert len(doc.undo_stack) == n + 1
+    doc.undo()
+    assert doc.manipulation.appearance_gain == 0.4 and slider.value() == 40
+    # and the other way: the document's beta shows on the control
+    doc.set_manipulation(appearance_gain=2.35)
+    assert slider.value() == 235 and panel.appearance_gain.spin.value() == 2.35
+
+
 def test_preview_updates_live_while_dragging(qtbot, panel, panel_ctx):
     preview = TrackingPanel(panel_ctx)
     qtbot.addWidget(preview)
@@ -145,11 +171,13 @@ def test_preview_updates_live_while_dragging(qtbot, panel, panel_ctx):
     images = [preview.manipulated_view.image.copy()]
     slider = panel.shape_gain.slider
     slider.setSliderDown(True)
+    shape_params = []
     for v in (120, 140, 160):  # (gains past ~1.9 reach the 3 sd limit on this face)
         slider.setSliderPosition(v)
         qtbot.waitUntil(lambda: not preview._render_timer.isActive())  # one event-loop pass
         images.append(preview.manipulated_view.image.copy())
         doc = panel_ctx.document
+        assert doc.manipulation.shape_gain == v / 100
         out = preview.engine.manipulated_params(
             panel_ctx.model("A"),
             doc.tracks["clip"],
@@ -159,8 +187,14 @@ def test_preview_updates_live_while_dragging(qtbot, panel, panel_ctx):
             None,
             25.0,
         )
-        assert out is not None and abs(out[0].n_shape_modes - len(out[1])) == 0
+        assert out is not None
+        shape_params.append(out[1])
     slider.setSliderDown(False)
+    # the shown parameters follow the dragged gain: linear in it (equal steps of the gain,
+    # equal steps of the parameters) and moving
+    a, b, c = shape_params
+    assert np.abs(b - a).max() > 1e-3
+    np.testing.assert_allclose(c - b, b - a, atol=1e-9)
     for a, b in zip(images, images[1:]):
         assert np.abs(a.astype(int) - b).sum() > 100  # each step of the drag was shown
     assert len(panel_ctx.document.undo_stack) == 1
