@@ -272,3 +272,42 @@ def test_one_point_moves_on_every_selected_frame_in_one_step(window, labelling, 
     assert panel.selected_frames() == [] and not panel.frames_label.isVisible()
     panel.select_labelled_frames()
     assert panel.selected_frames() == [3, 6, 9, 12]
+
+
+def test_review_steps_through_the_frames_worst_first(window, labelling, demo_clip, qtbot):
+    """16 frames labelled exactly, one point of one frame 12 px off: the review starts on
+    that frame and names that point; each point's line goes to the interim fit."""
+    panel, cid = labelling
+    doc = window.document
+    frames = [int(x) for x in np.linspace(0, 39, 16)]  # 16 frames (15-30 is typical)
+    bad_frame, bad_point = frames[7], 57  # (a lower-lip point)
+    for f in frames:
+        pts = np.array(demo_clip.points[f], float)
+        if f == bad_frame:
+            pts[bad_point] += (0.0, 12.0)
+        doc.set_landmarks(cid, f, pts)
+    panel.set_suggested(cid, frames)
+    doc.set_current_frame(0)
+    panel.canvas.setFocus()
+    QTest.keyClick(panel.canvas, Qt.Key.Key_R)  # R starts the review (a job)
+    assert window.ctx.jobs.wait_all(180) and window.errors == []
+    assert panel.review is not None and [r.frame for r in panel.review][0] == bad_frame
+    assert sorted(r.frame for r in panel.review) == frames
+    worst = panel.review[0]
+    assert worst.worst == bad_point and worst.error[bad_point] > 6.0
+    errs = [float(np.nanmax(r.error)) for r in panel.review]
+    assert errs == sorted(errs, reverse=True)
+    assert doc.current_frame == bad_frame
+    assert f"worst point <b>{bad_point} " in panel.review_label.text()
+    # the line from the mislabelled point to the fit is drawn
+    x, y = panel.canvas.review_lines.getData()
+    assert x is not None and len(x) >= 2
+    lab = doc.get_landmarks(cid, bad_frame)[bad_point]
+    assert np.any(np.hypot(x - lab[0], y - lab[1]) < 1e-6)
+    # corrected, the point is no longer the worst of its frame
+    doc.move_point(cid, bad_frame, bad_point, demo_clip.points[bad_frame][bad_point])
+    assert f"worst point <b>{bad_point} " not in panel.review_label.text()
+    QTest.keyClick(panel.canvas, Qt.Key.Key_R)
+    assert doc.current_frame == panel.review[1].frame
+    panel.end_review()
+    assert panel.review is None and not panel.review_label.isVisible()

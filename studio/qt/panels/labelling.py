@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -314,12 +315,25 @@ class LandmarkCanvas(pg.GraphicsView):
         self.view.addItem(self.label)
         self.message = pg.TextItem("", color=(230, 230, 230), anchor=(0.5, 0.5))
         self.view.addItem(self.message)
+        # review mode: a line from each point's label to the interim model's fit
+        self.review_lines = pg.PlotCurveItem(
+            pen=pg.mkPen((255, 149, 0), width=2), connect="pairs", antialias=True
+        )
+        self.view.addItem(self.review_lines)
+        self.review_fit = _Scatter(
+            pxMode=True, antialias=True, size=7, symbol="o",
+            pen=pg.mkPen((255, 149, 0), width=1.5), brush=pg.mkBrush(0, 0, 0, 0),
+        )  # fmt: skip
+        self.view.addItem(self.review_fit)
         self.band = pg.QtWidgets.QGraphicsRectItem()
         self.band.setPen(pg.mkPen((255, 255, 255), width=1, style=Qt.PenStyle.DashLine))
         self.band.setBrush(pg.mkBrush(255, 255, 255, 30))
         self.band.setVisible(False)
         self.view.addItem(self.band)
-        for item in (self.image, self.mesh, self.points, self.ghost, self.label, self.message):
+        for item in (
+            self.image, self.mesh, self.points, self.ghost, self.label, self.message,
+            self.review_lines, self.review_fit,
+        ):  # fmt: skip
             item.setAcceptedMouseButtons(Qt.MouseButton.NoButton)  # the view handles clicks
         self.show_mesh = True
         self.show_names = False
@@ -408,6 +422,7 @@ class LandmarkCanvas(pg.GraphicsView):
                 self.mesh.setData([], [])
         self._draw_names(pts)
         self._draw_next(pts)
+        self._draw_review(pts)
         self._draw_hover(pts)
 
     def _draw_names(self, pts: np.ndarray | None) -> None:
@@ -433,13 +448,29 @@ class LandmarkCanvas(pg.GraphicsView):
         else:
             self.ghost.setData([guess[0]], [guess[1]])
 
+    def _draw_review(self, pts: np.ndarray | None) -> None:
+        rev = self.panel.review_of_frame()
+        if pts is None or rev is None:
+            self.review_lines.setData([], [])
+            self.review_fit.clear()
+            return
+        err = np.linalg.norm(pts - rev.fitted, axis=1)
+        show = np.isfinite(err) & (err >= REVIEW_MIN_PX)
+        seg = np.stack([pts[show], rev.fitted[show]], 1).reshape(-1, 2)
+        self.review_lines.setData(seg[:, 0], seg[:, 1], connect="pairs")
+        self.review_fit.setData(rev.fitted[show, 0], rev.fitted[show, 1])
+
     def _draw_hover(self, pts: np.ndarray | None) -> None:
         i = self.hover
         if pts is None or i is None or not np.all(np.isfinite(pts[i])):
             self.label.setText("")
             self.label.setVisible(False)  # (its dark fill would show as a small box)
             return
-        self.label.setText(f"{i}  {pretty_name(self.doc.template.point_names[i])}")
+        rev = self.panel.review_of_frame()
+        off = ""
+        if rev is not None and np.all(np.isfinite(rev.fitted[i])):
+            off = f"  \u00b7 {np.linalg.norm(pts[i] - rev.fitted[i]):.1f} px off the fit"
+        self.label.setText(f"{i}  {pretty_name(self.doc.template.point_names[i])}{off}")
         self.label.setPos(pts[i, 0], pts[i, 1])
         self.label.setVisible(True)
 
@@ -566,6 +597,13 @@ class LandmarkCanvas(pg.GraphicsView):
         ]
         keep = modifiers & Qt.KeyboardModifier.ControlModifier  # Ctrl+Shift adds
         self.doc.set_selection((set(self.doc.selection) if keep else set()) | set(inside))
+
+
+REVIEW_SHAPE_VARIANCE = 0.9
+"""Shape variance of the review's interim models: fewer modes than a real model, so one
+frame's mistake among the training frames is less of a mode the fit can follow."""
+REVIEW_MIN_PX = 1.5
+"""Review mode draws the label-to-fit line of points at least this far off the fit."""
 
 
 # ====================================================================== the template guide
@@ -950,6 +988,89 @@ def _fit_job(items, template, image, init, cache, key, base_size=96.0, progress=
     return model, fit
 
 
+@dataclass(frozen=True)
+class FrameReview:
+    """One labelled frame against an interim model's fit.
+
+    frame : frame index
+    fitted : (n_points, 2) float64, where the interim model's fit puts each point
+    error : (n_points,) float64, pixels between the label and the fit (at review time)
+    """
+
+    frame: int
+    fitted: np.ndarray
+    error: np.ndarray
+
+    @property
+    def worst(self) -> int:
+        return int(np.nanargmax(self.error))
+
+
+def review_frames_job(items, frames, template, folds=4, progress=None, cancel=None):
+    """Worker-thread job: each labelled frame of ``frames`` against the fit of an interim
+    model that did not see it, worst first.
+
+    ``items`` are the training frames (``training_frames``); they are split into up to
+    ``folds`` groups and one small model is built without each group (a model trained on
+    a frame reproduces that frame's mistakes), which fits the frames of that group starting
+    from their labels. Returns ``[FrameReview]`` sorted by the largest point error,
+    largest first. Raises :class:`studio.errors.Cancelled` when ``cancel()``."""
+    from studio.core.builder import build_aam
+    from studio.core.fitter import ProjectOutFitter
+    from studio.errors import Cancelled
+    from studio.io.video import VideoReader
+
+    want = {(c, int(f)) for c, f in frames}
+    if len(items) < 4:
+        raise StudioError("label 4 or more frames completely before reviewing them")
+    images: list[np.ndarray] = []
+    readers: dict = {}
+    try:
+        for k, (_cid, f, path, _pts) in enumerate(items):
+            if cancel is not None and cancel():
+                raise Cancelled()
+            r = readers.get(path) or readers.setdefault(path, VideoReader(path))
+            images.append(r.read(f))
+            if progress is not None:
+                progress(k + 1, 3 * len(items))
+    finally:
+        for r in readers.values():
+            r.close()
+    n = len(items)
+    k = max(2, min(int(folds), n // 2))
+    group = np.arange(n) % k
+    out: list[FrameReview] = []
+    done = 0
+    for g in range(k):
+        test = [i for i in range(n) if group[i] == g and (items[i][0], items[i][1]) in want]
+        if not test:
+            continue
+        train = [i for i in range(n) if group[i] != g]
+        model = build_aam(
+            [images[i] for i in train],
+            [items[i][3] for i in train],
+            template,
+            shape_variance=REVIEW_SHAPE_VARIANCE,
+            appearance_variance=0.95,
+            base_size=80.0,
+            fit_sizes=(32.0, 64.0),
+            cancel=cancel,
+        )
+        fitter = ProjectOutFitter(model)
+        for i in test:
+            if cancel is not None and cancel():
+                raise Cancelled()
+            label = np.asarray(items[i][3], float)
+            fit = fitter.fit(images[i], label)
+            err = np.linalg.norm(np.asarray(fit.points) - label, axis=1)
+            out.append(FrameReview(int(items[i][1]), np.array(fit.points, float), err))
+            done += 1
+            if progress is not None:
+                progress(n + 2 * n * done // max(1, len(want)), 3 * n)
+    out.sort(key=lambda r: -float(np.nanmax(r.error)) if np.isfinite(r.error).any() else 0.0)
+    return out
+
+
 # ====================================================================== the panel
 class LabellingPanel(QWidget):
     """Label the frames of a clip (see the module docstring)."""
@@ -968,6 +1089,8 @@ class LabellingPanel(QWidget):
         self._busy: set[str] = set()
         self._follow_face = False  # zoomed to the face: stay on it from frame to frame
         self._frames: set[int] = set()  # frames selected in the strip (a view helper)
+        self.review: list[FrameReview] | None = None  # review mode: frames, worst first
+        self._review_clip: str | None = None
         saved = self.doc.panel_state(self.title)  # how the session left the view
         self._build_ui()
         self.canvas.view.sigRangeChangedManually.connect(self._on_manual_zoom)
@@ -1133,6 +1256,25 @@ class LabellingPanel(QWidget):
         self.count_label.setWordWrap(True)
         self.count_label.setTextFormat(Qt.TextFormat.RichText)
         sv.addWidget(self.count_label)
+        row = QHBoxLayout()
+        self.review_btn = QPushButton("Review worst first")
+        self.review_btn.setToolTip(
+            "Fit an interim model (one that did not see the frame) to each labelled "
+            "suggested frame and step through them worst first, each point's line to "
+            "where the model puts it. Key: R (Shift+R back)"
+        )
+        self.review_btn.clicked.connect(self.review_next)
+        self.end_review_btn = QToolButton(text="End review")
+        self.end_review_btn.clicked.connect(self.end_review)
+        self.end_review_btn.setVisible(False)
+        row.addWidget(self.review_btn, 1)
+        row.addWidget(self.end_review_btn)
+        sv.addLayout(row)
+        self.review_label = QLabel("")
+        self.review_label.setWordWrap(True)
+        self.review_label.setTextFormat(Qt.TextFormat.RichText)
+        self.review_label.setVisible(False)
+        sv.addWidget(self.review_label)
         self.frames_label = QLabel("")
         self.frames_label.setWordWrap(True)
         self.frames_label.setTextFormat(Qt.TextFormat.RichText)
@@ -1163,7 +1305,7 @@ class LabellingPanel(QWidget):
             "Click: place next point \u00b7 drag a point: move \u00b7 Shift-drag: select "
             "\u00b7 Enter: accept the ring \u00b7 Del: un-place \u00b7 wheel: zoom "
             "\u00b7 Z / F: face / whole frame \u00b7 A: auto-landmark "
-            "\u00b7 G / C: fit / copy nearest \u00b7 N: next to label "
+            "\u00b7 G / C: fit / copy nearest \u00b7 N: next to label \u00b7 R: review "
             "\u00b7 \u2190 \u2192 PgUp PgDn: frames"
         )
         hint.setWordWrap(True)
@@ -1214,6 +1356,8 @@ class LabellingPanel(QWidget):
         key(Qt.Key.Key_Enter, self.accept_prediction, c)
         key("Ctrl+A", self._select_all, c)
         key("Ctrl+Shift+A", self.select_labelled_frames)
+        key(Qt.Key.Key_R, self.review_next, c)
+        key("Shift+R", lambda: self.review_next(-1), c)
         key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
         key(Qt.Key.Key_F, self.show_whole_frame, c)
         key(Qt.Key.Key_Z, self.zoom_to_face, c)
@@ -1266,6 +1410,114 @@ class LabellingPanel(QWidget):
             if guess is not None:
                 return guess
         return predict_point(pts, nxt, self.doc.template.reference_points)
+
+    # ------------------------------------------------------------------ review mode
+    def review_frames(self) -> list[int]:
+        """What a review covers: the clip's suggested frames that are labelled completely,
+        else every completely labelled frame of the clip."""
+        cid = self.doc.current_clip_id
+        if cid is None:
+            return []
+        sug = [f for f in self.suggested() if self.doc.is_complete(cid, f)]
+        return sug or [f for f in self.doc.labelled_frames(cid) if self.doc.is_complete(cid, f)]
+
+    def start_review(self):
+        """Fit interim models to the frames to review (a job); review mode starts on the
+        worst frame when it is done. Returns the Job (None when there is too little)."""
+        cid = self.doc.current_clip_id
+        if cid is None or "review" in self._busy:
+            return None
+        frames = self.review_frames()
+        clip = self.doc.clip(cid)
+        items = training_frames(self.doc, person=clip.person or None)
+        if len(items) < 4 or not frames:
+            self.ctx.status("Label 4 or more frames completely first; then review them")
+            return None
+        self._busy.add("review")
+        self._update_actions()
+
+        def done(result):
+            if self.doc.current_clip_id != cid:
+                return
+            self.review, self._review_clip = list(result), cid
+            worst = result[0] if result else None
+            msg = f"Reviewing {len(result)} frames, worst first"
+            if worst is not None:
+                msg += (
+                    f": frame {worst.frame}, point {worst.worst} "
+                    f"{float(np.nanmax(worst.error)):.1f} px off the interim model's fit"
+                )
+                self.go_to(worst.frame)
+            self.result_line.show_result(msg + ". R: next, Shift+R: back.")
+            self._update_review()
+            self.focus_canvas()
+
+        def ended(_job):
+            self._busy.discard("review")
+            self._update_actions()
+
+        return self.ctx.jobs.start(
+            "Review labelled frames",
+            review_frames_job,
+            items=items,
+            frames=[(cid, f) for f in frames],
+            template=self.doc.template,
+            on_done=done,
+            on_error=lambda e: self.ctx.report_error("The review could not be made", e),
+            on_end=ended,
+        )
+
+    def review_of_frame(self, frame: int | None = None) -> FrameReview | None:
+        """The review of the current frame (or ``frame``), None outside review mode."""
+        if self.review is None or self._review_clip != self.doc.current_clip_id:
+            return None
+        f = self.doc.current_frame if frame is None else int(frame)
+        return next((r for r in self.review if r.frame == f), None)
+
+    def review_next(self, step: int = 1) -> None:
+        """In review mode, to the next (``step`` 1) or previous (-1) frame of the order
+        (worst first); outside it, start the review."""
+        if self.review is None or self._review_clip != self.doc.current_clip_id:
+            self.start_review()
+            return
+        order = [r.frame for r in self.review]
+        if not order:
+            return
+        f = self.doc.current_frame
+        k = order.index(f) + step if f in order else (0 if step > 0 else len(order) - 1)
+        if not 0 <= k < len(order):
+            self.ctx.status("The end of the review: R starts at the worst frame again")
+            k %= len(order)
+        self.go_to(order[k])
+
+    def end_review(self) -> None:
+        self.review, self._review_clip = None, None
+        self._update_review()
+        self.canvas.redraw()
+
+    def _update_review(self) -> None:
+        on = self.review is not None and self._review_clip == self.doc.current_clip_id
+        self.end_review_btn.setVisible(on)
+        self.review_btn.setText("Next worst (R)" if on else "Review worst first")
+        rev = self.review_of_frame() if on else None
+        if not on:
+            self.review_label.setVisible(False)
+            return
+        order = [r.frame for r in self.review]
+        if rev is None:
+            text = f"Review of {len(order)} frames: R goes to the worst"
+        else:
+            pts = self.doc.get_landmarks(self.doc.current_clip_id, rev.frame)
+            err = np.linalg.norm(np.asarray(pts) - rev.fitted, axis=1)
+            i = int(np.nanargmax(err))
+            name = pretty_name(self.doc.template.point_names[i])
+            text = (
+                f"Review {order.index(rev.frame) + 1} of {len(order)}: worst point "
+                f"<b>{i} \u00b7 {name}</b>, {err[i]:.1f} px off the fit (orange lines: "
+                f"label to fit); mean {np.nanmean(err):.1f} px"
+            )
+        self.review_label.setText(text)
+        self.review_label.setVisible(True)
 
     # ------------------------------------------------------------------ frames selected
     def selected_frames(self) -> list[int]:
@@ -1838,6 +2090,8 @@ class LabellingPanel(QWidget):
         if ev.clip_id == self.doc.current_clip_id:
             if ev.frame_index == self.doc.current_frame:
                 self._refresh_points()
+                if self.review is not None:
+                    self._update_review()
             self.strip.update()
             self._update_state()
             self._update_actions()
@@ -1876,6 +2130,7 @@ class LabellingPanel(QWidget):
         self._refresh_points()
         self.strip.update()
         self._update_state()
+        self._update_review()
 
     def _on_selection_changed(self, _ev) -> None:
         self._refresh_points()
@@ -2052,6 +2307,7 @@ class LabellingPanel(QWidget):
             has and nearest_labelled(self.doc, cid, f, complete=False) is not None
         )
         self.clear_btn.setEnabled(has and self.doc.is_labelled(cid, f))
+        self.review_btn.setEnabled(has and "review" not in self._busy and n_train >= 3)
         start = has and not self.doc.labelled_frames(cid) and not self.suggested()
         self.suggest_btn.setStyleSheet(
             "QPushButton { font-weight: bold; border: 2px solid #3a8ee6; border-radius: 3px;"
