@@ -37,18 +37,26 @@ TESTS: dict[str, list[str]] = {
     "studio/core/manipulate.py": [
         "tests/core/test_manipulate.py",
         "tests/core/test_manipulation_settings.py",
+        "tests/core/test_manipulation_order.py",
         "tests/property/test_manipulate_props.py",
         "tests/property/test_copy_map_props.py",
     ],
     "studio/core/fitter.py": [
         "tests/core/test_fitter.py",
+        "tests/core/test_fitter_stopping.py",
     ],
     "studio/io/model_file.py": [
         "tests/io/test_model_file.py",
+        "tests/io/test_model_file_checks.py",
         "tests/property/test_roundtrip_props.py",
     ],
     "studio/pipeline/track.py": [
         "tests/pipeline/test_track.py",
+        "tests/pipeline/test_track_schedule.py",
+    ],
+    "studio/pipeline/track_csv.py": [
+        "tests/pipeline/test_track.py",
+        "tests/pipeline/test_track_schedule.py",
         "tests/property/test_roundtrip_props.py",
     ],
 }
@@ -167,8 +175,10 @@ def statuses(workdir: Path, mutmut: str, env: dict[str, str]) -> dict[str, str]:
 
 
 def kill_rate(status: dict[str, str]) -> tuple[float, Counter]:
+    """Kill rate (%) over the mutants that ran (not "skipped", not "not checked": a run
+    limited with ``--mutants`` leaves the others unchecked)."""
     counts = Counter(status.values())
-    tested = len(status) - counts.get("skipped", 0)
+    tested = len(status) - counts.get("skipped", 0) - counts.get("not checked", 0)
     killed = sum(counts.get(k, 0) for k in KILLED)
     return (100.0 * killed / tested if tested else 0.0), counts
 
@@ -182,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--survivors", type=Path, help="write each survivor's diff to this file")
     ap.add_argument("--fail-under", type=float, default=0.0, help="exit 1 below this kill rate")
     ap.add_argument("--report-only", action="store_true", help="re-read a finished run's results")
+    ap.add_argument(
+        "--mutants",
+        type=Path,
+        help="run only these mutants (a file of mutmut names, one a line; globs allowed)",
+    )
     args = ap.parse_args(argv)
 
     module = module_path(args.module)
@@ -198,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
         prepare(workdir, module, tests)
         print(f"mutation: {module} with {' '.join(tests)} in {workdir}", flush=True)
         cmd = ["nice", "-n", "10", mutmut, "run", "--max-children", str(args.max_children)]
+        if args.mutants is not None:
+            names = args.mutants.read_text(encoding="utf-8").split()
+            cmd += [n for n in names if n]
         with open(workdir / "mutmut-run.log", "w", encoding="utf-8") as log:
             r = subprocess.run(cmd, cwd=workdir, env=env, stdout=log, stderr=subprocess.STDOUT)
         if r.returncode != 0:
@@ -205,6 +223,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
     status = statuses(workdir, mutmut, env)
+    if args.mutants is not None:
+        import fnmatch
+
+        wanted = args.mutants.read_text(encoding="utf-8").split()
+        status = {k: v for k, v in status.items() if any(fnmatch.fnmatch(k, w) for w in wanted)}
     rate, counts = kill_rate(status)
     print(
         f"mutation: {module}: {len(status)} mutants, "
