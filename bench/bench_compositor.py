@@ -9,8 +9,10 @@ the face is drawn ``--face`` of the frame height tall (0.5: about what the share
 clips show) over a camera-like textured frame, and moves, turns and changes its shape and
 appearance every frame (new parameters every frame, as in an export at gain 1.5 with pose
 gain). For each frame size it prints the time of ``Compositor.compose`` per frame (median
-and p95, ms) for video mode on GL and on the CPU, and model mode on GL and on the CPU,
-and the machine (the load average matters: the machine is shared).
+and p95, ms) and the process's CPU time per frame (all threads, llvmpipe's included; the
+wall time on an idle machine is about this over the cores used) for video mode on GL and
+on the CPU, and model mode on GL and on the CPU, and the machine (the load average
+matters: the machine is shared).
 """
 
 from __future__ import annotations
@@ -65,16 +67,20 @@ def make_params(model, size: tuple[int, int], face: float, n: int, seed: int = 0
     return out
 
 
-def time_it(comp: Compositor, frames, params, n: int) -> tuple[float, float]:
+def time_it(comp: Compositor, frames, params, n: int) -> tuple[float, float, float]:
+    """Median and p95 wall time per frame, and the process's CPU time per frame (all its
+    threads, llvmpipe's included: on a loaded machine the wall time grows, this not)."""
     comp.compose(frames[0], *_args(params[0]))  # warm-up (shader compile, allocation)
     times = []
+    c0 = time.process_time()
     for i in range(n):
         f = frames[i % len(frames)]
         t0 = time.perf_counter()
         comp.compose(f, *_args(params[i % len(params)]))
         times.append(time.perf_counter() - t0)
+    cpu = (time.process_time() - c0) / n * 1000
     t = np.asarray(times) * 1000
-    return float(np.median(t)), float(np.percentile(t, 95))
+    return float(np.median(t)), float(np.percentile(t, 95)), cpu
 
 
 def _args(p):
@@ -98,7 +104,10 @@ def main() -> None:
         f"face {args.face:.2f} of the frame height; {args.frames} frames "
         f"({args.cpu_frames} on the CPU)\n"
     )
-    print(f"{'size':>10s}  {'mode':6s} {'renderer':8s} {'median ms':>10s} {'p95 ms':>8s}")
+    print(
+        f"{'size':>10s}  {'mode':6s} {'renderer':8s} {'median ms':>10s} {'p95 ms':>8s} "
+        f"{'CPU ms':>8s}"
+    )
     for spec in args.sizes.split(","):
         w, h = (int(v) for v in spec.split("x"))
         frames = make_frames((w, h), 8)
@@ -110,8 +119,8 @@ def main() -> None:
                     if comp.name != renderer:
                         print(f"{spec:>10s}  {mode:6s} {renderer:8s} unavailable: {comp.notes}")
                         continue
-                    med, p95 = time_it(comp, frames, params, n)
-                print(f"{spec:>10s}  {mode:6s} {renderer:8s} {med:10.1f} {p95:8.1f}")
+                    med, p95, cpu = time_it(comp, frames, params, n)
+                print(f"{spec:>10s}  {mode:6s} {renderer:8s} {med:10.1f} {p95:8.1f} {cpu:8.1f}")
 
 
 if __name__ == "__main__":

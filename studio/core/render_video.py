@@ -23,10 +23,10 @@ the rays from the outline's centroid by ``RING_FRACTION`` of the face size (plus
 outline's displacement, so the manipulated outline stays inside the ring), with two
 triangles between each outline edge and the ring. Ring vertices sit at the same place in
 the canvas and the output, so the displacement falls continuously to zero at the ring and
-every pixel outside it is the canvas, untouched. The appearance change fades across the
-ring too: its weight ``w_d`` is 1 on the face and falls to 0 at the ring (smoothstep of
-the linear interpolation), the base-frame position being that of the outline (each ring
-vertex carries its outline vertex's base-frame position).
+every pixel outside it is the canvas, untouched. The appearance change fades to zero
+inside the face, over a band of ``EDGE_FADE`` of the base face size along the base mesh's
+border (:class:`AppearanceChange`: the border texels mix face and background, their
+change is noise), so nothing is carried onto the ring and there is no colour step.
 
 Pixels the frame does not have. Where the manipulated inner mouth (or an eye) opens wider
 than the frame's, warping stretches the frame's teeth (or iris). There the model's own
@@ -70,8 +70,9 @@ kernel keeps 0.975 / 0.985 at a = -0.5 (Catmull-Rom), 0.999 / 0.999 at -0.6 and 
 1.019 at -0.75 (OpenCV's); Lanczos-3 1.004 / 1.001 at 36 taps, bilinear 0.86 / 0.89. The
 cross kernel costs the GL pass 5 bilinear fetches instead of 9 (the 4x4 kernel) or 16."""
 
-RING_FRACTION = 0.2
-"""How far the ring lies outside the face outline, as a fraction of the face size."""
+RING_FRACTION = 0.15
+"""How far the ring lies outside the face outline, as a fraction of the face size (0.2
+costs the GL pass 12% more pixels)."""
 
 FILL_STRETCH = (1.15, 1.8)
 """The stretch (area ratio output/canvas) at which the fill starts and where it is full."""
@@ -591,10 +592,10 @@ class RingMesh:
         t = self.triangles
         weight = np.zeros((len(t), 3, 3))
         # appearance change: on the face; not on the teeth or the gap (they are the
-        # frame's or the cavity's); across the ring from 1 at the outline to 0
+        # frame's or the cavity's); none on the ring: the change is faded to zero at the
+        # base mesh's border already (AppearanceChange), which is where the ring samples
+        # it, so the GL pass skips the fetch there
         weight[self.kind == 0, :, 0] = 1.0
-        ring = self.kind == 3
-        weight[ring, :, 0] = (t[ring] < self.ring_first).astype(np.float64)
         weight[: self.n_template_kept, :, 1] = self.stretch_weights(src, dst)
         if self.strips is not None:  # the cavity: 0 at the gap's edges, 1 in its middle
             gap = self.kind == 2

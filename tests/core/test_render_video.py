@@ -154,11 +154,23 @@ def test_no_seam_when_the_face_moves_against_the_head(setup, canvas):
     d_out = cv2.distanceTransform((~cover).astype(np.uint8), cv2.DIST_L2, 5)
     band_in = (d_in > 1) & (d_in <= 6)
     band_out = (d_out > 1) & (d_out <= 6)
-    # no step in value: across the border the output's mean colour changes as the
-    # canvas's does (a colour step would add to it)
-    step_out = out[band_in].mean(0) - out[band_out].mean(0)
-    step_canvas = canvas[band_in].mean(0) - canvas[band_out].mean(0)
-    assert np.abs(step_out - step_canvas).max() < 1.5  # levels; the means carry ~0.5 of noise
+    # no step in value: on a smooth canvas (so that noise does not drown it) the output's
+    # mean colour changes across the border as the canvas's does
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    smooth = 100 + 0.3 * xx + 0.2 * yy + 20 * np.sin(xx / 13.0) * np.cos(yy / 17.0)
+    smooth = np.round(np.repeat(smooth[..., None], 3, axis=2) * [1.0, 0.8, 0.6]).astype(np.uint8)
+    sout, _ = _render(setup, smooth, dst, np.full(k, 0.8), np.zeros(k))
+    step_out = sout[band_in].mean(0) - sout[band_out].mean(0)
+    step_canvas = smooth[band_in].mean(0) - smooth[band_out].mean(0)
+    assert np.abs(step_out - step_canvas).max() < 0.5  # levels
+    # nor at the face's outline, inside the warp, where the appearance change ends: it
+    # has faded to zero there (against the same warp without the change)
+    plain, _ = _render(setup, smooth, dst, np.zeros(k), np.zeros(k))
+    change = np.abs(sout.astype(float) - plain).max(axis=2)
+    face = _inside(dst, model.template.triangles)
+    d_face = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 5)
+    assert change[face & (d_face <= 3)].mean() < 0.5  # 3.2 without the fade
+    assert change[face].max() > 10  # the change is there, inside
     grey = lambda a: a.astype(np.float64) @ [0.299, 0.587, 0.114]  # noqa: E731
     e_in = _dog_energy(grey(out), band_in)
     e_out = _dog_energy(grey(out), band_out)
