@@ -15,9 +15,11 @@ For each shared clip (default ``speaker-e.mp4``, 1080p, and ``speaker-f.mp4``, 7
 5. **the stages alone**, one after the other in one thread, ms per frame: projection of the
    frame onto the appearance model, the manipulation, the compositor.
 
-Printed: fps of each, the export's real-time factor and its speed over libx264 alone's
-(targets: >= 0.8 at 1080p, >= 1.5x real time at 720p), and the machine (the load average
-matters: the machine is shared).
+Steps 3 and 4 alternate ``--rounds`` times (each pair close in time, so the shared
+machine's changing load slows both alike). Printed: fps of each (wall time, and CPU time
+of all the process's threads per frame), the export's real-time factor and its speed over
+libx264 alone's (the median of the rounds' ratios; targets: >= 0.8 at 1080p, >= 1.5x real
+time at 720p), and the machine (the load average matters: the machine is shared).
 
 Usage: ``.venv/bin/python bench/bench_export.py [--clips speaker-e,speaker-f]
 [--renderer gl] [--cache DIR]``.
@@ -73,7 +75,8 @@ def model_and_track(clip: str, cache: Path) -> tuple[Path, Path]:
 
 
 def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: int) -> dict:
-    """ms per frame of projection, manipulation and compositing, each alone."""
+    """ms per frame of projection, manipulation and compositing, each alone: wall and CPU
+    time (of every thread of the process: the GL driver's included)."""
     from studio.core.texture import Projector
     from studio.io.model_file import load_model
     from studio.pipeline.track import read_track_csv
@@ -86,30 +89,34 @@ def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: in
     s = E.ExportSettings(manipulation={"shape_gain": 1.5})
     fr = E.FrameRenderer(model, s, size=(w, h), renderer=renderer, fps=25.0, reference=None)
     proj = fr.project
-    out: dict[str, float] = {}
-    with limit_blas_threads(1):
-        t = time.perf_counter()
-        lams = [proj(frames[i], pts[i]) for i in ok]
-        out["projection"] = (time.perf_counter() - t) / len(ok)
-        t = time.perf_counter()
+    out: dict = {}
+
+    def timed(name, fn):
+        t, c = time.perf_counter(), time.process_time()
+        r = fn()
+        out[name] = ((time.perf_counter() - t) / len(ok), (time.process_time() - c) / len(ok))
+        return r
+
+    def manipulate():
         outs = []
         for i, lam in zip(ok, lams):
             p, q = model.shape.project(pts[i])
             outs.append(fr.pipe.step(int(i), p, lam, q))
-        out["manipulation"] = (time.perf_counter() - t) / len(ok)
-        t = time.perf_counter()
+        return outs
+
+    def compose():
         for i, lam, o in zip(ok, lams, outs):
             dst = model.shape_instance(o.shape_params, o.pose)
             fr.compositor.compose(frames[i], pts[i], dst, o.appearance_params, lam)
-        out["compositor"] = (time.perf_counter() - t) / len(ok)
+
+    with limit_blas_threads(1):
+        lams = timed("projection", lambda: [proj(frames[i], pts[i]) for i in ok])
+        outs = timed("manipulation", manipulate)
+        timed("compositor", compose)
+        old = Projector(model)  # the whole frame shrunk, for comparison
+        timed("projection (whole frame)", lambda: [old(frames[i], pts[i]) for i in ok])
     out["compositor_name"] = fr.info()
     fr.close()
-    # the old projector (the whole frame shrunk) for comparison
-    old = Projector(model)
-    t = time.perf_counter()
-    for i in ok:
-        old(frames[i], pts[i])
-    out["projection (whole frame)"] = (time.perf_counter() - t) / len(ok)
     return out
 
 
@@ -128,40 +135,53 @@ def bench_clip(clip: str, args) -> None:
     print(f"  decode alone        {n / t_dec:7.1f} fps  (CPU {1e3 * c_dec / n:6.1f} ms/frame)")
     with tempfile.TemporaryDirectory() as td:
         d = Path(td)
-        t, c = time.perf_counter(), time.process_time()
-        with VideoWriter(d / "x264.mp4", rate, *size, crf=s.crf, preset=s.preset) as wr:
-            for img in frames:
-                wr.write(img)
-        t_enc, c_enc = time.perf_counter() - t, time.process_time() - c
-        x264_fps = n / t_enc
-        print(
-            f"  libx264 alone       {x264_fps:7.1f} fps  ({x264_fps / fps:4.2f}x real time; "
-            f"CPU {1e3 * c_enc / n:6.1f} ms/frame)"
-        )
         st = stage_times(frames, model, track, args.renderer, min(n, args.stage_frames))
+        # libx264 alone and the export in alternation, each pair close in time, so the
+        # shared machine's load changes both alike
+        pairs = []
+        for k in range(args.rounds):
+            t, c = time.perf_counter(), time.process_time()
+            with VideoWriter(d / "x264.mp4", rate, *size, crf=s.crf, preset=s.preset) as wr:
+                for img in frames:
+                    wr.write(img)
+            t_enc, c_enc = time.perf_counter() - t, time.process_time() - c
+            c = time.process_time()
+            res = E.export_video(
+                video, model, track, d / "export.mp4", s, renderer=args.renderer, record=False
+            )
+            c_exp = time.process_time() - c
+            pairs.append((t_enc, c_enc, res.seconds, c_exp))
+            print(
+                f"  round {k + 1}: libx264 alone {n / t_enc:6.1f} fps (CPU "
+                f"{1e3 * c_enc / n:5.1f} ms/frame), export {res.n_frames / res.seconds:6.1f} fps "
+                f"(CPU {1e3 * c_exp / res.n_frames:5.1f} ms/frame): {t_enc / res.seconds:4.2f} "
+                f"of libx264 alone; load {load_average()}"
+            )
         del frames
-        c = time.process_time()
-        res = E.export_video(
-            video, model, track, d / "export.mp4", s, renderer=args.renderer, record=False
-        )
-        c_exp = time.process_time() - c
-        exp_fps = res.n_frames / res.seconds
+        t_enc, c_enc, t_exp, c_exp = (float(np.median(v)) for v in zip(*pairs))
+        ratio = float(np.median([a / c for a, _, c, _ in pairs]))
+        cpu_ratio = float(np.median([b / d_ for _, b, _, d_ in pairs]))
         print(
-            f"  export              {exp_fps:7.1f} fps  ({res.speed:4.2f}x real time; "
-            f"{exp_fps / x264_fps:4.2f} of libx264 alone; renderer {res.renderer}, "
-            f"{res.n_frames} frames; CPU {1e3 * c_exp / res.n_frames:6.1f} ms/frame)"
+            f"  libx264 alone       {n / t_enc:7.1f} fps  ({n / t_enc / fps:4.2f}x real time; "
+            f"CPU {1e3 * c_enc / n:6.1f} ms/frame)   [medians of {args.rounds} rounds]"
         )
         print(
-            f"  CPU time of libx264 alone over the export's: {c_enc / c_exp:4.2f} (on an idle "
-            f"machine both keep the cores busy, so this predicts the speed ratio)"
+            f"  export              {n / t_exp:7.1f} fps  ({n / t_exp / fps:4.2f}x real time; "
+            f"CPU {1e3 * c_exp / n:6.1f} ms/frame; renderer {res.renderer})"
+        )
+        print(
+            f"  export / libx264 alone: {ratio:4.2f} in wall time (median of the rounds' "
+            f"ratios), {cpu_ratio:4.2f} in CPU time"
         )
         if res.n_frames != n:
             print(f"  (the export wrote {res.n_frames} frames)")
-    print("  stages alone, one thread (ms per frame):")
+    print("  stages alone, one after the other (ms per frame: wall, CPU):")
     for k in ("projection", "projection (whole frame)", "manipulation", "compositor"):
-        print(f"    {k:26s} {1e3 * st[k]:7.2f}")
+        w, c = st[k]
+        print(f"    {k:26s} {1e3 * w:7.2f} {1e3 * c:7.2f}")
+    print(f"    {'decode':26s} {1e3 * t_dec / n:7.2f} {1e3 * c_dec / n:7.2f}")
+    print(f"    {'encode (libx264 + colour)':26s} {1e3 * t_enc / n:7.2f} {1e3 * c_enc / n:7.2f}")
     print(f"    compositor: {st['compositor_name']}")
-    print(f"    decode {1e3 * t_dec / n:7.2f}   encode (libx264 + colour) {1e3 * t_enc / n:7.2f}")
     if res.notes:
         print(f"  notes: {res.notes}")
     print()
@@ -172,6 +192,7 @@ def main() -> None:
     ap.add_argument("--clips", default="speaker-e,speaker-f")
     ap.add_argument("--renderer", default="gl", choices=("gl", "cpu"))
     ap.add_argument("--stage-frames", type=int, default=40)
+    ap.add_argument("--rounds", type=int, default=3, help="libx264/export pairs")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache"))
     args = ap.parse_args()
     if not R.VIDEO_DIR.exists():

@@ -238,6 +238,11 @@ class FrameRenderer:
         if s.render == "video" and not video and s.background == "plain":
             self.notes.append("a plain background has no frame pixels: the face is model-only")
         self.face = "video" if video else "model-only"
+        if video and s.detail > 0:
+            self.notes.append(
+                "detail applies to the model-only face; the video path keeps all of the "
+                "frame's detail"
+            )
         plain = s.background == "plain" or self.plain_only
         self.options = ComposeOptions(
             mode="video" if video else "model",
