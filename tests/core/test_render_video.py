@@ -348,3 +348,32 @@ def test_crossed_lips_are_drawn_touching(setup, canvas):
         canvas, rm.frame(crossed, crossed.copy(), canvas), np.zeros((*tex.shape[:2], 3), np.float32)
     )
     assert np.array_equal(out, canvas)
+
+
+@pytest.mark.realdata
+def test_a_real_1080p_face_keeps_its_fine_detail_on_a_half_pixel_shift(shared_video):
+    """The figure CUBIC_A was chosen by: speaker-e's frame 60, the centre of the frame
+    (the face), shifted by half a pixel with the cross kernel: 0.99-1.03 of the fine
+    detail; bilinear sampling below 0.9."""
+    from studio.io.video import VideoReader
+
+    img = None
+    with VideoReader(shared_video("speaker-e.mp4")) as rd:
+        for i, _, frame in rd.frames():
+            if i == 60:
+                img = frame
+                break
+    assert img is not None
+    h, w = img.shape[:2]
+    crop = np.ascontiguousarray(img[h // 2 - 250 : h // 2 + 250, w // 2 - 200 : w // 2 + 200])
+    ch, cw = crop.shape[:2]
+    yy, xx = np.mgrid[0:ch, 0:cw].astype(np.float64)
+    got = rv.sample_cubic(crop, xx.ravel() - 0.5, yy.ravel() - 0.5).reshape(ch, cw, 3)
+    got = np.clip(np.round(got), 0, 255)
+    bil = cv2.warpAffine(crop, np.float64([[1, 0, 0.5], [0, 1, 0.5]]), (cw, ch))
+    inner = np.zeros((ch, cw), bool)
+    inner[10:-10, 10:-10] = True
+    grey = lambda a: a.astype(np.float64) @ [0.299, 0.587, 0.114]  # noqa: E731
+    ref = _dog_energy(grey(crop), inner)
+    assert 0.99 <= _dog_energy(grey(got), inner) / ref <= 1.03
+    assert _dog_energy(grey(bil), inner) / ref < 0.9
