@@ -673,10 +673,18 @@ class AppearanceChange:
         the model's own texture ``A(out)`` (clipped to [0, 1]), else None."""
         d = np.asarray(out_appearance, np.float32) - np.asarray(canvas_appearance, np.float32)
         if len(d):
-            delta = np.einsum("k,kn->n", d, self.modes).reshape(self.shape)  # no BLAS pool
+            # einsum, not the BLAS pool: its threads fight llvmpipe's (20 ms against 0.3)
+            delta = np.einsum("k,kn->n", d, self.modes).reshape(self.shape)
         else:
             delta = np.zeros(self.shape, np.float32)
-        fill = self.texturer(out_appearance) if with_fill else None
+        fill = None
+        if with_fill:  # Texturer's synthesis, without the BLAS pool (see above)
+            tx = self.texturer
+            lam = np.asarray(out_appearance, np.float32)
+            fill = tx.mean.copy()
+            if len(lam):
+                fill += np.einsum("k,kn->n", lam, tx.modes).reshape(tx.shape)
+            np.clip(fill, 0.0, 1.0, out=fill)
         if delta.shape[-1] == 1:  # a grey model changes the three channels alike
             delta = np.repeat(delta, 3, axis=-1)
             fill = None if fill is None else np.repeat(fill, 3, axis=-1)

@@ -377,3 +377,13 @@ def test_a_real_1080p_face_keeps_its_fine_detail_on_a_half_pixel_shift(shared_vi
     ref = _dog_energy(grey(crop), inner)
     assert 0.99 <= _dog_energy(grey(got), inner) / ref <= 1.03
     assert _dog_energy(grey(bil), inner) / ref < 0.9
+
+
+def test_the_fill_texture_is_the_texturers(setup):
+    model, _, _, tex = setup
+    change = rv.AppearanceChange(tex, model.base.mask, 5.0)
+    lam = np.linspace(-2.5, 2.5, model.n_appearance_modes)  # clipped somewhere
+    delta, fill = change(lam, np.zeros_like(lam), True)
+    assert np.allclose(fill, tex(lam), atol=1e-5)
+    assert np.allclose(delta, (tex._unclipped(lam) - tex.mean) * change.fade[..., None], atol=1e-5)
+    assert change(lam, lam, False)[1] is None
