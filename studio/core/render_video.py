@@ -28,22 +28,35 @@ inside the face, over a band of ``EDGE_FADE`` of the base face size along the ba
 border (:class:`AppearanceChange`: the border texels mix face and background, their
 change is noise), so nothing is carried onto the ring and there is no colour step.
 
-Pixels the frame does not have. Where the manipulated inner mouth (or an eye) opens wider
-than the frame's, warping stretches the frame's teeth (or iris). There the model's own
-appearance ``A(lambda_out)`` is blended in with the weight
+Pixels the frame does not have. Where the manipulated mouth opens wider than the
+frame's, warping would stretch the frame's teeth. Instead the inner mouth is cut into
+strips (:class:`MouthStrips`, for templates with an 8-point ``mouth_inner`` group such as
+iBUG-68): the upper teeth follow the upper lip and the tongue and lower teeth the lower
+lip, each at the canvas's own scale, split at the darkest line across the canvas's mouth
+(where the teeth meet, or the shadow under the upper teeth of an open mouth); the gap that
+opens between them is the oral cavity, the canvas's line at the split stretched and
+blending into the cavity colour (the darkest quarter of the canvas's mouth interior)
+towards the gap's middle. Where the mouth closes more than the frame's, the strips keep
+their height and the canvas between them is left out. Inner lips that cross are drawn
+touching.
+
+Where an eye opens wider than the frame's, the model's own appearance ``A(lambda_out)``
+is blended in with the weight
 
     w_f = smoothstep(FILL_STRETCH[0], FILL_STRETCH[1], s)
 
-of the local stretch ``s``: per vertex of the region, the area of its incident region
-triangles in the output over their area in the canvas (regularised by ``(0.01 face
-size)^2`` so a closed mouth gives a finite ratio), interpolated linearly across each
-region triangle. The weight lives on the region's triangles only (triangle corners carry
-their own attributes), so lips and lids stay video pixels.
+of the local stretch ``s``: per vertex of the eye, the area of its incident eye triangles
+in the output over their area in the canvas (regularised by ``(0.01 face size)^2`` so a
+closed eye gives a finite ratio), interpolated linearly across each eye triangle. The
+weight lives on the eye's triangles only (triangle corners carry their own attributes),
+so the lids stay video pixels. (The base frame's eye is a few texels high, so the filled
+eye is soft: a blink opened by a gain shows a blurred iris.)
 
 Coverage and overlap follow :mod:`studio.core.render_cpu` (pixel centres at integers,
 vertices snapped to 1/256 px, top-left rule, lowest-numbered triangle wins: the face's
-triangles come before the ring's). Per-pixel attributes are interpolated linearly in the
-output triangle, as the GPU does with ``noperspective`` varyings.
+triangles come before the mouth's strips, then the ring's). Per-pixel attributes are
+interpolated linearly in the output triangle, as the GPU does with ``noperspective``
+varyings.
 """
 
 from __future__ import annotations
