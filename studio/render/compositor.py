@@ -10,9 +10,12 @@ Two render modes (:data:`RENDER_MODES`):
     face is warped (piecewise affine, sharp bicubic sampling) from its tracked shape to
     the manipulated shape, and the change of appearance the model predicts (manipulated
     minus tracked, synthesised in the base frame) is added. An outer ring of vertices that
-    map to themselves makes the warp continuous into the untouched frame (no seam); where
-    the manipulated inner mouth or eyes open wider than the frame's, the model's own
-    appearance is blended in by the local stretch. See :mod:`studio.core.render_video`.
+    map to themselves makes the warp continuous into the untouched frame (no seam). A mouth
+    opened wider than the frame's keeps its teeth at their size (upper teeth with the
+    upper lip, tongue and lower teeth with the lower) with the oral cavity opening between
+    them; an eye opened wider blends in the model's own appearance. At gain 1 (output
+    shape and appearance those of the canvas) the output is the canvas, exactly. See
+    :mod:`studio.core.render_video` (the CPU oracle) and :mod:`studio.render.video_gl`.
 ``"model"``
     The paper's model-only face: the output model's appearance texture for the manipulated
     parameters warped onto the manipulated shape and feathered into the canvas (or onto a
