@@ -40,7 +40,7 @@ import realdata as R
 from _machine import gl_renderer, load_average, print_machine
 
 from studio.core.threads import limit_blas_threads
-from studio.io.video import VideoReader, VideoWriter, x264_asm_flags
+from studio.io.video import VideoReader, VideoWriter
 from studio.pipeline import export as E
 
 STUDIO = [sys.executable, "-m", "studio.cli.main"]
@@ -120,7 +120,35 @@ def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: in
     return out
 
 
+def export_only(clip: str, args) -> None:
+    """The export alone, wall and CPU time: runs on an older studio too (the *before*
+    figures: ``PYTHONPATH=<git archive of a commit> ... --export-only``)."""
+    import studio
+
+    video = R.VIDEO_DIR / f"{clip}.mp4"
+    model, track = model_and_track(clip, args.cache)
+    s = E.ExportSettings(manipulation={"shape_gain": 1.5})
+    c = time.process_time()
+    res = E.export_video(
+        video,
+        model,
+        track,
+        Path(tempfile.gettempdir()) / f"bench-export-{clip}.mp4",
+        s,
+        renderer=args.renderer,
+        record=False,
+    )
+    c = time.process_time() - c
+    print(
+        f"{clip} (studio from {Path(studio.__file__).parent}): export "
+        f"{res.n_frames / res.seconds:.1f} fps ({res.speed:.2f}x real time), CPU "
+        f"{1e3 * c / res.n_frames:.1f} ms/frame, renderer {res.renderer}"
+    )
+
+
 def bench_clip(clip: str, args) -> None:
+    if args.export_only:
+        return export_only(clip, args)
     video = R.VIDEO_DIR / f"{clip}.mp4"
     model, track = model_and_track(clip, args.cache)
     s = E.ExportSettings(manipulation={"shape_gain": 1.5})
@@ -193,15 +221,14 @@ def main() -> None:
     ap.add_argument("--renderer", default="gl", choices=("gl", "cpu"))
     ap.add_argument("--stage-frames", type=int, default=40)
     ap.add_argument("--rounds", type=int, default=3, help="libx264/export pairs")
+    ap.add_argument("--export-only", action="store_true", help="time the export alone")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache"))
     args = ap.parse_args()
     if not R.VIDEO_DIR.exists():
         raise SystemExit(f"no shared videos at {R.VIDEO_DIR}")
     import av
 
-    print_machine(
-        ("pyav", av.__version__), ("x264 CPU flags", x264_asm_flags()), ("gl", gl_renderer())
-    )
+    print_machine(("pyav", av.__version__), ("gl", gl_renderer()))
     for clip in [c.strip() for c in args.clips.split(",") if c.strip()]:
         bench_clip(clip, args)
     print(f"load average at the end: {load_average()} (other jobs on the cores slow every figure)")
