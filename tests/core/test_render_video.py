@@ -387,3 +387,24 @@ def test_the_fill_texture_is_the_texturers(setup):
     assert np.allclose(fill, tex(lam), atol=1e-5)
     assert np.allclose(delta, (tex._unclipped(lam) - tex.mean) * change.fade[..., None], atol=1e-5)
     assert change(lam, lam, False)[1] is None
+
+
+def test_a_template_without_mouth_and_eye_groups_gets_the_ring_only(canvas):
+    """A Delaunay mesh of scattered points (no groups): no strips, no fill, the warp and
+    the ring as usual; gain 1 is the canvas."""
+    from types import SimpleNamespace
+
+    from studio.core.template import delaunay_template
+
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(60, 200, (30, 2))
+    tpl = delaunay_template(pts)
+    model = SimpleNamespace(template=tpl, base=SimpleNamespace(base_points=pts - 50))
+    ring = rv.RingMesh(model)
+    assert ring.strips is None and ring.regions == []
+    mesh = ring.frame(pts, pts.copy(), canvas)
+    assert (mesh.weight[..., 1:] == 0).all()
+    zero = np.zeros((160, 160, 3), np.float32)
+    assert np.array_equal(rv.render_video(canvas, mesh, zero), canvas)
+    moved = rv.render_video(canvas, ring.frame(pts, pts + [1.5, -0.5], canvas), zero)
+    assert (moved != canvas).any()
