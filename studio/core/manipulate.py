@@ -14,10 +14,13 @@ deviation, as everywhere in the public API) plus a few small stateful filters fo
   docs/benchmarks.md, "Gains that do what they say"). A separate pose gain scales the head
   movement about a reference pose (log scale, rotation, translation), independently of
   expression.
-* **Limits**: each mode of the face as tracked is clamped to ``+-limit_sd``, and after the
-  gains to that interval joined with its image under the gains (:func:`gain_limits`), so a
-  gain is never flattened by the limit it was applied within (at 1.5 the old ``+-limit_sd``
-  after the gains clipped a third of a clip's frames, exactly its largest movements);
+* **Limits**: after the gains each mode is clamped to ``+-limit_sd`` joined with that
+  interval's image under the gains (:func:`gain_limits`), so a gain is never flattened by
+  the limit it was applied within (at 1.5 the old ``+-limit_sd`` after the gains clipped a
+  third of a clip's frames, exactly its largest movements), and widened to hold the
+  tracked value itself, so a face tracked beyond the limits is never pulled back (at gain
+  1 it is kept exactly; the video render is then the frame itself) but not pushed further
+  out (a copy's or map's parameters are clamped to ``+-limit_sd`` before the gains too);
   optionally the whole vector is also pulled back onto the ellipsoid that holds as much
   probability as ``+-limit_sd`` does in one dimension (a chi-square radius, widened the same
   way after the gains). A fold guard shrinks the shape parameters toward the neutral face
@@ -143,18 +146,30 @@ def limit_after_gains(
     gain: float,
     mode_gains: Sequence[float] | np.ndarray | None = None,
     reference: np.ndarray | None = None,
+    tracked: np.ndarray | None = None,
 ) -> np.ndarray:
     """The limits after the gains: each mode clamped to :func:`gain_limits`; with
     ``joint_limit``, the vector's length to the radius of :func:`limit_params` times
-    ``max(1, |gain * mode_gain|)`` (largest over the modes)."""
+    ``max(1, |gain * mode_gain|)`` (largest over the modes).
+
+    ``tracked`` (the parameters before the gains): the limits are widened to hold them, so
+    a face tracked beyond the limits is never pulled back (at gain 1 it is kept exactly),
+    only kept from being pushed further out.
+    """
     p = np.asarray(params, dtype=np.float64)
     lo, hi = gain_limits(limit_sd, gain, mode_gains, len(p), reference)
+    if tracked is not None:
+        t = np.asarray(tracked, dtype=np.float64)
+        lo, hi = np.minimum(lo, t), np.maximum(hi, t)
     p = np.clip(p, lo, hi)
     if joint_limit is False or (isinstance(joint_limit, (bool, np.bool_)) and not joint_limit):
         return p
     w = float(np.max(np.abs(float(gain) * mode_vector(mode_gains, len(p), 1.0)), initial=1.0))
     radius = chi2_radius(len(p), limit_sd) if joint_limit is True else float(joint_limit)
-    return limit_joint(p, radius * max(1.0, w))
+    radius *= max(1.0, w)
+    if tracked is not None:
+        radius = max(radius, float(np.linalg.norm(tracked)))
+    return limit_joint(p, radius)
 
 
 def segment_mode_gains(appearance: AppearanceModel, gains: Mapping[str, float]) -> np.ndarray:
@@ -1059,8 +1074,9 @@ class Manipulation:
         Per-mode offsets in sd added after the gains (missing modes 0; kept without
         trailing 0s).
     limit_sd : float
-        Each mode is clamped to +-limit_sd before the gains and after them to that
-        interval joined with its image under the gains (:func:`gain_limits`).
+        After the gains each mode is clamped to +-limit_sd joined with its image under
+        the gains (:func:`gain_limits`) and with the tracked value (a copy's or map's
+        parameters are clamped to +-limit_sd before the gains as well).
     joint_limit : bool or float
         Also limit the vector's Mahalanobis length: True for :func:`chi2_radius`, a number
         for that radius in sd.
@@ -1279,12 +1295,12 @@ def manipulate_frame(
     """Manipulate one frame's parameters; a pure function of its arguments.
 
     Order: pose gain (source frame, about ``state.reference_pose``) -> transfer (map:
-    ``R p``; copy: parameters unchanged, the output model renders them) -> clamp to
-    ``+-limit_sd`` -> gains (times the ramp at ``state.time_s``; the shape's about
-    ``state.shape_reference``) -> clamp to :func:`gain_limits` (the joint limit widened
-    with the gain) -> fold guard (toward the
-    shape reference; folds already present in the tracked face are tolerated, so gain 1
-    leaves an in-limit face as tracked).
+    ``R p``; copy: parameters unchanged, the output model renders them) -> for a copy or
+    map, clamp to ``+-limit_sd`` -> gains (times the ramp at ``state.time_s``; the shape's
+    about ``state.shape_reference``) -> clamp to :func:`gain_limits`, widened to hold the
+    tracked values (:func:`limit_after_gains`; the joint limit widened with the gain) ->
+    fold guard (toward the shape reference; folds already present in the tracked face are
+    tolerated, so gain 1 leaves a face as tracked, in the limits or not).
 
     Parameters
     ----------
@@ -1314,8 +1330,16 @@ def manipulate_frame(
     if state.alignment is not None:
         q = pose_to_target_frame(q, state.alignment)
     k, j = m.limit_sd, m.joint_limit
-    p = limit_params(p, k, j)
-    lam = limit_params(lam, k, j)
+    # a face tracked beyond the limits is kept as tracked: the limits stop the gains and
+    # offsets from pushing it further out, they never pull it back (at gain 1 the video
+    # render is then the frame itself). A copy or map's parameters are not a tracked face
+    # of the output model: limited first, as before.
+    tracked_p = tracked_lam = None
+    if state.transfer is None and state.alignment is None:
+        tracked_p, tracked_lam = p, lam
+    else:
+        p = limit_params(p, k, j)
+        lam = limit_params(lam, k, j)
     r = _ramped(m, state.time_s)
     ref = state.shape_reference if m.gain_reference == "neutral" else None
     if ref is not None:  # within the limits itself, so the fold guard's way back is too
@@ -1323,8 +1347,8 @@ def manipulate_frame(
     g_shape, g_app = m.shape_gain * r, m.appearance_gain * r
     p = apply_gains(p, g_shape, m.shape_mode_gains, m.shape_mode_offsets, ref)
     lam = apply_gains(lam, g_app, m.appearance_mode_gains, m.appearance_mode_offsets)
-    p = limit_after_gains(p, k, j, g_shape, m.shape_mode_gains, ref)
-    lam = limit_after_gains(lam, k, j, g_app, m.appearance_mode_gains)
+    p = limit_after_gains(p, k, j, g_shape, m.shape_mode_gains, ref, tracked_p)
+    lam = limit_after_gains(lam, k, j, g_app, m.appearance_mode_gains, None, tracked_lam)
     p, _ = unfold_shape_params(state.output_model.shape, p, state.guard, allowed, toward=ref)
     return p, lam, q
 

@@ -212,3 +212,27 @@ def test_gain_reference_setting_round_trips_and_is_checked():
     assert M.Manipulation.from_dict({"shape_gain": 2.0}).gain_reference == "neutral"
     with pytest.raises(ValueError, match="gain_reference"):
         M.Manipulation(gain_reference="median")
+
+
+def test_gain_1_keeps_a_face_tracked_beyond_the_limits(face, model):
+    """The limits stop the gains from pushing a face further out; they never pull a
+    tracked face back: at gain 1 it is exactly as tracked (the video render is then the
+    frame itself), at 1.5 no mode ends nearer the reference than it was tracked."""
+    P, Q = _track(face, model)
+    lam = np.zeros(model.n_appearance_modes)
+    s1, s15 = M.Manipulation(limit_sd=1.0), M.Manipulation(shape_gain=1.5, limit_sd=1.0)
+    st1, st15 = M.prepare(model, s1), M.prepare(model, s15)
+    beyond = 0
+    for p, q in zip(P, Q):
+        beyond += bool(np.any(np.abs(p) > 1.0))
+        lam_out = lam.copy()
+        lam_out[0] = 5.0  # an appearance mode tracked far out
+        p1, l1, q1 = M.manipulate_frame(model, p, lam_out, q, s1, st1)
+        assert np.array_equal(p1, p) and np.array_equal(l1, lam_out) and np.array_equal(q1, q)
+        p2, _, _ = M.manipulate_frame(model, p, lam, q, s15, st15)
+        if not st15.guard.is_folded(
+            model.shape.instance(st15.shape_reference + 1.5 * (p - st15.shape_reference))
+        ):
+            far = np.abs(p) > 1.0
+            assert np.all(np.abs(p2[far]) >= np.abs(p[far]) - 1e-12)
+    assert beyond > len(P) // 2  # most frames have a mode beyond 1 sd

@@ -1,8 +1,9 @@
 """The order of the manipulation steps and the ramp's effect on both gains (issue 12).
 
-``manipulate_frame`` documents: transfer -> clamp -> gains (times the ramp) -> clamp ->
-fold guard. Expected values here are written out by hand from that rule (and from the
-raised-cosine formula of the ramp), never computed with the module's own helpers.
+``manipulate_frame`` documents: transfer -> (a copy or map: clamp) -> gains (times the
+ramp) -> clamp (widened to hold the tracked values) -> fold guard. Expected values here
+are written out by hand from that rule (and from the raised-cosine formula of the ramp),
+never computed with the module's own helpers.
 """
 
 from __future__ import annotations
@@ -37,17 +38,22 @@ def _params(model, head):
     return vec(model.n_shape_modes), vec(model.n_appearance_modes)
 
 
-def test_limits_come_before_the_gains(synthetic_model):
-    """5 sd at limit 3 and gain 0.5: clamped first (3 * 0.5 = 1.5), not 2.5 (gain first,
-    then clamp: 2.5 is inside the limit)."""
+def test_a_tracked_face_beyond_the_limits_is_not_pulled_back(synthetic_model):
+    """5 sd tracked, limit 3: at gain 0.5 half of it, 2.5 (the gain is not flattened by a
+    clamp before it); at gain 1 exactly as tracked; at gain 2 no further out than it was
+    tracked or than the limit's image (6)."""
     m = synthetic_model
+    zero = np.zeros(m.n_shape_modes)
     _, lam = _params(m, [5.0, 2.0, -4.0, 0.5])
-    out = _frame(
-        m, M.Manipulation(appearance_gain=0.5, limit_sd=3.0), np.zeros(m.n_shape_modes), lam
-    )
+    out = _frame(m, M.Manipulation(appearance_gain=0.5, limit_sd=3.0), zero, lam)
     expect = np.zeros(m.n_appearance_modes)
-    expect[:4] = [1.5, 1.0, -1.5, 0.25]
+    expect[:4] = [2.5, 1.0, -2.0, 0.25]
     np.testing.assert_array_equal(out[1], expect)
+    np.testing.assert_array_equal(_frame(m, M.Manipulation(limit_sd=3.0), zero, lam)[1], lam)
+    _, lam = _params(m, [7.0, 2.0, -4.0])
+    out = _frame(m, M.Manipulation(appearance_gain=2.0, limit_sd=3.0), zero, lam)
+    # 2 * [7, 2, -4] = [14, 4, -8], limited to [-6, 7] (7: as tracked), [-6, 6], [-6, 6]
+    np.testing.assert_array_equal(out[1][:3], [7.0, 4.0, -6.0])
 
 
 def test_limits_hold_after_the_gains(synthetic_model):
@@ -82,7 +88,8 @@ def test_offsets_are_added_after_the_gain(synthetic_model):
 
 def test_shape_gain_is_linear_about_its_reference_after_the_limit(synthetic_model):
     """The shape gain scales about a fixed reference ``r`` (what gain 0 gives): at gain g,
-    ``r + g * (clamp(p) - r)``; the clamp to ``+-limit_sd`` comes first."""
+    ``r + g * (p - r)``, also for a tracked face beyond ``+-limit_sd`` (not clamped
+    first)."""
     m = synthetic_model
     lam = np.zeros(m.n_appearance_modes)
     p, _ = _params(m, [0.4, -0.3])
@@ -90,12 +97,10 @@ def test_shape_gain_is_linear_about_its_reference_after_the_limit(synthetic_mode
     assert np.array_equal(r, _frame(m, M.Manipulation(shape_gain=0.0), 0 * p, lam)[0])
     out = _frame(m, M.Manipulation(shape_gain=1.5), p, lam)[0]
     np.testing.assert_allclose(out, r + 1.5 * (p - r), rtol=0, atol=1e-12)
-    # over the limit before the gain: clamp(2.6) = 2, then the gain
+    # over the limit as tracked: 2.6 at limit 2, gain 0.5 halves it about r
     p[0] = 2.6
     out = _frame(m, M.Manipulation(shape_gain=0.5, limit_sd=2.0), p, lam)[0]
-    clamped = p.copy()
-    clamped[0] = 2.0
-    np.testing.assert_allclose(out, r + 0.5 * (clamped - r), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out, r + 0.5 * (p - r), rtol=0, atol=1e-12)
 
 
 def _ease(u):
