@@ -1,7 +1,9 @@
 """Video-pixel face rendering: the frame's own face warped to the manipulated shape.
 
 The CPU reference (test oracle) of the GL video pass in :mod:`studio.render.video_gl`;
-:class:`studio.render.compositor.Compositor` runs one or the other.
+:class:`studio.render.compositor.Compositor` runs one or the other. (One module of ~800
+lines: the extended mesh, the kernels and the pass are together the definition the one
+shader must match.)
 
 The algorithm
 -------------
