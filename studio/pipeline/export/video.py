@@ -30,6 +30,7 @@ output removed and an older file at the output path left as it was.
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import queue
 import time
@@ -43,7 +44,7 @@ from studio.io.atomic import atomic_path
 
 from .frame import FrameRenderer, track_reference
 from .inputs import BackgroundVideo, _load_model, _track_points
-from .record import params_path_of, record_path_of, settings_record, write_params_csv
+from .record import params_header, params_path_of, record_path_of, settings_record
 from .settings import (
     Cancel,
     ExportError,
@@ -164,30 +165,38 @@ def _export_video(
         writer, x264_asm = _open_writer(
             out_path, rate, size, s, video if reader.has_audio else None, notes
         )
+        params_path = params_path_of(out_path)
         try:
-            done, failed, rows = _run_stages(reader, tp, fr, writer, out_path, n, progress, cancel)
-            if done < n:
-                notes.append(f"the source decoded only {done} of {n} frames")
-            result = ExportResult(
-                path=out_path,
-                record_path=record_path_of(out_path),
-                params_path=params_path_of(out_path),
-                n_frames=done,
-                fps=float(rate),
-                failed_frames=failed,
-                renderer=fr.renderer_name,
-                seconds=0.0,
-                notes=notes,
-            )
-            if not record:
+            with contextlib.ExitStack() as stack:
+                sink = None
+                if record:
+                    # the parameters stream into a temporary file (memory stays flat over
+                    # an hour of video) that replaces an older one only after the video
+                    # and the record did: a failure leaves the older stimulus, its
+                    # parameters and its record together
+                    tmp_params = stack.enter_context(_atomic(params_path))
+                    f = stack.enter_context(open(tmp_params, "w", newline="", encoding="utf-8"))
+                    sink = csv.writer(f).writerow
+                    m_out = fr.output_model
+                    sink(params_header(m_out.n_shape_modes, m_out.n_appearance_modes))
+                done, failed = _run_stages(
+                    reader, tp, fr, writer, out_path, n, progress, cancel, sink
+                )
+                if done < n:
+                    notes.append(f"the source decoded only {done} of {n} frames")
+                result = ExportResult(
+                    path=out_path,
+                    record_path=record_path_of(out_path),
+                    params_path=params_path,
+                    n_frames=done,
+                    fps=float(rate),
+                    failed_frames=failed,
+                    renderer=fr.renderer_name,
+                    seconds=0.0,
+                    notes=notes,
+                )
                 _close_writer(writer, out_path)
-            else:
-                # the parameters go to a temporary file first and replace an older one
-                # only once the video has replaced its own: a failure leaves the older
-                # stimulus, its parameters and its record together
-                with _atomic(result.params_path) as tmp_params:
-                    write_params_csv(tmp_params, fr.output_model, rows)
-                    _close_writer(writer, out_path)
+                if record:
                     result.seconds = time.perf_counter() - t0
                     rec = settings_record(
                         result,
@@ -248,15 +257,14 @@ def _problem(e: BaseException) -> str:
     return str(e)
 
 
-def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, cancel):
+def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, cancel, sink):
     """Decode (a thread) -> render (this thread: it owns the GL context) -> encode (a
     thread), over bounded queues; any stage failing stops all three (see
     :mod:`.stages`) and the first error is raised. Returns (frames done, failed frame
-    indices, params CSV rows)."""
+    indices); each frame's params CSV row goes to ``sink`` (when not None)."""
     stages = Stages()
     q_in: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
     q_out: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
-    rows: list[list[str]] = []
     failed: list[int] = []
     n_values = fr.n_values
 
@@ -288,11 +296,10 @@ def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, ca
             i, frame = item
             ok = i < len(tp.ok) and bool(tp.ok[i])
             out = fr.render(i, frame, tp.points[i] if ok else None)
-            if out.tracked:
-                rows.append(out.row())
-            else:
+            if not out.tracked:
                 failed.append(i)
-                rows.append(out.row() + [""] * n_values)
+            if sink is not None:
+                sink(out.row() if out.tracked else out.row() + [""] * n_values)
             stages.put(q_out, out.image)
             done += 1
             if progress is not None:
@@ -309,4 +316,4 @@ def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, ca
                 f"the export stopped but its stage(s) {names} did not end", out_path
             ) from stages.error
         raise (stages.error if stages.error is not None else e) from None
-    return done, failed, rows
+    return done, failed
