@@ -133,7 +133,7 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings_from_args(args: argparse.Namespace) -> Any:
     """The :class:`~studio.pipeline.export.ExportSettings` the options describe."""
-    from studio.pipeline.export import ExportError, ExportSettings
+    from studio.pipeline.export import ExportError, ExportSettings, read_record
 
     base: dict[str, Any] = {}
     if args.settings is not None:
@@ -143,11 +143,14 @@ def settings_from_args(args: argparse.Namespace) -> Any:
             raise ExportError("no such settings file", args.settings) from None
         except json.JSONDecodeError as e:
             raise ExportError(f"not valid JSON: {e.msg}", args.settings, e.lineno) from None
-        if "format" in base and "settings" in base:  # a whole settings record
-            base = base["settings"]
+        if isinstance(base, dict) and "format" in base and "settings" in base:
+            # a whole settings record: checked, and a version-1 record is model-only
+            base = read_record(args.settings)["settings"]
+    if not isinstance(base, dict):
+        raise ExportError("the settings file must hold a JSON object", args.settings)
     try:
         s = ExportSettings.from_dict(base)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, AttributeError) as e:
         raise ExportError(f"bad settings: {e}", args.settings) from None
     m: dict[str, Any] = {}
     for opt, name in (

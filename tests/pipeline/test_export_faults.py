@@ -297,3 +297,20 @@ def test_a_version_1_record_reads_as_model_only_and_reproduces(data, record, tmp
         for (_, _, x), (_, _, y) in zip(a.frames(), b.frames()):
             np.testing.assert_array_equal(x, y)
     assert E.read_record(again.record_path)["settings"]["render"] == "model"
+    # studio export --settings OLD.json: model-only too; a settings file without 'render'
+    # (not a record) takes the default
+    import argparse
+
+    from studio.cli import export as cli
+
+    ap = argparse.ArgumentParser()
+    cli.add_export_arguments(ap)
+    base = "v.mp4 -m A.npz --track t.csv -o o.mp4 --settings".split()
+    assert cli.settings_from_args(ap.parse_args([*base, str(p)])).render == "model"
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps({"shape_gain": 1.5}))
+    s = cli.settings_from_args(ap.parse_args([*base, str(plain)]))
+    assert s.render == "video" and s.manipulation.shape_gain == 1.5
+    plain.write_text("[1, 2]")
+    with pytest.raises(E.ExportError, match="JSON object"):
+        cli.settings_from_args(ap.parse_args([*base, str(plain)]))
