@@ -38,6 +38,8 @@ TESTS: dict[str, list[str]] = {
         "tests/core/test_manipulate.py",
         "tests/core/test_manipulation_settings.py",
         "tests/core/test_manipulation_order.py",
+        "tests/core/test_manipulate_details.py",
+        "tests/core/test_gain_fidelity.py",
         "tests/property/test_manipulate_props.py",
         "tests/property/test_copy_map_props.py",
     ],
