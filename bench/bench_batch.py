@@ -103,6 +103,8 @@ def run_mode(name, d, videos, model, engine=None, client=None) -> dict:
         "track_s": t1 - t0,
         "export_s": t2 - t1,
         "track_job_s": sum(e["seconds"] for e in tr.entries),
+        "track_cpu_s": sum(e["cpu_seconds"] for e in tr.entries),
+        "export_cpu_s": sum(e["cpu_seconds"] for e in ex),
         "track_frames": sum(e["n_frames"] for e in tr.entries),
         "export_job_s": sum(e["seconds"] for e in ex),
         "export_frames": sum(e["n_frames"] for e in ex),
@@ -118,6 +120,7 @@ def main() -> None:
     ap.add_argument("--clips", type=int, default=40)
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--size", type=int, default=192)
+    ap.add_argument("--keep", type=Path, help="work in this (new) folder and keep it")
     args = ap.parse_args()
 
     from distributed import Client
@@ -126,7 +129,8 @@ def main() -> None:
 
     print_machine(("dask", __import__("distributed").__version__))
     with tempfile.TemporaryDirectory(prefix="bench_batch_") as tmp:
-        d = Path(tmp)
+        d = Path(tmp) if args.keep is None else args.keep
+        d.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
         videos, model = make_inputs(d, args.clips, args.frames, args.size)
         print(
@@ -155,14 +159,21 @@ def main() -> None:
             f"export-set {ser['export_s'] / r['export_s']:.2f}x (2.00x = linear in 2 workers)"
         )
     same = all(r["files"] == ser["files"] for r in runs[1:])
+    for r in runs[1:]:
+        diff = sorted(k for k in ser["files"] if r["files"].get(k) != ser["files"][k])
+        if diff:
+            print(f"differ in {r['name']}: {len(diff)} files, e.g. {', '.join(diff[:6])}")
     print(f"byte-identical outputs in all three runs: {same} ({len(ser['files'])} files)")
-    tf = ser["track_job_s"] / ser["track_frames"] * 1000
-    ef = ser["export_job_s"] / ser["export_frames"] * 1000
-    print(
-        f"per-frame costs (serial jobs' own time, {args.size}x{args.size}): tracking "
-        f"{tf:.1f} ms/frame ({ser['track_frames']} frames), export {ef:.1f} ms/frame "
-        f"({ser['export_frames']} frames, cpu renderer)"
-    )
+    for r in runs:
+        tf = r["track_job_s"] / r["track_frames"] * 1000
+        ef = r["export_job_s"] / r["export_frames"] * 1000
+        tc = r["track_cpu_s"] / r["track_frames"] * 1000
+        ec = r["export_cpu_s"] / r["export_frames"] * 1000
+        print(
+            f"per-frame cost, {r['name']} ({args.size}x{args.size}; job wall / process CPU "
+            f"time): tracking {tf:.1f} / {tc:.1f} ms ({r['track_frames']} frames), export "
+            f"{ef:.1f} / {ec:.1f} ms ({r['export_frames']} frames, cpu renderer)"
+        )
     if not same:
         raise SystemExit("outputs differ between the runs")
 

@@ -444,3 +444,31 @@ def test_env_is_single_threaded_in_workers(cluster):
     it: N single-threaded processes, not N processes each as wide as the machine)."""
     env = cluster.run(lambda: os.environ.get("OMP_NUM_THREADS"))
     assert set(env.values()) == {"1"}
+
+
+@needs_predictor
+def test_cancel_on_dask_stops_the_rest_and_the_next_run_finishes_it(world, cluster, tmp_path):
+    d, clips, _ = world
+    v = tmp_path / "v"
+    v.mkdir()
+    for i in range(6):
+        (v / f"clip{i}.mp4").write_bytes(clips["abc"[i % 3]].read_bytes())
+    seen = []
+    with pytest.raises(Cancelled):
+        track_set(
+            tmp_path / "out",
+            [v],
+            d / "A.npz",
+            client=cluster,
+            progress=lambda i, n: seen.append(i),
+            cancel=lambda: bool(seen) and seen[-1] >= 1,
+        )
+    head, jobs = read_manifest(tmp_path / "out" / "track-set.manifest.json")
+    status = [e["status"] for e in jobs]
+    assert head["finished"] is True and set(status) <= {"ok", "cancelled"}
+    assert 1 <= status.count("ok") < 6, status
+    r = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
+    for before, e in zip(status, r.entries):
+        # a job that was running when the batch was cancelled may still have finished
+        assert e["status"] == "skipped" if before == "ok" else e["status"] in ("ok", "skipped")
+    assert r.count("ok") >= 1 and len(list((tmp_path / "out").glob("*.csv"))) == 6

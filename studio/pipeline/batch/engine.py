@@ -68,6 +68,10 @@ WORKER_ENVIRON = {
     "MKL_NUM_THREADS": 1,
     "OPENBLAS_NUM_THREADS": 1,
 }
+#: Dask settings of the workers the engine starts: no statistical profiler (it samples the
+#: running job's stack every 10 ms; a track job of 12 small frames took 0.108 s of CPU in a
+#: worker with it, 0.099 s without, 0.083 s in a plain process).
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 _ENVIRON_KEY = "distributed.nanny.pre-spawn-environ"
 
 
@@ -120,14 +124,17 @@ class SlurmOptions:
         """The keyword arguments of ``dask_jobqueue.SLURMCluster``."""
         # the workers' nanny reads its pre-spawn environment from the node's Dask config;
         # this variable is merged into it (see WORKER_ENVIRON)
-        environ = f'export DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON="{WORKER_ENVIRON}"'
+        environ = [
+            f'export DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON="{WORKER_ENVIRON}"',
+            "export DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False",
+        ]
         kw: dict[str, Any] = {
             "cores": int(self.cores),
             "processes": int(self.processes or self.cores),
             "memory": self.memory,
             "walltime": self.walltime,
             "job_extra_directives": list(self.job_extra),
-            "job_script_prologue": [environ, *self.prologue],
+            "job_script_prologue": [*environ, *self.prologue],
         }
         for name in ("queue", "account", "python", "local_directory", "log_directory"):
             v = getattr(self, name)
@@ -189,12 +196,13 @@ def make_slurm_cluster(options: SlurmOptions, scale: bool = True):
 
 def local_cluster(n_workers: int):
     """The ``distributed.LocalCluster`` the engine starts for ``workers=N``: N worker
-    processes of one thread each, started with :data:`WORKER_ENVIRON`, no dashboard port
-    of its own. Close it (or use it as a context manager) when done."""
+    processes of one thread each, started with :data:`WORKER_ENVIRON` and
+    :data:`WORKER_CONFIG`, on a free dashboard port. Close it (or use it as a context
+    manager) when done."""
     import dask
     from distributed import LocalCluster
 
-    with dask.config.set({_ENVIRON_KEY: dict(WORKER_ENVIRON)}):
+    with dask.config.set({_ENVIRON_KEY: dict(WORKER_ENVIRON), **WORKER_CONFIG}):
         return LocalCluster(
             n_workers=int(n_workers),
             threads_per_worker=1,
