@@ -174,6 +174,10 @@ def test_moved_canvas_is_a_rigid_move_of_the_canvas(data):
         moved = bg.moved_canvas(0, shifted)
         np.testing.assert_array_equal(moved[10:-10, 10:-10], still[13:-7, 5:-15])
         assert bg.size == (CW, CH)
+        # the canvas face's points move with it (the video path warps from them)
+        np.testing.assert_array_equal(bg.points(0), canvas[STILL])
+        np.testing.assert_array_equal(bg.moved_points(0, anchor), bg.points(0))
+        np.testing.assert_allclose(bg.moved_points(0, shifted), canvas[STILL] + [5.0, -3.0])
     finally:
         bg.close()
 
