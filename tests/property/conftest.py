@@ -9,5 +9,6 @@ settings.register_profile(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
     derandomize=True,
+    database=None,  # derandomized: nothing to replay, and no .hypothesis folder in the tree
 )
 settings.load_profile("studio")
