@@ -286,3 +286,32 @@ def test_face_box_projector_agrees_with_the_whole_frame(data):
     unaligned = E.FaceBoxProjector(a)
     unaligned.ALIGN_SEARCH_PX = 0
     assert np.abs(unaligned(big, bpts) - want).max() > 5 * np.abs(got - want).max()
+
+
+def test_face_of_says_what_the_renderer_draws(data):
+    d, _ = data
+    a, b = load_model(d / "A.npz"), load_model(d / "B.npz")
+    canvas = _with_canvas(d)
+    cases = [
+        ({}, "video"),
+        ({"render": "model"}, "model-only"),
+        ({"background": "plain"}, "model-only"),
+        ({"transfer_target": "B"}, "model-only"),
+        ({"transfer_target": "B", **canvas}, "video"),
+        ({"transfer_target": "B", "render": "model", **canvas}, "model-only"),
+    ]
+    for settings, face in cases:
+        s = E.ExportSettings.from_dict(settings)
+        assert E.face_of(s) == face, settings
+        bg = (
+            E.BackgroundVideo(d / "canvas.mp4", d / "canvas.npy", b)
+            if "background_video" in settings
+            else None
+        )
+        fr = E.FrameRenderer(
+            a, s, target_model=b, size=(W, H), renderer="cpu", fps=FPS, background=bg
+        )
+        assert fr.face == face, settings
+        fr.close()
+        if bg is not None:
+            bg.close()

@@ -24,7 +24,14 @@ from studio.core.texture import Projector as _Projector  # the old private names
 from studio.core.texture import Texturer as _Texturer
 from studio.core.texture import fill_linear as _fill_linear
 
-from .frame import FACES, FaceBoxProjector, FrameRenderer, RenderedFrame, track_reference
+from .frame import (
+    FACES,
+    FaceBoxProjector,
+    FrameRenderer,
+    RenderedFrame,
+    face_of,
+    track_reference,
+)
 from .inputs import BackgroundVideo, machine_info
 from .record import read_record, reproduce
 from .sets import Condition, export_set, iter_manifest, read_export_set
@@ -64,6 +71,7 @@ __all__ = [
     "RenderedFrame",
     "export_set",
     "export_video",
+    "face_of",
     "iter_manifest",
     "machine_info",
     "read_export_set",

@@ -57,6 +57,19 @@ from .settings import ExportSettings
 FACES = ("video", "model-only")
 
 
+def face_of(settings: Any) -> str:
+    """What :class:`FrameRenderer` draws for these settings, without building one:
+    ``"video"`` (the frame's own pixels) or ``"model-only"`` (``render="model"``, a plain
+    background, or a copy or map without a background video). An export set whose
+    conditions should all be made the same way can compare this across them."""
+    s = ExportSettings.coerce(settings)
+    transfer = s.manipulation.transfer_target is not None
+    plain_only = transfer and s.background != "video"
+    if s.render == "video" and s.background != "plain" and not plain_only:
+        return "video"
+    return "model-only"
+
+
 def track_reference(model: AAM, points: np.ndarray, ok: np.ndarray) -> np.ndarray | None:
     """The reference pose the pose gain scales about: the median pose of (up to about 200
     evenly spaced) tracked frames. ``points`` (n_frames, n_points, 2), ``ok`` (n_frames,)
@@ -234,7 +247,7 @@ class FrameRenderer:
             if colour_match != "none":
                 self.notes.append("colour matching needs a canvas: not applied")
                 colour_match = "none"
-        video = s.render == "video" and s.background != "plain" and not self.plain_only
+        video = face_of(s) == "video"
         if s.render == "video" and not video and s.background == "plain":
             self.notes.append("a plain background has no frame pixels: the face is model-only")
         self.face = "video" if video else "model-only"
@@ -374,4 +387,4 @@ class FrameRenderer:
         self.close()
 
 
-__all__ = ["FACES", "FrameRenderer", "RenderedFrame", "track_reference"]
+__all__ = ["FACES", "FrameRenderer", "RenderedFrame", "face_of", "track_reference"]
