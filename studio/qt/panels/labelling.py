@@ -367,7 +367,8 @@ class LandmarkCanvas(pg.GraphicsView):
             self._image_size = None
         else:
             h, w = rgb.shape[:2]
-            self.image.setImage(rgb, autoLevels=False, levels=(0, 255))
+            self.image.setImage(rgb, autoLevels=False)
+            self.image.setLevels(None)  # (uint8 RGB as it is: no rescale of an HD frame)
             self.image.setRect(QRectF(-0.5, -0.5, w, h))  # pixel centres at integers
             if self._image_size != (w, h):
                 self._image_size = (w, h)

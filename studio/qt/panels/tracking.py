@@ -458,7 +458,10 @@ class ImageView(pg.GraphicsLayoutWidget):
         if image is None:
             self.image_item.clear()
         else:
-            self.image_item.setImage(image, autoLevels=False, levels=(0, 255))
+            # uint8 RGB shown as it is (levels None): pyqtgraph's rescale of a 1080p frame
+            # to levels (0, 255) cost ~20-50 ms a view
+            self.image_item.setImage(image, autoLevels=False)
+            self.image_item.setLevels(None)
             size = (image.shape[1], image.shape[0])
             if size != self._size:
                 self._size = size
@@ -835,11 +838,16 @@ class TrackingPanel(QWidget):
         m = self.doc.manipulation
         settings = export_settings_of(self.doc)  # what the Export panel exports with
         renderer = form_options(self.doc)["renderer"]
-        if dirty & {"frame", "render"}:
+        playing = self._play_timer.isActive()
+        if dirty & {"frame", "render"} and not playing:
             img = self.engine.rerendered(model, track, i, frame, settings, renderer, clip.fps)
             self.rerendered_view.set_image(
                 frame if img is None else img, "Lost frame\n(shown unmodified)" if lost else ""
             )
+        elif playing and "frame" in dirty:
+            # while playing only the manipulated view renders (half the work: the clip keeps
+            # its rate with fewer frames dropped); the gain-1 view shows the frame itself
+            self.rerendered_view.set_image(frame, "Re-rendered when paused")
         target = None
         if m.transfer_target is not None:
             if m.transfer_target not in self.doc.models:
@@ -1042,7 +1050,10 @@ class TrackingPanel(QWidget):
             self.play_button.setIcon(self._icon_pause)
             self.play_button.setText("Pause")
         else:
+            was = self._play_timer.isActive()
             self._play_timer.stop()
+            if was:
+                self._schedule("frame")  # the gain-1 view again
             self.play_button.setIcon(self._icon_play)
             self.play_button.setText("Play")
             if playing:
