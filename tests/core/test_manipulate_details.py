@@ -170,3 +170,19 @@ def test_the_pose_gain_inside_manipulate_frame(synthetic_model):
     scale = math.exp(np.median(np.log(np.hypot(1 + P[:, 0], P[:, 1]))))
     assert math.hypot(1 + out[0], out[1]) == pytest.approx(scale, rel=1e-9)
     np.testing.assert_allclose(out[2:], np.median(P[:, 2:], axis=0), atol=1e-9)
+
+
+def test_a_copy_is_limited_before_the_gains(synthetic_model):
+    """A copy's parameters are not a tracked face of the output model: clamped to
+    +-limit_sd first, then the gain (5 sd at limit 3, gain 0.5: 1.5, not 2.5)."""
+    m = synthetic_model
+    s = M.Manipulation(appearance_gain=0.5, limit_sd=3.0, transfer_target="self")
+    state = M.prepare(m, s, target_model=m)
+    lam = np.zeros(m.n_appearance_modes)
+    lam[:3] = [5.0, -4.0, 1.0]
+    out = M.manipulate_frame(m, np.zeros(m.n_shape_modes), lam, Q_POSE, s, state)[1]
+    np.testing.assert_allclose(out[:3], [1.5, -1.5, 0.5], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out[3:], 0.0)
+
+
+Q_POSE = similarity_from_pose(1.1, 2.0, 170.0, 140.0)

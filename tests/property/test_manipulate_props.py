@@ -72,8 +72,9 @@ def state(synthetic_model):
     st.lists(st.floats(-6, 6), max_size=4),
 )
 def test_limits_hold_after_the_gains(synthetic_model, seed, g, k, offsets):
-    """The appearance after the gains stays within +-max(1, g) * limit_sd per mode, for
-    any tracked parameters and offsets (appearance: no fold guard, gain about 0)."""
+    """The appearance after the gains (about 0) and offsets stays within the limit joined
+    with its image under the gain and with the tracked value itself (a tracked face is
+    never pulled back): per mode ``[min(-k, -g k, lam), max(k, g k, lam)]``."""
     m = synthetic_model
     rng = np.random.default_rng(seed)
     lam = rng.normal(0, 4, m.n_appearance_modes)
@@ -81,10 +82,11 @@ def test_limits_hold_after_the_gains(synthetic_model, seed, g, k, offsets):
     s = M.Manipulation(appearance_gain=g, appearance_mode_offsets=offsets, limit_sd=k)
     st_ = M.prepare(m, s)
     _, out, _ = M.manipulate_frame(m, p, lam, Q, s, st_)
-    assert np.all(np.abs(out) <= max(1.0, g) * k * (1 + 1e-12))
-    if not offsets:
-        # without offsets: exactly the gain times the clamped parameters
-        np.testing.assert_allclose(out, g * np.clip(lam, -k, k), rtol=1e-12, atol=1e-15)
+    off = np.zeros_like(lam)
+    off[: len(offsets)] = offsets
+    hi = np.maximum(max(k, g * k), lam)
+    lo = np.minimum(-max(k, g * k), lam)
+    np.testing.assert_allclose(out, np.clip(g * lam + off, lo, hi), rtol=1e-12, atol=1e-12)
 
 
 @given(st.integers(0, 2**31 - 1))
