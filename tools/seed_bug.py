@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("tests", nargs="+", help="pytest arguments (test files, -k ...)")
     ap.add_argument("--base", help="a commit: use its tree (code and tests) instead")
     ap.add_argument("--scratch", type=Path, default=Path("/tmp/studio-seeded"))
-    args = ap.parse_args(argv)
+    args, extra = ap.parse_known_args(argv)  # -k ... and other pytest options
+    args.tests += extra
 
     scratch = args.scratch
     if scratch.exists():
