@@ -314,3 +314,47 @@ def test_a_version_1_record_reads_as_model_only_and_reproduces(data, record, tmp
     plain.write_text("[1, 2]")
     with pytest.raises(E.ExportError, match="JSON object"):
         cli.settings_from_args(ap.parse_args([*base, str(plain)]))
+
+
+def test_sigint_stops_the_export_in_one_line(data):
+    """Ctrl-C during an export (each frame slowed to 0.3 s so it is surely running): exit
+    130 at once, one line, the older output untouched, nothing left behind."""
+    import signal
+    import time
+
+    d = data
+    out = _old_output(d, "sigint.mp4")
+    started = d / "sigint.started"
+    code = (
+        "import pathlib, sys, time\n"
+        "from studio.pipeline import export as E\n"
+        "real = E.FrameRenderer.render\n"
+        "def slow(self, *a):\n"
+        f"    pathlib.Path({str(started)!r}).touch()\n"
+        "    time.sleep(0.3)\n"
+        "    return real(self, *a)\n"
+        "E.FrameRenderer.render = slow\n"
+        "from studio.cli.main import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    args = ["export", str(d / "src.mp4"), "-m", str(d / "A.npz"), "--track"]
+    args += [str(d / "track.npy"), "-o", str(out), "--renderer", "cpu", "-q"]
+    p = subprocess.Popen(
+        [sys.executable, "-c", code, *args],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, QT_QPA_PLATFORM="offscreen"),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    t0 = time.monotonic()
+    while not started.exists() and p.poll() is None and time.monotonic() - t0 < WATCHDOG_S:
+        time.sleep(0.05)  # until the first frame is being rendered
+    assert p.poll() is None, "the export ended before it was interrupted"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=WATCHDOG_S)[1]
+    assert p.returncode == 130, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines == ["studio: interrupted"], err
+    assert out.read_bytes() == OLD
+    assert _leftovers(d, "sigint.mp4") == []
+    assert not (d / "sigint.json").exists() and not (d / "sigint.params.csv").exists()
