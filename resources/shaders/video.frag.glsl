@@ -1,14 +1,14 @@
-// Video pass: the canvas sampled (bicubic, Keys) where the manipulated face's pixel comes
-// from, plus the model's appearance change (faded across the ring), blended with the
-// model's own appearance where an eye is stretched (fill weight) and with the cavity
-// colour in the mouth's gap (cavity weight).
-#version 330
-#include "cubic.glsl"
+// Video pass: the canvas sampled (sharp: bilinear plus the detail that loses) where the
+// manipulated face's pixel comes from, plus the model's appearance change, blended with
+// the model's own appearance where an eye is stretched (fill weight; compiled in only with
+// FILL 1: llvmpipe pays for a texture fetch under a uniform branch) and with the cavity
+// colour in the mouth's gap (cavity weight). studio.render.video_gl prepends
+// "#version 330" and "#define FILL 0|1".
+#include "sharp.glsl"
 
-uniform sampler2D u_canvas;   // the canvas (its source box written), RGBA8, frame-sized
+uniform sampler2D u_canvas;   // the canvas (its region written), RGB + detail, frame-sized
 uniform sampler2D u_delta;    // appearance change, base frame, RGB32F
 uniform sampler2D u_fill;     // the model's own appearance, base frame, RGB32F
-uniform int u_use_fill;
 uniform vec3 u_cavity;        // the oral cavity colour
 
 noperspective in vec2 v_src;
@@ -17,18 +17,18 @@ noperspective in vec3 v_weight;
 out vec4 f_colour;
 
 void main() {
-    vec3 c = sample_cubic(u_canvas, v_src);
+    vec3 c = sample_sharp(u_canvas, v_src);
     float wd = clamp(v_weight.x, 0.0, 1.0);
     wd = wd * wd * (3.0 - 2.0 * wd);
     if (wd > 0.0) {
         c += wd * sample_linear(u_delta, v_base);
     }
-    if (u_use_fill != 0) {
-        float wf = clamp(v_weight.y, 0.0, 1.0);
-        if (wf > 0.0) {
-            c = c * (1.0 - wf) + sample_linear(u_fill, v_base) * wf;
-        }
+#if FILL
+    float wf = clamp(v_weight.y, 0.0, 1.0);
+    if (wf > 0.0) {
+        c = c * (1.0 - wf) + sample_linear(u_fill, v_base) * wf;
     }
+#endif
     float wc = clamp(v_weight.z, 0.0, 1.0);
     wc = wc * wc * (3.0 - 2.0 * wc);
     if (wc > 0.0) {

@@ -15,10 +15,11 @@ where ``I`` is the canvas frame, ``W_c`` and ``W_o`` the piecewise-affine warps 
 base frame to the tracked shape (``canvas_points``) and to the manipulated shape
 (``out_points``), and ``dA = A(lambda_out) - A(lambda_canvas)`` the change of appearance
 the model predicts, synthesised in the base frame (it is smooth, so its resolution does
-not matter; it is sampled bilinearly). The frame is sampled with a bicubic kernel (Keys'
-at ``a = CUBIC_A``, on the 4x4 neighbourhood less its corners, :func:`sample_cubic`): a
-1080p face shifted by half a pixel keeps 1.005 of its fine-detail energy (difference of
-Gaussians at 1 and 2 px); Catmull-Rom keeps 0.975, bilinear sampling 0.86 (issue 8).
+not matter; it is sampled bilinearly). The frame is sampled sharply (:func:`sample_sharp`:
+bilinear, plus the fine detail bilinear sampling loses, from a detail layer, weighted by
+the sample's fractional offset): a 1080p face shifted by half a pixel keeps 1.007 of its
+fine-detail energy (difference of Gaussians at 1 and 2 px) and is within 54-55 dB of a
+bicubic resampling; Catmull-Rom keeps 0.975, bilinear sampling alone 0.86 (issue 8).
 
 No seam. The model's mesh is extended by a *ring*: its outer boundary pushed out along
 the rays from the outline's centroid by ``RING_FRACTION`` of the face size (plus the
@@ -76,14 +77,20 @@ if TYPE_CHECKING:  # pragma: no cover
     from studio.core.template import Template
     from studio.core.texture import Texturer
 
-CUBIC_A = -0.55
-"""The bicubic kernel's parameter (Keys 1981), for the cross kernel of
-:func:`sample_cubic`. The fine-detail energy (difference of Gaussians at 1 and 2 px, grey)
-of a 1080p face crop (speaker-e) shifted by 0.5 / 0.25 px keeps 1.005 / 1.002 with the
-cross kernel at a = -0.55 (0.990 / 0.993 at -0.5, 1.021 / 1.010 at -0.6); the full 4x4
-kernel keeps 0.975 / 0.985 at a = -0.5 (Catmull-Rom), 0.999 / 0.999 at -0.6 and 1.035 /
-1.019 at -0.75 (OpenCV's); Lanczos-3 1.004 / 1.001 at 36 taps, bilinear 0.86 / 0.89. The
-cross kernel costs the GL pass 5 bilinear fetches instead of 9 (the 4x4 kernel) or 16."""
+SHARPEN_SIGMA = 0.7
+SHARPEN_GAIN = 1.4
+"""The sharp sampling of :func:`sample_sharp`. On a 1080p face crop (speaker-e's frame
+60), at sample offsets (0.5, 0.5), (0.25, 0), (0.5, 0), (0.1, 0.3), (0.37, 0.81) px it keeps
+1.007 / 1.015 / 1.020 / 1.006 / 1.013 of the fine-detail energy (difference of Gaussians
+at 1 and 2 px, grey; 1.003-1.015 on the tests' blurred noise) and is within 53.7-55.5 dB
+PSNR of a bicubic resampling (Keys' kernel, a = -0.6, which keeps 0.999); at gain 1.3 it
+kept 0.993 at (0.5, 0.5), 0.986 on the noise. Bilinear alone keeps 0.86 at (0.5, 0.5),
+Catmull-Rom 0.975. It costs the GL pass one texture fetch where a 4x4 bicubic kernel
+costs five bilinear ones at least (on llvmpipe each fetch over a 1080p face is ~3 ms of
+CPU)."""
+
+DETAIL_OFFSET = 128
+"""The detail layer is stored plus this, in 8 bits."""
 
 RING_FRACTION = 0.15
 """How far the ring lies outside the face outline, as a fraction of the face size (0.2
@@ -110,24 +117,12 @@ MIN_CAVITY_PIXELS = 40
 """Fewer canvas pixels inside the inner lips than this: the cavity colour is the model's."""
 
 TAP_MARGIN = 3
-"""Pixels a bicubic sample can reach beyond its position (taps at -1..+2), rounded up."""
+"""Pixels a sample can reach beyond its position: 1 for bilinear, plus the 2 of the detail
+layer's blur (OpenCV's 5-tap kernel at sigma 0.7), so the layer computed on a crop of the
+frame with this margin is the layer of the whole frame where it is sampled."""
 
 
 # ---------------------------------------------------------------------------- sampling
-def cubic_weights(t: np.ndarray, a: float = None) -> tuple[np.ndarray, ...]:
-    """The four weights of Keys' cubic convolution kernel (parameter ``a``, default
-    :data:`CUBIC_A`) for taps -1, 0, 1, 2 at fractions ``t``."""
-    a = CUBIC_A if a is None else a
-    t2 = t * t
-    t3 = t2 * t
-    return (
-        a * (t3 - 2.0 * t2 + t),
-        (a + 2.0) * t3 - (a + 3.0) * t2 + 1.0,
-        -(a + 2.0) * t3 + (2.0 * a + 3.0) * t2 - a * t,
-        a * (t2 - t3),
-    )
-
-
 def _rows(image: np.ndarray) -> tuple[np.ndarray, int, int]:
     """``image`` (H, W, C) as one element per pixel (a void view), for fast gathers:
     ``np.take`` of whole rows is ~5x faster than fancy indexing an (N, C) array."""
@@ -140,49 +135,56 @@ def _gather(rows: np.ndarray, idx: np.ndarray, dtype, c: int) -> np.ndarray:
     return np.take(rows, idx).view(dtype).reshape(len(idx), c)
 
 
-def sample_cubic(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bicubic samples of ``image`` at ``(x, y)``: Keys' kernel (``a = CUBIC_A``) on the
-    12 taps of the 4x4 neighbourhood that are not its corners, normalised by their weight
-    (the *cross* kernel the GL pass computes in 5 bilinear fetches). Pixel centres at
-    integers, tap indices clamped to the image (edge pixels repeated).
+def sharp_rgba(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8: ``rgb`` (H, W, 3) uint8 with its *detail layer* as the fourth
+    channel: the grey image minus its Gaussian blur (sigma ``SHARPEN_SIGMA``) plus 128,
+    rounded and saturated (OpenCV's integer arithmetic, the same for both renderers).
+    :func:`sample_sharp` reads it; the GL pass uploads it as its RGBA texture."""
+    import cv2
+
+    rgb = np.ascontiguousarray(rgb)
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    blur = cv2.GaussianBlur(grey, (0, 0), SHARPEN_SIGMA)
+    detail = cv2.addWeighted(grey, 1.0, blur, -1.0, float(DETAIL_OFFSET))
+    out = cv2.cvtColor(rgb, cv2.COLOR_RGB2RGBA)
+    cv2.mixChannels([detail], [out], [0, 3])
+    return out
+
+
+def sample_sharp(rgba: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sharp samples of a frame at ``(x, y)``: bilinear, with the detail bilinear sampling
+    loses put back,
+
+        out = bilinear(rgb) + SHARPEN_GAIN * (fx (1 - fx) + fy (1 - fy)) * bilinear(d)
+
+    where ``d`` is the detail layer (:func:`sharp_rgba`, less 128) and ``fx, fy`` the
+    fractional parts of the position: bilinear sampling attenuates fine detail most half
+    way between pixels and not at all on them, so at pixel centres this is the frame
+    exactly. The detail is the grey image's, added to the three channels alike (video's
+    colour carries no detail at that scale). Pixel centres at integers, edge pixels
+    repeated. See :data:`SHARPEN_GAIN` for how it compares with bicubic kernels.
 
     Parameters
     ----------
-    image : (H, W, C) float32 or uint8
+    rgba : (H, W, 4) uint8, from :func:`sharp_rgba`
     x, y : (n,) float64
 
     Returns
     -------
-    (n, C) float32 in the image's units (not clipped: the kernel overshoots a little)
+    (n, 3) float32 in 0..255 units (not clipped)
     """
-    rows, h, w = _rows(image)
-    c = image.shape[2]
-    fx = np.floor(x)
-    fy = np.floor(y)
-    wx = [v.astype(np.float32) for v in cubic_weights(x - fx)]
-    wy = [v.astype(np.float32) for v in cubic_weights(y - fy)]
-    ix = fx.astype(np.intp)
-    iy = fy.astype(np.intp)
-    cols = [np.clip(ix + k, 0, w - 1) for k in (-1, 0, 1, 2)]
-    out = np.zeros((len(x), c), np.float32)
-    total = np.zeros(len(x), np.float32)
-    for j, dy in enumerate((-1, 0, 1, 2)):
-        row = np.clip(iy + dy, 0, h - 1) * w
-        for i in range(4):
-            if i in (0, 3) and j in (0, 3):
-                continue  # the corners
-            wij = wx[i] * wy[j]
-            px = _gather(rows, row + cols[i], image.dtype, c)
-            out += wij[:, None] * px
-            total += wij
-    return out / total[:, None]
+    s = sample_bilinear(rgba, x, y)
+    fx = (x - np.floor(x)).astype(np.float32)
+    fy = (y - np.floor(y)).astype(np.float32)
+    gain = np.float32(SHARPEN_GAIN) * (fx * (1 - fx) + fy * (1 - fy))
+    return s[:, :3] + (gain * (s[:, 3] - np.float32(DETAIL_OFFSET)))[:, None]
 
 
 def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` at ``(x, y)`` (texel centres at integers, edge
     texels repeated), as :func:`studio.core.render_cpu.sample_bilinear` computes them.
 
-    image : (Hb, Wb, C) float32; x, y : (n,) float64. Returns (n, C) float32.
+    image : (Hb, Wb, C) float32 or uint8; x, y : (n,) float64. Returns (n, C) float32.
     """
     rows, hb, wb = _rows(image)
     c = image.shape[2]
@@ -196,7 +198,7 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarr
     fy = (y - y0).astype(np.float32)[:, None]
 
     def at(yy, xx):
-        return _gather(rows, yy * wb + xx, image.dtype, c)
+        return _gather(rows, yy * wb + xx, image.dtype, c).astype(np.float32, copy=False)
 
     top = at(y0, x0) * (1.0 - fx) + at(y0, x1) * fx
     bot = at(y1, x0) * (1.0 - fx) + at(y1, x1) * fx
@@ -758,8 +760,8 @@ def render_video(
     src, base, wgt = val[:, 0:2], val[:, 2:4], val[:, 4:7]
 
     sx0, sy0, sx1, sy1 = mesh.source_box((w, h))
-    crop = canvas[sy0:sy1, sx0:sx1]
-    v = sample_cubic(crop, src[:, 0] - sx0, src[:, 1] - sy0) * np.float32(1.0 / 255.0)
+    crop = sharp_rgba(canvas[sy0:sy1, sx0:sx1])
+    v = sample_sharp(crop, src[:, 0] - sx0, src[:, 1] - sy0) * np.float32(1.0 / 255.0)
     wd = smoothstep(wgt[:, 0])
     v += wd[:, None] * sample_bilinear(delta, base[:, 0], base[:, 1])
     if fill is not None:

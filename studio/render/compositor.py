@@ -7,7 +7,7 @@ Two render modes (:data:`RENDER_MODES`):
 
 ``"video"`` (the default)
     The stimulus is made from the frame's own pixels, at the frame's full resolution: the
-    face is warped (piecewise affine, sharp bicubic sampling) from its tracked shape to
+    face is warped (piecewise affine, sharp sampling) from its tracked shape to
     the manipulated shape, and the change of appearance the model predicts (manipulated
     minus tracked, synthesised in the base frame) is added. An outer ring of vertices that
     map to themselves makes the warp continuous into the untouched frame (no seam). A mouth

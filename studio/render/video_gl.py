@@ -2,19 +2,20 @@
 
 Per frame: the extended mesh (face, mouth strips, ring; three vertices per triangle,
 ~20 KB) is uploaded; of the frame only the face's box is touched: the region holding the
-output box and the canvas pixels the samples reach is converted to RGBA (OpenCV) and
-written, at its place, into the sampled texture and into the colour target (pixels the
-mesh does not cover keep it); the appearance change (and, when an eye is stretched, the
-model's own texture) goes into small float textures of the base frame's size; one draw,
-and the output box is read back. The rest of the output frame is a copy of the canvas
-made on the CPU.
+output box and the canvas pixels the samples reach is converted to RGBA with the detail
+layer as alpha (:func:`studio.core.render_video.sharp_rgba`, OpenCV, ~1.6 ms for a 1080p
+face) and written, at its place, into the sampled texture and into the colour target
+(pixels the mesh does not cover keep it); the appearance change (and, when an eye is
+stretched, the model's own texture) goes into small float textures of the base frame's
+size; one draw, and the output box is read back. The rest of the output frame is a copy
+of the canvas made on the CPU.
 
 Shaders: ``resources/shaders/video.vert.glsl`` and ``video.frag.glsl`` (with
-``cubic.glsl``). The sampling uses the texture unit's bilinear filtering (the bicubic
-kernel in 9 bilinear fetches, the base-frame textures in one), which quantises the
-fractions to 1/256 on GPUs, and the target is 8-bit: the result differs from the CPU
-oracle by a level or two (and where a pixel centre lies within a rounding error of a
-triangle edge the two may pick different triangles of the continuous warp).
+``sharp.glsl``). Each sample is one fetch filtered by the texture unit, which quantises
+the bilinear fractions (and, on llvmpipe, the filtered RGBA8 values) to 8 bits, and the
+target is 8-bit: the result differs from the CPU oracle by a level or two (and where a
+pixel centre lies within a rounding error of a triangle edge the two may pick different
+triangles of the continuous warp).
 
 moderngl is imported lazily.
 """
@@ -27,11 +28,12 @@ import cv2
 import numpy as np
 
 from studio.core.render_video import (
-    CUBIC_A,
     EDGE_FADE,
+    SHARPEN_GAIN,
     AppearanceChange,
     RingMesh,
     VideoMesh,
+    sharp_rgba,
 )
 from studio.core.template import face_size
 from studio.render import gl as _gl
@@ -73,18 +75,27 @@ class VideoGL:
         self.ctx = _gl.create_context() if ctx is None else ctx  # looked up at call time
         _make_current(self.ctx)
         c = self.ctx
-        self.prog = c.program(
-            vertex_shader=load_shader("video.vert.glsl"),
-            fragment_shader=load_shader("video.frag.glsl"),
-        )
+        vert = load_shader("video.vert.glsl")
+        frag = load_shader("video.frag.glsl")
         n_vert = 3 * len(self.mesh.triangles)
         self.n_triangles = len(self.mesh.triangles)
         self.vbo = c.buffer(reserve=n_vert * 9 * 4)
-        self.vao = c.vertex_array(
-            self.prog,
-            [(self.vbo, "2f 2f 2f 3f", "in_pos", "in_src", "in_base", "in_weight")],
-            skip_errors=True,
-        )
+        # two programs: without and with the eye fill (see video.frag.glsl)
+        self.progs, self.vaos = {}, {}
+        for fill in (False, True):
+            src = f"#version 330\n#define FILL {int(fill)}\n" + frag
+            prog = c.program(vertex_shader=vert, fragment_shader=src)
+            self.progs[fill] = prog
+            self.vaos[fill] = c.vertex_array(
+                prog,
+                [(self.vbo, "2f 2f 2f 3f", "in_pos", "in_src", "in_base", "in_weight")],
+                skip_errors=True,
+            )
+            _set(prog, "u_canvas", 0)
+            _set(prog, "u_delta", 1)
+            _set(prog, "u_fill", 2)
+            _set(prog, "u_n_triangles", float(self.n_triangles))
+            _set(prog, "u_sharpen", float(SHARPEN_GAIN))
         w, h = self.size
         linear = (moderngl.LINEAR, moderngl.LINEAR)
         # RGBA8: llvmpipe uploads and reads RGBA8 ~10x faster than RGB8 (a 860x760 box:
@@ -102,11 +113,6 @@ class VideoGL:
         for t in (self.delta_tex, self.fill_tex):
             t.filter = linear
             t.repeat_x = t.repeat_y = False
-        _set(self.prog, "u_canvas", 0)
-        _set(self.prog, "u_delta", 1)
-        _set(self.prog, "u_fill", 2)
-        _set(self.prog, "u_n_triangles", float(self.n_triangles))
-        _set(self.prog, "u_cubic_a", float(CUBIC_A))
         self.fill_tex.write(np.zeros((hb, wb, 3), np.float32).tobytes())
 
     @property
@@ -146,7 +152,9 @@ class VideoGL:
         # texture and into the colour target (the pixels the mesh does not cover keep it)
         ux0, uy0 = min(x0, sx0), min(y0, sy0)
         ux1, uy1 = max(x1, sx1), max(y1, sy1)
-        region = cv2.cvtColor(canvas[uy0:uy1, ux0:ux1], cv2.COLOR_RGB2RGBA).tobytes()
+        # RGB and the detail layer (the region holds the source box with its margin, so the
+        # layer is the one the CPU oracle computes on the source box, where it is sampled)
+        region = sharp_rgba(canvas[uy0:uy1, ux0:ux1]).tobytes()
         view = (ux0, uy0, ux1 - ux0, uy1 - uy0)
         self.canvas_tex.write(region, viewport=view)
         self.target_tex.write(region, viewport=view)
@@ -159,9 +167,9 @@ class VideoGL:
         self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
         if fill is not None:
             self.fill_tex.write(np.ascontiguousarray(fill, np.float32).tobytes())
-        _set(self.prog, "u_use_fill", 1 if fill is not None else 0)
-        _set(self.prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
-        _set(self.prog, "u_frame_size", (float(w), float(h)))
+        prog, vao = self.progs[fill is not None], self.vaos[fill is not None]
+        _set(prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
+        _set(prog, "u_frame_size", (float(w), float(h)))
         self.canvas_tex.use(location=0)
         self.delta_tex.use(location=1)
         self.fill_tex.use(location=2)
@@ -175,7 +183,7 @@ class VideoGL:
         fbo.viewport = (0, 0, w, h)
         self.ctx.enable(mgl.DEPTH_TEST)
         self.ctx.depth_func = "<"
-        self.vao.render(mgl.TRIANGLES)
+        vao.render(mgl.TRIANGLES)
         self.ctx.disable(mgl.DEPTH_TEST)
         data = fbo.read(viewport=(x0, y0, bw, bh), components=4, alignment=1)
         rgba = np.frombuffer(data, np.uint8).reshape(bh, bw, 4)
@@ -187,9 +195,9 @@ class VideoGL:
             return
         _make_current(self.ctx)
         for o in (
-            self.vao,
+            *self.vaos.values(),
             self.vbo,
-            self.prog,
+            *self.progs.values(),
             self.fbo,
             self.depth_fbo,
             self.depth,

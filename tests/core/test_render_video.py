@@ -15,9 +15,8 @@ W, H = 360, 300
 OFFSET = np.array([110.0, 80.0])  # the face in the canvas: the base frame moved by this
 
 
-def _keys(x: np.ndarray) -> np.ndarray:
+def _keys(x: np.ndarray, a: float) -> np.ndarray:
     """Keys' cubic convolution kernel, from its piecewise definition."""
-    a = rv.CUBIC_A
     x = np.abs(x)
     return np.where(
         x <= 1,
@@ -26,23 +25,52 @@ def _keys(x: np.ndarray) -> np.ndarray:
     )
 
 
+def _bicubic_shift(img: np.ndarray, tx: float, ty: float, a: float = -0.5) -> np.ndarray:
+    """img sampled at (x - tx, y - ty) by separable Keys convolution (edges repeated)."""
+    out = img.astype(np.float64)
+    for axis, t in ((1, tx), (0, ty)):
+        i0 = int(np.floor(-t))
+        f = -t - i0
+        pad = [(0, 0)] * out.ndim
+        pad[axis] = (4, 4)
+        p = np.pad(out, pad, mode="edge")
+        n = out.shape[axis]
+        acc = np.zeros_like(out)
+        for k in (-1, 0, 1, 2):
+            sl = [slice(None)] * out.ndim
+            sl[axis] = slice(4 + i0 + k, 4 + i0 + k + n)
+            acc += _keys(k - f, a) * p[tuple(sl)]
+        out = acc
+    return out
+
+
+def _linear_shift(img: np.ndarray, tx: float, ty: float) -> np.ndarray:
+    """img (float64) sampled at (x - tx, y - ty) by separable linear interpolation."""
+    out = img.astype(np.float64)
+    for axis, t in ((1, tx), (0, ty)):
+        i0 = int(np.floor(-t))
+        f = -t - i0
+        pad = [(0, 0)] * out.ndim
+        pad[axis] = (4, 4)
+        p = np.pad(out, pad, mode="edge")
+        n = out.shape[axis]
+        sl0 = [slice(None)] * out.ndim
+        sl1 = [slice(None)] * out.ndim
+        sl0[axis] = slice(4 + i0, 4 + i0 + n)
+        sl1[axis] = slice(5 + i0, 5 + i0 + n)
+        out = (1 - f) * p[tuple(sl0)] + f * p[tuple(sl1)]
+    return out
+
+
 def _shifted(img: np.ndarray, tx: float, ty: float) -> np.ndarray:
-    """img sampled at (x - tx, y - ty) with Keys' kernel on the 4x4 neighbourhood less
-    its corners, normalised (edges repeated), summed tap by tap."""
-    out = np.zeros(img.shape, np.float64)
-    total = 0.0
-    ix, iy = int(np.floor(-tx)), int(np.floor(-ty))
-    fx, fy = -tx - ix, -ty - iy
-    p = np.pad(img.astype(np.float64), ((4, 4), (4, 4), (0, 0)), mode="edge")
-    h, w = img.shape[:2]
-    for j in (-1, 0, 1, 2):
-        for i in (-1, 0, 1, 2):
-            if i in (-1, 2) and j in (-1, 2):
-                continue
-            wij = _keys(i - fx) * _keys(j - fy)
-            out += wij * p[4 + iy + j : 4 + iy + j + h, 4 + ix + i : 4 + ix + i + w]
-            total += wij
-    return out / total
+    """img (H, W, 3) uint8 sampled at (x - tx, y - ty) the way the video pass defines it:
+    linear interpolation plus the fraction-weighted detail layer."""
+    grey = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY).astype(np.float64)
+    blur = cv2.GaussianBlur(grey.astype(np.uint8), (0, 0), rv.SHARPEN_SIGMA)
+    detail = np.clip(np.round(grey - blur + 128), 0, 255) - 128
+    fx, fy = (-tx) % 1.0, (-ty) % 1.0
+    gain = rv.SHARPEN_GAIN * (fx * (1 - fx) + fy * (1 - fy))
+    return _linear_shift(img, tx, ty) + gain * _linear_shift(detail[..., None], tx, ty)
 
 
 def _dog_energy(grey: np.ndarray, mask: np.ndarray) -> float:
@@ -89,13 +117,26 @@ def _inside(points: np.ndarray, triangles: np.ndarray, erode: int = 0) -> np.nda
     return m.astype(bool)
 
 
-def test_bicubic_sampling_is_keys_kernel(canvas):
-    img = canvas.astype(np.float32)
-    for tx, ty in ((0.5, 0.0), (0.25, -0.75), (-1.3, 2.6)):
-        yy, xx = np.mgrid[10 : H - 10, 10 : W - 10]
-        got = rv.sample_cubic(img, xx.ravel() - tx, yy.ravel() - ty)
-        expect = _shifted(img, tx, ty)[10 : H - 10, 10 : W - 10].reshape(-1, 3)
-        assert np.abs(got - expect).max() < 1e-3
+def test_the_detail_layer(canvas):
+    rgba = rv.sharp_rgba(canvas)
+    assert rgba.dtype == np.uint8 and rgba.shape == (H, W, 4)
+    assert np.array_equal(rgba[..., :3], canvas)
+    grey = cv2.cvtColor(canvas, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    blur = cv2.GaussianBlur(grey.astype(np.uint8), (0, 0), rv.SHARPEN_SIGMA)
+    expect = np.clip(grey - blur + 128, 0, 255)
+    assert np.abs(rgba[..., 3] - expect).max() <= 0.5 + 1e-9  # rounding
+
+
+def test_sharp_sampling_is_bilinear_plus_the_lost_detail(canvas):
+    rgba = rv.sharp_rgba(canvas)
+    yy, xx = np.mgrid[10 : H - 10, 10 : W - 10]
+    for tx, ty in ((0.5, 0.0), (0.25, -0.75), (-1.3, 2.6), (0.0, 0.0), (2.0, -1.0)):
+        got = rv.sample_sharp(rgba, xx.ravel() - tx, yy.ravel() - ty)
+        expect = _shifted(canvas, tx, ty)[10 : H - 10, 10 : W - 10].reshape(-1, 3)
+        assert np.abs(got - expect).max() < 1e-2
+        if tx == int(tx) and ty == int(ty):  # on pixel centres: the frame itself
+            rolled = np.roll(canvas, (int(ty), int(tx)), (0, 1))[10:-10, 10:-10]
+            assert np.array_equal(got, rolled.reshape(-1, 3))
 
 
 def test_gain_one_is_the_canvas_exactly(setup, canvas):
@@ -111,7 +152,7 @@ def test_translation_inside_is_the_shifted_frame_and_outside_untouched(setup, ca
     out, mesh = _render(setup, canvas, src + t)
     # deep inside the face every triangle moves rigidly: out(x) = canvas(x - t)
     inner = _inside(src, model.template.triangles, erode=4)
-    expect = np.clip(np.floor(_shifted(canvas / 255.0, *t) * 255 + 0.5), 0, 255)
+    expect = np.clip(np.floor(np.clip(_shifted(canvas, *t), 0, 255) + 0.5), 0, 255)
     assert np.abs(out[inner].astype(int) - expect[inner]).max() <= 1
     assert (out[inner] == expect[inner]).mean() > 0.99
     # outside the ring the canvas, untouched
@@ -244,7 +285,8 @@ def test_the_mouth_opened_past_the_frame_does_not_stretch_its_teeth(setup, canva
     assert rv.SPLIT_RANGE[0] <= f <= rv.SPLIT_RANGE[1]
     rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + f * o_c)) - 1)
     assert len(rows) >= 2
-    assert (np.abs(out[rows, x].astype(int) - img[rows, x]) <= 2).mean() >= 0.9
+    # (a stretched stripe would be ~200 levels off; the sharp sampling overshoots a few)
+    assert (np.abs(out[rows, x].astype(int) - img[rows, x]) <= 8).mean() >= 0.9
     # the middle of the gap is the cavity colour, the darkest quarter of the interior
     middle = mesh.dst[mesh.weight[..., 2] == 1.0]  # the gap's middle line, in the output
     mid = middle[np.argmin(np.abs(middle[:, 0] - dst[g[2], 0]))]
@@ -351,10 +393,10 @@ def test_crossed_lips_are_drawn_touching(setup, canvas):
 
 
 @pytest.mark.realdata
-def test_a_real_1080p_face_keeps_its_fine_detail_on_a_half_pixel_shift(shared_video):
-    """The figure CUBIC_A was chosen by: speaker-e's frame 60, the centre of the frame
-    (the face), shifted by half a pixel with the cross kernel: 0.99-1.03 of the fine
-    detail; bilinear sampling below 0.9."""
+def test_a_real_1080p_face_keeps_its_fine_detail_on_fractional_shifts(shared_video):
+    """The figures SHARPEN_GAIN was chosen by: speaker-e's frame 60, the centre of the
+    frame (the face), shifted by fractions of a pixel: 0.99-1.03 of the fine detail, within
+    50 dB of a bicubic resampling (Keys, a = -0.6, which keeps 0.999); bilinear below 0.9."""
     from studio.io.video import VideoReader
 
     img = None
@@ -368,14 +410,19 @@ def test_a_real_1080p_face_keeps_its_fine_detail_on_a_half_pixel_shift(shared_vi
     crop = np.ascontiguousarray(img[h // 2 - 250 : h // 2 + 250, w // 2 - 200 : w // 2 + 200])
     ch, cw = crop.shape[:2]
     yy, xx = np.mgrid[0:ch, 0:cw].astype(np.float64)
-    got = rv.sample_cubic(crop, xx.ravel() - 0.5, yy.ravel() - 0.5).reshape(ch, cw, 3)
-    got = np.clip(np.round(got), 0, 255)
-    bil = cv2.warpAffine(crop, np.float64([[1, 0, 0.5], [0, 1, 0.5]]), (cw, ch))
     inner = np.zeros((ch, cw), bool)
-    inner[10:-10, 10:-10] = True
+    inner[12:-12, 12:-12] = True
     grey = lambda a: a.astype(np.float64) @ [0.299, 0.587, 0.114]  # noqa: E731
     ref = _dog_energy(grey(crop), inner)
-    assert 0.99 <= _dog_energy(grey(got), inner) / ref <= 1.03
+    rgba = rv.sharp_rgba(crop)
+    for tx, ty in ((0.5, 0.5), (0.25, 0.0), (0.5, 0.0), (0.1, 0.3), (0.37, 0.81)):
+        got = rv.sample_sharp(rgba, xx.ravel() - tx, yy.ravel() - ty).reshape(ch, cw, 3)
+        got = np.clip(np.round(got), 0, 255)
+        assert 0.99 <= _dog_energy(grey(got), inner) / ref <= 1.03
+        cubic = _bicubic_shift(crop, tx, ty, a=-0.6)
+        err = (got - np.clip(cubic, 0, 255))[inner]
+        assert 10 * np.log10(255**2 / np.mean(err**2)) > 50
+    bil = cv2.warpAffine(crop, np.float64([[1, 0, 0.5], [0, 1, 0.5]]), (cw, ch))
     assert _dog_energy(grey(bil), inner) / ref < 0.9
 
 
