@@ -3,6 +3,7 @@ video mode against its definition, GL against the CPU oracle."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -210,3 +211,36 @@ def test_video_mode_with_the_face_half_out_of_the_frame(scene, renderer):
         assert not changed[: H // 3, W // 2 :].any()  # far from the corner: untouched
         gone = comp.compose(canvas, edge - [400, 0], moved - [400, 0], out_lam, lam)
         assert np.array_equal(gone, canvas)  # a face wholly outside: the canvas
+
+
+@pytest.mark.gl
+def test_video_mode_gl_fills_stretched_eyes_as_the_oracle(scene, gl_ctx):
+    """The GL program with the eye fill compiled in against the CPU oracle, on a face
+    twice the base frame's size whose eyes open 3x wider."""
+    from studio.core import render_video as rv
+
+    model, _, _, lam, _, _, out_lam = scene
+    w, h = 360, 300
+    rng = np.random.default_rng(4)
+    canvas = np.clip(rng.normal(128, 40, (h, w, 3)), 0, 255).astype(np.uint8)
+    canvas = cv2.GaussianBlur(canvas, (0, 0), 1.0)
+    tracked = model.base.base_points * 2 + [20, 20]
+    dst = tracked.copy()
+    groups = model.template.groups
+    for eye in ("right_eye", "left_eye"):
+        e = groups[eye]
+        c = tracked[e].mean(0)
+        dst[e, 1] = c[1] + (tracked[e, 1] - c[1]) * 3.0
+    with Compositor(model, (w, h), renderer="gl", ctx=gl_ctx) as gpu:
+        impl = gpu._impl
+        mesh = impl.mesh.frame(tracked, dst, canvas)
+        assert (mesh.weight[..., 1] > 0.9).any()
+        delta, fill = impl.change(out_lam, lam, True)
+        b = impl.draw(canvas, mesh, delta, fill)
+    a = rv.render_video(canvas, mesh, delta, fill)
+    d = np.abs(a.astype(int) - b.astype(int))
+    both = np.concatenate([groups["right_eye"], groups["left_eye"]])
+    eyes = np.isin(model.template.triangles, both).all(axis=1)
+    filled = rc.rasterise_triangles(dst, model.template.triangles[eyes], (h, w)) >= 0
+    assert filled.sum() > 100 and (a[filled] != canvas[filled]).any()
+    assert d.max() <= 2 and d[filled].mean() <= 0.5
