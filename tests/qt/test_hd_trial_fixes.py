@@ -258,6 +258,9 @@ def test_one_point_moves_on_every_selected_frame_in_one_step(window, labelling, 
     canvas.release()
     assert len(doc.undo_stack) == n_steps + 1
     assert doc.undo_stack.undo_text == "Move point 8 on 3 frames"
+    # the selection was for that drag: the next drag moves this frame's point only (in the
+    # HD trial two later corrections went to all 20 frames)
+    assert panel.selected_frames() == [] and not panel.frames_label.isVisible()
     for f in (3, 6, 9):
         moved = doc.get_landmarks(cid, f)
         expect = np.array(demo_clip.points[f], float)
@@ -267,11 +270,47 @@ def test_one_point_moves_on_every_selected_frame_in_one_step(window, labelling, 
     doc.undo()
     for f in (3, 6, 9):
         np.testing.assert_array_equal(doc.get_landmarks(cid, f), demo_clip.points[f])
-    # a plain click in the strip ends the selection; Ctrl+Shift+A selects every labelled
-    click(12, Qt.KeyboardModifier.NoModifier)
-    assert panel.selected_frames() == [] and not panel.frames_label.isVisible()
+    # Ctrl+Shift+A selects every labelled frame; a plain click in the strip, or Esc, ends it
     panel.select_labelled_frames()
     assert panel.selected_frames() == [3, 6, 9, 12]
+    click(12, Qt.KeyboardModifier.NoModifier)
+    assert panel.selected_frames() == []
+    panel.select_labelled_frames()
+    QTest.keyClick(panel.canvas, Qt.Key.Key_Escape)
+    assert panel.selected_frames() == []
+
+
+def test_a_click_on_the_strip_leaves_the_keys_with_the_canvas(window, labelling, demo_clip):
+    panel, cid = labelling
+    doc = window.document
+    panel.canvas.setFocus()
+    strip = panel.strip
+    QTest.mouseClick(strip, Qt.MouseButton.LeftButton, pos=QPoint(int(strip.x_of(20)), 10))
+    assert doc.current_frame == 20
+    assert QApplication.focusWidget() is panel.canvas
+    doc.set_landmarks(cid, 20, demo_clip.points[20])
+    QTest.keyClick(QApplication.focusWidget(), Qt.Key.Key_Z)  # a canvas key works
+    assert not panel.canvas.is_whole_frame()
+
+
+def test_the_side_column_does_not_move_under_the_mouse(window, labelling, demo_clip):
+    """Its buttons keep their places whatever the texts above them say (in the HD trial
+    the template guide grew and shrank with the column's width)."""
+    panel, cid = labelling
+    doc = window.document
+    QApplication.processEvents()
+
+    def places():
+        return [b.mapTo(panel, QPoint(0, 0)).y() for b in (panel.auto_btn, panel.review_btn)]
+
+    before = places()
+    width = panel.guide.width()
+    doc.set_landmarks(cid, 0, demo_clip.points[0])  # "All points placed", longer counts
+    panel.set_suggested(cid, [0, 5, 9, 30, 33])
+    doc.set_current_frame(5)
+    QApplication.processEvents()
+    # (within 3 px: the layout's rounding; a button is 25 px high)
+    assert np.abs(np.subtract(places(), before)).max() <= 3 and panel.guide.width() == width
 
 
 def test_review_steps_through_the_frames_worst_first(window, labelling, demo_clip, qtbot):

@@ -92,3 +92,28 @@ def test_the_preview_shows_the_exported_pixels(qtbot, panel_ctx, tmp_path, mode)
         assert to_source > 1.1 * to_preview, (mode, i, to_preview, to_source)
         margins.append(to_wrong - to_preview)
     assert np.mean(margins) > 1.0  # gain 1.2 instead of 1.6 is seen, above the coding error
+
+
+def test_a_failing_opengl_leaves_the_preview_on_the_cpu(qtbot, panel_ctx, monkeypatch):
+    """A GL failure (a shader that does not compile, seen in the HD trial) is no error
+    dialog: the preview draws with the CPU and says so."""
+    import studio.pipeline.export.frame as frame_mod
+
+    real = frame_mod.FrameRenderer
+
+    def fake(*a, renderer="gl", **k):
+        if renderer == "gl":
+            raise RuntimeError("GLSL Compiler failed")
+        return real(*a, renderer=renderer, **k)
+
+    monkeypatch.setattr(frame_mod, "FrameRenderer", fake)
+    doc = panel_ctx.document
+    doc.set_manipulation(shape_gain=1.5)
+    preview = TrackingPanel(panel_ctx)
+    qtbot.addWidget(preview)
+    preview.render_now()
+    assert panel_ctx.errors == []
+    assert preview.manipulated_view.image is not None
+    assert not preview.manipulated_view.message.isVisible()
+    assert {s.fr.renderer_name for s in preview.engine._streams.values()} == {"cpu"}
+    assert any("GLSL Compiler failed" in n for n in preview.engine.notes)

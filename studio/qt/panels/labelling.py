@@ -570,8 +570,15 @@ class LandmarkCanvas(pg.GraphicsView):
 
     def release(self) -> None:
         if self._drag is not None:
+            several = len(self._drag["starts"]) > 1
             self._drag = None
             self.doc.end_stroke()
+            if several:  # a frame selection is for one drag: the next one is this frame's
+                n = len(self.panel.selected_frames())
+                self.panel.select_frames([])
+                self.panel.ctx.status(
+                    f"Moved the point on {n} frames (Ctrl+Z undoes it); the frame selection ended"
+                )
 
     def begin_rubber_band(self, xy: tuple[float, float]) -> None:
         self._band_start = xy
@@ -724,7 +731,9 @@ class FrameStrip(QWidget):
         self.thumbs: list[tuple[int, QPixmap]] = []
         self.setFixedHeight(self.THUMB_H + self.MARK_H + 6)
         self.setMouseTracking(True)
-        self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        # no keyboard focus: a click on the strip leaves the keys (R, A, N, Z ...) with the
+        # canvas (in the HD trial R did nothing after a click on the strip)
+        self.setFocusPolicy(Qt.FocusPolicy.NoFocus)
         self.setToolTip(
             "Click or drag to go to a frame. Green: labelled; orange: partly "
             "labelled; blue: suggested. Ctrl-click: select frames, Shift-click: a range; "
@@ -807,6 +816,7 @@ class FrameStrip(QWidget):
             else:
                 self.panel.select_frames([])
             self.panel.go_to(f)
+            self.panel.focus_canvas()
 
     def mouseMoveEvent(self, ev) -> None:  # noqa: N802
         f = self.frame_at(ev.position().x())
@@ -1214,6 +1224,9 @@ class LabellingPanel(QWidget):
             "(one undo step); then review them with N / PageDown and drag to correct"
         )
         self.auto_all_btn.clicked.connect(lambda: self.auto_landmark_suggested())
+        keep = self.auto_all_btn.sizePolicy()
+        keep.setRetainSizeWhenHidden(True)  # hidden, it keeps its place: nothing moves
+        self.auto_all_btn.setSizePolicy(keep)
         sv.addWidget(self.auto_all_btn)
         self.licence = QLabel("")
         self.licence.setWordWrap(True)
@@ -1256,6 +1269,9 @@ class LabellingPanel(QWidget):
         self.count_label = QLabel("")
         self.count_label.setWordWrap(True)
         self.count_label.setTextFormat(Qt.TextFormat.RichText)
+        self.count_label.setAlignment(Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignTop)
+        # a fixed height, as the hint's: the review button below must not move
+        self.count_label.setFixedHeight(4 * self.count_label.fontMetrics().lineSpacing() + 4)
         sv.addWidget(self.count_label)
         row = QHBoxLayout()
         self.review_btn = QPushButton("Review worst first")
@@ -1313,8 +1329,9 @@ class LabellingPanel(QWidget):
         hint.setStyleSheet("color: #9a9a9a; font-size: 10px;")
         sv.addWidget(hint)
         sv.addStretch(1)
-        side.setMinimumWidth(200)
-        side.setMaximumWidth(280)
+        # one width: the guide's height follows the column's width, and a column that
+        # grew with its longest line moved every button below the guide (HD trial)
+        side.setFixedWidth(270)
         for b in side.findChildren(QPushButton) + side.findChildren(QToolButton):
             # the keys (A, N, Z, Enter ...) work on the canvas: a click on a button of the
             # side column leaves the keyboard there
@@ -1359,7 +1376,7 @@ class LabellingPanel(QWidget):
         key("Ctrl+Shift+A", self.select_labelled_frames)
         key(Qt.Key.Key_R, self.review_next, c)
         key("Shift+R", lambda: self.review_next(-1), c)
-        key(Qt.Key.Key_Escape, self.doc.clear_selection, c)
+        key(Qt.Key.Key_Escape, self._escape, c)
         key(Qt.Key.Key_F, self.show_whole_frame, c)
         key(Qt.Key.Key_Z, self.zoom_to_face, c)
         key(Qt.Key.Key_A, self.auto_landmark, c)
@@ -1687,6 +1704,11 @@ class LabellingPanel(QWidget):
         cmd.text = f"Remove point {sel[0]}" if len(sel) == 1 else f"Remove {len(sel)} points"
         self.doc.clear_selection()
         self.doc.push(cmd)
+
+    def _escape(self) -> None:
+        """Esc: no points and no frames selected."""
+        self.doc.clear_selection()
+        self.select_frames([])
 
     def _select_all(self) -> None:
         pts = self.canvas.frame_points()

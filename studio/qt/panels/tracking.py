@@ -23,6 +23,7 @@ are shown) instead of playing the clip in slow motion.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import OrderedDict, deque
 from typing import Any
@@ -50,6 +51,8 @@ from studio.document import Track as DocTrack
 from studio.errors import StudioError
 from studio.qt.panels.export import FORM_PANEL, export_settings_of, form_options
 from studio.qt.widgets import ResultLine
+
+log = logging.getLogger(__name__)
 
 LOST_BRUSH = (220, 50, 50, 110)
 MESH_PEN_OK = (80, 230, 120, 200)
@@ -266,15 +269,19 @@ class PreviewEngine:
             return st
         if st is not None:
             st.fr.close()
-        fr = FrameRenderer(
-            model,
-            s,
-            target_model=target if transfer else None,
-            size=size,
-            renderer=renderer,
-            fps=fps,
-            reference=reference,
-        )
+        kw = dict(target_model=target if transfer else None, size=size, fps=fps)
+        try:
+            fr = FrameRenderer(model, s, renderer=renderer, reference=reference, **kw)
+        except (StudioError, ValueError):
+            raise
+        except Exception as e:  # noqa: BLE001 - a GL driver's failure (a shader, a context)
+            if renderer != "gl":
+                raise
+            log.warning("preview: OpenGL failed (%s); drawing with the CPU", e)
+            note = f"OpenGL failed ({e}): the preview draws with the CPU"
+            if note not in self.notes:
+                self.notes.append(note)
+            fr = FrameRenderer(model, s, renderer="cpu", reference=reference, **kw)
         cached = self._transfer(model, manip, target)
         if cached is not None:  # (the same transfer, remade: use the first one)
             fr.pipe = ManipulationPipeline(
@@ -784,7 +791,9 @@ class TrackingPanel(QWidget):
             try:
                 self._update_views(dirty)
                 self._last_error = ""
-            except (StudioError, ValueError, KeyError) as e:
+            except Exception as e:  # noqa: BLE001 - the preview says so; no dialog per frame
+                if not isinstance(e, StudioError | ValueError | KeyError):
+                    log.exception("preview failed")
                 msg = str(e)
                 for v in (self.rerendered_view, self.manipulated_view):
                     v.set_message("")
