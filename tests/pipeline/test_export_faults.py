@@ -358,3 +358,42 @@ def test_sigint_stops_the_export_in_one_line(data):
     assert out.read_bytes() == OLD
     assert _leftovers(d, "sigint.mp4") == []
     assert not (d / "sigint.json").exists() and not (d / "sigint.params.csv").exists()
+
+
+def test_cancel_works_while_the_writer_is_stuck(data, monkeypatch):
+    """A write that blocks (a hung network disk) fills the queues; cancelling still ends
+    the export at once, saying which stage did not end, instead of waiting for it."""
+    import time
+
+    from studio.pipeline.export import video as V
+
+    d = data
+    out = _old_output(d, "stuck.mp4")
+    release, inside = threading.Event(), threading.Event()
+    calls = []
+
+    def write(self, image):
+        calls.append(1)
+        if len(calls) == 2:
+            inside.set()
+            release.wait(30)  # stuck until the test lets it go
+            inside.clear()
+
+    monkeypatch.setattr(VideoWriter, "write", write)
+    monkeypatch.setattr(V, "JOIN_TIMEOUT_S", 0.3)
+    t0 = []
+
+    def cancel():  # cancelled once the render stage has been waiting a while
+        if len(calls) >= 2 and not t0:
+            t0.append(time.monotonic())
+        return bool(t0) and time.monotonic() - t0[0] > 0.5
+
+    try:
+        err = _run_watched(lambda: _export(d, out, cancel=cancel))
+        still_stuck = inside.is_set()  # the export ended while the write had not
+    finally:
+        release.set()
+    assert still_stuck
+    assert isinstance(err, E.ExportError) and "cancelled" in str(err), err
+    assert "export-encode" in str(err) and str(out) in str(err)
+    assert out.read_bytes() == OLD

@@ -18,7 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .settings import ExportSettings
+from studio.errors import Cancelled
+
+from .settings import ExportError, ExportSettings
 
 END = object()
 """The marker a stage puts after its last item."""
@@ -32,6 +34,14 @@ POLL_S = 0.05
 class Stopped(Exception):
     """Raised inside a stage when the export is stopping (another stage failed, or it was
     cancelled); the stage only has to leave."""
+
+
+class StuckStage(ExportError):
+    """A stage did not end after the export stopped (blocked inside a call that cannot be
+    interrupted, e.g. a write to a hung network disk); the export gives up waiting.
+    ``stages`` names the threads still running."""
+
+    stages: list[str] = []
 
 
 class Stages:
@@ -66,38 +76,45 @@ class Stages:
         t.start()
         return t
 
-    def put(self, q: queue.Queue, item: Any) -> None:
-        """``q.put(item)``, raising :class:`Stopped` as soon as the export stops."""
+    def put(self, q: queue.Queue, item: Any, cancel: Callable[[], bool] | None = None) -> None:
+        """``q.put(item)``, raising :class:`Stopped` as soon as the export stops (and
+        :class:`~studio.errors.Cancelled` as soon as ``cancel()`` is true, so a caller
+        waiting on a stage that is slow or stuck can still cancel)."""
         while True:
-            if self.stop.is_set():
-                raise Stopped()
+            self._check(cancel)
             try:
                 q.put(item, timeout=POLL_S)
                 return
             except queue.Full:
                 continue
 
-    def get(self, q: queue.Queue) -> Any:
-        """``q.get()``, raising :class:`Stopped` as soon as the export stops."""
+    def get(self, q: queue.Queue, cancel: Callable[[], bool] | None = None) -> Any:
+        """``q.get()``, raising :class:`Stopped` as soon as the export stops (and
+        :class:`~studio.errors.Cancelled` when ``cancel()`` is true)."""
         while True:
-            if self.stop.is_set():
-                raise Stopped()
+            self._check(cancel)
             try:
                 return q.get(timeout=POLL_S)
             except queue.Empty:
                 continue
 
-    def check(self) -> None:
-        """Raise :class:`Stopped` if the export is stopping."""
+    def _check(self, cancel: Callable[[], bool] | None) -> None:
         if self.stop.is_set():
             raise Stopped()
+        if cancel is not None and cancel():
+            raise Cancelled()
 
-    def wait(self, thread: threading.Thread) -> None:
-        """Wait for ``thread`` to end, raising :class:`Stopped` if the export stops first."""
+    def check(self) -> None:
+        """Raise :class:`Stopped` if the export is stopping."""
+        self._check(None)
+
+    def wait(self, thread: threading.Thread, cancel: Callable[[], bool] | None = None) -> None:
+        """Wait for ``thread`` to end, raising :class:`Stopped` if the export stops first
+        (:class:`~studio.errors.Cancelled` when ``cancel()`` is true)."""
         while thread.is_alive():
             thread.join(POLL_S)
-            if self.stop.is_set() and thread.is_alive():
-                raise Stopped()
+            if thread.is_alive():
+                self._check(cancel)
 
     def join(self, timeout: float = 10.0) -> list[threading.Thread]:
         """Join every thread (sharing ``timeout`` seconds); returns those still alive."""
@@ -120,4 +137,4 @@ def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: l
     return w, w.x264_asm
 
 
-__all__ = ["END", "POLL_S", "Stages", "Stopped"]
+__all__ = ["END", "POLL_S", "Stages", "Stopped", "StuckStage"]

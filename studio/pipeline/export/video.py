@@ -53,7 +53,7 @@ from .settings import (
     ExportWriteError,
     Progress,
 )
-from .stages import END, Stages, _open_writer
+from .stages import END, Stages, StuckStage, _open_writer
 
 QUEUE_FRAMES = 4
 """Frames each queue holds: enough to even out the stages' jitter; at 1080p a frame is 6 MB."""
@@ -217,6 +217,10 @@ def _export_video(
                     )
                     with _atomic(result.record_path) as tmp_record:
                         tmp_record.write_text(json.dumps(rec, indent=2) + "\n", encoding="utf-8")
+        except StuckStage as e:
+            if "export-encode" not in e.stages:  # else it may still be inside the writer
+                writer.abort()
+            raise
         except BaseException:
             writer.abort()
             raise
@@ -288,11 +292,9 @@ def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, ca
         stages.start(decode, "export-decode")
         enc = stages.start(encode, "export-encode")
         while True:
-            item = stages.get(q_in)
+            item = stages.get(q_in, cancel)
             if item is END:
                 break
-            if cancel is not None and cancel():
-                raise Cancelled()
             i, frame = item
             ok = i < len(tp.ok) and bool(tp.ok[i])
             out = fr.render(i, frame, tp.points[i] if ok else None)
@@ -300,20 +302,26 @@ def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, ca
                 failed.append(i)
             if sink is not None:
                 sink(out.row() if out.tracked else out.row() + [""] * n_values)
-            stages.put(q_out, out.image)
+            stages.put(q_out, out.image, cancel)
             done += 1
             if progress is not None:
                 progress(done, n)
-        stages.put(q_out, END)
-        stages.wait(enc)
+        stages.put(q_out, END, cancel)
+        stages.wait(enc, cancel)
         stages.check()
     except BaseException as e:
         stages.fail(e)
         stuck = stages.join(JOIN_TIMEOUT_S)
         if stuck:  # a stage blocked inside a C call: say so rather than wait forever
             names = ", ".join(t.name for t in stuck)
-            raise ExportError(
-                f"the export stopped but its stage(s) {names} did not end", out_path
-            ) from stages.error
+            first = stages.error if stages.error is not None else e
+            why = "cancelled" if isinstance(first, Cancelled) else f"stopped ({first})"
+            err = StuckStage(
+                f"the export was {why} but its stage(s) {names} did not end within "
+                f"{JOIN_TIMEOUT_S:g} s; its temporary file may remain beside the output",
+                out_path,
+            )
+            err.stages = [t.name for t in stuck]
+            raise err from first
         raise (stages.error if stages.error is not None else e) from None
     return done, failed
