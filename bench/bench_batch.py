@@ -115,6 +115,19 @@ def run_mode(name, d, videos, model, engine=None, client=None) -> dict:
     }
 
 
+def sources_digest() -> str:
+    """SHA-256 of the studio's Python sources: the worker processes import them when they
+    start, so a change during the run (others committing) can make the runs differ."""
+    import hashlib
+
+    from _machine import ROOT
+
+    h = hashlib.sha256()
+    for p in sorted((ROOT / "studio").rglob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--clips", type=int, default=40)
@@ -138,26 +151,33 @@ def main() -> None:
             f"{len(GAINS)} conditions each ({args.clips * len(GAINS)} stimuli); made in "
             f"{time.perf_counter() - t:.1f} s\n"
         )
+        digest0 = sources_digest()
         runs = [run_mode("serial", d, videos, model, engine=EngineOptions(workers=0))]
         runs.append(run_mode("--workers 2", d, videos, model, engine=EngineOptions(workers=2)))
         with local_cluster(2) as cluster, Client(cluster) as client:
             runs.append(run_mode("LocalCluster(2)", d, videos, model, client=client))
     ser = runs[0]
     print(f"{'run':18s} {'track-set s':>12s} {'export-set s':>13s} {'total s':>8s} "
-          f"{'scaling':>8s}  workers / load average before -> after")  # fmt: skip
+          f"{'scaling':>8s} {'cores got':>9s}  workers / load average before -> after")  # fmt: skip
     for r in runs:
         total = r["track_s"] + r["export_s"]
         ratio = (ser["track_s"] + ser["export_s"]) / total
+        got = (r["track_cpu_s"] + r["export_cpu_s"]) / total  # the jobs' CPU time per second
         print(
             f"{r['name']:18s} {r['track_s']:12.1f} {r['export_s']:13.1f} {total:8.1f} "
-            f"{ratio:7.2f}x  {len(r['workers'])} worker(s) / {r['load']}"
+            f"{ratio:7.2f}x {got:9.2f}  {len(r['workers'])} worker(s) / {r['load']}"
         )
+    print("(cores got: the jobs' CPU seconds per wall second; on an idle machine serial gets")
+    print(" up to 1 plus its decode/encode threads, 2 workers up to 2)")
     print()
     for r in runs[1:]:
         print(
             f"scaling {r['name']}: track-set {ser['track_s'] / r['track_s']:.2f}x, "
             f"export-set {ser['export_s'] / r['export_s']:.2f}x (2.00x = linear in 2 workers)"
         )
+    digest1 = sources_digest()
+    if digest1 != digest0:
+        print(f"note: the studio's sources changed during the run ({digest0} -> {digest1})")
     same = all(r["files"] == ser["files"] for r in runs[1:])
     for r in runs[1:]:
         diff = sorted(k for k in ser["files"] if r["files"].get(k) != ser["files"][k])
