@@ -109,7 +109,31 @@ def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: in
             dst = model.shape_instance(o.shape_params, o.pose)
             fr.compositor.compose(frames[i], pts[i], dst, o.appearance_params, lam)
 
+    def to_yuv():  # what VideoWriter.write does before x264
+        import av
+        from av.video.reformatter import ColorRange, Colorspace
+
+        for i in ok:
+            av.VideoFrame.from_ndarray(frames[i], format="rgb24").reformat(
+                format="yuv420p", dst_colorspace=Colorspace.ITU601, dst_color_range=ColorRange.MPEG
+            )
+
+    def to_rgb():  # what VideoReader does after the decoder
+        import av
+
+        first = frames[ok[0]]
+        yuv = [av.VideoFrame.from_ndarray(first, format="rgb24").reformat(format="yuv420p")]
+        t, c = time.perf_counter(), time.process_time()
+        for _ in ok:
+            yuv[0].to_ndarray(format="rgb24")
+        out["colour yuv420p -> RGB"] = (
+            (time.perf_counter() - t) / len(ok),
+            (time.process_time() - c) / len(ok),
+        )
+
     with limit_blas_threads(1):
+        timed("colour RGB -> yuv420p", to_yuv)
+        to_rgb()
         lams = timed("projection", lambda: [proj(frames[i], pts[i]) for i in ok])
         outs = timed("manipulation", manipulate)
         timed("compositor", compose)
@@ -204,11 +228,18 @@ def bench_clip(clip: str, args) -> None:
         if res.n_frames != n:
             print(f"  (the export wrote {res.n_frames} frames)")
     print("  stages alone, one after the other (ms per frame: wall, CPU):")
-    for k in ("projection", "projection (whole frame)", "manipulation", "compositor"):
+    for k in (
+        "colour yuv420p -> RGB",
+        "projection",
+        "projection (whole frame)",
+        "manipulation",
+        "compositor",
+        "colour RGB -> yuv420p",
+    ):
         w, c = st[k]
         print(f"    {k:26s} {1e3 * w:7.2f} {1e3 * c:7.2f}")
-    print(f"    {'decode':26s} {1e3 * t_dec / n:7.2f} {1e3 * c_dec / n:7.2f}")
-    print(f"    {'encode (libx264 + colour)':26s} {1e3 * t_enc / n:7.2f} {1e3 * c_enc / n:7.2f}")
+    print(f"    {'decode (with the colour)':26s} {1e3 * t_dec / n:7.2f} {1e3 * c_dec / n:7.2f}")
+    print(f"    {'encode (with the colour)':26s} {1e3 * t_enc / n:7.2f} {1e3 * c_enc / n:7.2f}")
     print(f"    compositor: {st['compositor_name']}")
     if res.notes:
         print(f"  notes: {res.notes}")
