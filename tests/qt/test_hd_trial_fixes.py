@@ -304,11 +304,15 @@ def test_the_side_column_does_not_move_under_the_mouse(window, labelling, demo_c
         return [b.mapTo(panel, QPoint(0, 0)).y() for b in (panel.auto_btn, panel.review_btn)]
 
     before = places()
-    width = panel.guide.width()
+    width, height = panel.guide.width(), panel.guide.height()
     doc.set_landmarks(cid, 0, demo_clip.points[0])  # "All points placed", longer counts
     panel.set_suggested(cid, [0, 5, 9, 30, 33])
     doc.set_current_frame(5)
+    panel.result_line.show_result("a result line of two lines or more, " * 3)
+    panel.review_label.setText("a review line " * 8)
+    panel.review_label.setVisible(True)
     QApplication.processEvents()
+    assert panel.guide.height() == height
     # (within 3 px: the layout's rounding; a button is 25 px high)
     assert np.abs(np.subtract(places(), before)).max() <= 3 and panel.guide.width() == width
 
@@ -337,6 +341,7 @@ def test_review_steps_through_the_frames_worst_first(window, labelling, demo_cli
     errs = [float(np.nanmax(r.error)) for r in panel.review]
     assert errs == sorted(errs, reverse=True)
     assert doc.current_frame == bad_frame
+    assert not panel.canvas.is_whole_frame()  # zoomed to the face: the lines are short
     assert f"worst point <b>{bad_point} " in panel.review_label.text()
     # the line from the mislabelled point to the fit is drawn
     x, y = panel.canvas.review_lines.getData()

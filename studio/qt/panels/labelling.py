@@ -64,6 +64,7 @@ from PySide6.QtWidgets import (
     QLineEdit,
     QMessageBox,
     QPushButton,
+    QScrollArea,
     QSizePolicy,
     QSpinBox,
     QSplitter,
@@ -1208,6 +1209,9 @@ class LabellingPanel(QWidget):
         sv.addWidget(self.next_label)
         self.guide = TemplateGuide(self)
         self.guide.point_clicked.connect(self.set_active_point)
+        # a fixed height: it was the column's one stretchable widget, and shrank as the
+        # review and result lines below it appeared, moving every button (HD trial)
+        self.guide.setFixedHeight(200)
         sv.addWidget(self.guide)
 
         sv.addWidget(_heading("Start from a suggestion"))
@@ -1336,7 +1340,16 @@ class LabellingPanel(QWidget):
             # the keys (A, N, Z, Enter ...) work on the canvas: a click on a button of the
             # side column leaves the keyboard there
             b.clicked.connect(lambda _c=False: self.canvas.setFocus())
-        split.addWidget(side)
+        # in a scroll area: taller than the panel, the column scrolls instead of squeezing
+        # its widgets (which moved the buttons when a result line appeared)
+        column = QScrollArea()
+        column.setWidget(side)
+        column.setWidgetResizable(True)
+        column.setFrameShape(QScrollArea.Shape.NoFrame)
+        column.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        column.setFixedWidth(270 + column.verticalScrollBar().sizeHint().width())
+        self.side_column = column
+        split.addWidget(column)
         split.setStretchFactor(0, 1)
         split.setStretchFactor(1, 0)
         split.setCollapsible(0, False)
@@ -1466,6 +1479,8 @@ class LabellingPanel(QWidget):
                     f"{float(np.nanmax(worst.error)):.1f} px off the interim model's fit"
                 )
                 self.go_to(worst.frame)
+                if not self._follow_face:  # the lines are a few pixels: see them
+                    self.zoom_to_face()
             self.result_line.show_result(msg + ". R: next, Shift+R: back.")
             self._update_review()
             self.focus_canvas()
