@@ -6,9 +6,10 @@ Picks ``--frames`` diverse frames of the video (the window's *Suggest frames*: k
 the look of the face region) and places the 68 iBUG points on each with the automatic
 landmarker (the window's *Auto-landmark*), writing ``TRAIN_DIR/<stem>_<frame>.png`` and
 ``<stem>_<frame>.pts`` beside it, plus ``label.json`` (which frames, which had no face).
-Build a model from the folder directly (``studio build TRAIN_DIR -o MODEL``) or open it in
-the window to review and correct the points first (recommended: the landmarker is a start,
-not ground truth). A frame where no face was found is written without ``.pts``.
+Build a model from the folder directly (``studio build TRAIN_DIR -o MODEL``) or review and
+correct the points in the window first (recommended: the landmarker is a start, not ground
+truth): import the video, then the folder with Import Landmarks. A frame where no face
+was found is written without ``.pts``.
 
 Licence: the 68-point predictor (dlib, trained on the iBUG 300-W data set) is licensed for
 NON-COMMERCIAL research use only; landmarks made with it, and models and stimuli made from

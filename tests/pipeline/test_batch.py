@@ -73,7 +73,7 @@ def test_label_writes_diverse_frames_with_landmarks_near_the_truth(world):
     folder = read_landmark_folder(d / "train")
     assert sorted(folder) == sorted(p.stem for p in res.images)
     for f in res.frames:
-        pts = folder[f"a_{f:04d}"]
+        pts = folder[f"a_{f:06d}"]
         err = np.linalg.norm(pts - true_points(0, f), axis=1).mean()
         assert err < 3.0, (f, err)  # dlib on a 60-pixel face; the truth is the renderer's
     rec = json.loads((d / "train" / "label.json").read_text())

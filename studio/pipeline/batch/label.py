@@ -10,11 +10,12 @@
 3. the 68-point auto-landmarker (:mod:`studio.pipeline.autolandmark`, dlib's predictor) on
    each picked frame;
 
-and writes ``<stem>_<frame>.png`` for every picked frame and ``<stem>_<frame>.pts`` (iBUG,
+and writes ``<stem>_<frame:06d>.png`` for every picked frame and ``<stem>_<frame>.pts`` (iBUG,
 1-based) beside it where a face was found, plus ``label.json`` (the video, its SHA-256,
 the frames, the frames without a face, the predictor's licence). ``studio build`` takes the
-folder as it is; the window opens it for review (an image without ``.pts`` is a frame
-still to label by hand).
+folder as it is; for review in the window, import the video and then this folder with
+*Import Landmarks* (the file names end with the frame number, as the window's own landmark
+export writes them). An image without ``.pts`` is a frame still to label by hand.
 
 .. note:: The predictor was trained on the iBUG 300-W data set, licensed for
    non-commercial research use only; landmarks (and models and stimuli made from them)
@@ -23,6 +24,7 @@ still to label by hand).
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -152,13 +154,16 @@ def label_video(
     template = load_template("ibug68")
     res = LabelResult(out, list(frames), [], [], region=region)
     out.mkdir(parents=True, exist_ok=True)
-    digits = max(4, len(str(max(1, n_video - 1))))
+    # <stem>_<frame:06d>, the names the window's landmark export writes and its import reads
+    # (which takes the number before the first dot: no dots in the stem)
+    name = re.sub(r"[^A-Za-z0-9_\-]+", "_", video.stem).strip("_") or "frame"
+    digits = max(6, len(str(max(1, n_video - 1))))
     with VideoReader(video) as reader:
         for k, f in enumerate(frames):
             if cancel is not None and cancel():
                 raise Cancelled()
             rgb = reader.read(int(f))
-            stem = f"{video.stem}_{int(f):0{digits}d}"
+            stem = f"{name}_{int(f):0{digits}d}"
             ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if not ok:  # pragma: no cover - OpenCV always encodes a uint8 image
                 raise StudioError("cannot encode the frame as PNG", out / f"{stem}.png")
