@@ -106,7 +106,8 @@ def main() -> None:
         rows.append(np.hstack([crops[0], gap, crops[1], gap, crops[2]]))
     sheet = np.vstack([np.vstack([r, np.full((4, r.shape[1], 3), 255, np.uint8)]) for r in rows])
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(args.output), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
+    bgr = cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(args.output), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise SystemExit(f"cannot write {args.output}")
     print(
         f"{args.output}: {sheet.shape[1]}x{sheet.shape[0]}, tiles {bx1 - bx0}x{by1 - by0} px "
