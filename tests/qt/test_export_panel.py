@@ -177,6 +177,8 @@ def test_export_set_through_the_panel(qtbot, panel, panel_ctx, tmp_path):
     manifest = json.loads(Path(panel.last_result).read_text())
     conds = manifest["conditions"]
     assert [c["status"] for c in conds] == ["ok"] * 4
+    assert panel.set_result_line.plain.startswith("Exported the set: 4 of 4 stimuli")
+    assert panel.set_result_line.path == Path(panel.last_result)
     for c in conds:
         assert len(decoded_frames(Path(c["path"]))) == N_FRAMES
     by_factors = {(c["factors"]["shape_gain"], c["target"] is not None) for c in conds}

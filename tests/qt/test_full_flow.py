@@ -75,6 +75,8 @@ def test_import_label_build_track_gain_export(window, qtbot, demo_clip_path, dem
     assert jobs.wait_all(120) and window.errors == []
     model_file = doc.models[doc.current_model].path
     assert model_file.is_file() and model_file.parent == tmp_path / "models"
+    # the build's result stays in the Model panel, with a link to the file
+    assert model_panel.result_line.isVisible() and model_panel.result_line.path == model_file
 
     # 4 track
     tracking = window.panels["Tracking"]
@@ -83,6 +85,8 @@ def test_import_label_build_track_gain_export(window, qtbot, demo_clip_path, dem
     assert jobs.wait_all(120) and window.errors == []
     track = doc.tracks[cid]
     assert track.n_frames == 40 and track.success.sum() >= 36
+    assert tracking.result_line.isVisible()
+    assert tracking.result_line.plain.startswith(f"Tracked {cid} with ")
 
     # 5 a gain, typed into the Parameters panel's spin box
     params = window.panels["Parameters"]

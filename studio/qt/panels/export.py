@@ -407,6 +407,8 @@ class ExportPanel(QWidget):
         row.addWidget(self.set_progress, 1)
         row.addWidget(self.set_count_label)
         form.addRow(row)
+        self.set_result_line = ResultLine()  # the last set export's result
+        form.addRow(self.set_result_line)
         lay.addWidget(box)
 
         # --- the last record
@@ -992,6 +994,13 @@ class ExportPanel(QWidget):
         self._folder = Path(manifest).parent
         self.open_folder_button.setEnabled(True)
         self.ctx.status(f"Exported the set: {ok} of {len(conds)} stimuli")
+        self.set_result_line.show_result(
+            f"Exported the set: {ok} of {len(conds)} stimuli"
+            + (f", {len(bad)} failed" if bad else "")
+            + "; manifest",
+            manifest,
+            ok=not bad,
+        )
 
     # ------------------------------------------------------------------ job signals
     def _on_job_progress(self, name: str, done: int, total: int) -> None:
