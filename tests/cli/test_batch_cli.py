@@ -183,3 +183,18 @@ def test_help_and_the_slurm_job_script(capsys):
                  "--slurm-queue", "short", "--print-job-script"]) == 0  # fmt: skip
     script = capsys.readouterr().out
     assert "#SBATCH -p short" in script and "--nworkers 4" in script
+
+
+def test_an_export_condition_with_a_missing_track_fails_alone(e2e, tmp_path, capsys):
+    d = e2e
+    spec = json.loads((d / "stimuli.json").read_text())
+    spec["inputs"][1]["track"] = str(tmp_path / "gone.csv")
+    spec["output_dir"] = str(tmp_path / "out")
+    (d / "missing.json").write_text(json.dumps(spec))  # beside the inputs it names
+    assert main(["export-set", str(d / "missing.json"), "--workers", "0"]) == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 2 and all(str(tmp_path / "gone.csv") in ln for ln in err), err
+    man = json.loads((tmp_path / "out" / "missing.manifest.json").read_text())
+    assert [c["status"] for c in man["conditions"]] == ["ok", "ok", "failed", "failed"]
+    for c in man["conditions"][:2]:
+        assert Path(c["path"]).read_bytes() == (d / "stimuli" / Path(c["path"]).name).read_bytes()
