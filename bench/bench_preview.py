@@ -106,10 +106,10 @@ def main() -> int:
             t_fr = [0.0]
             real = eng.render
 
-            def timed(*args, _real=real, **kw):
+            def timed(*args, _real=real, _t=t_fr, **kw):
                 t = time.perf_counter()
                 out = _real(*args, **kw)
-                t_fr[0] += time.perf_counter() - t
+                _t[0] += time.perf_counter() - t
                 return out
 
             eng.render = timed
