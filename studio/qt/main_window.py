@@ -82,8 +82,10 @@ show the manipulated face on the participant's screen.</li>
 </ol>
 <p>Keys on the canvas: click to place, drag to move, Shift-drag to select, Delete to
 un-place, wheel to zoom, Z / F face / whole frame, A auto-landmark, N next frame to label,
-Left/Right for frames, PageUp/PageDown for labelled and suggested frames. The session is
-autosaved; File &gt; Save writes a project you can move or share.</p>
+R review the labelled frames worst first, Left/Right for frames, PageUp/PageDown for
+labelled and suggested frames. Ctrl-click frames in the strip (Ctrl+Shift+A: every labelled
+one) and a dragged point moves on all of them. The session is autosaved; File &gt; Save
+writes a project you can move or share.</p>
 """
 
 ABOUT = f"""
