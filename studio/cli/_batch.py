@@ -86,6 +86,12 @@ def add_engine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--force", action="store_true", help="redo jobs whose outputs are already current"
     )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="resume without re-reading: trust files whose size and modification time are "
+        "unchanged since they were used (a file changed with both kept is missed)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
 

@@ -40,7 +40,12 @@ def run_export_set(args: argparse.Namespace) -> int:
     bar.enabled = bar.enabled and not args.quiet
     try:
         manifest = export_set(
-            args.set, progress=bar, renderer=args.renderer, engine=engine, force=args.force
+            args.set,
+            progress=bar,
+            renderer=args.renderer,
+            engine=engine,
+            force=args.force,
+            quick=args.quick,
         )
     finally:
         bar.close()

@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
             engine=engine,
             progress=bar,
             force=args.force,
+            quick=args.quick,
         )
     finally:
         bar.close()

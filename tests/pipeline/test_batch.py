@@ -472,3 +472,36 @@ def test_cancel_on_dask_stops_the_rest_and_the_next_run_finishes_it(world, clust
         # a job that was running when the batch was cancelled may still have finished
         assert e["status"] == "skipped" if before == "ok" else e["status"] in ("ok", "skipped")
     assert r.count("ok") >= 1 and len(list((tmp_path / "out").glob("*.csv"))) == 6
+
+
+@needs_predictor
+def test_quick_resume_reads_no_file_and_trusts_size_and_time(world, tmp_path, monkeypatch):
+    import studio.io.files
+    from studio.pipeline.batch import jobs as J
+
+    d, clips, _ = world
+    v = tmp_path / "v"
+    v.mkdir()
+    for k in "ab":
+        (v / f"{k}.mp4").write_bytes(clips[k].read_bytes())
+    track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
+
+    def no_reading(path, *a, **k):
+        raise AssertionError(f"{path} was read")
+
+    J._HASHES.clear()
+    with monkeypatch.context() as m:
+        m.setattr(studio.io.files, "file_sha256", no_reading)
+        r = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL, quick=True)
+    assert [e["status"] for e in r.entries] == ["skipped", "skipped"]
+    # b's content replaced with c's, size and time kept: quick misses it, a full check not
+    b = v / "b.mp4"
+    st = b.stat()
+    data = (clips["c"].read_bytes() + b"\0" * st.st_size)[: st.st_size]  # b's size
+    b.write_bytes(data)
+    os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns))
+    J._HASHES.clear()
+    quick = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL, quick=True)
+    assert [e["status"] for e in quick.entries] == ["skipped", "skipped"]
+    full = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
+    assert full.entries[0]["status"] == "skipped" and full.entries[1]["status"] != "skipped"

@@ -313,6 +313,7 @@ def run_jobs(
     cancel: Cancel | None = None,
     *,
     force: bool = False,
+    quick: bool = False,
     header: Mapping[str, Any] | None = None,
     extra: Sequence[Mapping[str, Any]] | None = None,
     manifest_format: str = BATCH_MANIFEST_FORMAT,
@@ -330,6 +331,8 @@ def run_jobs(
     progress : ``progress(jobs finished, jobs total)``, skipped jobs included
     cancel : polled a few times a second; True cancels the batch (see the module docstring)
     force : redo jobs whose outputs are current
+    quick : trust files whose size and modification time are the stamped ones instead of
+        hashing them again (see :func:`studio.pipeline.batch.jobs.execute`)
     header : extra top-level manifest fields
     extra : per job, fields put into its manifest entry before it runs (e.g. factors)
     manifest_format, entries_key : the manifest's ``format`` and the key of its entry list
@@ -385,19 +388,19 @@ def run_jobs(
     cancelled = False
     try:
         if client is not None:
-            cancelled = _run_dask(client, jobs, force, cancel, finished)
+            cancelled = _run_dask(client, jobs, force, quick, cancel, finished)
         elif engine.serial:
             for i, j in enumerate(jobs):
                 if cancel is not None and cancel():
                     cancelled = True
                     break
-                finished(i, execute(j, force, cancel=cancel))
+                finished(i, execute(j, force, cancel=cancel, quick=quick))
                 if entries[i]["status"] == "cancelled":
                     cancelled = True
                     break
         else:
             with open_client(engine) as c:
-                cancelled = _run_dask(c, jobs, force, cancel, finished)
+                cancelled = _run_dask(c, jobs, force, quick, cancel, finished)
     finally:
         for e in entries:
             if e["status"] == "pending":
@@ -414,7 +417,9 @@ def run_jobs(
     return result
 
 
-def _run_dask(client, jobs: list[Job], force: bool, cancel: Cancel | None, finished) -> bool:
+def _run_dask(
+    client, jobs: list[Job], force: bool, quick: bool, cancel: Cancel | None, finished
+) -> bool:
     """Submit every job, hand each result to ``finished(index, entry)``; True when the
     batch was cancelled."""
     from distributed import Event, wait
@@ -427,6 +432,8 @@ def _run_dask(client, jobs: list[Job], force: bool, cancel: Cancel | None, finis
             j.to_dict(),
             force,
             event_name,
+            None,
+            quick,
             key=f"studio-{j.kind}-{i}-{token}",
             pure=False,
             retries=0,

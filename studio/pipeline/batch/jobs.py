@@ -231,11 +231,36 @@ def _runner(name: str) -> Runner:
     return getattr(importlib.import_module(mod), fn)
 
 
+def _stat(path: str | Path) -> dict[str, int] | None:
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return None
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _quick_hashes(job: Job, stamp: Mapping[str, Any]) -> dict[str, str | None]:
+    """The inputs' hashes, taken from ``stamp`` for every file whose size and modification
+    time are still the stamped ones (no reading), hashed for the others."""
+    old = stamp.get("inputs") or {}
+    stats = stamp.get("stats") or {}
+    out: dict[str, str | None] = {}
+    for role, p in job.inputs.items():
+        if p is None:
+            out[role] = None
+        elif stats.get(role) is not None and stats[role] == _stat(p) and old.get(role):
+            out[role] = old[role]
+        else:
+            out[role] = file_hash(p)
+    return out
+
+
 def execute(
     job: Job | Mapping[str, Any],
     force: bool = False,
     cancel_event: str | None = None,
     cancel: Callable[[], bool] | None = None,
+    quick: bool = False,
 ) -> dict:
     """Run one job (or skip it when its stamped output is current); never raises for the
     job's own errors. Returns the job's manifest entry: ``status`` ("ok", "skipped",
@@ -245,7 +270,9 @@ def execute(
 
     ``cancel_event`` names a Dask ``Event`` that cancels the job when set (polled by the
     runner through the pipeline's own cancel callback); ``cancel`` is a plain callback
-    (serial runs).
+    (serial runs). ``quick`` trusts an input or output file whose size and modification
+    time are those the stamp recorded instead of hashing it again (a resume without
+    re-reading the videos; a file changed with both kept is missed).
     """
     job = job if isinstance(job, Job) else Job.from_dict(job)
     t0 = time.perf_counter()
@@ -256,13 +283,17 @@ def execute(
     }
     cancel = cancel or _event_poller(cancel_event)
     try:
-        hashes = {r: (None if p is None else file_hash(p)) for r, p in job.inputs.items()}
-        fp = job_fingerprint(job, hashes)
-        entry["job_sha256"] = fp
         out, rec = Path(job.output), Path(job.record)
         stamp = None if force else read_stamp(rec)
+        if quick and stamp is not None:
+            hashes = _quick_hashes(job, stamp)
+        else:
+            hashes = {r: (None if p is None else file_hash(p)) for r, p in job.inputs.items()}
+        fp = job_fingerprint(job, hashes)
+        entry["job_sha256"] = fp
         if stamp is not None and stamp.get("job") == fp and out.is_file():
-            if file_hash(out) == stamp.get("output_sha256"):
+            same = quick and stamp.get("output_stat") == _stat(out)
+            if same or file_hash(out) == stamp.get("output_sha256"):
                 entry.update(status="skipped", output_sha256=stamp["output_sha256"])
                 return _finish(entry, t0, c0)
         if cancel is not None and cancel():
@@ -278,7 +309,9 @@ def execute(
                 "job": fp,
                 "kind": job.kind,
                 "inputs": hashes,
+                "stats": {r: (None if p is None else _stat(p)) for r, p in job.inputs.items()},
                 "output_sha256": sha,
+                "output_stat": _stat(out),
                 "worker": entry["worker"],
             },
         )

@@ -203,11 +203,12 @@ def track_set(
     progress: Callable[[int, int], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     force: bool = False,
+    quick: bool = False,
     client: Any = None,
 ) -> BatchResult:
     """Track every video of a set (see :func:`plan_track_jobs`) on ``engine`` and write
     ``out_dir/track-set.manifest.json``. See :func:`studio.pipeline.batch.run_jobs` for
-    ``progress``, ``cancel``, ``force`` and ``client``."""
+    ``progress``, ``cancel``, ``force``, ``quick`` and ``client``."""
     jobs = plan_track_jobs(out_dir, videos, model, manifest_csv=manifest_csv, detector=detector)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -218,6 +219,7 @@ def track_set(
         progress,
         cancel,
         force=force,
+        quick=quick,
         header={"kind": "track-set"},
         client=client,
     )

@@ -294,6 +294,7 @@ def export_set(
     *,
     engine: Any = None,
     force: bool = False,
+    quick: bool = False,
     client: Any = None,
     on_job: Any = None,
 ) -> Path:
@@ -312,6 +313,8 @@ def export_set(
     renderer : "gl" or "cpu", overriding the set's
     engine : a :class:`studio.pipeline.batch.EngineOptions` (a scheduler, Slurm ...)
     force : redo conditions whose stimulus is current
+    quick : trust inputs and stimuli whose size and modification time are the stamped ones
+        instead of hashing them again
     client : an existing ``distributed.Client``
     on_job : called with each condition's manifest entry as it finishes
 
@@ -348,6 +351,7 @@ def export_set(
         progress,
         cancel,
         force=force,
+        quick=quick,
         header=header,
         extra=extra,
         manifest_format=MANIFEST_FORMAT,
