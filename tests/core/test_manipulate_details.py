@@ -186,3 +186,72 @@ def test_a_copy_is_limited_before_the_gains(synthetic_model):
 
 
 Q_POSE = similarity_from_pose(1.1, 2.0, 170.0, 140.0)
+
+
+# ---------------------------------------------------------------------------- more details
+def test_pose_gain_per_component_and_not_a_whole_number():
+    """(scale, rotation, translation) gains apply to their own component; a gain of 0.5
+    halves the rotation away from the reference (the angle is wrapped to +-180 first)."""
+    ref = similarity_from_pose(1.0, 170.0, 0.0, 0.0)
+    q = similarity_from_pose(2.0, -170.0, 10.0, -4.0)  # 20 degrees from ref, across 180
+
+    def parts(v):
+        return math.hypot(1 + v[0], v[1]), math.degrees(math.atan2(v[1], 1 + v[0])), v[2], v[3]
+
+    s, a, tx, ty = parts(M.apply_pose_gain(q, ref, 0.5))
+    assert s == pytest.approx(math.sqrt(2.0), rel=1e-12)
+    assert a == pytest.approx(180.0, abs=1e-9) or a == pytest.approx(-180.0, abs=1e-9)
+    assert (tx, ty) == pytest.approx((5.0, -2.0), abs=1e-12)
+    s, a, tx, ty = parts(M.apply_pose_gain(q, ref, (0.0, 2.0, 1.0)))
+    assert s == pytest.approx(1.0, rel=1e-12)
+    assert a == pytest.approx(-150.0, abs=1e-9)  # 170 + 2 * 20, wrapped
+    assert (tx, ty) == pytest.approx((10.0, -4.0), abs=1e-12)
+
+
+def test_reference_pose_of_one_finite_pose_and_of_none():
+    q = similarity_from_pose(1.3, 7.0, 3.0, 4.0)
+    np.testing.assert_allclose(M.reference_pose(np.stack([q, np.full(4, np.nan)])), q, atol=1e-12)
+    with pytest.raises(ValueError, match="no finite poses"):
+        M.reference_pose(np.full((3, 4), np.nan))
+
+
+def test_delay_of_one_frame_and_its_reset():
+    d = M.Delay(1)
+    assert [d.push(i, i) for i in range(4)] == [0, 0, 1, 2]
+    d.reset()
+    assert d.push(10, "a") == "a" and d.push(11, "b") == "a" and d.push(13, "c") == "b"
+    with pytest.raises(ValueError, match="whole number of frames"):
+        M.Delay(1.5)
+
+
+def test_settings_replace_and_dict_form():
+    m = M.Manipulation(shape_gain=1.5, shape_mode_gains=[2.0, 0.5])
+    r = m.replace(appearance_gain=0.5)
+    assert r.appearance_gain == 0.5 and r.shape_gain == 1.5 and m.appearance_gain == 1.0
+    with pytest.raises(ValueError, match="no manipulation setting"):
+        m.replace(shape_gian=2.0)
+    d = m.to_dict()
+    assert d["shape_mode_gains"] == [2.0, 0.5] and isinstance(d["shape_mode_gains"], list)
+    with pytest.raises(ValueError, match="unknown manipulation settings"):
+        M.Manipulation.from_dict({**d, "colour": 1})
+    with pytest.raises(ValueError, match="d_cutoff"):
+        M.Smoothing(1.0, 0.0, 0.0)
+
+
+def test_the_pipeline_takes_its_reference_pose_again_after_a_reset(synthetic_model):
+    m = synthetic_model
+    p, lam = np.zeros(m.n_shape_modes), np.zeros(m.n_appearance_modes)
+    q1 = similarity_from_pose(1.0, 0.0, 100.0, 100.0)
+    q2 = similarity_from_pose(1.2, 5.0, 140.0, 90.0)
+    pipe = M.ManipulationPipeline(m, M.Manipulation(pose_gain=0.0), fps=25.0)
+    np.testing.assert_allclose(pipe.step(0, p, lam, q1).pose, q1, atol=1e-9)
+    np.testing.assert_allclose(pipe.step(1, p, lam, q2).pose, q1, atol=1e-9)  # held at q1
+    pipe.reset()
+    np.testing.assert_allclose(pipe.step(2, p, lam, q2).pose, q2, atol=1e-9)
+    # a reference given to the pipeline survives a reset
+    pipe = M.ManipulationPipeline(m, M.Manipulation(pose_gain=0.0), fps=25.0, reference=q2)
+    pipe.step(0, p, lam, q1)
+    pipe.reset()
+    np.testing.assert_allclose(pipe.step(1, p, lam, q1).pose, q2, atol=1e-9)
+    with pytest.raises(ValueError, match="fps"):
+        M.ManipulationPipeline(m, M.Manipulation(), fps=0.0)
