@@ -193,6 +193,25 @@ def test_export_set_through_the_panel(qtbot, panel, panel_ctx, tmp_path):
     assert json.loads(panel.record_view.toPlainText())["format"] == "studio-export"
 
 
+def test_set_result_counts_skipped_as_made_and_names_the_failed(panel, tmp_path):
+    """The batch engine marks a stimulus already current as "skipped" and one that could not
+    be made as "failed" (or "cancelled" / "not run"): the panel's line must count the first as
+    made and name the others."""
+    manifest = tmp_path / "set.manifest.json"
+    conds = [
+        {"status": "ok", "path": str(tmp_path / "a.mp4")},
+        {"status": "skipped", "path": str(tmp_path / "b.mp4")},
+        {"status": "failed", "path": str(tmp_path / "c.mp4"), "error": "c.mp4: disk full"},
+        {"status": "not run", "path": str(tmp_path / "d.mp4")},
+    ]
+    manifest.write_text(json.dumps({"format": "studio-export-manifest", "conditions": conds}))
+    panel._on_set_exported(manifest)
+    line = panel.set_result_line.plain
+    assert line.startswith("Exported the set: 2 of 4 stimuli, 2 failed"), line
+    text = panel.record_label.text()
+    assert "c.mp4: c.mp4: disk full" in text and "d.mp4: not run" in text
+
+
 def test_a_set_file_saves_and_loads_back_into_the_form(panel, tmp_path):
     panel.gains_edit.setText("0, 1, 3")
     panel.gain_factor_combo.setCurrentText("shape only")

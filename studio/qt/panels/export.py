@@ -47,6 +47,8 @@ from studio.qt.panels.parameters import manipulation_summary
 from studio.qt.widgets import ResultLine
 
 SET_FORMAT = "studio-export-set"
+#: manifest statuses of a stimulus that exists and is current (studio.pipeline.batch)
+MADE_STATUSES = ("ok", "skipped")
 GAIN_FACTORS = {
     "shape and appearance": ("shape_gain", "appearance_gain"),
     "shape only": ("shape_gain",),
@@ -977,15 +979,19 @@ class ExportPanel(QWidget):
             conds = d.get("conditions", [])
         except (OSError, ValueError):
             conds = []
-        ok = sum(1 for c in conds if c.get("status") == "ok")
-        bad = [c for c in conds if c.get("status") == "error"]
+        # the batch engine's statuses: "ok" made now, "skipped" already current (made by an
+        # earlier run), anything else ("failed", "cancelled", "not run") is missing
+        ok = sum(1 for c in conds if c.get("status") in MADE_STATUSES)
+        bad = [c for c in conds if c.get("status") not in MADE_STATUSES]
         text = f"<b>{Path(manifest).name}</b>: {ok} of {len(conds)} stimuli written"
         if bad:
             text += "<br>Failed: " + "; ".join(
-                f"{Path(c.get('output', '?')).name}: {c.get('error', '')}" for c in bad[:3]
+                f"{Path(c.get('output', c.get('path', '?'))).name}: "
+                f"{c.get('error', c.get('status', ''))}"
+                for c in bad[:3]
             )
         self.record_label.setText(text)
-        first = next((c for c in conds if c.get("status") == "ok"), None)
+        first = next((c for c in conds if c.get("status") in MADE_STATUSES), None)
         if first is not None and first.get("record"):
             self._show_record(Path(first["record"]))
             self.record_label.setText(
