@@ -95,8 +95,8 @@ def main() -> None:
     ):
         tiles = [
             ("source", clip.frames[idx]),
-            ("model-only (--render model)", frame_at(paths[("model", g)], idx)),
-            ("video pixels (--render video)", frame_at(paths[("video", g)], idx)),
+            ("--render model", frame_at(paths[("model", g)], idx)),
+            ("--render video", frame_at(paths[("video", g)], idx)),
         ]
         crops = []
         for name, img in tiles:
