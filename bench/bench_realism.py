@@ -36,6 +36,7 @@ Run:  .venv/bin/python bench/bench_realism.py [--clips speaker-e,speaker-f] [--r
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
@@ -103,6 +104,11 @@ def gain_export(clip: D.Clip, render: str, g: float, tag: str, fresh: bool) -> t
 def measure_clip(clip: D.Clip, render: str, tag: str, fresh: bool) -> dict:
     t = clip.test
     res: dict = {"n_test": int(len(t)), "export_s": {}}
+    # how much the source's mouth moves, in interocular distances: below about 1% the
+    # opening's std is dlib's jitter and its ratio says nothing about the gains
+    lm = clip.landmarks[t]
+    iod = np.linalg.norm(lm[:, 36:42].mean(1) - lm[:, 42:48].mean(1), axis=1)
+    res["source_opening_std_iod"] = float(np.nanstd(clip.opening[t]) / np.nanmean(iod))
     src_energy = None
     for g in GAINS:
         path, secs = gain_export(clip, render, g, tag, fresh)
@@ -209,6 +215,14 @@ def report(summary: dict, renders: list[str]) -> list[str]:
                 row += f" {verdict(v, lo, hi)} {v:9.3f}"
             lines.append(row)
     for clip, per in summary.items():
+        m = next(iter(per.values()), {})
+        if not clip.startswith("map ") and m.get("source_opening_std_iod", 1.0) < 0.01:
+            lines.append(
+                f"  {clip:10s} (the source's mouth hardly moves: opening std "
+                f"{100 * m['source_opening_std_iod']:.1f}% of the interocular distance; "
+                f"its opening ratios are dlib's jitter)"
+            )
+    for clip, per in summary.items():
         if not clip.startswith("map "):
             continue
         for key, name, lo, hi in (
@@ -287,6 +301,8 @@ def main() -> None:
             )
         summary[f"map {a}:{b}"] = per
     path = D.WORKDIR / f"realism.{tag}.json"
+    if path.exists():  # runs of the same tag on other clips add to it
+        summary = {**json.loads(path.read_text(encoding="utf-8")), **summary}
     R.write_json(path, summary)
     print(f"\nissue 8 acceptance ({time.perf_counter() - t0:.0f} s; figures in {path}):")
     for line in report(summary, renders):
