@@ -255,3 +255,53 @@ def test_the_pipeline_takes_its_reference_pose_again_after_a_reset(synthetic_mod
     np.testing.assert_allclose(pipe.step(1, p, lam, q1).pose, q2, atol=1e-9)
     with pytest.raises(ValueError, match="fps"):
         M.ManipulationPipeline(m, M.Manipulation(), fps=0.0)
+
+
+def _one_euro_reference(xs, ts, min_cutoff, beta, d_cutoff):
+    """Casiez et al.'s filter, written out again (a second implementation)."""
+    out, x_hat, dx_hat = [], None, None
+    for x, t, t_prev in zip(xs, ts, [None, *ts[:-1]]):
+        x = np.asarray(x, dtype=np.float64)
+        if x_hat is None:
+            x_hat, dx_hat = x.copy(), np.zeros_like(x)
+        else:
+            dt = t - t_prev
+            dx_hat = _alpha(d_cutoff, dt) * (x - x_hat) / dt + (1 - _alpha(d_cutoff, dt)) * dx_hat
+            a = _alpha(min_cutoff + beta * np.abs(dx_hat), dt)
+            x_hat = a * x + (1 - a) * x_hat
+        out.append(x_hat.copy())
+    return out
+
+
+def test_the_pipeline_smooths_parameters_and_the_pose_in_face_units(synthetic_model):
+    """Shape and appearance parameters are one-euro filtered as they are; the pose as
+    (log scale, rotation, translation in face sizes), the face size being the first
+    frame's (``exp(log scale) * model.face_size``): with beta > 0 the units matter."""
+    m = synthetic_model
+    fps, sm = 10.0, M.Smoothing(min_cutoff=0.7, beta=0.4, d_cutoff=1.5)
+    rng = np.random.default_rng(3)
+    n = 6
+    P = rng.normal(0, 0.3, (n, m.n_shape_modes))
+    L = rng.normal(0, 0.5, (n, m.n_appearance_modes))
+    Q = [
+        similarity_from_pose(1.5 + 0.1 * i, 3.0 * i, 100.0 + 9.0 * i, 80.0 - 5.0 * i)
+        for i in range(n)
+    ]
+    pipe = M.ManipulationPipeline(m, M.Manipulation(smoothing=sm), fps=fps)
+    out = [pipe.step(i, P[i], L[i], Q[i]) for i in range(n)]
+    ts = [i / fps for i in range(n)]
+    args = (sm.min_cutoff, sm.beta, sm.d_cutoff)
+    exp_p = _one_euro_reference(P, ts, *args)
+    exp_l = _one_euro_reference(L, ts, *args)
+
+    def units(q):
+        s, r = math.hypot(1 + q[0], q[1]), math.atan2(q[1], 1 + q[0])
+        return np.array([math.log(s), r, q[2], q[3]])
+
+    face = 1.5 * m.face_size  # the first frame's scale times the model's face size
+    V = [units(q) / [1, 1, face, face] for q in Q]
+    exp_v = _one_euro_reference(V, ts, *args)
+    for o, ep, el, ev in zip(out, exp_p, exp_l, exp_v):
+        np.testing.assert_allclose(o.shape_params, ep, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(o.appearance_params, el, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(units(o.pose) / [1, 1, face, face], ev, rtol=1e-9, atol=1e-12)
