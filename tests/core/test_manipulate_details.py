@@ -305,3 +305,17 @@ def test_the_pipeline_smooths_parameters_and_the_pose_in_face_units(synthetic_mo
         np.testing.assert_allclose(o.shape_params, ep, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(o.appearance_params, el, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(units(o.pose) / [1, 1, face, face], ev, rtol=1e-9, atol=1e-12)
+
+
+def test_pose_logs_of_faces_smaller_than_the_model_frame():
+    """Scales below 1 (a face smaller in the image than in the model frame) have negative
+    log scales: the reference and the pose gain must keep them."""
+    q = similarity_from_pose(0.4, -20.0, 50.0, 60.0)
+    v = M.pose_to_log(q)
+    np.testing.assert_allclose(v, [math.log(0.4), math.radians(-20.0), 50.0, 60.0], atol=1e-12)
+    np.testing.assert_allclose(M.pose_from_log(v), q, atol=1e-12)
+    poses = np.stack([similarity_from_pose(s, 0.0, 0.0, 0.0) for s in (0.25, 0.5, 0.8)])
+    ref = M.reference_pose(poses)
+    assert math.hypot(1 + ref[0], ref[1]) == pytest.approx(0.5, rel=1e-12)
+    out = M.apply_pose_gain(similarity_from_pose(0.25, 0.0, 0.0, 0.0), ref, 2.0)
+    assert math.hypot(1 + out[0], out[1]) == pytest.approx(0.125, rel=1e-12)
