@@ -23,8 +23,12 @@ deviation, as everywhere in the public API) plus a few small stateful filters fo
   out (a copy's or map's parameters are clamped to ``+-limit_sd`` before the gains too);
   optionally the whole vector is also pulled back onto the ellipsoid that holds as much
   probability as ``+-limit_sd`` does in one dimension (a chi-square radius, widened the same
-  way after the gains). A fold guard shrinks the shape parameters toward the neutral face
-  until no triangle is flipped or collapsed and the inner lips do not cross.
+  way after the gains). That is ``limit_mode="gain"``, the default; ``limit_mode="training"``
+  is the paper's bound: the parameters clamped to ``+-limit_sd`` (and the joint limit) both
+  before and after the gains, tracked face included, so no mode ever leaves the training
+  range whatever the gain (gain 3 is flattened where it would reach past it). A fold guard
+  shrinks the shape parameters toward the neutral face until no triangle is flipped or
+  collapsed and the inner lips do not cross.
 * **Copy** (eq. 6): the source's deviations from *its* mean applied to the target's mean,
   ``s = s0_target + (s_source - s0_source)`` and ``A = A0_target + (A_source - A0_source)``
   (:func:`copy_model` builds the AAM that renders that).
@@ -77,6 +81,35 @@ TRANSFER_MODES = ("copy", "map")
 GAIN_REFERENCES = ("neutral", "mean")
 """What the shape gain scales about: the neutral face (:func:`neutral_shape_params`, the
 default) or the model mean (the paper's eq. 4)."""
+LIMIT_MODES = ("gain", "training")
+"""What the limit after the gains bounds: "gain" (the default) the offsets only, the gain
+being honoured (:func:`limit_after_gains`; a tracked face is never pulled back);
+"training" every mode to ``+-limit_sd`` of the training data after the gains and the
+tracked face clamped to it before them (the paper's "clamped to +-3 sd", and this
+module's behaviour before the gain limits existed)."""
+
+OLD_FILE_SETTINGS = {"gain_reference": "mean", "limit_mode": "training"}
+"""What a manipulation saved before ``gain_reference`` and ``limit_mode`` existed was made
+with (settings records of version <= 2 and project files of version <= 2 without them):
+see :func:`settings_of_old_file`."""
+
+
+def settings_of_old_file(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A manipulation dict read from a file written before ``gain_reference`` and
+    ``limit_mode`` existed, with the values it was made with.
+
+    Without ``gain_reference`` (written before the neutral face existed) both take
+    :data:`OLD_FILE_SETTINGS` (the mean, the training-range clamp); with it but without
+    ``limit_mode`` (written by the gain limits' first version) ``limit_mode`` takes "gain".
+    Keys present are kept.
+    """
+    out = dict(d)
+    if "gain_reference" not in out:
+        for k, v in OLD_FILE_SETTINGS.items():
+            out.setdefault(k, v)
+    out.setdefault("limit_mode", "gain")
+    return out
+
 
 # ============================================================================ gains
 
@@ -1065,6 +1098,12 @@ class Manipulation:
         the mean with the inner lips closed; the default) or the model mean (the paper's
         eq. 4; settings records written before this setting existed were made about the
         mean: give "mean" to reproduce them exactly).
+    limit_mode : "gain" or "training"
+        What ``limit_sd`` bounds (:data:`LIMIT_MODES`): "gain" (the default) the offsets,
+        the gain being honoured and a tracked face never pulled back; "training" every
+        mode, tracked face included, to +-limit_sd of the training data before and after
+        the gains (the paper's clamp; records and projects written before this setting
+        existed read as "training" with ``gain_reference="mean"``).
     pose_gain : float
         Gain on head movement about the reference pose (:func:`apply_pose_gain`).
     shape_mode_gains, appearance_mode_gains : (k,) float64
@@ -1074,9 +1113,10 @@ class Manipulation:
         Per-mode offsets in sd added after the gains (missing modes 0; kept without
         trailing 0s).
     limit_sd : float
-        After the gains each mode is clamped to +-limit_sd joined with its image under
-        the gains (:func:`gain_limits`) and with the tracked value (a copy's or map's
-        parameters are clamped to +-limit_sd before the gains as well).
+        With ``limit_mode="gain"``, after the gains each mode is clamped to +-limit_sd
+        joined with its image under the gains (:func:`gain_limits`) and with the tracked
+        value (a copy's or map's parameters are clamped to +-limit_sd before the gains as
+        well); with "training", to +-limit_sd before and after the gains.
     joint_limit : bool or float
         Also limit the vector's Mahalanobis length: True for :func:`chi2_radius`, a number
         for that radius in sd.
@@ -1108,6 +1148,7 @@ class Manipulation:
     delay_frames: int = 0
     ramp: Ramp | None = None
     gain_reference: str = "neutral"
+    limit_mode: str = "gain"
 
     ARRAY_FIELDS = (
         "shape_mode_gains",
@@ -1140,6 +1181,8 @@ class Manipulation:
             raise ValueError(
                 f"gain_reference must be 'neutral' or 'mean', got {self.gain_reference!r}"
             )
+        if self.limit_mode not in LIMIT_MODES:
+            raise ValueError(f"limit_mode must be 'gain' or 'training', got {self.limit_mode!r}")
         if self.transfer_target is not None:
             s(self, "transfer_target", str(self.transfer_target))
         s(self, "smoothing", _as_setting(Smoothing, self.smoothing))
@@ -1168,8 +1211,13 @@ class Manipulation:
 
     @property
     def is_identity(self) -> bool:
-        """True when the settings leave every in-limit face as tracked."""
-        return self == Manipulation(limit_sd=self.limit_sd)
+        """True when the settings leave every in-limit face as tracked (whatever the
+        limit policy and the gain reference, which matter only with gains)."""
+        return self == Manipulation(
+            limit_sd=self.limit_sd,
+            limit_mode=self.limit_mode,
+            gain_reference=self.gain_reference,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able settings (arrays as lists, smoothing and ramp as dicts)."""
@@ -1300,7 +1348,9 @@ def manipulate_frame(
     about ``state.shape_reference``) -> clamp to :func:`gain_limits`, widened to hold the
     tracked values (:func:`limit_after_gains`; the joint limit widened with the gain) ->
     fold guard (toward the shape reference; folds already present in the tracked face are
-    tolerated, so gain 1 leaves a face as tracked, in the limits or not).
+    tolerated, so gain 1 leaves a face as tracked, in the limits or not). With
+    ``limit_mode="training"`` every clamp is :func:`limit_params` (``+-limit_sd``, and the
+    joint limit) and the tracked face is clamped before the gains too.
 
     Parameters
     ----------
@@ -1330,6 +1380,8 @@ def manipulate_frame(
     if state.alignment is not None:
         q = pose_to_target_frame(q, state.alignment)
     k, j = m.limit_sd, m.joint_limit
+    if m.limit_mode == "training":
+        return _manipulate_training(m, state, p, lam, q, allowed)
     # a face tracked beyond the limits is kept as tracked: the limits stop the gains and
     # offsets from pushing it further out, they never pull it back (at gain 1 the video
     # render is then the frame itself). A copy or map's parameters are not a tracked face
@@ -1350,6 +1402,37 @@ def manipulate_frame(
     p = limit_after_gains(p, k, j, g_shape, m.shape_mode_gains, ref, tracked_p)
     lam = limit_after_gains(lam, k, j, g_app, m.appearance_mode_gains, None, tracked_lam)
     p, _ = unfold_shape_params(state.output_model.shape, p, state.guard, allowed, toward=ref)
+    return p, lam, q
+
+
+def _manipulate_training(
+    m: Manipulation,
+    state: ManipulationState,
+    p: np.ndarray,
+    lam: np.ndarray,
+    q: np.ndarray,
+    allowed: tuple[np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``limit_mode="training"``: clamp -> gains -> clamp -> fold guard, every clamp
+    :func:`limit_params` (with ``gain_reference="mean"`` exactly the computation before
+    the gain limits existed, so old records reproduce bit for bit)."""
+    k, j = m.limit_sd, m.joint_limit
+    p = limit_params(p, k, j)
+    lam = limit_params(lam, k, j)
+    r = _ramped(m, state.time_s)
+    ref = state.shape_reference if m.gain_reference == "neutral" else None
+    if ref is not None:
+        ref = limit_params(ref, k, j) if len(ref) == len(p) else None
+    p = apply_gains(p, m.shape_gain * r, m.shape_mode_gains, m.shape_mode_offsets, ref)
+    lam = apply_gains(
+        lam, m.appearance_gain * r, m.appearance_mode_gains, m.appearance_mode_offsets
+    )
+    p = limit_params(p, k, j)
+    lam = limit_params(lam, k, j)
+    if ref is None:  # shrink toward the mean as ``t * p``, as it always did
+        p, _ = unfold_shape_params(state.output_model.shape, p, state.guard, allowed)
+    else:
+        p, _ = unfold_shape_params(state.output_model.shape, p, state.guard, allowed, toward=ref)
     return p, lam, q
 
 
