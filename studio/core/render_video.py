@@ -14,8 +14,12 @@ For an output pixel ``x`` inside the face,
 where ``I`` is the canvas frame, ``W_c`` and ``W_o`` the piecewise-affine warps from the
 base frame to the tracked shape (``canvas_points``) and to the manipulated shape
 (``out_points``), and ``dA = A(lambda_out) - A(lambda_canvas)`` the change of appearance
-the model predicts, synthesised in the base frame (it is smooth, so its resolution does
-not matter; it is sampled bilinearly). The frame is sampled sharply (:func:`sample_sharp`:
+the model predicts, synthesised in the base frame and low-passed there (``CHANGE_SIGMA``:
+the model's modes carry its training frames' fine texture, which would blur the frame's
+own; only the smooth change, shading and colour, is added; sampled bilinearly). With it,
+sharpness (the 1-2 px band) at shape and appearance gain 0.5 went from 0.81 / 0.83 / 0.85
+to 0.94 / 0.93 / 0.91 on speaker-d / a / b, 1.04 / 1.04 / 0.98 at 1.5; gain 1 is unchanged
+(the change is 0). The frame is sampled sharply (:func:`sample_sharp`:
 bilinear, plus the fine detail bilinear sampling loses, from a detail layer, weighted by
 the sample's fractional offset): a 1080p face shifted by half a pixel keeps 1.007 of its
 fine-detail energy (difference of Gaussians at 1 and 2 px) and is within 54-55 dB of a
@@ -105,6 +109,14 @@ FILL_REGULARISER = 0.01
 EDGE_FADE = 0.06
 """The appearance change fades to 0 over this fraction of the base face size inside the
 base mesh's border (:class:`AppearanceChange`)."""
+
+CHANGE_SIGMA = 0.02
+"""The appearance change is low-passed (a Gaussian of this fraction of the base face size,
+2.6 texels on a 128-texel face) before it is added (:class:`AppearanceChange`): the
+model's modes carry the fine texture of its training frames at the base frame's
+resolution, which, subtracted from the frame, blurred the frame's own detail (speaker-d
+at appearance gain 0.5 kept 0.83 of its 1-2 px band); only the change's smooth part
+(shading, a blush, the mouth's darkness) is the model's to make."""
 
 SPLIT_RANGE = (0.2, 0.8)
 """Where the mouth's strips may meet, as fractions of the way from upper to lower lip."""
@@ -655,13 +667,41 @@ def edge_fade(mask: np.ndarray, band: float) -> np.ndarray:
     return smoothstep((d - 0.5) / max(band, 1e-6)).astype(np.float32)
 
 
+def lowpass_in_mask(images: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """(k, hb, wb, c) float32: each of ``images`` (k, hb, wb, c) blurred by a Gaussian of
+    ``sigma`` texels inside the base-frame ``mask`` only (normalised convolution: the blur of
+    the masked image over the blur of the mask, so texels outside the mask neither
+    contribute nor darken the border); 0 outside the mask."""
+    import cv2
+
+    m = np.asarray(mask, bool)
+    mf = m.astype(np.float32)
+    norm = cv2.GaussianBlur(mf, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+    inv = np.where(m, 1.0 / np.maximum(norm, 1e-6), 0.0).astype(np.float32)
+    k, hb, wb, c = images.shape
+    # the k * c channels side by side: one blur call (OpenCV takes up to 512 channels)
+    stack = (np.asarray(images, np.float32) * mf[None, :, :, None]).transpose(1, 2, 0, 3)
+    stack = np.ascontiguousarray(stack.reshape(hb, wb, k * c))
+    out = np.empty_like(stack)
+    for j in range(0, k * c, 512):
+        out[..., j : j + 512] = cv2.GaussianBlur(
+            stack[..., j : j + 512], (0, 0), sigma, borderType=cv2.BORDER_CONSTANT
+        ).reshape(hb, wb, -1)
+    out *= inv[..., None]
+    return np.ascontiguousarray(out.reshape(hb, wb, k, c).transpose(2, 0, 1, 3))
+
+
 class AppearanceChange:
     """The base-frame textures of the video pass, for one output model.
 
-    The appearance change ``A(lambda_out) - A(lambda_canvas)`` is faded to 0 over a band
-    of ``EDGE_FADE`` of the base face size inside the base mesh's border: the model's
-    border texels mix face and background (jaw against the neck, brows against the
-    forehead), so their change is noise, and the ring carries no change outward.
+    The appearance change ``A(lambda_out) - A(lambda_canvas)`` is low-passed inside the
+    base mesh (a Gaussian of ``sigma`` texels, ``CHANGE_SIGMA`` of the base face size in
+    the renderers: the modes are blurred once, the change being linear in them), so that
+    only its smooth part is added and the frame's own fine detail survives every
+    appearance gain, and faded to 0 over a band of ``EDGE_FADE`` of the base face size
+    inside the base mesh's border: the model's border texels mix face and background (jaw
+    against the neck, brows against the forehead), so their change is noise, and the ring
+    carries no change outward.
 
     Parameters
     ----------
@@ -671,14 +711,19 @@ class AppearanceChange:
         The base frame's mask.
     band : float
         Width of the fade, texels.
+    sigma : float
+        The low-pass's standard deviation, texels (0: none).
     """
 
-    def __init__(self, texturer: Texturer, mask: np.ndarray, band: float):
+    def __init__(self, texturer: Texturer, mask: np.ndarray, band: float, sigma: float = 0.0):
         self.texturer = texturer
         fade = edge_fade(mask, band)
         k = texturer.modes.shape[0]
         c = texturer.shape[-1]
-        modes = texturer.modes.reshape(k, *texturer.shape[:2], c) * fade[None, :, :, None]
+        modes = texturer.modes.reshape(k, *texturer.shape[:2], c)
+        if sigma > 0 and k:
+            modes = lowpass_in_mask(modes, mask, sigma)
+        modes = modes * fade[None, :, :, None]
         self.modes = np.ascontiguousarray(modes.reshape(k, -1), np.float32)
         self.shape = texturer.shape
         self.fade = fade
@@ -706,6 +751,13 @@ class AppearanceChange:
             delta = np.repeat(delta, 3, axis=-1)
             fill = None if fill is None else np.repeat(fill, 3, axis=-1)
         return np.ascontiguousarray(delta, np.float32), fill
+
+
+def change_for(model: AAM, texturer: Texturer) -> AppearanceChange:
+    """The renderers' :class:`AppearanceChange` for ``model``: the fade over ``EDGE_FADE``
+    and the low-pass at ``CHANGE_SIGMA`` of the base face size."""
+    fs = face_size(model.base.base_points)
+    return AppearanceChange(texturer, model.base.mask, EDGE_FADE * fs, CHANGE_SIGMA * fs)
 
 
 def render_video(
@@ -792,9 +844,7 @@ class VideoRenderer:
         self.size = (int(size[0]), int(size[1]))
         self.fill = bool(options.fill)
         self.mesh = RingMesh(model, fill=self.fill)
-        self.change = AppearanceChange(
-            texturer, model.base.mask, EDGE_FADE * face_size(model.base.base_points)
-        )
+        self.change = change_for(model, texturer)
 
     def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
         mesh = self.mesh.frame(src, dst, canvas)

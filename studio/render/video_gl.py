@@ -28,14 +28,12 @@ import cv2
 import numpy as np
 
 from studio.core.render_video import (
-    EDGE_FADE,
     SHARPEN_GAIN,
-    AppearanceChange,
     RingMesh,
     VideoMesh,
+    change_for,
     sharp_rgba,
 )
-from studio.core.template import face_size
 from studio.render import gl as _gl
 from studio.render.gl import _make_current, _set, load_shader
 
@@ -68,9 +66,7 @@ class VideoGL:
         self.size = (int(size[0]), int(size[1]))
         self.fill = bool(options.fill)
         self.mesh = RingMesh(model, fill=self.fill)
-        self.change = AppearanceChange(
-            texturer, model.base.mask, EDGE_FADE * face_size(model.base.base_points)
-        )
+        self.change = change_for(model, texturer)
         self._own_ctx = ctx is None
         self.ctx = _gl.create_context() if ctx is None else ctx  # looked up at call time
         _make_current(self.ctx)

@@ -102,9 +102,7 @@ def _render(setup, canvas, dst, lam_out=None, lam_c=None, fill=True):
     lam_out = np.zeros(k) if lam_out is None else lam_out
     lam_c = np.zeros(k) if lam_c is None else lam_c
     mesh = ring.frame(src, dst, canvas)
-    change = rv.AppearanceChange(
-        tex, model.base.mask, rv.EDGE_FADE * rv.face_size(model.base.base_points)
-    )
+    change = rv.change_for(model, tex)
     use_fill = fill and bool((mesh.weight[..., 1] > 0).any())
     delta, fill_tex = change(lam_out, lam_c, use_fill)
     return rv.render_video(canvas, mesh, delta, fill_tex), mesh
@@ -231,7 +229,8 @@ def test_the_appearance_change_is_added_in_the_base_frame(setup, canvas):
     out, _ = _render(setup, canvas, src.copy(), lo, lc)
     # expected: the canvas plus the model's change, where the edge fade is 1 (farther
     # than the band from the base mesh's border), outside the mouth's strips
-    delta = model.appearance.image(lo) - model.appearance.image(lc)  # (hb, wb, c)
+    raw = model.appearance.image(lo) - model.appearance.image(lc)  # (hb, wb, c)
+    delta = _lowpass_in_mask(raw, model.base.mask, rv.CHANGE_SIGMA * 128.0)
     band = rv.EDGE_FADE * rv.face_size(model.base.base_points)
     dist = cv2.distanceTransform(model.base.mask.astype(np.uint8), cv2.DIST_L2, 5)
     deep = dist > band + 2
@@ -247,6 +246,70 @@ def test_the_appearance_change_is_added_in_the_base_frame(setup, canvas):
     assert len(rows) > 1000
     assert np.abs(got - expect).max() <= 1
     assert np.abs(delta[rows, cols]).max() > 10 / 255  # the change is visible
+
+
+def _lowpass_in_mask(img: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """scipy's Gaussian (truncated at 4 sigma) of the masked image over that of the mask."""
+    from scipy.ndimage import gaussian_filter
+
+    m = mask.astype(np.float64)
+    norm = gaussian_filter(m, sigma, mode="constant")
+    out = np.stack(
+        [gaussian_filter(img[..., j] * m, sigma, mode="constant") for j in range(img.shape[-1])],
+        axis=-1,
+    )
+    return np.where(mask[..., None], out / np.maximum(norm, 1e-9)[..., None], 0.0)
+
+
+class _FakeTexturer:
+    """A Texturer's synthesis attributes with chosen modes."""
+
+    def __init__(self, mean: np.ndarray, modes: np.ndarray):
+        self.mean = np.asarray(mean, np.float32)
+        self.shape = self.mean.shape
+        self.modes = np.asarray(modes, np.float32).reshape(len(modes), -1)
+
+
+def test_the_appearance_change_keeps_its_smooth_part_and_drops_its_fine_texture(setup, canvas):
+    """A change that is a colour shift plus the model's fine texture (a checkerboard of
+    texels, as pores at the base frame's resolution): the renderers add the shift and drop
+    the texture, so the frame's own fine detail is what it was, at any gain."""
+    model, src, ring, _ = setup
+    hb, wb = model.base.shape
+    yy, xx = np.mgrid[:hb, :wb]
+    checker = np.where((yy + xx) % 2 == 0, 1.0, -1.0)[..., None]
+    shift = np.array([0.12, -0.05, 0.03])
+    mode = shift[None, None, :] + 0.15 * checker  # (hb, wb, 3)
+    fake = _FakeTexturer(np.full((hb, wb, 3), 0.5), mode[None])
+    fs = rv.face_size(model.base.base_points)
+    assert fs == pytest.approx(128.0)
+    change = rv.change_for(model, fake)
+    delta, _ = change(np.array([1.0]), np.array([0.0]), False)
+    # deep inside the mask (beyond the fade and the blur's reach), the change is the shift
+    dist = cv2.distanceTransform(model.base.mask.astype(np.uint8), cv2.DIST_L2, 5)
+    deep = dist > rv.EDGE_FADE * fs + 4 * rv.CHANGE_SIGMA * fs + 2
+    assert deep.sum() > 1000
+    assert np.abs(delta[deep] - shift).max() < 1e-3
+    # and it has a low-pass's value everywhere inside (the independent computation)
+    expect = _lowpass_in_mask(mode, model.base.mask, rv.CHANGE_SIGMA * fs)
+    expect *= change.fade[..., None]
+    assert np.abs(delta - expect).max() < 2e-3
+    # rendered over a still face: the fine band of the frame survives, the shift is added
+    mesh = ring.frame(src, src.copy(), canvas)
+    out = rv.render_video(canvas, mesh, delta, None)
+    ox, oy = OFFSET.astype(int)
+    rows, cols = np.nonzero(deep)
+    got = out[rows + oy, cols + ox].astype(np.float64)
+    base = canvas[rows + oy, cols + ox].astype(np.float64)
+    assert np.abs((got - base).mean(0) - 255 * shift).max() < 1.0
+    region = np.zeros((H, W), bool)
+    region[rows + oy, cols + ox] = True
+
+    def grey(img):
+        return img.astype(np.float32) @ np.float32([0.299, 0.587, 0.114])
+
+    ratio = _dog_energy(grey(out), region) / _dog_energy(grey(canvas), region)
+    assert ratio == pytest.approx(1.0, abs=0.03)
 
 
 def _mouth_scene(setup, canvas, open_px):
