@@ -57,10 +57,27 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
         help="a JSON file of settings (a settings record's "
         "'settings', or manipulation fields); the options below override it",
     )
-    g.add_argument("--shape-gain", type=float, help="alpha: 0 mean, 1 as tracked, 2 doubled")
+    g.add_argument(
+        "--shape-gain",
+        type=float,
+        help="alpha: 0 the neutral face (the mean with the lips closed), 1 as tracked, 2 doubled",
+    )
+    g.add_argument(
+        "--gain-reference",
+        choices=("neutral", "mean"),
+        help="what the shape gain scales about: the neutral face (default) or the mean (the "
+        "paper's)",
+    )
     g.add_argument("--appearance-gain", type=float, help="beta, the same for appearance")
     g.add_argument("--pose-gain", type=float, help="head movement about the median pose")
     g.add_argument("--limit-sd", type=float, help="clamp each mode to +-this many sd (3)")
+    g.add_argument(
+        "--limit-mode",
+        choices=("gain", "training"),
+        help="what the limit bounds: 'gain' (default) the offsets, the gain honoured and a "
+        "tracked face never pulled back; 'training' every mode within +-limit-sd of the "
+        "training data before and after the gains (the paper's clamp)",
+    )
     g.add_argument(
         "--joint-limit",
         action="store_true",
@@ -158,6 +175,8 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         ("appearance_gain", "appearance_gain"),
         ("pose_gain", "pose_gain"),
         ("limit_sd", "limit_sd"),
+        ("limit_mode", "limit_mode"),
+        ("gain_reference", "gain_reference"),
         ("joint_limit", "joint_limit"),
         ("delay", "delay_frames"),
         ("transfer", "transfer_mode"),

@@ -273,8 +273,13 @@ class Manipulation(core_manipulate.Manipulation):
     Attributes
     ----------
     shape_gain, appearance_gain, pose_gain : float
-        Global gains (alpha, beta and the pose gain): 1 leaves the face as tracked, 0 gives
-        the mean, 2 doubles every deviation from the mean.
+        Global gains (alpha, beta and the pose gain): 1 leaves the face as tracked, 2
+        doubles every deviation from the reference, 0 gives the reference: for the shape
+        the neutral face (the mean with the lips closed) where ``gain_reference`` is
+        "neutral" (the default), the mean where it is "mean"; the mean for the appearance;
+        the reference pose for the pose.
+    gain_reference : "neutral" or "mean"
+        What the shape gain scales about (see the core's class).
     shape_mode_gains, appearance_mode_gains : (k,) float64
         Per-mode gains multiplying mode ``i`` on top of the global gain; modes beyond
         ``k`` have gain 1 (so the default, empty, changes nothing). Kept without trailing 1s.
@@ -282,7 +287,11 @@ class Manipulation(core_manipulate.Manipulation):
         Per-mode offsets in standard deviations added to mode ``i`` (the sliders);
         modes beyond ``k`` have offset 0. Kept without trailing 0s.
     limit_sd : float
-        Parameters are limited to +-limit_sd standard deviations (> 0).
+        The limit in standard deviations (> 0); what it bounds is ``limit_mode``'s.
+    limit_mode : "gain" or "training"
+        "gain" (the default): the limit bounds the offsets, the gain is honoured and a
+        tracked face is never pulled back; "training": every mode is kept within
+        +-limit_sd of the training data before and after the gains (the paper's clamp).
     joint_limit : bool or float
         Also limit the parameter vector's Mahalanobis length: True for the chi-square
         radius matching ``limit_sd``, a number for that radius in sd.

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from studio import __version__
+from studio.core.manipulate import settings_of_old_file
 from studio.core.template import Template
 from studio.document.document import (
     Clip,
@@ -47,11 +48,15 @@ from studio.io.atomic import write_bytes_atomic, write_text_atomic
 from studio.io.files import file_sha256, read_npz
 
 PROJECT_FORMAT = "studio-project"
-PROJECT_VERSION = 2
+PROJECT_VERSION = 3
 """Written by this version; versions 1 to PROJECT_VERSION are read. Version 2: the
 manipulation's ``ramp`` has ``start_s`` (a version-1 ramp starts at 0, as it always did)
 and ``joint_limit`` may be a radius; a lost track frame's parameters are stored as NaN
-(version-1 files may hold numbers there; they are read as NaN)."""
+(version-1 files may hold numbers there; they are read as NaN). Version 3: the
+manipulation's ``limit_mode`` (and ``gain_reference``, which some version-2 files hold); a
+version 1 or 2 file without them was made about the mean with the training-range clamp
+and reads as ``gain_reference="mean"``, ``limit_mode="training"``
+(:func:`studio.core.manipulate.settings_of_old_file`)."""
 PROJECT_SUFFIX = ".studio.json"
 ARRAYS_SUFFIX = ".studio.npz"
 BACKUP_SUFFIX = ".bak"
@@ -461,6 +466,8 @@ def _build(
     models = _get(meta, "models", src, list)
     tracks = _get(meta, "tracks", src, list)
     manip = _get(meta, "manipulation", src, dict)
+    if meta.get("version", PROJECT_VERSION) < 3:
+        manip = settings_of_old_file(manip)
     view = _get(meta, "view", src, dict, default={})
 
     with doc.blocked():  # nobody listens yet; skip building thousands of events

@@ -311,7 +311,7 @@ def test_version_2_keeps_the_ramp_start_a_joint_radius_and_lost_frames(session, 
     session.set_manipulation(ramp=(0.5, 1.5, 2.0, 1.25), joint_limit=2.5)
     path = save_project(session, tmp_path / "s.studio.json")
     meta = json.loads(path.read_text())
-    assert meta["version"] == proj.PROJECT_VERSION == 2
+    assert meta["version"] == proj.PROJECT_VERSION == 3
     assert meta["manipulation"]["ramp"] == {
         "from_gain": 0.5,
         "to_gain": 1.5,
@@ -372,7 +372,47 @@ def test_loads_the_version_1_fixture():
     assert (mp.ramp.from_gain, mp.ramp.to_gain, mp.ramp.duration_s) == (0.0, 1.5, 2.0)
     assert np.array_equal(mp.mode_offsets("shape", 3), [0, -2, 0])
     assert np.array_equal(mp.mode_gains("appearance", 2), [0, 1]) and not mp.joint_limit
+    # written before gain_reference and limit_mode: what it was made with
+    assert (mp.gain_reference, mp.limit_mode) == ("mean", "training")
     assert view_state(doc) == ("alice1", 3, None, (4,))
+
+
+def test_the_limit_policy_and_gain_reference_are_saved_and_old_files_keep_theirs(session, tmp_path):
+    """Version 3 writes both; a version-2 file without them was made about the mean with
+    the training-range clamp and reads so; one with gain_reference (written by the first
+    gain limits) keeps it, with the limit policy "gain"; a version-3 file without them
+    takes the new defaults."""
+    session.set_manipulation(limit_mode="training", shape_gain=2.0)
+    path = save_project(session, tmp_path / "s.studio.json")
+    meta = json.loads(path.read_text())
+    assert meta["manipulation"]["limit_mode"] == "training"
+    assert meta["manipulation"]["gain_reference"] == "neutral"
+    back = load_project(path)
+    assert (back.manipulation.limit_mode, back.manipulation.gain_reference) == (
+        "training",
+        "neutral",
+    )
+
+    def load_as(version, **manipulation):
+        m = json.loads(path.read_text())
+        m["version"] = version
+        for k in ("limit_mode", "gain_reference"):
+            m["manipulation"].pop(k)
+        m["manipulation"].update(manipulation)
+        p = tmp_path / f"v{version}-{len(manipulation)}.studio.json"
+        p.write_text(json.dumps(m))
+        (p.parent / (p.name.removesuffix(".json") + ".npz")).write_bytes(
+            (tmp_path / "s.studio.npz").read_bytes()
+        )
+        mp = load_project(p).manipulation
+        assert mp.shape_gain == 2.0
+        return mp.gain_reference, mp.limit_mode
+
+    assert load_as(2) == ("mean", "training")
+    assert load_as(1) == ("mean", "training")
+    assert load_as(2, gain_reference="neutral") == ("neutral", "gain")
+    assert load_as(2, gain_reference="mean", limit_mode="gain") == ("mean", "gain")
+    assert load_as(3) == ("neutral", "gain")
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")

@@ -119,7 +119,7 @@ def test_video_mode_at_gain_1_gives_back_the_source(data):
     d, _ = data
     res = _export(d, "gain1.mp4")
     rec = E.read_record(res.record_path)
-    assert rec["version"] == E.EXPORT_VERSION == 2
+    assert rec["version"] == E.EXPORT_VERSION == 3
     assert rec["settings"]["render"] == "video" and rec["face"] == "video"
     # the decoded source written again with the same settings: the same file's frames
     src = _frames(d / "src.mp4")

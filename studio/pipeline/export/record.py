@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 import studio
+from studio.core.manipulate import settings_of_old_file
 from studio.io.atomic import atomic_path
 
 from .inputs import _model_record, _sha256, machine_info
@@ -223,10 +224,24 @@ def _check_record(rec: dict, path: Path) -> None:
         raise bad(f"settings are not valid: {e}") from None
 
 
+def _old_manipulation(settings: dict) -> None:
+    """A version <= 2 record's manipulation, in place, with what it was made with
+    (:func:`~studio.core.manipulate.settings_of_old_file`): nested under "manipulation"
+    as :meth:`ExportSettings.to_dict` writes it, or flat."""
+    m = settings.get("manipulation")
+    if isinstance(m, dict):
+        settings["manipulation"] = settings_of_old_file(m)
+    elif m is None:
+        settings.update(settings_of_old_file(settings))
+
+
 def read_record(path: str | Path) -> dict:
     """A settings record written by :func:`export_video`, checked (keys and types;
     :class:`ExportError` naming the file otherwise). A record of version 1 (before the
     ``render`` setting) was rendered model-only: its settings read as ``render="model"``.
+    A record of version <= 2 without ``gain_reference`` was made about the mean with the
+    training-range clamp: its manipulation reads as ``gain_reference="mean"``,
+    ``limit_mode="training"`` (with ``gain_reference`` but no ``limit_mode``: "gain").
     """
     path = Path(path)
     rec = _read_json(path, "settings record", "an export settings record", EXPORT_FORMAT)
@@ -237,6 +252,8 @@ def read_record(path: str | Path) -> dict:
         rec["settings"].setdefault("render", "model")
         rec.setdefault("render", "model")
         rec.setdefault("face", "model-only")
+    if _is_int(v) and v < 3 and isinstance(rec.get("settings"), dict):
+        _old_manipulation(rec["settings"])
     _check_record(rec, path)
     return rec
 

@@ -13,9 +13,13 @@ from studio.core.manipulate import Manipulation
 from studio.errors import FileWriteError, StudioError
 
 EXPORT_FORMAT = "studio-export"
-EXPORT_VERSION = 2
+EXPORT_VERSION = 3
 """2: the ``render`` setting and the record's ``face``; records of version 1 (no ``render``)
-were rendered model-only and read back as ``render="model"``."""
+were rendered model-only and read back as ``render="model"``. 3: the manipulation's
+``limit_mode`` (and ``gain_reference``, which some version-2 records hold); a record of
+version <= 2 without them was made about the mean with the training-range clamp and reads
+back as ``gain_reference="mean"``, ``limit_mode="training"``
+(:func:`studio.core.manipulate.settings_of_old_file`)."""
 SET_FORMAT = "studio-export-set"
 MANIFEST_FORMAT = "studio-export-manifest"
 RENDERERS = ("gl", "cpu")
