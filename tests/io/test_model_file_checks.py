@@ -85,3 +85,66 @@ def test_a_header_that_is_not_an_object_is_refused(saved, tmp_path):
     with pytest.raises(ModelFileError, match="not a JSON object") as e:
         load_model(tmp_path / "list.npz")
     assert "list.npz" in str(e.value)
+
+
+# ---------------------------------------------------------------------------- arrays
+def _with_arrays(tmp_path, arrays, name, **changes):
+    out = dict(arrays)
+    for k, v in changes.items():
+        k = k.replace("__", ".")
+        if v is None:
+            out.pop(k)
+        else:
+            out[k] = v
+    path = tmp_path / name
+    np.savez(path, **out)
+    return path
+
+
+def _damage_cases(arrays):
+    mean = arrays["shape.mean"]
+    var = arrays["shape.pca.variances"]
+    idx = arrays["appearance.seg0.pixel_index"]
+    return [
+        ("missing", {"shape__mean": None}, "missing arrays ['shape.mean']"),
+        ("shape", {"shape__mean": mean[:-1]}, "array 'shape.mean' has shape"),
+        ("dtype", {"shape__mean": mean.astype(np.int64)}, "expected floating point"),
+        (
+            "nan",
+            {"shape__mean": np.where(np.arange(mean.size).reshape(mean.shape) == 3, np.nan, mean)},
+            "NaN",
+        ),
+        ("negative", {"shape__pca__variances": -var}, "negative variances"),
+        (
+            "index dtype",
+            {"appearance__seg0__pixel_index": idx.astype(np.float64)},
+            "expected integers",
+        ),
+        ("outside", {"appearance__seg0__pixel_index": idx + 10**7}, "points outside the mesh"),
+        ("repeats", {"appearance__seg0__pixel_index": np.r_[idx[:-1], idx[:1]]}, "repeats pixels"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_a_damaged_array_is_named_with_the_file(saved, tmp_path, case):
+    """Each damaged array: a ModelFileError naming the file, the array and the problem
+    (never a numpy error later)."""
+    _, arrays = saved
+    label, changes, words = _damage_cases(arrays)[case]
+    path = _with_arrays(tmp_path, arrays, f"bad-{case}.npz", **changes)
+    with pytest.raises(ModelFileError) as e:
+        load_model(path)
+    msg = str(e.value)
+    assert f"bad-{case}.npz" in msg and "damaged model file" in msg, (label, msg)
+    assert words in msg, (label, msg)
+
+
+def test_a_pickled_header_is_refused_without_unpickling(saved, tmp_path):
+    """An object array (what a pickle would carry) in place of the text header."""
+    out = dict(saved[1])
+    out["meta.json"] = np.array([{"format": "studio-aam"}], dtype=object)
+    np.savez(tmp_path / "pickled.npz", **out)
+    with pytest.raises(ModelFileError) as e:
+        load_model(tmp_path / "pickled.npz")
+    assert "pickled.npz" in str(e.value)
+    assert "text entry" not in str(e.value)  # refused by np.load, before any unpickling
