@@ -144,7 +144,8 @@ def test_a_pickled_header_is_refused_without_unpickling(saved, tmp_path):
     out = dict(saved[1])
     out["meta.json"] = np.array([{"format": "studio-aam"}], dtype=object)
     np.savez(tmp_path / "pickled.npz", **out)
-    with pytest.raises(ModelFileError) as e:
-        load_model(tmp_path / "pickled.npz")
-    assert "pickled.npz" in str(e.value)
-    assert "text entry" not in str(e.value)  # refused by np.load, before any unpickling
+    for read in (read_header, load_model):
+        with pytest.raises(ModelFileError) as e:
+            read(tmp_path / "pickled.npz")
+        assert "pickled.npz" in str(e.value)
+        assert "text entry" not in str(e.value)  # refused by np.load, before any unpickling
