@@ -216,3 +216,37 @@ def test_editing_the_ramp_keeps_its_start(panel, panel_ctx):
     panel.ramp_to.setValue(1.5)
     assert doc.manipulation.ramp == Ramp(0.0, 1.5, 1.5, start_s=3.0)
     assert "ramp ×0 → ×1.5 over 1.5 s from 3 s" in manipulation_summary(doc.manipulation)
+
+
+def test_the_limit_policy_control_drives_the_document_and_undoes(panel, panel_ctx):
+    """Beside the limit: "gain" (the default) or "training"; choosing one is one undo step,
+    and the control follows the document (undo, a loaded project)."""
+    doc = panel_ctx.document
+    combo = panel.limit_mode_combo
+    assert [combo.itemData(i) for i in range(combo.count())] == ["gain", "training"]
+    assert combo.currentData() == "gain" and doc.manipulation.limit_mode == "gain"
+    n = len(doc.undo_stack)
+    combo.setCurrentIndex(combo.findData("training"))
+    assert doc.manipulation.limit_mode == "training" and len(doc.undo_stack) == n + 1
+    assert "limit to the training range" in manipulation_summary(doc.manipulation)
+    doc.undo()
+    assert doc.manipulation.limit_mode == "gain" and combo.currentData() == "gain"
+    doc.redo()
+    assert combo.currentData() == "training"
+    doc.set_manipulation(limit_mode="gain")
+    assert combo.currentData() == "gain"
+    doc.set_manipulation(limit_mode="training", limit_sd=2.0)
+    assert combo.currentData() == "training" and panel.limit_spin.value() == 2.0
+    doc.reset_manipulation()
+    assert combo.currentData() == "gain"
+    assert "limit to the training range" not in manipulation_summary(doc.manipulation)
+
+
+def test_the_export_panels_not_default_line_names_the_limit_policy():
+    from studio.pipeline.export import ExportSettings
+    from studio.qt.panels.export import settings_differences
+
+    s = ExportSettings(manipulation={"limit_mode": "training", "gain_reference": "mean"})
+    diffs = {name: (v, d) for name, v, d in settings_differences(s.to_dict())}
+    assert diffs == {"gain_reference": ("mean", "neutral"), "limit_mode": ("training", "gain")}
+    assert settings_differences(ExportSettings().to_dict()) == []

@@ -211,9 +211,10 @@ class ParametersPanel(QWidget):
     """The manipulation settings of the document (gains, transfer, temporal, per-mode).
 
     Widgets for tests: ``shape_gain``, ``appearance_gain``, ``pose_gain`` (:class:`GainControl`
-    with ``.slider`` and ``.spin``), ``limit_spin``, ``target_combo``, ``copy_radio``,
-    ``map_radio``, ``smooth_check``, ``min_cutoff_spin``, ``beta_spin``, ``delay_spin``,
-    ``ramp_check``, ``ramp_from``, ``ramp_to``, ``ramp_duration``, ``reset_button`` and
+    with ``.slider`` and ``.spin``), ``limit_spin``, ``limit_mode_combo`` (data "gain" /
+    "training"), ``target_combo``, ``copy_radio``, ``map_radio``, ``smooth_check``,
+    ``min_cutoff_spin``, ``beta_spin``, ``delay_spin``, ``ramp_check``, ``ramp_from``,
+    ``ramp_to``, ``ramp_duration``, ``reset_button`` and
     ``mode_rows["shape" | "appearance"]`` (lists of :class:`ModeRow`).
     """
 
@@ -276,8 +277,9 @@ class ParametersPanel(QWidget):
             1.0,
             -2.0,
             5.0,
-            "Shape gain alpha: 0 gives the mean shape, 1 the face as tracked, 2 doubles "
-            "every expression movement",
+            "Shape gain alpha: 0 gives the neutral face (the mean with the lips closed; "
+            "the mean shape where the gain reference is the mean), 1 the face as tracked, "
+            "2 doubles every expression movement",
         )
         self.appearance_gain = GainControl(
             self,
@@ -310,11 +312,22 @@ class ParametersPanel(QWidget):
         self.limit_spin = _spin(0.5, 10.0, 0.5, 1, " sd")
         self.limit_spin.setPrefix("± ")
         self.limit_spin.setToolTip(
-            "Every parameter is limited to this many standard deviations of the training "
-            "data, before and after the gains"
+            "The limit in standard deviations of the training data; what it bounds is the "
+            "limit policy's (beside it)"
         )
         self.limit_spin.valueChanged.connect(lambda v: self.doc.set_manipulation(limit_sd=float(v)))
+        self.limit_mode_combo = QComboBox()
+        self.limit_mode_combo.addItem("gain honoured", "gain")
+        self.limit_mode_combo.addItem("training range", "training")
+        self.limit_mode_combo.setToolTip(
+            "Limit policy. Offsets: the gain is honoured (gain 3 triples a movement) and "
+            "the limit bounds only the per-mode offsets; a tracked face is never pulled "
+            "back. Training range: every mode stays within the limit of the training data, "
+            "before and after the gains (the paper's clamp: a large gain is flattened)"
+        )
+        self.limit_mode_combo.currentIndexChanged.connect(self._on_limit_mode_chosen)
         grid.addWidget(QLabel("Limit"), 3, 0)
+        grid.addWidget(self.limit_mode_combo, 3, 1)
         grid.addWidget(self.limit_spin, 3, 2)
         grid.setColumnStretch(1, 1)
         self._body.addWidget(box)
@@ -544,9 +557,17 @@ class ParametersPanel(QWidget):
         self.appearance_gain.show(m.appearance_gain)
         self.pose_gain.show(m.pose_gain)
         _set_quiet(self.limit_spin, m.limit_sd)
+        self._show_limit_mode()
         self._show_transfer()
         self._show_temporal()
         self._show_modes()
+
+    def _show_limit_mode(self) -> None:
+        self.limit_mode_combo.blockSignals(True)
+        self.limit_mode_combo.setCurrentIndex(
+            max(0, self.limit_mode_combo.findData(self.doc.manipulation.limit_mode))
+        )
+        self.limit_mode_combo.blockSignals(False)
 
     def _show_transfer(self) -> None:
         m = self.doc.manipulation
@@ -602,6 +623,8 @@ class ParametersPanel(QWidget):
             getattr(self, f).show(getattr(m, f))
         elif f == "limit_sd":
             _set_quiet(self.limit_spin, m.limit_sd)
+        elif f == "limit_mode":
+            self._show_limit_mode()
         elif f in ("transfer_target", "transfer_mode"):
             self._show_transfer()
             self._rebuild_mode_rows()
@@ -631,6 +654,11 @@ class ParametersPanel(QWidget):
         self._refresh_models()
 
     # ------------------------------------------------------------------ widgets -> document
+    def _on_limit_mode_chosen(self, index: int) -> None:
+        mode = self.limit_mode_combo.itemData(index)
+        if mode is not None and mode != self.doc.manipulation.limit_mode:
+            self.doc.set_manipulation(limit_mode=mode)
+
     def _on_target_chosen(self, index: int) -> None:
         name = self.target_combo.itemData(index)
         self.doc.set_manipulation(transfer_target=name)
@@ -668,6 +696,10 @@ def manipulation_summary(m: Any, html: bool = False) -> str:
         parts.append(f"pose {m.pose_gain:g}")
     if m.limit_sd != 3.0:
         parts.append(f"limit ±{m.limit_sd:g} sd")
+    if getattr(m, "limit_mode", "gain") != "gain":
+        parts.append("limit to the training range")
+    if getattr(m, "gain_reference", "neutral") != "neutral":
+        parts.append("shape gain about the mean")
     for kind in ("shape", "appearance"):
         g = np.asarray(getattr(m, f"{kind}_mode_gains"))
         o = np.asarray(getattr(m, f"{kind}_mode_offsets"))
