@@ -41,10 +41,14 @@ strips (:class:`MouthStrips`, for templates with an 8-point ``mouth_inner`` grou
 iBUG-68): the upper teeth follow the upper lip and the tongue and lower teeth the lower
 lip, each at the canvas's own scale, split at the darkest line across the canvas's mouth
 (where the teeth meet, or the shadow under the upper teeth of an open mouth); the gap that
-opens between them is the oral cavity, the canvas's line at the split stretched and
-blending into the cavity colour (the darkest quarter of the canvas's mouth interior)
-towards the gap's middle. Where the mouth closes more than the frame's, the strips keep
-their height and the canvas between them is left out. Inner lips that cross are drawn
+opens between them is the oral cavity: the canvas reflected, from the split line down
+into the interior below it (the tongue; :meth:`MouthStrips.interior` stops before the
+lower teeth) and back, so the gap has the frame's own colour and texture (speaker-e's
+widest mouth at gain 1.5 showed a flat, purplish fill before); only where the canvas
+shows no interior (teeth meeting, a closed mouth) does it blend into the cavity colour
+(the darkest quarter of the canvas's mouth interior) towards the gap's middle. Where the
+mouth closes more than the frame's, the strips keep their height and the canvas between
+them is left out. Inner lips that cross are drawn
 touching.
 
 Where an eye opens wider than the frame's, the model's own appearance ``A(lambda_out)``
@@ -124,6 +128,19 @@ SPLIT_RANGE = (0.2, 0.8)
 SPLIT_SAMPLES = 33
 SPLIT_SOFTNESS = 0.03
 """The soft minimum's temperature, in luminance (0..1), for :meth:`MouthStrips.split`."""
+
+TEETH_LEVEL = 0.4
+"""The reflection stops where the canvas below the split gets this far from the darkest
+so far to the whitest below the split (whiteness: the least of R, G, B; the lower teeth,
+not the tongue: :meth:`MouthStrips.interior`)."""
+
+REFLECT_DEPTH = 0.5
+"""The gap's middle samples the canvas this fraction of the way into the lower strip (the
+tongue rather than the lower teeth), at most (:meth:`MouthStrips.vertices`)."""
+
+CAVITY_DEPTH = 0.03
+"""The cavity colour fades out as the reflection reaches this fraction of the face size
+into the canvas's interior (:meth:`MouthStrips.cavity_weight`)."""
 
 MIN_CAVITY_PIXELS = 40
 """Fewer canvas pixels inside the inner lips than this: the cavity colour is the model's."""
@@ -296,9 +313,11 @@ class MouthStrips:
     mouth): the upper one (the upper teeth, fixed to the skull) follows the upper lip
     without stretching, the lower one (the tongue and the lower teeth, which move with
     the jaw) the lower lip, and the gap between them, where the output opens wider than
-    the canvas, is the oral cavity: the canvas's line where the strips meet, stretched,
-    blending into the cavity colour towards the gap's middle. Where the output opens
-    less, the strips keep their height and the canvas around that line is left out.
+    the canvas, is the oral cavity: the canvas from the line where the strips meet down
+    into the interior below it (not the lower teeth) and back, reflected; the cavity
+    colour towards the gap's middle only where the canvas has no interior to show. Where
+    the output opens less, the strips keep their height and the canvas around that line
+    is left out.
     """
 
     def __init__(self, template: Template, base_points: np.ndarray, first_vertex: int):
@@ -364,9 +383,28 @@ class MouthStrips:
         that it moves smoothly from frame to frame. 0.5 without a canvas or with the
         mouth (nearly) closed."""
         out = np.full(3, 0.5)
+        prof = self._profile(canvas, src)
+        if prof is None:
+            return out
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        lo, hi = SPLIT_RANGE
+        keep = (t >= lo) & (t <= hi)
+        v = prof[keep]
+        w = np.exp(-(v - v.min()) / SPLIT_SOFTNESS)
+        out[:] = float((w * t[keep]).sum() / w.sum())
+        return out
+
+    def _profile(
+        self, canvas: np.ndarray | None, src: np.ndarray, per_pair: bool = False
+    ) -> np.ndarray | None:
+        """(SPLIT_SAMPLES,) float64: the canvas's luminance (0..1) across the mouth, from
+        the upper inner lip to the lower, averaged along its width and smoothed; with
+        ``per_pair``, (SPLIT_SAMPLES, 3): its whiteness (the least of R, G, B) around each
+        upper/lower pair's line. None without a canvas or with the mouth (nearly)
+        closed."""
         o = self._opening(src, self.sign)
         if canvas is None or o.mean() < 4.0:
-            return out
+            return None
         import cv2
 
         t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
@@ -381,15 +419,47 @@ class MouthStrips:
         pts = np.concatenate([*pts, rows[:, 2][:, None]], axis=1)  # (n_t, 13, 2)
         xy = pts.astype(np.float32).reshape(1, -1, 2)
         rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        lum = rgb.reshape(len(t), -1, 3).astype(np.float64) @ [0.299, 0.587, 0.114]
-        prof = lum.mean(axis=1) / 255.0
+        rgb = rgb.reshape(len(t), -1, 3).astype(np.float64)
+        # per_pair: the whiteness (the least channel: teeth are bright in all three, a
+        # pink tongue is not); else the luminance
+        lum = rgb.min(axis=2) if per_pair else rgb @ [0.299, 0.587, 0.114]
+        if per_pair:  # (n_t, 3): around each pair's line (a third of a segment each side)
+            prof = np.stack([lum[:, max(0, 6 * k - 2) : 6 * k + 3].mean(1) for k in range(3)], 1)
+        else:
+            prof = lum.mean(axis=1, keepdims=True)
+        prof = prof / 255.0
         for _ in range(2):
-            prof = np.convolve(np.pad(prof, 1, mode="edge"), [0.25, 0.5, 0.25], "valid")
-        lo, hi = SPLIT_RANGE
-        keep = (t >= lo) & (t <= hi)
-        v = prof[keep]
-        w = np.exp(-(v - v.min()) / SPLIT_SOFTNESS)
-        out[:] = float((w * t[keep]).sum() / w.sum())
+            prof = np.pad(prof, ((1, 1), (0, 0)), mode="edge")
+            prof = 0.25 * prof[:-2] + 0.5 * prof[1:-1] + 0.25 * prof[2:]
+        return prof if per_pair else prof[:, 0]
+
+    def interior(self, canvas: np.ndarray | None, src: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """(3,) float64: per upper/lower pair, the fraction of the lower strip, from the
+        split down, before the canvas turns white (``TEETH_LEVEL`` of the way from the
+        darkest so far to the whitest below the split: the lower teeth; the least of R, G,
+        B, so a pink tongue is not white), less two samples:
+        what the gap may reflect (0 without a profile)."""
+        prof = self._profile(canvas, src, per_pair=True)
+        out = np.zeros(3)
+        if prof is None:
+            return out
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        step = t[1]
+        for k in range(3):
+            f0 = float(f[k])
+            below = t >= f0
+            v = prof[below, k]
+            lim = np.minimum.accumulate(v) + TEETH_LEVEL * (v.max() - v.min())
+            over = np.nonzero(v > lim)[0]
+            t_lim = 1.0
+            if len(over):  # the crossing, interpolated between samples (no frame-to-frame jumps)
+                i = int(over[0])
+                t_lim = float(t[below][i])
+                if i > 0:
+                    a = (lim[i] - v[i - 1]) / max(v[i] - v[i - 1], 1e-9)
+                    t_lim -= (1.0 - float(np.clip(a, 0.0, 1.0))) * step
+                t_lim -= 2 * step
+            out[k] = np.clip((t_lim - f0) / max(1.0 - f0, 1e-9), 0.0, 1.0)
         return out
 
     def vertices(
@@ -398,9 +468,10 @@ class MouthStrips:
         dst: np.ndarray,
         base: np.ndarray,
         canvas: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The nine strip vertices (3 below the upper lip, 3 above the lower, 3 between
-        them) in the canvas, the output and the base frame, each (9, 2) float64."""
+        them) in the canvas, the output and the base frame, each (9, 2) float64, and how
+        far (canvas px, (3,)) the gap's middle reaches into the canvas's interior."""
         o_c = np.maximum(self._opening(src, self.sign), 0.0)
         o_d = np.maximum(self._opening(dst, self.sign), 0.0)
         h = np.minimum(o_c, o_d)  # the strips' heights together (across the mouth), px
@@ -421,7 +492,31 @@ class MouthStrips:
         s = cut(src, o_c)
         d = cut(dst, o_d)
         b = cut(base, o_c)  # the base frame follows the canvas's fractions
-        return s, d, b
+        # the gap's middle samples the canvas's interior below the split (the tongue and
+        # whatever the lower strip shows first), reflected: the gap runs from the split
+        # line down into it and back, so it has the frame's own texture and colour and
+        # meets both strips without a step
+        r = np.minimum(self.reflection(o_c, o_d, f), self.interior(canvas, src, f))
+        s[6:] = s[3:6] + r[:, None] * (src[lo] - s[3:6])
+        depth = r * (1.0 - f) * np.minimum(o_c, o_d)  # canvas px
+        return s, d, b, depth
+
+    def reflection(self, o_c: np.ndarray, o_d: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """(3,) float64: how far into the canvas's lower strip the gap's middle samples, as a
+        fraction of that strip (0 where the output does not open wider than the canvas)."""
+        o_c = np.maximum(o_c, 0.0)
+        h = np.minimum(o_c, np.maximum(o_d, 0.0))
+        h_l = (1.0 - f) * h
+        gap = np.maximum(o_d - h, 0.0)
+        depth = np.minimum(0.5 * gap, REFLECT_DEPTH * h_l)
+        return np.where(h_l > 1e-9, depth / np.maximum(h_l, 1e-9), 0.0)
+
+    @staticmethod
+    def cavity_weight(depth: np.ndarray, scale: float) -> np.ndarray:
+        """(3,) float64: the cavity colour's weight at the gap's middle vertices for the
+        reflection's ``depth`` into the canvas (px): 1 below a pixel (a closed mouth in the
+        canvas has no interior to show), 0 from ``CAVITY_DEPTH * scale`` px on."""
+        return 1.0 - smoothstep((np.asarray(depth) - 1.0) / max(CAVITY_DEPTH * scale, 1e-9))
 
 
 def cavity_colour(
@@ -610,7 +705,7 @@ class RingMesh:
         base = self.base_points
         src_x, dst_x, base_x = [src], [dst], [base]
         if self.strips is not None:
-            s, d, b = self.strips.vertices(src, dst, base, canvas)
+            s, d, b, depth = self.strips.vertices(src, dst, base, canvas)
             src_x.append(s)
             dst_x.append(d)
             base_x.append(b)
@@ -628,7 +723,9 @@ class RingMesh:
         weight[: self.n_template_kept, :, 1] = self.stretch_weights(src, dst)
         if self.strips is not None:  # the cavity: 0 at the gap's edges, 1 in its middle
             gap = self.kind == 2
-            weight[gap, :, 2] = np.isin(t[gap], self.strips.middle)
+            wc = np.zeros(len(src_all))
+            wc[self.strips.middle] = self.strips.cavity_weight(depth, face_size(src))
+            weight[gap, :, 2] = wc[t[gap]]
         cavity = self.cavity_fallback
         if self.strips is not None and canvas is not None:
             cavity = cavity_colour(canvas, src, self.strips, self.cavity_fallback)

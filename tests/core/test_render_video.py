@@ -350,16 +350,84 @@ def test_the_mouth_opened_past_the_frame_does_not_stretch_its_teeth(setup, canva
     assert len(rows) >= 2
     # (a stretched stripe would be ~200 levels off; the sharp sampling overshoots a few)
     assert (np.abs(out[rows, x].astype(int) - img[rows, x]) <= 8).mean() >= 0.9
-    # the middle of the gap is the cavity colour, the darkest quarter of the interior
-    middle = mesh.dst[mesh.weight[..., 2] == 1.0]  # the gap's middle line, in the output
-    mid = middle[np.argmin(np.abs(middle[:, 0] - dst[g[2], 0]))]
-    cav = np.round(mesh.cavity * 255)
-    assert np.allclose(cav, [30, 30, 30], atol=0.5)
-    assert np.abs(out[int(round(mid[1])), int(round(mid[0]))].astype(float) - cav).max() <= 8
-    # and no output pixel around the gap's middle holds a bright stripe
+    # the cavity colour is the darkest quarter of the interior
+    assert np.allclose(np.round(mesh.cavity * 255), [30, 30, 30], atol=0.5)
+    # no output pixel around the gap's middle holds a bright stripe (the gap reflects the
+    # interior below the split only until it turns white)
+    mid = ring.strips.vertices(src, dst, model.base.base_points, img)[1][7]
     gap = np.abs(np.arange(H)[:, None] - mid[1]) < o_c / 3
     gap = gap & (np.abs(np.arange(W)[None, :] - mid[0]) < 0.3 * abs(src[g[4], 0] - src[g[0], 0]))
     assert out[gap].max() < 120
+
+
+def _tongue_scene(setup, canvas, open_px, tongue: bool):
+    """A canvas mouth with upper teeth (white) down to a dark line at 30% of the opening,
+    then a pink, textured tongue (or, ``tongue=False``, the lower teeth at once) and the
+    lower teeth from 75% on; the manipulated shape opens it by ``open_px``."""
+    model, src, _, _ = setup
+    g = model.template.groups["mouth_inner"]
+    img, dst, m = _mouth_scene(setup, canvas, open_px)
+    up, low = src[[g[1], g[2], g[3]]], src[[g[7], g[6], g[5]]]
+    yy = np.mgrid[0:H, 0:W][0].astype(np.float64)
+    # the fraction of the way down at each pixel (the lips are near horizontal)
+    y_u = np.interp(np.arange(W), up[:, 0], up[:, 1])[None, :]
+    y_l = np.interp(np.arange(W), low[:, 0], low[:, 1])[None, :]
+    t = (yy - y_u) / np.maximum(y_l - y_u, 1e-6)
+    rng = np.random.default_rng(3)
+    pink = np.array([205.0, 110.0, 115.0]) + rng.normal(0, 14, (H, W, 1))
+    white = np.full((H, W, 3), 240.0)
+    col = np.where((t < 0.27)[..., None], white, pink if tongue else white)
+    col = np.where((np.abs(t - 0.3) < 0.04)[..., None], 25.0, col)
+    col = np.where((t > 0.75)[..., None], white, col)
+    img[m] = np.clip(np.round(col[m]), 0, 255).astype(np.uint8)
+    return img, dst, m
+
+
+def _gap_middle(setup, img, src, dst, out):
+    """The output pixels around the gap's middle (a quarter of the output's gap high, the
+    middle 40% of the mouth wide)."""
+    model, _, ring, _ = setup
+    g = model.template.groups["mouth_inner"]
+    s, d, _, _ = ring.strips.vertices(src, dst, model.base.base_points, img)
+    mid = d[7]
+    gap_h = float(np.linalg.norm(d[4] - d[1]))
+    yy, xx = np.mgrid[0:H, 0:W]
+    width = abs(src[g[4], 0] - src[g[0], 0])
+    return (np.abs(yy - mid[1]) <= gap_h / 8) & (np.abs(xx - mid[0]) <= 0.2 * width)
+
+
+def test_the_gap_shows_the_frames_own_tongue_not_a_flat_fill(setup, canvas):
+    """Opened past the frame, the gap's middle is the canvas's interior below the split
+    (the tongue: its colour and its texture), not a flat cavity colour, and never the
+    lower teeth."""
+    model, src, _, _ = setup
+    g = model.template.groups["mouth_inner"]
+    o_c = float(np.mean(src[[g[7], g[6], g[5]], 1] - src[[g[1], g[2], g[3]], 1]))
+    img, dst, m = _tongue_scene(setup, canvas, 2.5 * o_c, tongue=True)
+    out, mesh = _render(setup, img, dst)
+    mid = _gap_middle(setup, img, src, dst, out)
+    assert mid.sum() >= 12
+    px = out[mid].astype(np.float64)
+    tongue = np.array([205.0, 110.0, 115.0])
+    assert np.abs(px.mean(0) - tongue).max() < 25  # the tongue's colour, no cast
+    assert px[:, 1].std() > 5  # with texture (the flat fill's std is ~0)
+    assert px.min(axis=1).max() < 200  # no white (teeth) in it
+
+
+def test_the_gap_is_the_cavity_colour_where_the_frame_shows_no_interior(setup, canvas):
+    """Teeth meeting at a dark line (nothing of the interior below the split before the
+    lower teeth): the gap's middle is the cavity colour, and has no teeth in it."""
+    model, src, _, _ = setup
+    g = model.template.groups["mouth_inner"]
+    o_c = float(np.mean(src[[g[7], g[6], g[5]], 1] - src[[g[1], g[2], g[3]], 1]))
+    img, dst, m = _tongue_scene(setup, canvas, 2.5 * o_c, tongue=False)
+    out, mesh = _render(setup, img, dst)
+    mid = _gap_middle(setup, img, src, dst, out)
+    assert mid.sum() >= 12
+    assert mesh.weight[..., 2].max() == pytest.approx(1.0)  # the middle is all cavity
+    px = out[mid].astype(np.float64)
+    assert px.min(axis=1).max() < 200
+    assert np.abs(np.median(px, axis=0) - mesh.cavity * 255).max() < 30
 
 
 def test_cavity_colour_is_the_darkest_quarter(setup, canvas):
