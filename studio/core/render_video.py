@@ -18,7 +18,7 @@ the model predicts, synthesised in the base frame and low-passed there (``CHANGE
 the model's modes carry its training frames' fine texture, which would blur the frame's
 own; only the smooth change, shading and colour, is added; sampled bilinearly). With it,
 sharpness (the 1-2 px band) at shape and appearance gain 0.5 went from 0.81 / 0.83 / 0.85
-to 0.94 / 0.93 / 0.91 on speaker-d / a / b, 1.04 / 1.04 / 0.98 at 1.5; gain 1 is unchanged
+to 0.92 / 0.91 / 0.90 on speaker-d / a / b (bench/bench_realism.py); gain 1 is unchanged
 (the change is 0). The frame is sampled sharply (:func:`sample_sharp`:
 bilinear, plus the fine detail bilinear sampling loses, from a detail layer, weighted by
 the sample's fractional offset): a 1080p face shifted by half a pixel keeps 1.007 of its
@@ -114,13 +114,16 @@ EDGE_FADE = 0.06
 """The appearance change fades to 0 over this fraction of the base face size inside the
 base mesh's border (:class:`AppearanceChange`)."""
 
-CHANGE_SIGMA = 0.02
+CHANGE_SIGMA = 0.012
 """The appearance change is low-passed (a Gaussian of this fraction of the base face size,
-2.6 texels on a 128-texel face) before it is added (:class:`AppearanceChange`): the
+1.5 texels on a 128-texel face) before it is added (:class:`AppearanceChange`): the
 model's modes carry the fine texture of its training frames at the base frame's
 resolution, which, subtracted from the frame, blurred the frame's own detail (speaker-d
 at appearance gain 0.5 kept 0.83 of its 1-2 px band); only the change's smooth part
-(shading, a blush, the mouth's darkness) is the model's to make."""
+(shading, a blush, the mouth's darkness) is the model's to make. 0.02 kept more
+sharpness (speaker-d 0.943 at gain 0.5 against 0.919) but blurred the mouth's darkening
+enough that dlib read speaker-d's opening at gain 0.5 as 0.654 (acceptance 0.35-0.65;
+0.629 at 0.012)."""
 
 SPLIT_RANGE = (0.2, 0.8)
 """Where the mouth's strips may meet, as fractions of the way from upper to lower lip."""

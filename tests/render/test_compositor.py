@@ -179,15 +179,16 @@ def test_video_mode_gl_matches_the_cpu_oracle(scene, gl_ctx):
             b = gpu.compose(canvas, tracked, dst, lam_out, lam)
             d = np.abs(a.astype(int) - b.astype(int))
             # the GL pass filters with the texture unit (8-bit fractions and results on
-            # llvmpipe): measured, half the changed pixels one level off, a few in 10,000
-            # two levels; a centre within a rounding error of an edge may also pick the
+            # llvmpipe): measured, half the changed pixels one level off, about one in
+            # 1,000 two levels (0.6-1.2 in 1,000 over the appearance change's low-pass
+            # sigma 0-0.02); a centre within a rounding error of an edge may also pick the
             # other triangle of the (continuous) warp
             assert d.max() <= 2
             changed = (a != canvas).any(axis=2)
             n_diff += int((d > 1).any(axis=2).sum())
             n_px += int(changed.sum())
             assert d[changed].mean() <= 0.5
-        assert n_px > 5000 and n_diff <= 1e-3 * n_px
+        assert n_px > 5000 and n_diff <= 2e-3 * n_px
     finally:
         cpu.close()
         gpu.close()
