@@ -39,8 +39,10 @@ Pixels the frame does not have. Where the manipulated mouth opens wider than the
 frame's, warping would stretch the frame's teeth. Instead the inner mouth is cut into
 strips (:class:`MouthStrips`, for templates with an 8-point ``mouth_inner`` group such as
 iBUG-68): the upper teeth follow the upper lip and the tongue and lower teeth the lower
-lip, each at the canvas's own scale, split at the darkest line across the canvas's mouth
-(where the teeth meet, or the shadow under the upper teeth of an open mouth); the gap that
+lip, each at the canvas's own scale, split below the upper teeth when they hang right
+under the upper lip above a cavity, else at the darkest line across the canvas's mouth
+(where the teeth meet, or the shadow under the upper teeth of an open mouth;
+:meth:`MouthStrips.split`); the gap that
 opens between them is the oral cavity: the canvas reflected, from the split line down
 into the interior below it (the tongue; :meth:`MouthStrips.interior` stops before the
 lower teeth) and back, so the gap has the frame's own colour and texture (speaker-e's
@@ -131,6 +133,28 @@ SPLIT_RANGE = (0.2, 0.8)
 SPLIT_SAMPLES = 33
 SPLIT_SOFTNESS = 0.03
 """The soft minimum's temperature, in luminance (0..1), for :meth:`MouthStrips.split`."""
+
+UPPER_TEETH_LEVEL = 0.6
+"""Across the mouth (whiteness, the least of R, G, B, averaged along its width), a sample
+is teeth from this far between the darkest and the whitest (:meth:`MouthStrips.split`)."""
+
+UPPER_TEETH_CONTRAST = 0.25
+"""Whiteness (0..1) between the darkest and the whitest across the mouth below which the
+mouth shows no teeth to keep up (:meth:`MouthStrips.split`)."""
+
+UPPER_GAP = (0.02, 0.04)
+"""Teeth that start at most ``UPPER_GAP[0]`` of the face size below the upper inner lip
+hang from it (the upper teeth, behind the thin shadow of the lip); from ``UPPER_GAP[1]``
+on they are the lower teeth seen through an open mouth (speaker-e's frames 11 and 120:
+the same teeth, 28 px below the upper lip in frame 11, moved 40 px down with the lower
+lip, 37 px, and the chin, 34 px, while the nose moved 11 px); blended in between
+(:meth:`MouthStrips.split`)."""
+
+UPPER_CAVITY = (0.02, 0.03)
+"""Teeth under the upper lip are kept up only when they end at least ``UPPER_CAVITY[1]``
+of the face size above the lower inner lip (blended from ``UPPER_CAVITY[0]``): a run of
+teeth from lip to lip is also what speaker-e's thin upper row touching the lower teeth
+looks like (frames 33, 54, 102), where the darkest line is right (:meth:`MouthStrips.split`)."""
 
 TEETH_LEVEL = 0.4
 """The reflection stops where the canvas below the split gets this far from the darkest
@@ -306,6 +330,21 @@ def _strip(x: list[int], y: list[int]) -> list[list[int]]:
     return out
 
 
+def _soft_argmin(v: np.ndarray, t: np.ndarray) -> float:
+    """The soft minimum's position: ``t`` weighted by ``exp(-(v - min v) / SPLIT_SOFTNESS)``."""
+    w = np.exp(-(v - v.min()) / SPLIT_SOFTNESS)
+    return float((w * t).sum() / w.sum())
+
+
+def _crossing(t: np.ndarray, v: np.ndarray, lim: float, i: int) -> float:
+    """Where ``v`` crosses ``lim`` between samples ``i - 1`` and ``i``, interpolated (``t[i]``
+    at the first sample)."""
+    if i <= 0:
+        return float(t[0])
+    a = (lim - v[i - 1]) / (v[i] - v[i - 1]) if v[i] != v[i - 1] else 1.0
+    return float(t[i - 1] + np.clip(a, 0.0, 1.0) * (t[i] - t[i - 1]))
+
+
 class MouthStrips:
     """The inner mouth as rigid teeth and a dark gap (see the module docstring).
 
@@ -379,12 +418,21 @@ class MouthStrips:
     def split(self, canvas: np.ndarray | None, src: np.ndarray) -> np.ndarray:
         """(3,) float64: where the upper and the lower strips meet in the canvas, as a
         fraction of the way from the upper lip to the lower (the same for the three
-        pairs): the darkest line across the canvas's mouth (teeth meet at a dark line;
-        under the upper teeth of an open mouth lies its shadow), averaged along the
-        mouth's width so a gap between two teeth does not count, within
-        ``SPLIT_RANGE``; a soft minimum (temperature ``SPLIT_SOFTNESS`` in luminance) so
-        that it moves smoothly from frame to frame. 0.5 without a canvas or with the
-        mouth (nearly) closed."""
+        pairs, so the split is straight across the mouth). 0.5 without a canvas or with
+        the mouth (nearly) closed.
+
+        Scanning down from the upper inner lip across the mouth (profiles averaged along
+        its width, so a gap between two teeth does not count): teeth that start right
+        under the upper lip (within ``UPPER_GAP`` of the face size: the lip's thin shadow)
+        are the upper teeth and stay in the upper strip when a cavity shows below them
+        (they end at least ``UPPER_CAVITY`` of the face size above the lower lip); the
+        split is then the darkest line below them (between the two rows when both show),
+        never inside them. Otherwise (no teeth; teeth further down: the lower ones seen
+        through an open mouth; or one bright run from lip to lip, which two rows meeting
+        at a faint line also give) the split is the darkest line across the mouth within
+        ``SPLIT_RANGE`` (teeth meet at a dark line; under the upper teeth of an open mouth
+        lies its shadow). Both are soft minima (temperature ``SPLIT_SOFTNESS`` in
+        luminance), blended by smooth weights of the teeth's distances from the lips."""
         out = np.full(3, 0.5)
         prof = self._profile(canvas, src)
         if prof is None:
@@ -392,19 +440,59 @@ class MouthStrips:
         t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
         lo, hi = SPLIT_RANGE
         keep = (t >= lo) & (t <= hi)
-        v = prof[keep]
-        w = np.exp(-(v - v.min()) / SPLIT_SOFTNESS)
-        out[:] = float((w * t[keep]).sum() / w.sum())
+        f = _soft_argmin(prof[keep], t[keep])
+        upper = self._upper_teeth(canvas, src, prof)
+        if upper is not None:
+            f_up, w = upper
+            f = w * f_up + (1.0 - w) * f
+        out[:] = f
         return out
 
+    def _upper_teeth(
+        self, canvas: np.ndarray, src: np.ndarray, lum: np.ndarray
+    ) -> tuple[float, float] | None:
+        """(split, weight): the split below the first run of teeth scanning down from the
+        upper inner lip, and how surely that run is the upper teeth with a cavity below
+        (``UPPER_GAP``, ``UPPER_CAVITY``); None without teeth or when the run reaches the
+        lower lip."""
+        wh = self._profile(canvas, src, white=True)
+        if wh is None or wh.max() - wh.min() < UPPER_TEETH_CONTRAST:
+            return None
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        lim = wh.min() + UPPER_TEETH_LEVEL * (wh.max() - wh.min())
+        bright = wh > lim
+        i0 = int(np.argmax(bright))  # the first teeth sample (there is one: max > lim)
+        t0 = _crossing(t, wh, lim, i0)
+        ends = np.nonzero(~bright[i0:])[0]
+        if len(ends) == 0:  # the teeth reach the lower lip: not told from two rows meeting
+            return None
+        i1 = i0 + int(ends[0])  # the first sample below the run
+        t1 = _crossing(t, wh, lim, i1)
+        nxt = np.nonzero(bright[i1:])[0]  # the next run (the lower teeth), if any
+        i2 = i1 + int(nxt[0]) if len(nxt) else SPLIT_SAMPLES
+        f_up = max(_soft_argmin(lum[i1:i2], t[i1:i2]), t1)
+        o = float(np.maximum(self._opening(src, self.sign), 0.0).mean())
+        fs = max(face_size(src), 1e-9)
+        g0, g1 = UPPER_GAP
+        w = 1.0 - float(smoothstep(np.asarray((t0 * o / fs - g0) / (g1 - g0))))
+        # and a cavity below them, not just the lower lip's edge (two rows meeting at a
+        # faint line read as one run down to the lower lip's shadow)
+        c0, c1 = UPPER_CAVITY
+        w *= float(smoothstep(np.asarray(((1.0 - t1) * o / fs - c0) / (c1 - c0))))
+        return float(np.clip(f_up, 0.0, 1.0)), w
+
     def _profile(
-        self, canvas: np.ndarray | None, src: np.ndarray, per_pair: bool = False
+        self,
+        canvas: np.ndarray | None,
+        src: np.ndarray,
+        per_pair: bool = False,
+        white: bool = False,
     ) -> np.ndarray | None:
         """(SPLIT_SAMPLES,) float64: the canvas's luminance (0..1) across the mouth, from
-        the upper inner lip to the lower, averaged along its width and smoothed; with
-        ``per_pair``, (SPLIT_SAMPLES, 3): its whiteness (the least of R, G, B) around each
-        upper/lower pair's line. None without a canvas or with the mouth (nearly)
-        closed."""
+        the upper inner lip to the lower, averaged along its width and smoothed (with
+        ``white``, its whiteness: the least of R, G, B); with ``per_pair``,
+        (SPLIT_SAMPLES, 3): its whiteness around each upper/lower pair's line. None
+        without a canvas or with the mouth (nearly) closed."""
         o = self._opening(src, self.sign)
         if canvas is None or o.mean() < 4.0:
             return None
@@ -425,7 +513,7 @@ class MouthStrips:
         rgb = rgb.reshape(len(t), -1, 3).astype(np.float64)
         # per_pair: the whiteness (the least channel: teeth are bright in all three, a
         # pink tongue is not); else the luminance
-        lum = rgb.min(axis=2) if per_pair else rgb @ [0.299, 0.587, 0.114]
+        lum = rgb.min(axis=2) if per_pair or white else rgb @ [0.299, 0.587, 0.114]
         if per_pair:  # (n_t, 3): around each pair's line (a third of a segment each side)
             prof = np.stack([lum[:, max(0, 6 * k - 2) : 6 * k + 3].mean(1) for k in range(3)], 1)
         else:

@@ -346,7 +346,7 @@ def test_the_mouth_opened_past_the_frame_does_not_stretch_its_teeth(setup, canva
     y_u = src[g[2], 1]
     f = ring.strips.split(img, src)[1]  # where the strips meet, a fraction of the opening
     assert rv.SPLIT_RANGE[0] <= f <= rv.SPLIT_RANGE[1]
-    rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + f * o_c)) - 1)
+    rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + f * o_c)))
     assert len(rows) >= 2
     # (a stretched stripe would be ~200 levels off; the sharp sampling overshoots a few)
     assert (np.abs(out[rows, x].astype(int) - img[rows, x]) <= 8).mean() >= 0.9
@@ -586,3 +586,89 @@ def test_a_template_without_mouth_and_eye_groups_gets_the_ring_only(canvas):
     assert np.array_equal(rv.render_video(canvas, mesh, zero), canvas)
     moved = rv.render_video(canvas, ring.frame(pts, pts + [1.5, -0.5], canvas), zero)
     assert (moved != canvas).any()
+
+
+def _teeth_scene(synthetic_model, *bands):
+    """A big mouth (4x the base frame, opening ~40 px of a 512 px face) on skin: the
+    interior a reddish cavity with ``bands`` ``((t0, t1), grey)`` painted over it in turn
+    (fractions of the way from the upper inner lip to the lower, along each pair)."""
+    model = synthetic_model
+    g = model.template.groups["mouth_inner"]
+    src = model.base.base_points * 4 + [40, 30]
+    h, w = int(src[:, 1].max()) + 40, int(src[:, 0].max()) + 40
+    img = np.full((h, w, 3), (200, 140, 120), np.uint8)
+    up, low = src[[g[0], g[1], g[2], g[3], g[4]]], src[[g[0], g[7], g[6], g[5], g[4]]]
+    for (t0, t1), colour in (((0.0, 1.0), (150, 80, 80)), *[(t, (v,) * 3) for t, v in bands]):
+        poly = np.concatenate([up + t0 * (low - up), (up + t1 * (low - up))[::-1]])
+        cv2.fillPoly(img, [np.round(poly * 16).astype(np.int32)], colour, shift=4)
+    return model, src, img
+
+
+def _opened(model, src, img, factor):
+    """The output (gain-like: the lower inner lip, the outer lower lip and the chin moved
+    down so the opening is ``factor`` times the canvas's), the column under the middle of
+    the upper lip in the canvas and the output (least channel), from the upper inner lip
+    down, and the canvas's opening there (px)."""
+    g = model.template.groups["mouth_inner"]
+    ring = rv.RingMesh(model)
+    o = ring.strips._opening(src, ring.strips.sign)
+    dst = src.copy()
+    dst[[g[5], g[6], g[7]], 1] += (factor - 1.0) * o
+    dst[[55, 56, 57, 58, 59], 1] += (factor - 1.0) * o.mean()
+    dst[[5, 6, 7, 8, 9, 10, 11], 1] += 0.5 * (factor - 1.0) * o.mean()
+    mesh = ring.frame(src, dst, img)
+    k = model.n_appearance_modes
+    delta, _ = rv.change_for(model, Texturer(model))(np.zeros(k), np.zeros(k), False)
+    out = rv.render_video(img, mesh, delta, None)
+    x, y_u = int(round(src[g[2], 0])), float(src[g[2], 1])
+    y = np.arange(int(np.ceil(y_u)), int(y_u + factor * o[1]) + 1)
+    return out[y, x].min(1).astype(int), img[y, x].min(1).astype(int), y - y_u, float(o[1])
+
+
+def test_upper_teeth_under_a_thin_line_stay_with_the_upper_lip(synthetic_model):
+    """Only the upper teeth show, below the thin dark shadow of the upper lip (the darkest
+    line across the mouth) and above a reddish cavity: the strips meet below the teeth,
+    not at the shadow, and opened 1.5x the teeth sit right under the upper lip as in the
+    canvas (the split at the darkest line cut them, sending their lower part down with
+    the lower lip: rows 218-234 then 66-74 where the canvas is 240, teeth below)."""
+    model, src, img = _teeth_scene(synthetic_model, ((0.14, 0.24), 5), ((0.24, 0.6), 240))
+    ring = rv.RingMesh(model)
+    prof = ring.strips._profile(img, src)
+    t = np.linspace(0, 1, rv.SPLIT_SAMPLES)
+    assert 0.14 <= t[np.argmin(prof)] <= 0.26  # the shadow is the darkest line
+    f = ring.strips.split(img, src)
+    assert np.all(f >= 0.6) and np.ptp(f) == 0
+    out, canvas, dy, o = _opened(model, src, img, 1.5)
+    teeth = (dy >= 0.24 * o + 1) & (dy <= 0.6 * o - 1)
+    assert teeth.sum() >= 12 and (canvas[teeth] == 240).all()
+    assert np.abs(out[teeth] - 240).max() <= 8  # the teeth, whole, where they were
+    above = dy <= 0.24 * o - 1  # the shadow and the cavity above it, unmoved
+    assert np.abs(out[above] - canvas[above]).max() <= 8
+    below = dy >= 0.6 * o + 1  # below them no teeth (the gap and the lower strip)
+    assert below.sum() >= 20 and out[below].max() < 130
+
+
+def test_two_rows_meeting_at_a_faint_line_split_there(synthetic_model):
+    """The upper teeth's edge under the upper lip touching the lower teeth at a faint line
+    (speaker-e's frames 33, 54, 102): one bright run from the upper lip to the lower, so
+    the split is the darkest line (the faint one), not the run's lower end (which
+    pinned speaker-e's lower teeth to the upper lip in 11 of 55 frames)."""
+    model, src, img = _teeth_scene(
+        synthetic_model, ((0.0, 1.0), 240), ((0.26, 0.32), 190), ((0.9, 1.0), 120)
+    )
+    f = rv.RingMesh(model).strips.split(img, src)
+    assert np.allclose(f, 0.29, atol=0.04)
+
+
+def test_lower_teeth_seen_through_an_open_mouth_go_with_the_jaw(synthetic_model):
+    """Teeth far below the upper lip (a dark band of 0.55 of a 40 px opening, 0.043 of the
+    face size, above them; speaker-e's frame 11, whose teeth move with the lower lip in
+    frame 120): they are the lower teeth, the split is in the band above them."""
+    model, src, img = _teeth_scene(synthetic_model, ((0.0, 0.55), 5), ((0.55, 1.0), 240))
+    f = rv.RingMesh(model).strips.split(img, src)
+    assert np.all(f <= 0.55)
+    out, canvas, dy, o = _opened(model, src, img, 1.5)
+    # the teeth's rows follow the lower lip: 0.5 of the opening further down
+    low = (dy >= 1.05 * o + 1) & (dy <= 1.45 * o)
+    assert low.sum() >= 12 and np.abs(out[low] - 240).max() <= 8
+    assert (out[(dy >= 1) & (dy <= 0.5 * o)] < 130).all()
