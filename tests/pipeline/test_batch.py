@@ -139,6 +139,22 @@ def test_second_run_skips_current_jobs_and_redoes_changed_ones(world):
 
 
 @needs_predictor
+def test_track_jobs_stream_their_rows_instead_of_holding_the_track(world, monkeypatch):
+    """A corpus holds hour-long videos: a track job must write its CSV row by row (as `studio
+    track` does, constant memory) and never build the whole in-memory Track."""
+    import studio.pipeline.track as track_mod
+
+    def whole_track(*args, **kwargs):
+        raise AssertionError("a batch track job built the whole track in memory")
+
+    monkeypatch.setattr(track_mod, "track_video", whole_track)
+    d, clips, _ = world
+    out = d / "ts_stream"
+    res = track_set(out, [clips["a"]], d / "A.npz", engine=SERIAL)
+    assert [e["status"] for e in res.entries] == ["ok"], res.entries
+    assert (out / "a.csv").stat().st_size > 0
+
+
 def test_a_changed_input_redoes_its_job(world, tmp_path):
     d, clips, _ = world
     v = tmp_path / "v"

@@ -1,7 +1,6 @@
 """Track many videos: one ``OUT_DIR/<video stem>.csv`` per video, on the batch engine.
 
-Each job is :func:`studio.pipeline.track.track_video` followed by
-:func:`studio.pipeline.track.write_track_csv`, the same two calls ``studio track`` makes,
+Each job is :func:`studio.pipeline.track.track_video_to_csv`, the call ``studio track`` makes,
 so a video's CSV is byte for byte what ``studio track VIDEO -m MODEL -o OUT.csv`` writes.
 Its sidecar ``<stem>.csv.json`` holds the track's metadata plus the batch stamp (the
 SHA-256 of the video, model and starting landmarks, and of the CSV) that lets a second
@@ -159,29 +158,28 @@ def plan_track_jobs(
 def run_track_job(job: Job, hashes: dict[str, str | None], cancel=None) -> dict[str, Any]:
     """One video (in a worker): track it and write its CSV and sidecar (atomically)."""
     from studio.core.threads import limit_blas_threads
-    from studio.errors import Cancelled
     from studio.io.landmarks import read_landmarks
-    from studio.pipeline.track import track_video, write_track_csv
+    from studio.pipeline.track import track_video_to_csv
 
     model = cached_model(job.inputs["model"], hashes.get("model"))
     ini = job.inputs.get("init")
     init = None if ini is None else read_landmarks(ini, model.template)
     # one BLAS thread: the products are small, the worker processes use the cores, and a
-    # serial and a parallel run then compute exactly the same numbers
+    # serial and a parallel run then compute exactly the same numbers. The rows stream to a
+    # temporary file (constant memory, however long the video), as `studio track` writes
+    # them; a cancelled run raises Cancelled and leaves the previous CSV as it was.
     with limit_blas_threads(1):
-        track = track_video(
+        track = track_video_to_csv(
             job.inputs["video"],
             model,
+            job.output,
             init_points=init,
             cancel=cancel,
             detector=job.params.get("detector", "auto"),
         )
-    if track.meta.get("cancelled"):
-        raise Cancelled()
-    write_track_csv(job.output, track, model)
     extra: dict[str, Any] = {
         "n_frames": track.n_frames,
-        "n_found": int(track.success.sum()),
+        "n_found": int(track.n_success),
         "fps_end_to_end": track.meta.get("fps_end_to_end"),
     }
     if track.truncated:
