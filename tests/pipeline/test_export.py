@@ -399,3 +399,23 @@ def test_gl_falls_back_to_cpu_with_a_note(data, monkeypatch):
     res = _export(data, "fallback.mp4", s, renderer="gl", record=False)
     assert res.renderer == "cpu"
     assert any("OpenGL unavailable" in n for n in res.notes)
+
+
+@pytest.mark.parametrize("rotation", [0, 90])
+def test_a_phone_videos_rotation_tag_is_carried_onto_the_stimulus(data, tmp_path, rotation):
+    """A phone video stores its frames sideways with a display rotation; the stimulus keeps
+    the frames as decoded, so it must carry the same tag to play upright as its source."""
+    d, _ = data
+    src = tmp_path / f"phone{rotation}.mp4"
+    with (
+        VideoReader(d / "src.mp4") as r,
+        VideoWriter(src, FPS, W, H, preset="veryfast", rotation=rotation) as w,
+    ):
+        for _, _, img in r.frames():
+            w.write(img)
+    assert abs(VideoReader(src).rotation) == rotation  # the source is tagged
+    out = tmp_path / f"stim{rotation}.mp4"
+    E.export_video(src, d / "A.npz", d / "track.csv", out, renderer="cpu")
+    with VideoReader(src) as a, VideoReader(out) as b:
+        assert b.rotation == a.rotation
+        assert abs(b.rotation) == rotation

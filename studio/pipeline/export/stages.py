@@ -126,12 +126,24 @@ class Stages:
         return [t for t in self.threads if t.is_alive()]
 
 
-def _open_writer(path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str]):
+def _open_writer(
+    path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str], rotation: int = 0
+):
     """A :class:`VideoWriter` with x264's CPU flags pinned (``reproducible``), so the same
-    inputs give the same file."""
+    inputs give the same file. ``rotation``: the canvas video's display rotation (a phone
+    video's tag), carried over so the stimulus plays upright as its source does."""
     from studio.io.video import VideoWriter
 
-    w = VideoWriter(path, rate, size[0], size[1], crf=s.crf, audio_from=audio_from, preset=s.preset)
+    w = VideoWriter(
+        path,
+        rate,
+        size[0],
+        size[1],
+        crf=s.crf,
+        audio_from=audio_from,
+        preset=s.preset,
+        rotation=rotation,
+    )
     if w.x264_asm is None:
         notes.append("the encoder's CPU flags could not be pinned: re-exports may differ slightly")
     return w, w.x264_asm

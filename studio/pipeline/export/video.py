@@ -162,8 +162,11 @@ def _export_video(
             background=bg,
         )
         notes.extend(fr.notes)
+        # the frames are stored as decoded (unrotated), so the canvas's display rotation
+        # goes with them
+        rotation = reader.rotation if bg is None else bg.reader.rotation
         writer, x264_asm = _open_writer(
-            out_path, rate, size, s, video if reader.has_audio else None, notes
+            out_path, rate, size, s, video if reader.has_audio else None, notes, rotation
         )
         params_path = params_path_of(out_path)
         try:
