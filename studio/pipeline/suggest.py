@@ -29,7 +29,13 @@ import numpy as np
 
 from studio.errors import Cancelled
 
-__all__ = ["frame_features", "reduce_features", "suggest_frames", "suggest_clip_frames"]
+__all__ = [
+    "face_region",
+    "frame_features",
+    "reduce_features",
+    "suggest_frames",
+    "suggest_clip_frames",
+]
 
 Progress = Callable[[int, int], None]
 
@@ -251,3 +257,28 @@ def suggest_clip_frames(
         X, n, [pos[f] for f in labelled_frames if f in pos], method=method, seed=seed
     )
     return [int(idx[r]) for r in rows]
+
+
+def face_region(
+    video: str | Path, n_samples: int = 5, margin: float = 0.25
+) -> tuple[float, float, float, float] | None:
+    """(x0, y0, x1, y1) the face occupies in a video (the detector's largest face on
+    ``n_samples`` frames spread over it, their union widened by ``margin`` of its size),
+    or None when no face is found."""
+    from studio.core.detect import detect_faces
+    from studio.io.video import VideoReader
+
+    boxes = []
+    with VideoReader(video) as reader:
+        n = max(1, reader.n_frames)
+        for f in np.linspace(0, n - 1, n_samples).round().astype(int):
+            found = detect_faces(reader.read(int(f)))
+            if len(found):
+                boxes.append(found[0])
+    if not boxes:
+        return None
+    b = np.asarray(boxes)
+    lo = b[:, :2].min(0)
+    hi = (b[:, :2] + b[:, 2:]).max(0)
+    m = margin * float((hi - lo).max())
+    return (float(lo[0] - m), float(lo[1] - m), float(hi[0] + m), float(hi[1] + m))

@@ -30,9 +30,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from studio.errors import Cancelled, StudioError
+from studio.pipeline.suggest import face_region  # the window's own face-region finder
 
 __all__ = ["LABEL_FORMAT", "LabelResult", "face_region", "label_video"]
 
@@ -64,31 +63,6 @@ class LabelResult:
     region: tuple[float, float, float, float] | None = None
     record: Path | None = None
     seconds: float = 0.0
-
-
-def face_region(
-    video: str | Path, n_samples: int = 5, margin: float = 0.25
-) -> tuple[float, float, float, float] | None:
-    """(x0, y0, x1, y1) the face occupies in a video (the detector's largest face on
-    ``n_samples`` frames spread over it, their union widened by ``margin`` of its size),
-    or None when no face is found."""
-    from studio.core.detect import detect_faces
-    from studio.io.video import VideoReader
-
-    boxes = []
-    with VideoReader(video) as reader:
-        n = max(1, reader.n_frames)
-        for f in np.linspace(0, n - 1, n_samples).round().astype(int):
-            found = detect_faces(reader.read(int(f)))
-            if len(found):
-                boxes.append(found[0])
-    if not boxes:
-        return None
-    b = np.asarray(boxes)
-    lo = b[:, :2].min(0)
-    hi = (b[:, :2] + b[:, 2:]).max(0)
-    m = margin * float((hi - lo).max())
-    return (float(lo[0] - m), float(lo[1] - m), float(hi[0] + m), float(hi[1] + m))
 
 
 def label_video(

@@ -921,36 +921,13 @@ def autolandmark_frames(path, frames, progress=None, cancel=None):
     return found, no_face, False
 
 
-def detect_face_region(path, n_samples: int = 5, margin: float = 0.25):
-    """The region (x0, y0, x1, y1) the face occupies in a video: the union of the largest
-    face the detector finds in ``n_samples`` frames spread over the clip, widened by
-    ``margin`` of its size; None when no face is found."""
-    from studio.core.detect import detect_faces
-    from studio.io.video import VideoReader
-
-    boxes = []
-    with VideoReader(path) as video:
-        n = max(1, video.n_frames)
-        for f in np.linspace(0, n - 1, n_samples).round().astype(int):
-            found = detect_faces(video.read(int(f)))
-            if len(found):
-                boxes.append(found[0])
-    if not boxes:
-        return None
-    b = np.asarray(boxes)
-    lo = b[:, :2].min(0)
-    hi = (b[:, :2] + b[:, 2:]).max(0)
-    m = margin * float((hi - lo).max())
-    return (float(lo[0] - m), float(lo[1] - m), float(hi[0] + m), float(hi[1] + m))
-
-
 def _suggest_job(path, n, labelled_frames, region, find_face, method, progress=None, cancel=None):
     """Suggest frames; with ``find_face`` and no ``region``, compare only the face region
     the face detector finds (so hair, shoulders and background do not count)."""
-    from studio.pipeline.suggest import suggest_clip_frames
+    from studio.pipeline.suggest import face_region, suggest_clip_frames
 
     if region is None and find_face:
-        region = detect_face_region(path)
+        region = face_region(path)
     return suggest_clip_frames(
         path,
         n,
