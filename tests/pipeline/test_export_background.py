@@ -10,14 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from studio.core.builder import build_aam
 from studio.core.manipulate import frame_alignment, pose_to_target_frame, reference_pose
 from studio.core.shape import compose_similarity, invert_similarity
-from studio.core.synthetic import SyntheticFace, make_training_set
-from studio.io.model_file import load_model, save_model
-from studio.io.synthvideo import synth_frame
-from studio.io.video import VideoReader, VideoWriter
+from studio.core.synthetic import SyntheticFace
+from studio.io.model_file import load_model
+from studio.io.video import VideoReader
 from studio.pipeline import export as E
+from tests.pipeline.export_inputs import save_person, talking_video
 
 W, H, N, FPS = 224, 192, 12, 25
 CW, CH, CN = 256, 208, 7  # the canvas video: another size, fewer frames
@@ -41,19 +40,23 @@ def _same(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> bool
 
 
 def _video(path, face, n, w, h, phase):
-    pts = []
-    with VideoWriter(path, FPS, w, h, preset="veryfast", crf=0) as wr:
-        for i in range(n):
-            p = 0.8 * np.sin(np.arange(5) + i * 0.5 + phase)
-            s = face.shape(
-                p,
-                scale=90.0,
-                rotation_deg=3 * np.sin(i / 3 + phase),
-                centre=(w / 2 + 5 * np.sin(i / 4), h / 2 + 6),
-            )
-            wr.write(face.render(s, (h, w), background=synth_frame(i + 7, w, h)))
-            pts.append(s)
-    return np.array(pts)
+    return talking_video(
+        path,
+        face,
+        n,
+        (w, h),
+        FPS,
+        amplitude=0.8,
+        step=0.5,
+        scale=90.0,
+        n_modes=5,
+        phase=phase,
+        rotation=3.0,
+        sway=5.0,
+        lift=6.0,
+        first_background=7,
+        preset="veryfast",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -61,17 +64,15 @@ def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("export_bg")
     fa, fb = SyntheticFace.create(0), SyntheticFace.create(5)
     for name, face, seed in (("A", fa, 1), ("B", fb, 2)):
-        images, shapes, _, _ = make_training_set(12, seed=seed, face=face)
-        m = build_aam(
-            images,
-            shapes,
-            face.template,
+        save_person(
+            d / f"{name}.npz",
+            face,
+            n_images=12,
+            seed=seed,
             shape_modes=5,
             appearance_modes=8,
-            fit_sizes=(32.0,),
             person=name,
         )
-        save_model(d / f"{name}.npz", m)
     src = _video(d / "src.mp4", fa, N, W, H, 0.0)
     src[FAILED] = np.nan
     np.save(d / "src.npy", src)

@@ -16,13 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from studio.core.builder import build_aam
-from studio.core.synthetic import SyntheticFace, make_training_set
+from studio.core.synthetic import SyntheticFace
 from studio.errors import VideoError
-from studio.io.model_file import save_model
-from studio.io.synthvideo import synth_frame
 from studio.io.video import VideoReader, VideoWriter
 from studio.pipeline import export as E
+from tests.pipeline.export_inputs import save_person, talking_video
 
 W, H, N, FPS = 160, 128, 14, 25
 WATCHDOG_S = 60.0  # far longer than the export takes; only a hang gets near it
@@ -33,20 +31,11 @@ OLD = b"an older stimulus that must survive\n" * 50
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("export_faults")
     face = SyntheticFace.create(0)
-    images, shapes, _, _ = make_training_set(10, seed=1, face=face)
-    a = build_aam(
-        images, shapes, face.template, shape_modes=4, appearance_modes=6, fit_sizes=(32.0,)
+    save_person(d / "A.npz", face, n_images=10, seed=1, shape_modes=4, appearance_modes=6)
+    pts = talking_video(
+        d / "src.mp4", face, N, (W, H), FPS, amplitude=0.8, step=0.4, scale=70.0, n_modes=4
     )
-    save_model(d / "A.npz", a)
-    pts = []
-    with VideoWriter(d / "src.mp4", FPS, W, H, preset="ultrafast", crf=0) as w:
-        for i in range(N):
-            s = face.shape(
-                0.8 * np.sin(np.arange(4) + i * 0.4), scale=70.0, centre=(W / 2, H / 2 + 4)
-            )
-            w.write(face.render(s, (H, W), background=synth_frame(i, W, H)))
-            pts.append(s)
-    np.save(d / "track.npy", np.array(pts))
+    np.save(d / "track.npy", pts)
     return d
 
 

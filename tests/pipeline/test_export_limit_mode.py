@@ -13,13 +13,11 @@ import numpy as np
 import pytest
 
 from studio.core import manipulate as M
-from studio.core.builder import build_aam
-from studio.core.synthetic import SyntheticFace, make_training_set
-from studio.io.model_file import save_model
-from studio.io.synthvideo import synth_frame
-from studio.io.video import VideoReader, VideoWriter
+from studio.core.synthetic import SyntheticFace
+from studio.io.video import VideoReader
 from studio.pipeline import export as E
 from tests.core.test_limit_mode import _old_frame
+from tests.pipeline.export_inputs import save_person, talking_video
 
 W, H, N, FPS = 128, 112, 8, 25
 LOUD = dict(shape_gain=3.0, appearance_gain=3.0, shape_mode_offsets=[2.5, -2.0])
@@ -29,20 +27,11 @@ LOUD = dict(shape_gain=3.0, appearance_gain=3.0, shape_mode_offsets=[2.5, -2.0])
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("export_limit_mode")
     face = SyntheticFace.create(0)
-    images, shapes, _, _ = make_training_set(10, seed=1, face=face)
-    a = build_aam(
-        images, shapes, face.template, shape_modes=4, appearance_modes=6, fit_sizes=(32.0,)
+    save_person(d / "A.npz", face, n_images=10, seed=1, shape_modes=4, appearance_modes=6)
+    pts = talking_video(
+        d / "src.mp4", face, N, (W, H), FPS, amplitude=1.5, step=0.7, scale=60.0, n_modes=4
     )
-    save_model(d / "A.npz", a)
-    pts = []
-    with VideoWriter(d / "src.mp4", FPS, W, H, preset="ultrafast", crf=0) as w:
-        for i in range(N):
-            s = face.shape(
-                1.5 * np.sin(np.arange(4) + i * 0.7), scale=60.0, centre=(W / 2, H / 2 + 4)
-            )
-            w.write(face.render(s, (H, W), background=synth_frame(i, W, H)))
-            pts.append(s)
-    np.save(d / "track.npy", np.array(pts))
+    np.save(d / "track.npy", pts)
     return d
 
 

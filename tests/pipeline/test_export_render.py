@@ -11,12 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from studio.core.builder import build_aam
-from studio.core.synthetic import SyntheticFace, make_training_set
-from studio.io.model_file import load_model, save_model
-from studio.io.synthvideo import synth_frame
+from studio.core.synthetic import SyntheticFace
+from studio.io.model_file import load_model
 from studio.io.video import VideoReader, VideoWriter
 from studio.pipeline import export as E
+from tests.pipeline.export_inputs import save_person, talking_video
 
 W, H, N, FPS = 192, 160, 10, 25
 LOST = 4  # tracking lost on this frame of the source
@@ -51,21 +50,23 @@ def _correlation(image: np.ndarray, pattern: np.ndarray, where=None) -> float:
 
 
 def _video(path, face, phase, pattern=None):
-    pts = []
-    with VideoWriter(path, FPS, W, H, preset="ultrafast", crf=0) as wr:
-        for i in range(N):
-            s = face.shape(
-                0.3 * np.sin(np.arange(5) + i * 0.5 + phase),  # within +-3 sd
-                scale=80.0,
-                rotation_deg=3 * np.sin(i / 3 + phase),
-                centre=(W / 2 + 4 * np.sin(i / 4), H / 2 + 6),
-            )
-            img = face.render(s, (H, W), background=synth_frame(i + 3, W, H))
-            if pattern is not None:  # over the face and the background alike
-                img = np.clip(img + 50.0 * pattern[..., None], 0, 255).astype(np.uint8)
-            wr.write(img)
-            pts.append(s)
-    return np.array(pts)
+    return talking_video(
+        path,
+        face,
+        N,
+        (W, H),
+        FPS,
+        amplitude=0.3,  # within +-3 sd
+        step=0.5,
+        scale=80.0,
+        n_modes=5,
+        phase=phase,
+        rotation=3.0,
+        sway=4.0,
+        lift=6.0,
+        first_background=3,
+        pattern=pattern,  # over the face and the background alike
+    )
 
 
 @pytest.fixture(scope="module")
@@ -73,17 +74,15 @@ def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("export_render")
     fa, fb = SyntheticFace.create(0), SyntheticFace.create(5)
     for name, face, seed in (("A", fa, 1), ("B", fb, 2)):
-        images, shapes, _, _ = make_training_set(12, seed=seed, face=face)
-        m = build_aam(
-            images,
-            shapes,
-            face.template,
+        save_person(
+            d / f"{name}.npz",
+            face,
+            n_images=12,
+            seed=seed,
             shape_modes=5,
             appearance_modes=8,
-            fit_sizes=(32.0,),
             person=name,
         )
-        save_model(d / f"{name}.npz", m)
     pattern = _pattern(7)
     src = _video(d / "src.mp4", fa, 0.0, pattern)
     src[LOST] = np.nan
