@@ -635,7 +635,9 @@ class LiveStartDialog(QDialog):
 
     :meth:`options` gives the choices as a dict for :meth:`MainWindow.start_live`:
     ``source`` (int camera index or file path str), ``model`` (name), ``participant_screen``
-    (int), ``fullscreen`` (bool), ``use_parameters`` (bool), ``log_path`` (str or None).
+    (int), ``fullscreen`` (bool), ``use_parameters`` (bool), ``render`` ("model", the
+    default, or "video": the camera's own pixels, never with a copy or map), ``log_path``
+    (str or None).
     """
 
     def __init__(self, doc: Any, parent: QWidget | None = None, last_file: str = ""):
@@ -708,6 +710,22 @@ class LiveStartDialog(QDialog):
         self.use_parameters.setChecked(True)
         form.addRow("", self.use_parameters)
 
+        # what the participant sees of the face: the model's render (the default: never a
+        # camera pixel) or the camera frame with its face warped (own face only)
+        self.render_box = QComboBox()
+        for mode in RENDER_ITEMS:
+            self.render_box.addItem(RENDER_LABELS[mode], mode)
+        self.render_box.setToolTip(
+            "Model-only (default): the model's face on the plain background, never a camera "
+            "pixel. Video pixels: the camera frame itself with its face warped to the "
+            "manipulated shape; the participant sees the camera's picture. Own face only: a "
+            "copy or map onto another face is always model-only. It can be switched in the "
+            "control window, and the log names it for every frame."
+        )
+        self._target = m.transfer_target if m.transfer_target in doc.models else None
+        form.addRow("Face shown:", self.render_box)
+        self.use_parameters.toggled.connect(lambda *_: self._check())
+
         self.log_edit = QLineEdit()
         self.log_edit.setPlaceholderText("optional: a CSV log of every frame and setting")
         log_browse = QPushButton("Browse\u2026")
@@ -755,6 +773,15 @@ class LiveStartDialog(QDialog):
         if path:
             self.log_edit.setText(path)
 
+    def _copies_onto_another_face(self) -> bool:
+        """Whether the session starts with a copy or map onto another face (the Parameters
+        panel's target, taken over), which only the model-only render may show."""
+        return (
+            self.use_parameters.isChecked()
+            and self._target is not None
+            and self._target != self.model_box.currentData()
+        )
+
     def problem_text(self) -> str:
         """Why the session cannot start with these choices ("" when it can)."""
         from pathlib import Path
@@ -770,6 +797,15 @@ class LiveStartDialog(QDialog):
         return ""
 
     def _check(self) -> None:
+        if self._copies_onto_another_face():
+            self.render_box.setCurrentIndex(RENDER_ITEMS.index("model"))
+            self.render_box.setEnabled(False)
+            self.render_box.setToolTip(
+                f"Model-only: the session starts with the face of {self._target}, and a copy "
+                "or map never shows a pixel of the camera"
+            )
+        else:
+            self.render_box.setEnabled(True)
         text = self.problem_text()
         self.problem.setText(text)
         self.problem.setVisible(bool(text))
@@ -787,5 +823,6 @@ class LiveStartDialog(QDialog):
             "participant_screen": self.screen_box.currentData(),
             "fullscreen": self.fullscreen.isChecked(),
             "use_parameters": self.use_parameters.isChecked(),
+            "render": self.render_box.currentData(),
             "log_path": log or None,
         }

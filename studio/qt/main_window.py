@@ -859,6 +859,18 @@ class MainWindow(QMainWindow):
             if m.transfer_target in targets:
                 values.update(target=m.transfer_target, transfer=m.transfer_mode)
             kw.setdefault("settings", values)
+        render = options.get("render", "model")
+        if render != "model" and isinstance(kw.get("settings"), (dict, type(None))):
+            values = dict(kw.get("settings") or {})
+            if values.get("target") is not None:
+                self._show_status(
+                    "Video pixels are for the own face only: a copy or map onto "
+                    f"{values['target']} is model-only",
+                    10000,
+                )
+                return None
+            values["render"] = render
+            kw["settings"] = values
         if options.get("log_path"):
             kw.setdefault("log_path", options["log_path"])
         source = options.get("source", 0)

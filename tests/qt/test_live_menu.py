@@ -89,3 +89,56 @@ def test_a_session_that_cannot_start_is_reported(window, preview_data):
     )
     assert wins is None and window.live is None
     assert window.errors and window.errors[0][0] == "Cannot start the live session"
+
+
+def test_the_dialog_offers_the_video_pixels_for_the_own_face_only(window, qtbot, preview_data):
+    doc = window.document
+    setup_document(doc, preview_data, track=False)
+    dlg = window.make_live_dialog()
+    qtbot.addWidget(dlg)
+    assert [dlg.render_box.itemData(i) for i in range(dlg.render_box.count())] == [
+        "model",
+        "video",
+    ]
+    assert dlg.options()["render"] == "model"  # the default: never a camera pixel
+    dlg.render_box.setCurrentIndex(1)
+    assert dlg.render_box.isEnabled() and dlg.options()["render"] == "video"
+    dlg.deleteLater()
+
+    # with the Parameters panel's copy onto B taken over, only the model-only face is offered
+    doc.set_manipulation(transfer_target="B", transfer_mode="copy")
+    dlg = window.make_live_dialog()
+    qtbot.addWidget(dlg)
+    dlg.render_box.setCurrentIndex(1)
+    dlg._check()
+    assert not dlg.render_box.isEnabled() and dlg.options()["render"] == "model"
+    dlg.use_parameters.setChecked(False)  # the own face again: the choice comes back
+    assert dlg.render_box.isEnabled()
+    dlg.render_box.setCurrentIndex(1)
+    assert dlg.options()["render"] == "video"
+    dlg.deleteLater()
+
+
+def test_a_session_started_with_video_pixels_renders_them(window, qtbot, preview_data):
+    setup_document(window.document, preview_data, track=False)
+    opts = {
+        "source": str(preview_data.clip_path),
+        "model": "A",
+        "fullscreen": False,
+        "use_parameters": True,
+        "render": "video",
+    }
+    wins = window.start_live(
+        opts, renderer="cpu", pace=False, init_points=preview_data.points[0], start=False
+    )
+    assert wins is not None
+    qtbot.addWidget(wins.control)
+    qtbot.addWidget(wins.participant)
+    assert wins.session.settings.values.render == "video"
+    assert wins.control.render_box.currentIndex() == 1  # shown in the control window
+    window.stop_live()
+    # a copy onto B asked with video pixels is refused before anything starts
+    window.document.set_manipulation(transfer_target="B", transfer_mode="copy")
+    assert window.start_live(opts, renderer="cpu", pace=False, start=False) is None
+    assert window.live is None
+    assert "own face only" in window.statusBar().currentMessage()
