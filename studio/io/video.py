@@ -40,9 +40,15 @@ from studio.io.atomic import atomic_path, write_error
 from studio.io.files import file_sha256  # re-exported: records import it from here
 
 __all__ = [
+    "VideoColour",
     "VideoInfo",
     "VideoReader",
     "VideoWriter",
+    "Yuv420",
+    "rgb_to_yuv420",
+    "splice_rgb",
+    "yuv420_to_rgb",
+    "yuv_colour_of",
     "file_sha256",
     "frame_rate_fraction",
     "probe",
@@ -274,6 +280,9 @@ class VideoReader:
     rotation : int
         Display rotation in degrees recorded by the camera (phones). Frames are returned as
         stored, not rotated.
+    yuv_colour : VideoColour or None
+        The matrix of the decoded 4:2:0 frames, when :meth:`frames` can yield them as
+        :class:`Yuv420` (8-bit yuv420p, limited range, BT.601/709 or untagged); else None.
 
     Raises
     ------
@@ -514,6 +523,7 @@ class VideoReader:
                     "its video stream cannot be decoded (no frame came out)", self.path
                 )
             self.rotation = int(getattr(first, "rotation", 0) or 0)
+            self.yuv_colour = yuv_colour_of(first)
             if self._pts is not None and got != self._pts[: len(got)].tolist():
                 self._use_count_mode(self.n_frames)
         finally:
@@ -722,6 +732,7 @@ class VideoReader:
         *,
         grey: bool = False,
         on_error: Literal["raise", "stop"] = "raise",
+        yuv: bool = False,
     ) -> Iterator[tuple[int, float, np.ndarray]]:
         """Decode frames ``start .. stop - 1`` in order.
 
@@ -737,13 +748,16 @@ class VideoReader:
             What to do when the decoder rejects a damaged frame in the middle of the file:
             raise :class:`VideoError`, or stop cleanly and set :attr:`truncated_at`.
             A file that is cut off always stops cleanly and sets :attr:`truncated_at`.
+        yuv : bool
+            Yield :class:`Yuv420` frames, the decoder's planes without any colour
+            conversion (in :attr:`yuv_colour`; a ValueError when that is None).
 
         Yields
         ------
         frame_index : int
         timestamp : float
             Seconds since the first frame of the video.
-        image : (height, width, 3) uint8 RGB, or (height, width) uint8 grey
+        image : (height, width, 3) uint8 RGB, or (height, width) uint8 grey, or Yuv420
             A new array each time; the caller may keep or modify it.
         """
         self._check_open()
@@ -751,6 +765,11 @@ class VideoReader:
             raise ValueError(f"on_error must be 'raise' or 'stop', not {on_error!r}")
         start = max(0, int(start))
         stop = self.n_frames if stop is None else min(int(stop), self.n_frames)
+        if yuv:
+            colour = self.yuv_colour
+            if colour is None:
+                raise ValueError(f"{self.path}: its frames are not 8-bit limited-range yuv420p")
+            return self._frames(start, stop, lambda f: _to_yuv(f, colour), on_error)
         return self._frames(start, stop, _to_grey if grey else _to_rgb, on_error)
 
     def _frames(self, start, stop, convert, on_error):
@@ -919,6 +938,267 @@ def probe(path: str | Path) -> VideoInfo:
 # players convert back with the same matrix.
 _AVCOL_SMPTE170M = 6
 _AVCOL_RANGE_MPEG = 1
+
+
+# --------------------------------------------------------------------------------------------
+# yuv 4:2:0 frames (the export's passthrough: only the face's box goes through RGB)
+
+# A decoded frame's AVColorSpace tag -> the matrix swscale converts it with, which is what
+# ``frame.to_ndarray(format="rgb24")`` (the reader's RGB) uses: the tag's, BT.601 when the
+# file says nothing (checked on the shared clips: speaker-e untagged decodes as BT.601,
+# speaker-f tagged BT.709 as BT.709, both limited range).
+_MATRIX_OF_AVCOL = {1: "bt709", 2: "bt601", 5: "bt601", 6: "bt601"}
+_SWS_OF_MATRIX = {"bt601": Colorspace.ITU601, "bt709": Colorspace.ITU709}
+_AVCOL_OF_MATRIX = {"bt601": _AVCOL_SMPTE170M, "bt709": 1}
+_AVCOL_RANGE_JPEG = 2
+
+SPLICE_MARGIN = 8
+"""Luma pixels a box handed to :func:`splice_rgb` must reach beyond the pixels it changes
+(or end at the frame's edge): swscale's RGB -> 4:2:0 chroma filter reads up to 2 chroma
+samples (4 px) across a box's edge, so chroma further in equals the whole frame's."""
+
+
+@dataclass(frozen=True)
+class VideoColour:
+    """How a video's limited-range (16..235) yuv values mean RGB, and the tags written.
+
+    Attributes
+    ----------
+    matrix : ``"bt601"`` or ``"bt709"``, the YCbCr matrix
+    primaries, trc : int
+        AVColorPrimaries / AVColorTransferCharacteristic written into the file (tags only;
+        no conversion is made). Default SMPTE 170M, what :class:`VideoWriter` always wrote.
+    """
+
+    matrix: str = "bt601"
+    primaries: int = _AVCOL_SMPTE170M
+    trc: int = _AVCOL_SMPTE170M
+
+    def __post_init__(self) -> None:
+        if self.matrix not in _SWS_OF_MATRIX:
+            raise ValueError(f"matrix must be 'bt601' or 'bt709', got {self.matrix!r}")
+
+    @property
+    def colorspace(self) -> int:
+        """The AVColorSpace tag of :attr:`matrix`."""
+        return _AVCOL_OF_MATRIX[self.matrix]
+
+    @property
+    def sws(self) -> Colorspace:
+        """The swscale colourspace of :attr:`matrix`."""
+        return _SWS_OF_MATRIX[self.matrix]
+
+
+def yuv_colour_of(frame: av.VideoFrame) -> VideoColour | None:
+    """The :class:`VideoColour` a decoded frame is in, when it can be passed through as
+    yuv420p (8-bit 4:2:0, limited or unspecified range, BT.601/BT.709 or untagged, which
+    swscale and so the reader read as BT.601); None otherwise (full range, 10-bit, 4:2:2,
+    BT.2020, ...), and for an odd height: swscale converts odd-height 4:2:0 frames with
+    interpolated chroma (up to 243 levels from the even-height path on random chroma), so a
+    box would not convert as the whole frame does. Then only the RGB path applies."""
+    if frame.format.name != "yuv420p" or int(frame.color_range) == _AVCOL_RANGE_JPEG:
+        return None
+    if frame.height % 2:
+        return None
+    matrix = _MATRIX_OF_AVCOL.get(int(frame.colorspace))
+    if matrix is None:
+        return None
+    prim, trc = int(frame.color_primaries), int(frame.color_trc)
+    return VideoColour(
+        matrix,
+        prim if prim not in (0, 2) else _AVCOL_SMPTE170M,
+        trc if trc not in (0, 2) else _AVCOL_SMPTE170M,
+    )
+
+
+@dataclass
+class Yuv420:
+    """One 8-bit 4:2:0 frame as three planes (limited range).
+
+    Attributes
+    ----------
+    y : (height, width) uint8, luma
+    u, v : ((height + 1) // 2, (width + 1) // 2) uint8, chroma (Cb, Cr); sample ``(r, c)``
+        covers luma pixels ``2r..2r+1, 2c..2c+1``
+    colour : VideoColour, the matrix the planes are in
+    """
+
+    y: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    colour: VideoColour = VideoColour()
+
+    def __post_init__(self) -> None:
+        h, w = self.y.shape
+        c = ((h + 1) // 2, (w + 1) // 2)
+        if self.u.shape != c or self.v.shape != c:
+            raise ValueError(
+                f"chroma planes of a {w}x{h} frame must be {c}, got {self.u.shape}, {self.v.shape}"
+            )
+        if not self.y.dtype == self.u.dtype == self.v.dtype == np.uint8:
+            raise ValueError("yuv planes must be uint8")
+
+    @property
+    def width(self) -> int:
+        return int(self.y.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.y.shape[0])
+
+    def copy(self) -> Yuv420:
+        return Yuv420(self.y.copy(), self.u.copy(), self.v.copy(), self.colour)
+
+
+def _plane(frame: av.VideoFrame, k: int, h: int, w: int) -> np.ndarray:
+    p = frame.planes[k]
+    return np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:h, :w].copy()
+
+
+def _av_frame(
+    y: np.ndarray, u: np.ndarray, v: np.ndarray, colour: VideoColour, size=None
+) -> av.VideoFrame:
+    """A yuv420p VideoFrame of ``size`` (default: y's) holding the planes (top left)."""
+    h, w = y.shape if size is None else (size[1], size[0])
+    f = av.VideoFrame(w, h, "yuv420p")
+    for p, a in zip(f.planes, (y, u, v)):
+        np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[: a.shape[0], : a.shape[1]] = a
+    f.colorspace = colour.colorspace
+    f.color_range = ColorRange.MPEG
+    return f
+
+
+def _to_yuv(frame: av.VideoFrame, colour: VideoColour) -> Yuv420:
+    """The planes of a decoded frame (copied: the decoder keeps its buffers for the frames
+    that refer to them). A frame not in ``colour`` (a stream that changes format midway)
+    is converted to it."""
+    if yuv_colour_of(frame) != colour:
+        frame = frame.reformat(
+            format="yuv420p", dst_colorspace=colour.sws, dst_color_range=ColorRange.MPEG
+        )
+    h, w = frame.height, frame.width
+    ch, cw = (h + 1) // 2, (w + 1) // 2
+    return Yuv420(
+        _plane(frame, 0, h, w), _plane(frame, 1, ch, cw), _plane(frame, 2, ch, cw), colour
+    )
+
+
+def _clip_box(box, w: int, h: int) -> tuple[int, int, int, int]:
+    x0, y0, x1, y1 = (int(b) for b in box)
+    x0, y0 = max(0, x0), max(0, y0)
+    return x0, y0, max(x0, min(w, x1)), max(y0, min(h, y1))
+
+
+def yuv420_to_rgb(
+    yuv: Yuv420, box: tuple[int, int, int, int] | None = None, out: np.ndarray | None = None
+) -> np.ndarray:
+    """RGB of a box of a 4:2:0 frame, exactly as the whole frame's conversion gives it.
+
+    The box is converted by swscale with the frame's matrix and limited range, as
+    :meth:`VideoReader.frames` converts whole frames; its corner is taken down to even
+    coordinates so its chroma samples are the frame's (swscale upsamples 4:2:0 by
+    repetition, so the box's pixels equal the whole frame's exactly:
+    tests/io/test_video_yuv.py).
+
+    Parameters
+    ----------
+    yuv : Yuv420
+    box : (x0, y0, x1, y1), exclusive ends, clipped to the frame; None for the whole frame
+    out : (height, width, 3) uint8, optional
+        A frame-sized buffer: the box is written at its place in it (the rest is left
+        alone) and ``out`` is returned.
+
+    Returns
+    -------
+    (y1 - y0, x1 - x0, 3) uint8 RGB (a new array), or ``out``
+    """
+    h, w = yuv.height, yuv.width
+    x0, y0, x1, y1 = _clip_box((0, 0, w, h) if box is None else box, w, h)
+    # the crop: corner down to even, ends up to even where the frame allows (an odd-height
+    # crop takes swscale's interpolating path, which differs from the whole frame's)
+    ax, ay = x0 - x0 % 2, y0 - y0 % 2
+    bx, by = min(w, x1 + x1 % 2), min(h, y1 + y1 % 2)
+    if x1 <= x0 or y1 <= y0:
+        rgb = np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
+    else:
+        f = _av_frame(
+            yuv.y[ay:by, ax:bx],
+            yuv.u[ay // 2 : (by + 1) // 2, ax // 2 : (bx + 1) // 2],
+            yuv.v[ay // 2 : (by + 1) // 2, ax // 2 : (bx + 1) // 2],
+            yuv.colour,
+        )
+        rgb = f.to_ndarray(format="rgb24")[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
+    if out is None:
+        return np.ascontiguousarray(rgb)
+    out[y0:y1, x0:x1] = rgb
+    return out
+
+
+def rgb_to_yuv420(
+    rgb: np.ndarray, colour: VideoColour = VideoColour()
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(y, u, v)`` planes of an RGB image, as :class:`VideoWriter` converts its frames
+    (swscale, ``colour``'s matrix, limited range; an odd width or height is padded by
+    repeating the last column/row first, so the last chroma samples are the writer's).
+
+    Parameters
+    ----------
+    rgb : (h, w, 3) uint8
+
+    Returns
+    -------
+    y : (h, w) uint8; u, v : ((h + 1) // 2, (w + 1) // 2) uint8
+    """
+    h, w = rgb.shape[:2]
+    arr = np.asarray(rgb, np.uint8)
+    if h % 2 or w % 2:
+        arr = np.pad(arr, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    f = av.VideoFrame.from_ndarray(np.ascontiguousarray(arr), format="rgb24").reformat(
+        format="yuv420p", dst_colorspace=colour.sws, dst_color_range=ColorRange.MPEG
+    )
+    ch, cw = (h + 1) // 2, (w + 1) // 2
+    return _plane(f, 0, h, w), _plane(f, 1, ch, cw), _plane(f, 2, ch, cw)
+
+
+def splice_rgb(yuv: Yuv420, rgb: np.ndarray, origin: tuple[int, int], changed: np.ndarray) -> None:
+    """Write the ``changed`` pixels of an RGB box into a 4:2:0 frame, in place.
+
+    The box is converted with the frame's matrix (:func:`rgb_to_yuv420`); a luma sample is
+    written where its pixel is ``changed``, a chroma sample where any of the (up to) four
+    pixels it covers is. Every other byte of ``yuv`` stays as it was, so the frame outside
+    the changed pixels is the decoded frame exactly (no +-1 step from a round trip through
+    RGB at the box's edge).
+
+    For the chroma written to equal the whole frame's conversion of the same pixels, the
+    box must reach :data:`SPLICE_MARGIN` pixels beyond the changed ones on every side (or
+    end at the frame's edge).
+
+    Parameters
+    ----------
+    yuv : Yuv420, modified
+    rgb : (bh, bw, 3) uint8, the box's RGB
+    origin : (x0, y0), the box's top left corner in the frame; both even
+    changed : (bh, bw) bool, the pixels to write
+    """
+    x0, y0 = int(origin[0]), int(origin[1])
+    bh, bw = rgb.shape[:2]
+    if x0 % 2 or y0 % 2:
+        raise ValueError(f"the box's corner must be even, got ({x0}, {y0})")
+    if x0 < 0 or y0 < 0 or x0 + bw > yuv.width or y0 + bh > yuv.height:
+        raise ValueError(
+            f"a {bw}x{bh} box at ({x0}, {y0}) is not inside the {yuv.width}x{yuv.height} frame"
+        )
+    if changed.shape != (bh, bw):
+        raise ValueError(f"changed must be {(bh, bw)}, got {changed.shape}")
+    if bh == 0 or bw == 0 or not changed.any():
+        return
+    ny, nu, nv = rgb_to_yuv420(rgb, yuv.colour)
+    np.copyto(yuv.y[y0 : y0 + bh, x0 : x0 + bw], ny, where=changed)
+    m = np.pad(changed, ((0, bh % 2), (0, bw % 2)))
+    m = m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3))
+    cy, cx = y0 // 2, x0 // 2
+    np.copyto(yuv.u[cy : cy + m.shape[0], cx : cx + m.shape[1]], nu, where=m)
+    np.copyto(yuv.v[cy : cy + m.shape[0], cx : cx + m.shape[1]], nv, where=m)
 
 
 class _AudioCarrier:
@@ -1156,6 +1436,10 @@ class VideoWriter:
     rotation : int
         Display rotation in degrees written into the file (as a phone's video carries it:
         pass :attr:`VideoReader.rotation` of the source); the frames are stored as given.
+    colour : VideoColour, optional
+        The matrix RGB frames are converted with and the colour tags written; default
+        BT.601 with SMPTE 170M tags. :class:`Yuv420` frames must be in it (pass the
+        source's :attr:`VideoReader.yuv_colour` to write its planes as they are).
 
     Attributes
     ----------
@@ -1194,8 +1478,10 @@ class VideoWriter:
         preset: str = "medium",
         reproducible: bool = True,
         rotation: int = 0,
+        colour: VideoColour | None = None,
     ):
         self.path = Path(path)
+        self.colour = VideoColour() if colour is None else colour
         fmt = _OUTPUT_FORMATS.get(self.path.suffix.lower())
         if fmt is None:
             raise VideoError(
@@ -1227,9 +1513,9 @@ class VideoWriter:
             stream.pix_fmt = "yuv420p"
             cc = stream.codec_context
             cc.time_base = 1 / self.rate
-            cc.colorspace = _AVCOL_SMPTE170M
-            cc.color_primaries = _AVCOL_SMPTE170M
-            cc.color_trc = _AVCOL_SMPTE170M
+            cc.colorspace = self.colour.colorspace
+            cc.color_primaries = self.colour.primaries
+            cc.color_trc = self.colour.trc
             cc.color_range = _AVCOL_RANGE_MPEG
             if rotation % 360:
                 # the display rotation players apply (a phone video's tag, carried over so
@@ -1250,15 +1536,18 @@ class VideoWriter:
         """Why the carried-over audio ended before the video, if it did because of damage."""
         return None if self._audio is None else self._audio.problem
 
-    def write(self, image: np.ndarray) -> None:
+    def write(self, image: np.ndarray | Yuv420) -> None:
         """Append one frame.
 
         Parameters
         ----------
-        image : (height, width, 3) uint8 RGB
+        image : (height, width, 3) uint8 RGB, or a Yuv420 in :attr:`colour` (its planes
+            go to the encoder as they are)
         """
         if self._closed:
             raise VideoError("the video writer is already closed", self.path)
+        if isinstance(image, Yuv420):
+            return self._encode(self._yuv_frame(image))
         arr = np.asarray(image)
         if arr.dtype != np.uint8 or arr.shape != (self.height, self.width, 3):
             raise ValueError(
@@ -1271,8 +1560,25 @@ class VideoWriter:
             arr = np.pad(arr, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(arr), format="rgb24")
         frame = frame.reformat(
-            format="yuv420p", dst_colorspace=Colorspace.ITU601, dst_color_range=ColorRange.MPEG
+            format="yuv420p", dst_colorspace=self.colour.sws, dst_color_range=ColorRange.MPEG
         )
+        self._encode(frame)
+
+    def _yuv_frame(self, yuv: Yuv420) -> av.VideoFrame:
+        if (yuv.height, yuv.width) != (self.height, self.width):
+            raise ValueError(
+                f"expected a {self.width}x{self.height} frame, got {yuv.width}x{yuv.height}"
+            )
+        if yuv.colour.matrix != self.colour.matrix:
+            raise ValueError(f"a {yuv.colour.matrix} frame given to a {self.colour.matrix} writer")
+        y = yuv.y
+        pad_w = self.output_size[0] - self.width
+        pad_h = self.output_size[1] - self.height
+        if pad_w or pad_h:  # as write() pads RGB: the last column/row repeated
+            y = np.pad(y, ((0, pad_h), (0, pad_w)), mode="edge")
+        return _av_frame(y, yuv.u, yuv.v, self.colour)
+
+    def _encode(self, frame: av.VideoFrame) -> None:
         frame.pts = self.n_written
         frame.time_base = 1 / self.rate
         try:
