@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ __all__ = [
     "N_POINTS",
     "available",
     "detect_landmarks",
+    "landmark_frames",
     "predictor_path",
     "suits_template",
 ]
@@ -117,3 +118,27 @@ def detect_landmarks(
         pts = np.array([[shape.part(i).x, shape.part(i).y] for i in range(shape.num_parts)], float)
         out.append(pts)
     return out
+
+
+def landmark_frames(
+    reader, frames: Iterable[int]
+) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
+    """Read each of ``frames`` from ``reader`` and place the 68 points on its largest face.
+
+    The one loop both the Labelling panel's batch and ``studio label`` run; the caller
+    checks its cancel flag and reports progress between the items.
+
+    Parameters
+    ----------
+    reader : a :class:`studio.io.video.VideoReader` (anything with ``read(frame) -> rgb``)
+    frames : frame indices, in the order to read them
+
+    Yields
+    ------
+    (frame, rgb, points) : the frame index (int), its (h, w, 3) uint8 RGB image and the
+    (68, 2) float64 points of its largest face, or None when no face was found
+    """
+    for f in frames:
+        rgb = reader.read(int(f))
+        faces = detect_landmarks(rgb)
+        yield int(f), rgb, (faces[0] if faces else None)

@@ -132,11 +132,14 @@ def label_video(
     # (which takes the number before the first dot: no dots in the stem)
     name = re.sub(r"[^A-Za-z0-9_\-]+", "_", video.stem).strip("_") or "frame"
     digits = max(6, len(str(max(1, n_video - 1))))
+    if cancel is not None and cancel():
+        raise Cancelled()
     with VideoReader(video) as reader:
-        for k, f in enumerate(frames):
-            if cancel is not None and cancel():
-                raise Cancelled()
-            rgb = reader.read(int(f))
+        if landmarks:
+            items = autolandmark.landmark_frames(reader, frames)
+        else:
+            items = ((int(f), reader.read(int(f)), None) for f in frames)
+        for k, (f, rgb, pts) in enumerate(items):
             stem = f"{name}_{int(f):0{digits}d}"
             ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if not ok:  # pragma: no cover - OpenCV always encodes a uint8 image
@@ -145,16 +148,17 @@ def label_video(
             write_bytes_atomic(img_path, png.tobytes())
             res.images.append(img_path)
             if landmarks:
-                faces = autolandmark.detect_landmarks(rgb)
-                if faces:
+                if pts is not None:
                     pts_path = out / f"{stem}.pts"
-                    write_landmarks(pts_path, faces[0], template)
+                    write_landmarks(pts_path, pts, template)
                     res.landmark_files.append(pts_path)
                     res.labelled.append(int(f))
                 else:
                     res.no_face.append(int(f))
             if progress is not None:
                 progress(n_video + k + 1, total[0])
+            if cancel is not None and cancel() and k + 1 < len(frames):
+                raise Cancelled()
     res.seconds = round(time.perf_counter() - t0, 3)
     record = {
         "format": LABEL_FORMAT,

@@ -902,22 +902,23 @@ def autolandmark_frames(path, frames, progress=None, cancel=None):
     face}, ``no_face`` the frames where no face was found, ``stopped`` True when ``cancel``
     ended the run early (what was found by then is kept, not thrown away)."""
     from studio.io.video import VideoReader
-    from studio.pipeline.autolandmark import detect_landmarks
+    from studio.pipeline.autolandmark import landmark_frames
 
     frames = [int(f) for f in frames]
     found: dict[int, np.ndarray] = {}
     no_face: list[int] = []
+    if cancel is not None and cancel():
+        return found, no_face, True
     with VideoReader(path) as video:
-        for k, f in enumerate(frames):
-            if cancel is not None and cancel():
-                return found, no_face, True
-            faces = detect_landmarks(video.read(f))
-            if faces:
-                found[f] = faces[0]
+        for k, (f, _rgb, pts) in enumerate(landmark_frames(video, frames)):
+            if pts is not None:
+                found[f] = pts
             else:
                 no_face.append(f)
             if progress is not None:
                 progress(k + 1, len(frames))
+            if cancel is not None and cancel() and k + 1 < len(frames):
+                return found, no_face, True
     return found, no_face, False
 
 
