@@ -128,7 +128,7 @@ def default_tests(module: str) -> list[str]:
     return found
 
 
-def mutmut_section(module: str, tests: list[str]) -> str:
+def mutmut_section(module: str, tests: list[str], timeout_multiplier: float = 15.0) -> str:
     def toml_list(xs: list[str]) -> str:
         return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
 
@@ -139,24 +139,39 @@ def mutmut_section(module: str, tests: list[str]) -> str:
         'also_copy = ["resources"]\n'
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "-x", "-q"]\n'
         f"pytest_add_cli_args_test_selection = {toml_list(tests)}\n"
+        f"timeout_multiplier = {float(timeout_multiplier)}\n"
     )
 
 
-def prepare(workdir: Path, module: str, tests: list[str]) -> None:
-    if workdir.exists():
-        shutil.rmtree(workdir)
-    workdir.mkdir(parents=True)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "mutants")
-    for d in ("studio", "tests", "resources"):
-        shutil.copytree(ROOT / d, workdir / d, ignore=ignore)
+def copy_tests(workdir: Path) -> None:
+    """The working tree's tests/ into the scratch copy, with the fixture-cache plugin."""
+    if (workdir / "tests").exists():
+        shutil.rmtree(workdir / "tests")
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    shutil.copytree(ROOT / "tests", workdir / "tests", ignore=ignore)
     conftest = workdir / "tests" / "conftest.py"
     conftest.write_text(conftest.read_text(encoding="utf-8") + FIXTURE_CACHE_PLUGIN)
+
+
+def write_config(workdir: Path, module: str, tests: list[str], timeout_multiplier: float) -> None:
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     # drop the repository's [tool.mutmut] table (up to the next table) and put ours instead
     text = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", text)
     (workdir / "pyproject.toml").write_text(
-        text.rstrip() + "\n\n" + mutmut_section(module, tests), encoding="utf-8"
+        text.rstrip() + "\n\n" + mutmut_section(module, tests, timeout_multiplier),
+        encoding="utf-8",
     )
+
+
+def prepare(workdir: Path, module: str, tests: list[str], timeout_multiplier: float = 15.0) -> None:
+    if workdir.exists():
+        shutil.rmtree(workdir)
+    workdir.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "mutants")
+    for d in ("studio", "resources"):
+        shutil.copytree(ROOT / d, workdir / d, ignore=ignore)
+    copy_tests(workdir)
+    write_config(workdir, module, tests, timeout_multiplier)
 
 
 def statuses(workdir: Path, mutmut: str, env: dict[str, str]) -> dict[str, str]:
@@ -195,6 +210,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fail-under", type=float, default=0.0, help="exit 1 below this kill rate")
     ap.add_argument("--report-only", action="store_true", help="re-read a finished run's results")
     ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep the workdir's copy of studio/ and its mutants (the snapshot of an earlier "
+        "run); copy only tests/ anew: the same mutants rated with today's tests",
+    )
+    ap.add_argument(
+        "--timeout-multiplier",
+        type=float,
+        default=15.0,
+        help="mutmut's timeout_multiplier (CPU limit = 2 x this x (test time + 1 s)); "
+        "mutmut's default 15 lets a looping mutant of a 30 s test set burn 15 minutes",
+    )
+    ap.add_argument(
         "--mutants",
         type=Path,
         help="run only these mutants (a file of mutmut names, one a line; globs allowed)",
@@ -212,7 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     env["PATH"] = f"{bindir}{os.pathsep}{env.get('PATH', '')}"
 
     if not args.report_only:
-        prepare(workdir, module, tests)
+        if args.reuse and (workdir / "mutants").is_dir():
+            copy_tests(workdir)
+            write_config(workdir, module, tests, args.timeout_multiplier)
+        else:
+            prepare(workdir, module, tests, args.timeout_multiplier)
         print(f"mutation: {module} with {' '.join(tests)} in {workdir}", flush=True)
         cmd = ["nice", "-n", "10", mutmut, "run", "--max-children", str(args.max_children)]
         if args.mutants is not None:
