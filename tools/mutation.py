@@ -46,6 +46,7 @@ TESTS: dict[str, list[str]] = {
     "studio/core/fitter.py": [
         "tests/core/test_fitter.py",
         "tests/core/test_fitter_stopping.py",
+        "tests/core/test_fitter_mutants.py",
     ],
     "studio/io/model_file.py": [
         "tests/io/test_model_file.py",
@@ -55,6 +56,7 @@ TESTS: dict[str, list[str]] = {
     "studio/pipeline/track.py": [
         "tests/pipeline/test_track.py",
         "tests/pipeline/test_track_schedule.py",
+        "tests/pipeline/test_track_mutants.py",
     ],
     "studio/pipeline/track_csv.py": [
         "tests/pipeline/test_track.py",
