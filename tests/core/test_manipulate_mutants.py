@@ -310,3 +310,503 @@ def test_ramp_settings_from_any_form_and_bad_forms_named():
     with pytest.raises(ValueError) as e:
         Manipulation(ramp="fast")
     assert str(e.value) == "expected Ramp settings, got 'fast'"
+
+
+# ============================================================================ resampling
+from studio.core.model import AppearanceModel, SegmentAppearance  # noqa: E402
+from studio.core.pca import PCA  # noqa: E402
+from studio.core.warp import BaseFrame  # noqa: E402
+from studio.errors import TemplateError  # noqa: E402
+
+TRI = np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _square(side: int) -> np.ndarray:
+    """Corners of a base frame whose mesh holds every pixel centre (0..side-1)."""
+    s = side - 1.0
+    return np.array([[0.0, 0.0], [s, 0.0], [s, s], [0.0, s]])
+
+
+def _frame(side: int) -> BaseFrame:
+    base = BaseFrame.build(_square(side), TRI, (side, side))
+    assert base.n_pixels == side * side  # every pixel, row-major
+    return base
+
+
+def _xy(side: int) -> np.ndarray:
+    """(side**2, 2) x, y of the pixels in row-major order."""
+    i = np.arange(side * side)
+    return np.stack([i % side, i // side], 1).astype(np.float64)
+
+
+def _upper(side: int) -> np.ndarray:
+    """Pixels of triangle 0 ((0,0), (s,0), (s,s)): column >= row (the diagonal is the
+    first triangle's)."""
+    i = np.arange(side * side)
+    return i[i % side >= i // side]
+
+
+def _linear_rows(coef: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """coef (rows, channels, 3): value = c0 + c1 x + c2 y per row and channel ->
+    (rows, m * channels), pixel-major, channel-minor."""
+    v = (
+        coef[:, None, :, 0]
+        + coef[:, None, :, 1] * xy[None, :, 0, None]
+        + coef[:, None, :, 2] * xy[None, :, 1, None]
+    )
+    return v.reshape(len(coef), -1)
+
+
+COEF = np.random.default_rng(5).normal(size=(3, 3, 3))  # mean + 2 modes, 3 channels
+
+
+def _linear_appearance(side: int = 8) -> AppearanceModel:
+    rows = _linear_rows(COEF, _xy(side))
+    pca = PCA(rows[0], rows[1:], np.array([2.0, 0.5]), 3.0)
+    seg = SegmentAppearance("face", np.arange(side * side), pca)
+    return AppearanceModel(base=_frame(side), channels=3, segments=[seg])
+
+
+def test_resampling_a_linear_appearance_onto_a_larger_frame_is_exact():
+    app = _linear_appearance(8)
+    res = M.resample_appearance(app, _frame(12))
+    # target pixel (x, y) sits at (7 x / 11, 7 y / 11) of the source frame; bilinear
+    # sampling reproduces a linear ramp exactly
+    want = _linear_rows(COEF, _xy(12) * 7.0 / 11.0)
+    assert res.channels == 3 and res.base.shape == (12, 12) and res.segment_names == ("face",)
+    s = res.segments[0]
+    np.testing.assert_array_equal(s.pixel_index, np.arange(144))
+    np.testing.assert_allclose(s.pca.mean, want[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s.pca.components, want[1:], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(s.pca.variances, [2.0, 0.5])
+    assert s.pca.total_variance == 3.0
+    assert not np.shares_memory(s.pca.variances, app.segments[0].pca.variances)
+
+
+def test_resampling_onto_a_smaller_frame_is_exact():
+    app = _linear_appearance(12)
+    res = M.resample_appearance(app, _frame(5))
+    want = _linear_rows(COEF, _xy(5) * 11.0 / 4.0)
+    np.testing.assert_allclose(res.segments[0].pca.mean, want[0], rtol=0, atol=1e-11)
+    np.testing.assert_allclose(res.segments[0].pca.components, want[1:], rtol=0, atol=1e-11)
+
+
+def test_resampled_segments_do_not_bleed_into_each_other():
+    base = _frame(8)
+    up = _upper(8)
+    lo = np.setdiff1d(np.arange(64), up)
+    np.testing.assert_array_equal(np.flatnonzero(base.tri_index == 0), up)  # the geometry
+    segs = [
+        SegmentAppearance(
+            "upper",
+            up,
+            PCA(np.full(len(up) * 3, 1.0), np.full((1, len(up) * 3), 0.5), np.ones(1), 1.0),
+        ),
+        SegmentAppearance(
+            "lower",
+            lo,
+            PCA(np.full(len(lo) * 3, -1.0), np.full((1, len(lo) * 3), -2.0), np.ones(1), 1.0),
+        ),
+    ]
+    res = M.resample_appearance(AppearanceModel(base, 3, segs), _frame(12))
+    up12 = _upper(12)
+    assert res.segment_names == ("upper", "lower")
+    np.testing.assert_array_equal(res.segments[0].pixel_index, up12)
+    np.testing.assert_array_equal(res.segments[1].pixel_index, np.setdiff1d(np.arange(144), up12))
+    np.testing.assert_allclose(res.segments[0].pca.mean, np.full(len(up12) * 3, 1.0), atol=1e-14)
+    np.testing.assert_allclose(res.segments[0].pca.components, np.full((1, len(up12) * 3), 0.5))
+    n_lo = 144 - len(up12)
+    np.testing.assert_allclose(res.segments[1].pca.mean, np.full(n_lo * 3, -1.0), atol=1e-14)
+    np.testing.assert_allclose(
+        res.segments[1].pca.components, np.full((1, n_lo * 3), -2.0), atol=1e-14
+    )
+
+
+def test_resampling_onto_the_same_frame_keeps_the_segments():
+    app = _linear_appearance(8)
+    other = _frame(8)  # an equal frame, another object
+    res = M.resample_appearance(app, other)
+    assert res.base is other and res.channels == 3
+    assert res.segments[0] is app.segments[0] and res.segments is not app.segments
+    # the same points in a larger image is another frame: resampled (the same values)
+    big = BaseFrame.build(_square(8), TRI, (9, 10))
+    res = M.resample_appearance(app, big)
+    assert res.segments[0] is not app.segments[0] and res.base is big
+    np.testing.assert_allclose(res.segments[0].pca.mean, app.segments[0].pca.mean, atol=1e-12)
+    # points moved by a pixel: another frame
+    moved = BaseFrame.build(_square(8) + [[0, 0], [0, 0], [0, 0], [0.5, 0]], TRI, (8, 8))
+    assert M.resample_appearance(app, moved).segments[0] is not app.segments[0]
+
+
+def test_resampling_onto_another_mesh_is_refused():
+    other = BaseFrame.build(_square(8), np.array([[0, 1, 3], [1, 2, 3]]), (8, 8))
+    with pytest.raises(TemplateError) as e:
+        M.resample_appearance(_linear_appearance(8), other)
+    assert str(e.value) == "cannot resample an appearance model onto a different mesh"
+
+
+def test_same_frame_compares_shape_points_and_mesh():
+    a = _frame(8)
+    assert M._same_frame(a, _frame(8))
+    assert not M._same_frame(a, BaseFrame.build(_square(8), TRI, (8, 9)))
+    assert not M._same_frame(a, BaseFrame.build(_square(8) * 0.5, TRI, (8, 8)))
+    assert not M._same_frame(a, BaseFrame.build(_square(8), TRI[:, [0, 2, 1]], (8, 8)))
+    five = np.vstack([_square(8), [[3.0, 3.0]]])
+    assert not M._same_frame(a, BaseFrame.build(five, TRI, (8, 8)))
+
+
+def test_nearest_inside_is_the_nearest_mask_pixel():
+    mask = np.zeros((9, 11), bool)
+    seeds = [(0, 0), (8, 10), (4, 5), (1, 9)]
+    for r, c in seeds:
+        mask[r, c] = True
+    got = M._nearest_inside(mask)
+    assert got.shape == (9, 11)
+    rr, cc = np.mgrid[0:9, 0:11]
+    d = np.stack([np.hypot(rr - r, cc - c) for r, c in seeds])  # brute force, Euclidean
+    order = np.sort(d, axis=0)
+    clear = order[1] - order[0] > 1.0  # pixels whose nearest seed is clear
+    want = np.array([r * 11 + c for r, c in seeds])[np.argmin(d, axis=0)]
+    assert clear.sum() > 60
+    np.testing.assert_array_equal(got[clear], want[clear])
+    for r, c in seeds:
+        assert got[r, c] == r * 11 + c
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (1, 5), (4, 1), (1, 1)])
+def test_bilinear_is_scipys_order_1_interpolation_with_clamped_edges(shape):
+    from scipy.ndimage import map_coordinates
+
+    h, w = shape
+    img = np.random.default_rng(3).normal(size=(h, w, 2))
+    xy = np.array(
+        [
+            [0.0, 0.0],
+            [w - 1.0, h - 1.0],
+            [0.3, 0.7],
+            [w - 1.5, 0.25],
+            [-2.0, 0.5],
+            [w + 3.0, h + 1.0],
+            [0.5 * w, 0.5 * h],
+            [w - 1.0, 0.0],
+            [1.0, h - 1.0],
+        ]
+    )
+    got = M._bilinear(img, xy)
+    want = np.stack(
+        [
+            map_coordinates(img[..., k], [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+            for k in range(2)
+        ],
+        1,
+    )
+    assert got.shape == (len(xy), 2)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+# ============================================================================ copy and map
+from studio.core.model import AAM  # noqa: E402
+from studio.core.shape import ShapeModel  # noqa: E402
+from studio.core.template import Template  # noqa: E402
+
+TEMPLATE = Template(name="sq4", point_names=("a", "b", "c", "d"), triangles=TRI)
+ANGLE = math.radians(30.0)
+ROT = np.array([[math.cos(ANGLE), -math.sin(ANGLE)], [math.sin(ANGLE), math.cos(ANGLE)]])
+SCALE = 1.5  # the target's model frame is the source's rotated by 30 degrees, times 1.5
+
+
+def _orthonormal(seed: int, k: int, d: int) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(d, k)))
+    return q.T
+
+
+def _pca_shape(mean_pts, comps, variances):
+    return ShapeModel(
+        mean=mean_pts,
+        pca=PCA(
+            mean_pts.reshape(-1), comps, np.asarray(variances, float), float(sum(variances)) + 1
+        ),
+    )
+
+
+def source_model(appearance: AppearanceModel | None = None, person: str = "ann") -> AAM:
+    mean = _square(8) - 3.5  # centred, side 7
+    app = appearance if appearance is not None else _linear_appearance(8)
+    return AAM(
+        template=TEMPLATE,
+        shape=_pca_shape(mean, _orthonormal(1, 2, 8), [4.0, 1.0]),
+        appearance=app,
+        fit_levels=[],
+        training_shape_params=np.arange(6.0).reshape(3, 2),
+        training_appearance_params=np.arange(6.0).reshape(3, 2) / 10,
+        training_poses=np.zeros((3, 4)),
+        meta={"person": person} if person else {},
+    )
+
+
+TARGET_APP_MEAN = np.random.default_rng(9).uniform(size=144 * 3)
+TARGET_APP_COMP = _orthonormal(10, 2, 144 * 3)
+
+
+def target_model(person: str = "bea") -> AAM:
+    mean = SCALE * (_square(8) - 3.5) @ ROT.T
+    seg = SegmentAppearance(
+        "face", np.arange(144), PCA(TARGET_APP_MEAN, TARGET_APP_COMP, np.array([0.09, 0.04]), 1.0)
+    )
+    return AAM(
+        template=TEMPLATE,
+        shape=_pca_shape(mean, _orthonormal(2, 3, 8), [9.0, 4.0, 1.0]),
+        appearance=AppearanceModel(_frame(12), 3, [seg]),
+        fit_levels=[],
+        training_shape_params=np.zeros((2, 3)),
+        training_appearance_params=np.zeros((2, 2)),
+        training_poses=np.zeros((2, 4)),
+        meta={"person": person} if person else {},
+    )
+
+
+def _rotated(comps: np.ndarray) -> np.ndarray:
+    """Each point's displacement in a mode rotated by the 30 degrees of the construction."""
+    return (comps.reshape(len(comps), -1, 2) @ ROT.T).reshape(len(comps), -1)
+
+
+def test_the_copy_carries_the_source_modes_rotated_onto_the_target_mean():
+    src, tgt = source_model(), target_model()
+    c = M.copy_model(src, tgt)
+    np.testing.assert_allclose(c.shape.mean, tgt.shape.mean, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(c.shape.pca.mean, tgt.shape.mean.reshape(-1), atol=1e-15)
+    np.testing.assert_allclose(c.shape.components, _rotated(src.shape.components), atol=1e-12)
+    np.testing.assert_allclose(c.shape.pca.variances, [4.0 * 2.25, 1.0 * 2.25], rtol=1e-12)
+    np.testing.assert_allclose(c.shape.pca.total_variance, 6.0 * 2.25, rtol=1e-12)
+    # the source's parameters move the copy as they move the source, rotated and scaled
+    p = np.array([1.2, -0.7])
+    d_src = src.shape.instance(p) - src.shape.mean
+    np.testing.assert_allclose(
+        c.shape.instance(p) - tgt.shape.mean, SCALE * d_src @ ROT.T, atol=1e-12
+    )
+    assert not np.shares_memory(c.shape.mean, tgt.shape.mean)
+
+
+def test_the_copy_carries_the_resampled_appearance_modes_onto_the_target_mean():
+    src, tgt = source_model(), target_model()
+    c = M.copy_model(src, tgt)
+    a = c.appearance
+    assert a.base is tgt.base and a.channels == 3 and a.segment_names == ("face",)
+    s = a.segments[0]
+    np.testing.assert_array_equal(s.pixel_index, np.arange(144))
+    np.testing.assert_allclose(s.pca.mean, TARGET_APP_MEAN, rtol=0, atol=0)
+    want = _linear_rows(COEF, _xy(12) * 7.0 / 11.0)[1:]
+    np.testing.assert_allclose(s.pca.components, want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(s.pca.variances, [2.0, 0.5])
+    assert s.pca.total_variance == 3.0
+    assert c.fit_levels == [] and c.template is tgt.template
+    assert c.training_shape_params is src.training_shape_params
+    assert c.training_appearance_params is src.training_appearance_params
+    assert c.training_poses is src.training_poses
+    assert c.meta == {
+        "person": "bea",
+        "copy_of": M.model_fingerprint(src),
+        "copy_onto": M.model_fingerprint(tgt),
+        "source_person": "ann",
+    }
+    assert M.model_fingerprint(src) != M.model_fingerprint(tgt)
+
+
+def test_the_copy_of_unnamed_people_and_the_blend_of_the_source():
+    app = _linear_appearance(8)
+    app.blend_px = 2.5
+    c = M.copy_model(source_model(app, person=""), target_model(person=""))
+    assert c.meta["person"] == "" and c.meta["source_person"] == ""
+    assert c.appearance.blend_px == 2.5
+
+
+def test_target_pixels_no_source_segment_covers_keep_the_target_mean():
+    up = _upper(8)
+    seg = SegmentAppearance(
+        "upper",
+        up,
+        PCA(np.full(len(up) * 3, 0.25), np.full((1, len(up) * 3), 0.5), np.ones(1), 2.0),
+    )
+    src = source_model(AppearanceModel(_frame(8), 3, [seg]))
+    tgt = target_model()
+    a = M.copy_model(src, tgt).appearance
+    up12 = _upper(12)
+    lo12 = np.setdiff1d(np.arange(144), up12)
+    assert a.segment_names == ("upper", "uncovered")
+    np.testing.assert_array_equal(a.segments[0].pixel_index, up12)
+    np.testing.assert_allclose(a.segments[0].pca.components, 0.5, atol=1e-14)
+    u = a.segments[1]
+    np.testing.assert_array_equal(u.pixel_index, lo12)
+    want = TARGET_APP_MEAN.reshape(144, 3)[lo12].reshape(-1)
+    np.testing.assert_array_equal(u.pca.mean, want)
+    assert u.pca.components.shape == (0, len(lo12) * 3) and u.pca.variances.shape == (0,)
+    assert u.pca.total_variance == 0.0
+    # the copy's mean appearance is the target's everywhere
+    np.testing.assert_allclose(a.mean, TARGET_APP_MEAN.reshape(144, 3), atol=0)
+
+
+def test_the_map_is_the_inner_products_of_the_aligned_bases():
+    src, tgt = source_model(), target_model()
+    t = M.build_transfer(src, tgt)
+    np.testing.assert_allclose(
+        t.R_shape, tgt.shape.components @ _rotated(src.shape.components).T, atol=1e-12
+    )
+    np.testing.assert_allclose(t.shape_scale, SCALE, rtol=1e-12)
+    np.testing.assert_allclose(
+        t.alignment,
+        [SCALE * math.cos(ANGLE) - 1.0, SCALE * math.sin(ANGLE), 0.0, 0.0],
+        atol=1e-12,
+    )
+    resampled = _linear_rows(COEF, _xy(12) * 7.0 / 11.0)[1:]
+    np.testing.assert_allclose(t.R_app, TARGET_APP_COMP @ resampled.T, atol=1e-11)
+    np.testing.assert_array_equal(t.source_shape_sd, [2.0, 1.0])
+    np.testing.assert_array_equal(t.target_shape_sd, [3.0, 2.0, 1.0])
+    np.testing.assert_allclose(t.source_app_sd, [math.sqrt(2.0), math.sqrt(0.5)], rtol=1e-15)
+    np.testing.assert_allclose(t.target_app_sd, [0.3, 0.2], rtol=1e-15)
+    assert t.source_fingerprint == M.model_fingerprint(src)
+    assert t.target_fingerprint == M.model_fingerprint(tgt)
+    assert t.matches(src, tgt) and not t.matches(tgt, src)
+    assert not t.matches(src, src) and not t.matches(tgt, tgt)
+    assert not np.shares_memory(t.source_shape_sd, src.shape.pca.variances)
+
+
+def test_transfer_matrices_in_sd_units():
+    t = M.Transfer(
+        R_shape=np.array([[1.0, 2.0], [3.0, 4.0]]),
+        R_app=np.array([[1.0, -1.0, 2.0]]),
+        shape_scale=2.0,
+        alignment=np.zeros(4),
+        source_shape_sd=np.array([1.0, 0.5]),
+        target_shape_sd=np.array([2.0, 4.0]),
+        source_app_sd=np.array([1.0, 2.0, 0.5]),
+        target_app_sd=np.array([4.0]),
+        source_fingerprint="s",
+        target_fingerprint="t",
+    )
+    # scale * R[i, j] * sd_source[j] / sd_target[i]
+    np.testing.assert_array_equal(t.shape_matrix, [[1.0, 1.0], [1.5, 1.0]])
+    np.testing.assert_array_equal(t.app_matrix, [[0.25, -0.5, 0.25]])
+    p, lam = t.apply([1, 2], [4, 0, 8])
+    np.testing.assert_array_equal(p, [3.0, 3.5])
+    np.testing.assert_array_equal(lam, [3.0])
+    p2, lam2 = M.apply_transfer(t, np.array([1.0, 2.0]), np.array([4.0, 0.0, 8.0]))
+    np.testing.assert_array_equal(p2, p)
+    np.testing.assert_array_equal(lam2, lam)
+
+
+def test_a_source_pose_as_the_targets():
+    # pose: scale 2, rotation 10 deg, translation (5, -3); alignment: scale 1.5, 30 deg, (1, 2)
+    def sim(s, deg, tx, ty):
+        r = math.radians(deg)
+        return np.array([s * math.cos(r) - 1.0, s * math.sin(r), tx, ty])
+
+    pose, align = sim(2.0, 10.0, 5.0, -3.0), sim(1.5, 30.0, 1.0, 2.0)
+    got = M.pose_to_target_frame(pose, align)
+    # N(A^-1(x); pose) for target-frame points x: scale 2 / 1.5, rotation -20 deg, and
+    # translation pose(A^-1(0))
+    x = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [3.0, -2.0]])
+    r_a = np.array([[math.cos(ANGLE), -math.sin(ANGLE)], [math.sin(ANGLE), math.cos(ANGLE)]])
+    src_pts = (x - [1.0, 2.0]) @ r_a / 1.5  # A^-1
+    r10 = math.radians(10.0)
+    r_p = 2.0 * np.array([[math.cos(r10), -math.sin(r10)], [math.sin(r10), math.cos(r10)]])
+    want = src_pts @ r_p.T + [5.0, -3.0]
+    a, b, tx, ty = got
+    np.testing.assert_allclose(
+        x @ np.array([[1 + a, -b], [b, 1 + a]]).T + [tx, ty], want, atol=1e-12
+    )
+    np.testing.assert_allclose(got, sim(2.0 / 1.5, -20.0, *want[0]), atol=1e-12)
+    t = M.Transfer(
+        np.eye(1), np.eye(1), 1.0, align, np.ones(1), np.ones(1), np.ones(1), np.ones(1), "", ""
+    )
+    np.testing.assert_allclose(t.pose_to_target(pose), got, atol=0)
+
+
+def test_models_on_other_templates_are_refused_with_both_named():
+    other = Template(name="sq4b", point_names=("a", "b", "c", "e"), triangles=TRI)
+    tgt = dataclasses.replace(target_model(), template=other)
+    fs, ft = TEMPLATE.fingerprint(), other.fingerprint()
+    msg = (
+        f"cannot transfer between models on different templates: source 'ann' uses 'sq4' "
+        f"(4 points, fingerprint {fs}), target 'bea' uses 'sq4b' (4 points, fingerprint {ft}); "
+        "rebuild one of them on the other's template"
+    )
+    for f in (M.copy_model, M.build_transfer, M.check_same_template):
+        with pytest.raises(TemplateError) as e:
+            f(source_model(), tgt)
+        assert str(e.value) == msg
+    unnamed = dataclasses.replace(tgt, meta={})
+    with pytest.raises(TemplateError) as e:
+        M.check_same_template(source_model(person=""), unnamed)
+    assert "source 'model' uses" in str(e.value) and "target 'model' uses" in str(e.value)
+    M.check_same_template(source_model(), target_model())  # same template: no error
+
+
+def _changed(model: AAM, what: str) -> AAM:
+    m = dataclasses.replace(model)
+    sh, app = model.shape, model.appearance
+    seg = app.segments[0]
+    if what == "template":
+        return dataclasses.replace(
+            m, template=Template(name="sq4", point_names=("a", "b", "c", "x"), triangles=TRI)
+        )
+    if what in ("mean", "components", "variances"):
+        mean = sh.mean + (0.01 if what == "mean" else 0.0)
+        comps = sh.components * (-1.0 if what == "components" else 1.0)
+        var = sh.pca.variances * (1.1 if what == "variances" else 1.0)
+        pca = PCA(sh.pca.mean, comps, var, sh.pca.total_variance)
+        return dataclasses.replace(m, shape=ShapeModel(mean, pca))
+    if what == "base points":
+        base = BaseFrame.build(app.base.base_points * 0.99, TRI, app.base.shape)
+        return dataclasses.replace(m, appearance=AppearanceModel(base, 3, app.segments))
+    pca = seg.pca
+    if what == "segment name":
+        seg = SegmentAppearance("other", seg.pixel_index, pca)
+    elif what == "pixel index":
+        seg = SegmentAppearance(seg.name, seg.pixel_index[::-1].copy(), pca)
+    elif what == "appearance mean":
+        seg = SegmentAppearance(
+            seg.name, seg.pixel_index, PCA(pca.mean + 0.01, pca.components, pca.variances, 1.0)
+        )
+    elif what == "appearance components":
+        seg = SegmentAppearance(
+            seg.name, seg.pixel_index, PCA(pca.mean, -pca.components, pca.variances, 1.0)
+        )
+    elif what == "appearance variances":
+        seg = SegmentAppearance(
+            seg.name, seg.pixel_index, PCA(pca.mean, pca.components, pca.variances * 2, 1.0)
+        )
+    return dataclasses.replace(m, appearance=AppearanceModel(app.base, 3, [seg]))
+
+
+@pytest.mark.parametrize(
+    "what",
+    [
+        "template",
+        "mean",
+        "components",
+        "variances",
+        "base points",
+        "segment name",
+        "pixel index",
+        "appearance mean",
+        "appearance components",
+        "appearance variances",
+    ],
+)
+def test_the_fingerprint_changes_with_what_a_transfer_depends_on(what):
+    m = source_model()
+    f = M.model_fingerprint(m)
+    assert len(f) == 16 and int(f, 16) >= 0
+    assert M.model_fingerprint(source_model()) == f  # an equal model: the same
+    assert M.model_fingerprint(_changed(m, what)) != f
+
+
+def test_the_fingerprint_ignores_what_a_transfer_does_not_depend_on():
+    m = source_model()
+    other = dataclasses.replace(
+        m,
+        training_shape_params=np.zeros((5, 2)),
+        training_poses=np.ones((5, 4)),
+        meta={"person": "someone else"},
+    )
+    assert M.model_fingerprint(other) == M.model_fingerprint(m)
