@@ -31,6 +31,7 @@ cached next to it.
 
 Run:  .venv/bin/python bench/bench_realism.py [--clips speaker-e,speaker-f] [--renders
       video,model] [--map speaker-a:speaker-b|none] [--fresh]
+      [--studio-src DIR --exports-tag NAME] (the studio from a git archive of a commit)
 """
 
 from __future__ import annotations
@@ -251,7 +252,17 @@ def main() -> None:
         default=None,
         help="reuse the exports made under this tag (default: the checkout's commit)",
     )
+    ap.add_argument(
+        "--studio-src",
+        type=Path,
+        default=None,
+        help="run the studio commands from the package in DIR (e.g. a git archive of a "
+        "commit: other work in this tree may be half done); needs --exports-tag",
+    )
     args = ap.parse_args()
+    if args.studio_src is not None and args.exports_tag is None:
+        raise SystemExit("--studio-src needs --exports-tag (the exports' name)")
+    D.use_studio_src(args.studio_src)
     if not R.VIDEO_DIR.is_dir():
         raise SystemExit(f"no shared videos at {R.VIDEO_DIR}")
     print(R.machine())

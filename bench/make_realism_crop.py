@@ -11,6 +11,7 @@ pixel; a label strip above each row is the only thing added.
 The exports are bench/bench_realism.py's (run it first); this script only reads them.
 
 Run:  .venv/bin/python bench/make_realism_crop.py [--clip speaker-e] [--tag COMMIT]
+      [--model-tag COMMIT]
 """
 
 from __future__ import annotations
@@ -64,14 +65,23 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clip", default="speaker-e")
     ap.add_argument("--tag", default=None, help="the exports' commit tag (default: HEAD's)")
+    ap.add_argument(
+        "--model-tag",
+        default=None,
+        help="the model-mode exports' tag, when they were made at another commit (default: "
+        "--tag; the model render is not changed by video-mode work)",
+    )
     ap.add_argument("--frame", type=int, default=None, help="the first two rows' frame")
     ap.add_argument("-o", "--output", type=Path, default=OUT)
     args = ap.parse_args()
     tag = args.tag or commit_tag()
     clip = D.Clip(args.clip)
     ex = clip.dir / f"exports-{tag}"
+    dirs = {"video": ex, "model": clip.dir / f"exports-{args.model_tag or tag}"}
     paths = {
-        (r, g): ex / f"{clip.stem}.{r}.g{g:g}.mp4" for r in ("model", "video") for g in (1.0, 1.5)
+        (r, g): dirs[r] / f"{clip.stem}.{r}.g{g:g}.mp4"
+        for r in ("model", "video")
+        for g in (1.0, 1.5)
     }
     missing = [str(p) for p in paths.values() if not p.exists()]
     if missing:
@@ -112,7 +122,8 @@ def main() -> None:
     print(
         f"{args.output}: {sheet.shape[1]}x{sheet.shape[0]}, tiles {bx1 - bx0}x{by1 - by0} px "
         f"at 1:1 from ({bx0}, {by0}) of {clip.stem}'s {clip.frames[0].shape[1]}x"
-        f"{clip.frames[0].shape[0]} frames {x} and {y}; exports {ex}"
+        f"{clip.frames[0].shape[0]} frames {x} and {y}; exports {ex} (model mode: "
+        f"{dirs['model']})"
     )
 
 
