@@ -308,6 +308,45 @@ class Compositor:
         lam_c = self._check("canvas_appearance", canvas_appearance, (k,))
         return self._impl(canvas, src, dst, lam, lam_c)
 
+    def region(
+        self, canvas_points: np.ndarray, out_points: np.ndarray
+    ) -> tuple[int, int, int, int] | None:
+        """The box of the frame :meth:`compose` works in, for these shapes.
+
+        Video mode: ``(x0, y0, x1, y1)``, exclusive ends, clipped to the frame, holding
+        every canvas pixel :meth:`compose` reads (the samples' taps, the mouth's profiles
+        and cavity colour) and every output pixel it may change: outside it the output is
+        the canvas exactly, and what the canvas holds there does not matter. None when the
+        face misses the frame (the output is the canvas). A caller holding the canvas in
+        another form (the export's yuv planes) converts only this box. Model mode: the
+        whole frame.
+
+        Parameters
+        ----------
+        canvas_points, out_points : (n_points, 2) float64, as for :meth:`compose`
+        """
+        w, h = self.size
+        if self.options.mode != "video":
+            return 0, 0, w, h
+        from studio.core.render_video import TAP_MARGIN
+
+        mesh = self._impl.mesh  # the RingMesh both video renderers draw
+        src = np.asarray(canvas_points, dtype=np.float64)
+        dst = np.asarray(out_points, dtype=np.float64)
+        if mesh.strips is not None:
+            src, dst = mesh.strips.uncross(src), mesh.strips.uncross(dst)
+        # the ring encloses the mesh (the strips lie between the lips); the margin holds
+        # the sampling taps and the bilinear neighbours of the mouth's profiles
+        p = np.concatenate([src, dst, mesh.ring_points(src, dst)])
+        m = TAP_MARGIN + 1
+        x0 = max(0, int(np.floor(p[:, 0].min())) - m)
+        y0 = max(0, int(np.floor(p[:, 1].min())) - m)
+        x1 = min(w, int(np.ceil(p[:, 0].max())) + 1 + m)
+        y1 = min(h, int(np.ceil(p[:, 1].max())) + 1 + m)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return x0, y0, x1, y1
+
     def close(self) -> None:
         """Free the renderer (GL objects and context)."""
         if self._impl is not None:

@@ -37,6 +37,21 @@ What is drawn (:attr:`FrameRenderer.face`):
 Frames without a tracked face: the canvas unmodified (the source frame, or the
 background video's frame), as before; in a copy or map without a background video, the
 last composited frame (plain colour before the first), so the source's frame never shows.
+
+The yuv passthrough (:attr:`FrameRenderer.yuv_passthrough`): in video mode on the source's
+own frames, :meth:`FrameRenderer.render` also takes the decoder's 4:2:0 planes
+(:class:`studio.io.video.Yuv420`). Only the projector's box and the compositor's region
+(:meth:`studio.render.compositor.Compositor.region`, with the margin of
+:data:`studio.io.video.SPLICE_MARGIN`) are converted to RGB, with the same swscale
+conversion and matrix the whole-frame RGB path uses (so the compositor sees the same
+pixels), and only the pixels the compositor changed are converted back and written into
+the planes (:func:`studio.io.video.splice_rgb`): every other byte of the output is the
+decoded frame's, and a 1080p frame never goes through RGB as a whole (the RGB -> yuv420p
+conversion of the whole frame was a third of the export's CPU time). The model-only face
+and a background video's canvas take the RGB path: the first's region is the feathered
+model render (with a colour-matching band, or the plain colour over the whole frame), not
+bounded by ``Compositor.region``; the second's canvas is another video's frame, moved
+with the face (resampled as a whole), so no byte of a decoded frame passes through.
 """
 
 from __future__ import annotations
@@ -49,6 +64,7 @@ import numpy as np
 from studio.core.manipulate import ManipulationPipeline, reference_pose
 from studio.core.model import AAM
 from studio.core.texture import Projector
+from studio.io.video import SPLICE_MARGIN, Yuv420, splice_rgb, yuv420_to_rgb
 from studio.render.compositor import ComposeOptions, Compositor
 
 from .inputs import BackgroundVideo
@@ -100,6 +116,32 @@ class FaceBoxProjector(Projector):
 
     ALIGN_SEARCH_PX = 96
 
+    def box(self, points: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1), exclusive ends: the pixels of a (width, height) frame that
+        :meth:`__call__` reads for ``points`` (the whole frame where it falls back to
+        shrinking all of it), so a caller holding the frame as yuv converts only these."""
+        from studio.core.template import face_size
+
+        pts = np.asarray(points, dtype=np.float64)
+        w, h = int(size[0]), int(size[1])
+        f = self.face_size / max(face_size(pts), 1e-6)
+        if f >= 0.75:  # Projector's box
+            x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, 0, w))
+            y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, 0, h))
+            x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, 0, w))
+            y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, 0, h))
+            if x1 - x0 < 2 or y1 - y0 < 2:
+                return 0, 0, w, h
+            return x0, y0, x1, y1
+        m = int(np.ceil(2.0 / f)) + 2
+        x0 = self._aligned(int(np.clip(np.floor(pts[:, 0].min()) - m, 0, w)), f)
+        y0 = self._aligned(int(np.clip(np.floor(pts[:, 1].min()) - m, 0, h)), f)
+        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + m + 1, 0, w))
+        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + m + 1, 0, h))
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return 0, 0, w, h
+        return x0, y0, x1, y1
+
     def _aligned(self, lo: int, f: float) -> int:
         """The start ``x0`` in ``[lo - ALIGN_SEARCH_PX, lo]`` (and >= 0) with ``x0 * f``
         nearest an integer (0 is exact)."""
@@ -150,7 +192,9 @@ class RenderedFrame:
     Attributes
     ----------
     index : frame index
-    image : (H, W, 3) uint8 RGB, the stimulus frame (do not modify: it may be the canvas)
+    image : (H, W, 3) uint8 RGB, the stimulus frame (do not modify: it may be the canvas),
+        or a :class:`~studio.io.video.Yuv420` when the frame was given as one (the yuv
+        passthrough, see :meth:`FrameRenderer.render`)
     tracked : whether the frame had a tracked face (else ``image`` is the fallback)
     pose : (4,) float64 manipulated similarity pose, output model frame -> image; None
         when not tracked
@@ -274,6 +318,10 @@ class FrameRenderer:
         self.notes.extend(self.compositor.notes)
         self.renderer_name = self.compositor.name
         self._last: np.ndarray | None = None
+        #: whether :meth:`render` can keep a Yuv420 frame as yuv (video mode on the source's
+        #: own frames; see the module's docstring)
+        self.yuv_passthrough = self.face == "video" and self.background is None
+        self._rgb: np.ndarray | None = None  # the frame-sized RGB of the passthrough's boxes
 
     # ------------------------------------------------------------------ info
     def info(self) -> str:
@@ -306,13 +354,17 @@ class FrameRenderer:
         ).copy()
 
     # ------------------------------------------------------------------ the frame
-    def render(self, i: int, frame: np.ndarray, points: np.ndarray | None) -> RenderedFrame:
+    def render(
+        self, i: int, frame: np.ndarray | Yuv420, points: np.ndarray | None
+    ) -> RenderedFrame:
         """Frame ``i`` of the output.
 
         Parameters
         ----------
         i : frame index in the source video (times, the delay, the background frame)
-        frame : (h, w, 3) uint8 RGB, the source frame
+        frame : (h, w, 3) uint8 RGB, the source frame; or its 4:2:0 planes (Yuv420), which
+            with :attr:`yuv_passthrough` are modified in place (only the pixels the face
+            changes) and returned as the image; else converted to RGB first
         points : (n_points, 2) float64, the tracked shape in ``frame``, or None where
             tracking failed
 
@@ -320,6 +372,10 @@ class FrameRenderer:
         -------
         RenderedFrame
         """
+        if isinstance(frame, Yuv420):
+            if self.yuv_passthrough:
+                return self._render_yuv(i, frame, points)
+            frame = yuv420_to_rgb(frame)
         bg = self.background
         if points is None or not np.all(np.isfinite(points)):
             if self.plain_only:
@@ -362,6 +418,40 @@ class FrameRenderer:
         if self.plain_only:
             self._last = image
         return RenderedFrame(int(i), image, True, o.pose, o.shape_params, o.appearance_params)
+
+    def _render_yuv(self, i: int, yuv: Yuv420, points: np.ndarray | None) -> RenderedFrame:
+        """:meth:`render` of the yuv passthrough: video mode, the source frame as canvas."""
+        if points is None or not np.all(np.isfinite(points)):
+            return RenderedFrame(int(i), yuv, False)
+        w, h = self.size
+        if (yuv.width, yuv.height) != (w, h):
+            raise ValueError(f"frame must be {w}x{h}, got {yuv.width}x{yuv.height}")
+        if self._rgb is None:
+            self._rgb = np.zeros((h, w, 3), np.uint8)
+        buf = self._rgb  # valid only inside the boxes converted for this frame
+        pts = np.asarray(points, dtype=np.float64)
+        p, q = self.model.shape.project(pts)
+        b1 = self.project.box(pts, self.size)
+        yuv420_to_rgb(yuv, b1, out=buf)
+        lam = self.project(buf, pts)
+        o = self.pipe.step(i, p, lam, q)
+        dst = self.output_model.shape_instance(o.shape_params, o.pose)
+        done = RenderedFrame(int(i), yuv, True, o.pose, o.shape_params, o.appearance_params)
+        region = self.compositor.region(pts, dst)
+        if region is None:  # the face misses the frame: the output is the frame
+            return done
+        # the region and the splice's margin (chroma filter taps), corner even
+        x0 = max(0, region[0] - SPLICE_MARGIN) // 2 * 2
+        y0 = max(0, region[1] - SPLICE_MARGIN) // 2 * 2
+        x1 = min(w, region[2] + SPLICE_MARGIN)
+        y1 = min(h, region[3] + SPLICE_MARGIN)
+        if not (b1[0] <= x0 and b1[1] <= y0 and x1 <= b1[2] and y1 <= b1[3]):
+            yuv420_to_rgb(yuv, (x0, y0, x1, y1), out=buf)
+        image = self.compositor.compose(buf, pts, dst, o.appearance_params, lam)
+        new = image[y0:y1, x0:x1]
+        changed = (new != buf[y0:y1, x0:x1]).any(axis=2)
+        splice_rgb(yuv, new, (x0, y0), changed)
+        return done
 
     def _background_appearance(self, i: int) -> np.ndarray:
         """The output model's appearance parameters of the background canvas of frame

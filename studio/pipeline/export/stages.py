@@ -127,11 +127,20 @@ class Stages:
 
 
 def _open_writer(
-    path: Path, rate, size, s: ExportSettings, audio_from, notes: list[str], rotation: int = 0
+    path: Path,
+    rate,
+    size,
+    s: ExportSettings,
+    audio_from,
+    notes: list[str],
+    rotation: int = 0,
+    colour=None,
 ):
     """A :class:`VideoWriter` with x264's CPU flags pinned (``reproducible``), so the same
     inputs give the same file. ``rotation``: the canvas video's display rotation (a phone
-    video's tag), carried over so the stimulus plays upright as its source does."""
+    video's tag), carried over so the stimulus plays upright as its source does.
+    ``colour``: the source's :class:`~studio.io.video.VideoColour` when its yuv planes pass
+    through (the file is tagged as the source is); None: BT.601, as the RGB path wrote."""
     from studio.io.video import VideoWriter
 
     w = VideoWriter(
@@ -143,6 +152,7 @@ def _open_writer(
         audio_from=audio_from,
         preset=s.preset,
         rotation=rotation,
+        colour=colour,
     )
     if w.x264_asm is None:
         notes.append("the encoder's CPU flags could not be pinned: re-exports may differ slightly")

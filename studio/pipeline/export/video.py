@@ -25,6 +25,12 @@ queues (PyAV releases the GIL while it decodes, converts colours and encodes; nu
 and the GL driver do while they work), so on two cores the three stages overlap. A stage
 that fails stops the others (:mod:`.stages`): the first error is raised, the partial
 output removed and an older file at the output path left as it was.
+
+In video mode on the source's own frames (:attr:`FrameRenderer.yuv_passthrough`) and a
+source in 8-bit 4:2:0 (:attr:`studio.io.video.VideoReader.yuv_colour`: limited range,
+BT.601/709 or untagged, even height), the frames stay yuv from the decoder to the encoder
+and only the face's box goes through RGB (see :mod:`.frame`); the output is tagged with the
+source's matrix. Otherwise frames are decoded to RGB and encoded as BT.601, as before.
 """
 
 from __future__ import annotations
@@ -56,7 +62,8 @@ from .settings import (
 from .stages import END, Stages, StuckStage, _open_writer
 
 QUEUE_FRAMES = 4
-"""Frames each queue holds: enough to even out the stages' jitter; at 1080p a frame is 6 MB."""
+"""Frames each queue holds: enough to even out the stages' jitter; at 1080p a frame is 6 MB
+(RGB) or 3 MB (yuv)."""
 
 JOIN_TIMEOUT_S = 10.0
 """How long a failed export waits for its stages to leave."""
@@ -165,8 +172,10 @@ def _export_video(
         # the frames are stored as decoded (unrotated), so the canvas's display rotation
         # goes with them
         rotation = reader.rotation if bg is None else bg.reader.rotation
+        # the yuv passthrough: the source's planes from the decoder to the encoder
+        colour = reader.yuv_colour if fr.yuv_passthrough else None
         writer, x264_asm = _open_writer(
-            out_path, rate, size, s, video if reader.has_audio else None, notes, rotation
+            out_path, rate, size, s, video if reader.has_audio else None, notes, rotation, colour
         )
         params_path = params_path_of(out_path)
         try:
@@ -183,7 +192,7 @@ def _export_video(
                     m_out = fr.output_model
                     sink(params_header(m_out.n_shape_modes, m_out.n_appearance_modes))
                 done, failed = _run_stages(
-                    reader, tp, fr, writer, out_path, n, progress, cancel, sink
+                    reader, tp, fr, writer, out_path, n, progress, cancel, sink, colour is not None
                 )
                 if done < n:
                     notes.append(f"the source decoded only {done} of {n} frames")
@@ -264,11 +273,14 @@ def _problem(e: BaseException) -> str:
     return str(e)
 
 
-def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, cancel, sink):
+def _run_stages(
+    reader, tp, fr: FrameRenderer, writer, out_path, n, progress, cancel, sink, yuv=False
+):
     """Decode (a thread) -> render (this thread: it owns the GL context) -> encode (a
     thread), over bounded queues; any stage failing stops all three (see
     :mod:`.stages`) and the first error is raised. Returns (frames done, failed frame
-    indices); each frame's params CSV row goes to ``sink`` (when not None)."""
+    indices); each frame's params CSV row goes to ``sink`` (when not None). ``yuv``: the
+    frames go as :class:`~studio.io.video.Yuv420` planes (the passthrough), else RGB."""
     stages = Stages()
     q_in: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
     q_out: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
@@ -276,7 +288,7 @@ def _run_stages(reader, tp, fr: FrameRenderer, writer, out_path, n, progress, ca
     n_values = fr.n_values
 
     def decode() -> None:
-        for i, _, img in reader.frames():
+        for i, _, img in reader.frames(yuv=yuv):
             stages.put(q_in, (i, img))
         stages.put(q_in, END)
 

@@ -1,0 +1,319 @@
+"""The export's yuv passthrough (issue 8, point 6): the decoded 4:2:0 planes go to the
+encoder, only the face's box goes through RGB.
+
+Outside the pixels the compositor changes, the output planes are the input planes byte for
+byte; inside, they are the RGB path's frame converted by the writer's own conversion; the
+compositor's region holds everything it reads and writes; odd box corners, faces over the
+frame's border, odd frame widths and lost frames; the model-only face and a background
+video take the RGB path; a BT.709 source comes out tagged and converted as BT.709.
+"""
+
+from __future__ import annotations
+
+import av
+import numpy as np
+import pytest
+
+from studio.core.synthetic import SyntheticFace
+from studio.io.model_file import load_model
+from studio.io.video import (
+    VideoColour,
+    VideoReader,
+    VideoWriter,
+    Yuv420,
+    rgb_to_yuv420,
+    yuv420_to_rgb,
+)
+from studio.pipeline import export as E
+from studio.render.compositor import ComposeOptions, Compositor
+from tests.pipeline.export_inputs import save_person, talking_video
+
+W, H, N, FPS = 192, 160, 8, 25
+LOST = 3
+BT709 = VideoColour("bt709", 1, 1)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("export_yuv")
+    face = SyntheticFace.create(0)
+    save_person(d / "A.npz", face, n_images=12, seed=1, shape_modes=5, appearance_modes=8)
+    rng = np.random.default_rng(7)
+    # fine chroma detail over face and background (a round trip through RGB shows on it)
+    pattern = np.kron(rng.choice([-1.0, 1.0], (H // 2, W // 2)), np.ones((2, 2)))
+    pts = talking_video(
+        d / "src.mp4",
+        face,
+        N,
+        (W, H),
+        FPS,
+        amplitude=0.3,
+        step=0.6,
+        scale=80.0,
+        n_modes=5,
+        rotation=3.0,
+        sway=4.0,
+        lift=6.0,
+        pattern=pattern,
+    )
+    pts[LOST] = np.nan
+    np.save(d / "src.npy", pts)
+    return d
+
+
+def _model(d):
+    return load_model(d / "A.npz")
+
+
+def _blocks(changed: np.ndarray) -> np.ndarray:
+    """The chroma samples covering a changed pixel."""
+    h, w = changed.shape
+    m = np.pad(changed, ((0, h % 2), (0, w % 2)))
+    return m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3))
+
+
+def _renderers(model, size, settings, renderer="cpu"):
+    s = E.ExportSettings.coerce(settings)
+    return (
+        E.FrameRenderer(model, s, size=size, renderer=renderer, fps=FPS),
+        E.FrameRenderer(model, s, size=size, renderer=renderer, fps=FPS),
+    )
+
+
+def _check_frame(rgb_out, yuv_in: Yuv420, yuv_out: Yuv420, rgb_in):
+    """The yuv path's frame against the RGB path's: the input bytes outside the changed
+    pixels, the writer's conversion of the RGB path's frame inside. Returns the number of
+    changed pixels."""
+    changed = (rgb_out != rgb_in).any(axis=2)
+    blocks = _blocks(changed)
+    np.testing.assert_array_equal(yuv_out.y[~changed], yuv_in.y[~changed])
+    np.testing.assert_array_equal(yuv_out.u[~blocks], yuv_in.u[~blocks])
+    np.testing.assert_array_equal(yuv_out.v[~blocks], yuv_in.v[~blocks])
+    wy, wu, wv = rgb_to_yuv420(rgb_out, yuv_in.colour)
+    np.testing.assert_array_equal(yuv_out.y[changed], wy[changed])
+    np.testing.assert_array_equal(yuv_out.u[blocks], wu[blocks])
+    np.testing.assert_array_equal(yuv_out.v[blocks], wv[blocks])
+    # in RGB: inside the face within 1 level of the RGB path's frame coded by the writer
+    coded = yuv420_to_rgb(Yuv420(wy, wu, wv, yuv_in.colour))
+    got = yuv420_to_rgb(yuv_out)
+    assert np.abs(got.astype(int) - coded)[changed].max() <= 1
+    return int(changed.sum())
+
+
+# ------------------------------------------------------------------ the frame renderer
+@pytest.mark.parametrize("colour", [VideoColour(), BT709], ids=["bt601", "bt709"])
+@pytest.mark.parametrize(
+    ("shift", "width"),
+    [
+        (0, W),  # the face inside the frame
+        (-61, W),  # its left part outside the frame (box corners clipped at 0)
+        (73, W),  # over the right edge
+        (0, W - 1),  # an odd frame width
+        (70, W - 1),  # over the right edge of an odd width
+    ],
+)
+def test_the_yuv_path_is_the_rgb_path_inside_and_the_source_outside(data, colour, shift, width):
+    d = data
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    with VideoReader(d / "src.mp4") as r:
+        rgb_frames = [img for _, _, img in r.frames()]
+    settings = dict(manipulation={"shape_gain": 1.6, "pose_gain": 0.7, "appearance_gain": 1.4})
+    fr_rgb, fr_yuv = _renderers(model, (width, H), settings)
+    n_changed = []
+    try:
+        for i, img in enumerate(rgb_frames):
+            # the source as 4:2:0 planes in `colour`, and their RGB (what a decoder gives)
+            shifted = np.ascontiguousarray(np.roll(img, shift, axis=1)[:, :width])
+            yuv_in = Yuv420(*rgb_to_yuv420(shifted, colour), colour)
+            rgb_in = yuv420_to_rgb(yuv_in)
+            pts = None if i == LOST else pts_all[i] + [shift, 0.0]
+            a = fr_rgb.render(i, rgb_in, pts)
+            b = fr_yuv.render(i, yuv_in.copy(), pts)
+            assert isinstance(b.image, Yuv420) and b.tracked == a.tracked == (i != LOST)
+            assert b.row() == a.row()  # the same parameters
+            if i == LOST:  # lost: the decoded frame, every byte
+                for p in ("y", "u", "v"):
+                    np.testing.assert_array_equal(getattr(b.image, p), getattr(yuv_in, p))
+                continue
+            n_changed.append(_check_frame(a.image, yuv_in, b.image, rgb_in))
+    finally:
+        fr_rgb.close()
+        fr_yuv.close()
+    assert min(n_changed) > 500  # the face was changed: the checks had something to check
+
+
+def test_gl_yuv_path_is_its_rgb_path(data):
+    """The GL compositor too (when an OpenGL context can be made)."""
+    d = data
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    with VideoReader(d / "src.mp4") as r:
+        frames = [(rgb, yuv) for (_, _, rgb), (_, _, yuv) in zip(r.frames(), r.frames(yuv=True))]
+    fr_rgb, fr_yuv = _renderers(model, (W, H), dict(manipulation={"shape_gain": 1.5}), "gl")
+    try:
+        if fr_rgb.renderer_name != "gl":
+            pytest.skip("no OpenGL context")
+        for i, (rgb, yuv) in enumerate(frames[:3]):
+            a = fr_rgb.render(i, rgb, pts_all[i])
+            b = fr_yuv.render(i, yuv.copy(), pts_all[i])
+            assert _check_frame(a.image, yuv, b.image, rgb) > 500
+    finally:
+        fr_rgb.close()
+        fr_yuv.close()
+
+
+def test_gain_1_changes_no_byte(data):
+    d = data
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    fr = E.FrameRenderer(model, None, size=(W, H), renderer="cpu", fps=FPS)
+    with VideoReader(d / "src.mp4") as r:
+        for i, _, yuv in r.frames(yuv=True):
+            out = fr.render(i, yuv.copy(), None if i == LOST else pts_all[i])
+            for p in ("y", "u", "v"):
+                np.testing.assert_array_equal(getattr(out.image, p), getattr(yuv, p))
+    fr.close()
+
+
+def test_the_region_holds_every_pixel_the_compositor_reads_and_writes(data):
+    """Garbage outside Compositor.region changes nothing inside it, and the output outside
+    it is the canvas."""
+    d = data
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    rng = np.random.default_rng(0)
+    with VideoReader(d / "src.mp4") as r:
+        rgb = [img for _, _, img in r.frames()]
+    comp = Compositor(model, (W, H), "cpu", ComposeOptions())
+    lam = np.zeros(model.n_appearance_modes)
+    try:
+        for i in (0, 2, 5):
+            src = pts_all[i]
+            # a wide-open mouth (the strips and the gap) and a moved face
+            p, q = model.shape.project(src)
+            p = p.copy()
+            p[:3] += rng.normal(0, 1.5, 3)
+            dst = model.shape_instance(p, q + [0.0, 0.0, 5.0, -4.0])
+            x0, y0, x1, y1 = comp.region(src, dst)
+            assert 0 <= x0 < x1 <= W and 0 <= y0 < y1 <= H
+            assert (x1 - x0) * (y1 - y0) < 0.8 * W * H  # a box, not the frame
+            lam_c = rng.normal(0, 0.5, model.n_appearance_modes)
+            good = comp.compose(rgb[i], src, dst, lam, lam_c)
+            junk = rng.integers(0, 256, rgb[i].shape, dtype=np.uint8)
+            junk[y0:y1, x0:x1] = rgb[i][y0:y1, x0:x1]
+            bad = comp.compose(junk, src, dst, lam, lam_c)
+            np.testing.assert_array_equal(bad[y0:y1, x0:x1], good[y0:y1, x0:x1])
+            outside = np.ones((H, W), bool)
+            outside[y0:y1, x0:x1] = False
+            np.testing.assert_array_equal(good[outside], rgb[i][outside])
+            assert (good[y0:y1, x0:x1] != rgb[i][y0:y1, x0:x1]).any()
+    finally:
+        comp.close()
+
+
+@pytest.mark.parametrize("scale", [80.0, 20.0])  # shrunk to the model, or not
+def test_the_projector_reads_only_its_box(data, scale):
+    d = data
+    model = _model(d)
+    proj = E.frame.FaceBoxProjector(model)
+    rng = np.random.default_rng(1)
+    with VideoReader(d / "src.mp4") as r:
+        img = r.read(0)
+    pts = np.load(d / "src.npy")[0]
+    c = pts.mean(0)
+    pts = c + (pts - c) * scale / 80.0
+    x0, y0, x1, y1 = proj.box(pts, (W, H))
+    assert (x1 - x0) * (y1 - y0) < W * H
+    junk = rng.integers(0, 256, img.shape, dtype=np.uint8)
+    junk[y0:y1, x0:x1] = img[y0:y1, x0:x1]
+    np.testing.assert_array_equal(proj(junk, pts), proj(img, pts))
+
+
+# ------------------------------------------------------------------ the RGB path stays
+def test_model_only_and_background_videos_take_the_rgb_path(data, tmp_path):
+    d = data
+    model = _model(d)
+    with VideoReader(d / "src.mp4") as r:
+        (_, _, rgb), (_, _, yuv) = next(r.frames()), next(r.frames(yuv=True))
+    pts = np.load(d / "src.npy")[0]
+    for settings in (dict(render="model"), dict(background="plain")):
+        fr = E.FrameRenderer(model, settings, size=(W, H), renderer="cpu", fps=FPS)
+        assert not fr.yuv_passthrough
+        a = fr.render(0, rgb, pts).image
+        fr.reset()
+        b = fr.render(0, yuv.copy(), pts).image  # converted to RGB first
+        fr.close()
+        assert isinstance(b, np.ndarray)
+        np.testing.assert_array_equal(a, b)
+    fr = E.FrameRenderer(model, None, size=(W, H), renderer="cpu", fps=FPS)
+    assert fr.yuv_passthrough
+    fr.close()
+
+
+def _tags(path):
+    with av.open(str(path)) as c:
+        cc = c.streams.video[0].codec_context
+        return cc.colorspace, cc.color_range, cc.color_primaries, cc.color_trc
+
+
+def test_a_model_only_export_is_written_as_before(data, tmp_path):
+    d = data
+    res = E.export_video(
+        d / "src.mp4",
+        d / "A.npz",
+        d / "src.npy",
+        tmp_path / "m.mp4",
+        E.ExportSettings(render="model", crf=0, manipulation={"shape_gain": 1.5}),
+        renderer="cpu",
+        record=False,
+    )
+    assert _tags(res.path) == (6, 1, 6, 6)  # BT.601 (SMPTE 170M), as the RGB path writes
+
+
+# ------------------------------------------------------------------ the export
+def _yuv_frames(path):
+    with VideoReader(path) as r:
+        return [img for _, _, img in r.frames(yuv=True)]
+
+
+@pytest.mark.parametrize("colour", [None, BT709], ids=["bt601", "bt709"])
+def test_the_export_passes_the_planes_through(data, tmp_path, colour):
+    """A lossless export (crf 0): outside the pixels the face changes, the output planes
+    are the source's; inside, the RGB path's frame as the writer converts it; a BT.709
+    source comes out tagged BT.709."""
+    d = data
+    src = d / "src.mp4"
+    if colour is not None:  # the same frames, in a BT.709 file
+        with VideoReader(src) as r:
+            rgb = [img for _, _, img in r.frames()]
+        src = tmp_path / "src709.mp4"
+        with VideoWriter(src, FPS, W, H, crf=0, preset="ultrafast", colour=colour) as wr:
+            for img in rgb:
+                wr.write(img)
+    settings = E.ExportSettings(crf=0, manipulation={"shape_gain": 1.6, "pose_gain": 0.5})
+    res = E.export_video(
+        src, d / "A.npz", d / "src.npy", tmp_path / "out.mp4", settings, renderer="cpu"
+    )
+    assert res.failed_frames == [LOST]
+    expected_tags = (6, 1, 6, 6) if colour is None else (1, 1, 1, 1)
+    assert _tags(res.path) == expected_tags
+    src_yuv = _yuv_frames(src)
+    out_yuv = _yuv_frames(res.path)
+    # the RGB path (the preview's): one FrameRenderer over the decoded RGB frames
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    ok = np.all(np.isfinite(pts_all.reshape(N, -1)), axis=1)
+    ref = E.track_reference(model, pts_all, ok)
+    fr = E.FrameRenderer(model, settings, size=(W, H), renderer="cpu", fps=FPS, reference=ref)
+    try:
+        for i, (a, b) in enumerate(zip(src_yuv, out_yuv, strict=True)):
+            rgb_in = yuv420_to_rgb(a)
+            out = fr.render(i, rgb_in, pts_all[i] if ok[i] else None)
+            if i == LOST:
+                np.testing.assert_array_equal(b.y, a.y)
+                np.testing.assert_array_equal(b.u, a.u)
+                continue
+            assert _check_frame(out.image, a, b, rgb_in) > 500
+    finally:
+        fr.close()
