@@ -120,13 +120,10 @@ def test_video_mode_at_gain_1_gives_back_the_source(data):
     rec = E.read_record(res.record_path)
     assert rec["version"] == E.EXPORT_VERSION == 3
     assert rec["settings"]["render"] == "video" and rec["face"] == "video"
-    # the decoded source written again with the same settings: the same file's frames
-    src = _frames(d / "src.mp4")
-    s = E.ExportSettings(crf=0)
-    with VideoWriter(d / "again.mp4", FPS, W, H, crf=0, preset=s.preset) as wr:
-        for img in src:
-            wr.write(img)
-    for x, y in zip(_frames(res.path), _frames(d / "again.mp4"), strict=True):
+    # the source's own frames: the export passes the decoded yuv planes through (only the
+    # pixels the face changes go through RGB), so at crf 0 it is the source exactly (it was
+    # the source's RGB encoded again, a +-1..14 round trip, before the yuv passthrough)
+    for x, y in zip(_frames(res.path), _frames(d / "src.mp4"), strict=True):
         np.testing.assert_array_equal(x, y)
 
 
@@ -217,7 +214,8 @@ def test_plain_background_is_model_only(data):
 # ---------------------------------------------------------------------------- FrameRenderer
 def test_frame_renderer_is_the_export(data):
     """One FrameRenderer frame by frame over the decoded source gives the exported
-    frames (before encoding: compared after one lossless encode of both)."""
+    frames (before encoding: compared after one lossless encode of both). The export
+    decodes to yuv planes (the passthrough), so they are given as such."""
     d, _ = data
     s = E.ExportSettings(manipulation={"shape_gain": 1.7, "pose_gain": 0.5}, crf=0)
     res = _export(d, "fr.mp4", shape_gain=1.7, pose_gain=0.5)
@@ -226,8 +224,11 @@ def test_frame_renderer_is_the_export(data):
     ok = np.all(np.isfinite(pts.reshape(N, -1)), axis=1)
     ref = E.track_reference(a, pts, ok)
     fr = E.FrameRenderer(a, s, size=(W, H), renderer="cpu", fps=FPS, reference=ref)
-    with VideoWriter(d / "fr_direct.mp4", FPS, W, H, preset=s.preset, crf=0) as wr:
-        for i, img in enumerate(_frames(d / "src.mp4")):
+    with VideoReader(d / "src.mp4") as r:
+        yuv = [img for _, _, img in r.frames(yuv=True)]
+        colour = r.yuv_colour
+    with VideoWriter(d / "fr_direct.mp4", FPS, W, H, preset=s.preset, crf=0, colour=colour) as wr:
+        for i, img in enumerate(yuv):
             out = fr.render(i, img, pts[i] if ok[i] else None)
             assert out.tracked == ok[i]
             wr.write(out.image)
