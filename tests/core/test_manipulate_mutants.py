@@ -19,6 +19,7 @@ from scipy.stats import chi2
 
 from studio.core import manipulate as M
 from studio.core.manipulate import (
+    FoldGuard,
     Manipulation,
     Ramp,
     Smoothing,
@@ -810,3 +811,291 @@ def test_the_fingerprint_ignores_what_a_transfer_does_not_depend_on():
         meta={"person": "someone else"},
     )
     assert M.model_fingerprint(other) == M.model_fingerprint(m)
+
+
+# ============================================================================ fold guard
+# A mouth: a 10 x 10 square (points 0-3), the upper inner lip at (5, 4), the lower at
+# (5, 6), and a sliver at the top edge (point 6, triangle 6: area 5e-4, below 1e-3 of the
+# median area 20, so never checked). Mode 0 moves the lower lip up by 1 px per sd, mode 1
+# the corner (10, 10) right by 2 px per sd. With the lower lip at y = 6 - p, triangles 1
+# and 5 have area 2.5 |2 - p| (5 at p = 0) and the total stays 100.0005 for p < 2, so they
+# count as collapsed exactly when |2 - p| / 2 < 1e-3, i.e. p > 1.998, flipped past p = 2;
+# the lips cross (gap p - 2 above the tolerance 0.005 * face size 10) past p = 2.05.
+MOUTH_PTS = np.array(
+    [[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [5.0, 4.0], [5.0, 6.0], [5.0, 1e-4]]
+)
+MOUTH_TRI = np.array([[0, 1, 4], [1, 5, 4], [1, 2, 5], [2, 3, 5], [3, 0, 4], [3, 4, 5], [0, 6, 1]])
+MOUTH = Template(
+    name="mouth7",
+    point_names=tuple(f"p{i}" for i in range(7)),
+    triangles=MOUTH_TRI,
+    groups={"inner_lip_upper": [4], "inner_lip_lower": [5]},
+)
+THRESHOLD = 1.998  # mode 0 beyond this: triangles 1 and 5 collapsed
+
+
+def _mouth_shape(var0: float = 1.0, mean: np.ndarray = MOUTH_PTS) -> ShapeModel:
+    comps = np.zeros((2, 14))
+    comps[0, 5 * 2 + 1] = -1.0  # point 5, y: up
+    comps[1, 2 * 2 + 0] = 1.0  # point 2, x: right
+    return ShapeModel(mean=mean, pca=PCA(mean.reshape(-1), comps, np.array([var0, 4.0]), 6.0))
+
+
+def _areas(pts: np.ndarray, tri: np.ndarray = MOUTH_TRI) -> np.ndarray:
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    u, v = b - a, c - a
+    return 0.5 * (u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+
+
+def _lower_lip_at(y: float) -> np.ndarray:
+    pts = MOUTH_PTS.copy()
+    pts[5, 1] = y
+    return pts
+
+
+def test_the_fold_guard_of_a_model():
+    g = FoldGuard.for_model(_mouth_shape(), MOUTH)
+    np.testing.assert_array_equal(g.reference, MOUTH_PTS)
+    np.testing.assert_array_equal(g.triangles, MOUTH_TRI)
+    np.testing.assert_array_equal(g.checked, [True] * 6 + [False])
+    np.testing.assert_array_equal(g.lip_pairs, [[4, 5]])
+    np.testing.assert_allclose(g.lip_tolerance, 0.05, rtol=1e-12)
+    assert g.min_area_ratio == 1e-3
+    assert FoldGuard.for_model(_mouth_shape(), MOUTH, min_area_ratio=0.1).min_area_ratio == 0.1
+    np.testing.assert_allclose(np.abs(_areas(MOUTH_PTS)), [20, 5, 25, 20, 25, 5, 5e-4])
+
+
+def test_the_lip_tolerance_includes_a_crossing_already_in_the_mean():
+    crossed = _lower_lip_at(3.5)  # the upper lip 0.5 below the lower in the mean
+    g = FoldGuard.for_model(_mouth_shape(mean=crossed), MOUTH)
+    np.testing.assert_allclose(g.lip_tolerance, 0.5 + 0.05, rtol=1e-12)
+    plain = Template(name="mouth7", point_names=MOUTH.point_names, triangles=MOUTH_TRI)
+    g = FoldGuard.for_model(_mouth_shape(mean=crossed), plain)  # no lips: face size only
+    assert g.lip_pairs.shape == (0, 2)
+    np.testing.assert_allclose(g.lip_tolerance, 0.05, rtol=1e-12)
+    assert g.lips_crossed(crossed).shape == (0,) and g.lips_crossed(crossed).dtype == bool
+
+
+@pytest.mark.parametrize(
+    "y, folded",
+    [
+        (6.0, []),
+        (6.0 - 1.997, []),
+        (6.0 - 1.999, [1, 5]),  # collapsed
+        (6.0 - 2.5, [1, 5]),  # flipped
+        (6.0 - 2.0, [1, 5]),  # zero area
+    ],
+)
+def test_folded_triangles_are_the_flipped_or_collapsed_checked_ones(y, folded):
+    g = FoldGuard.for_model(_mouth_shape(), MOUTH)
+    got = g.folded_triangles(_lower_lip_at(y))
+    assert got.dtype == bool
+    np.testing.assert_array_equal(np.flatnonzero(got), folded)
+
+
+def test_folded_triangles_are_judged_relative_to_the_face_size():
+    g = FoldGuard.for_model(_mouth_shape(), MOUTH)
+    for f in (0.01, 2.0, 100.0):  # a face of another size: nothing collapsed
+        assert not g.folded_triangles(MOUTH_PTS * f).any()
+    mirrored = MOUTH_PTS * [-1.0, 1.0]  # every triangle flipped
+    np.testing.assert_array_equal(g.folded_triangles(mirrored), [True] * 6 + [False])
+    sliver_flipped = MOUTH_PTS.copy()
+    sliver_flipped[6, 1] = -1e-4
+    assert not g.folded_triangles(sliver_flipped).any()  # not checked
+
+
+def test_lips_cross_beyond_the_tolerance():
+    g = FoldGuard.for_model(_mouth_shape(), MOUTH)
+    assert g.lips_crossed(_lower_lip_at(4.0)).tolist() == [False]  # touching
+    assert g.lips_crossed(_lower_lip_at(3.96)).tolist() == [False]  # 0.04 below
+    assert g.lips_crossed(_lower_lip_at(3.94)).tolist() == [True]  # 0.06 below
+
+
+def test_is_folded_with_and_without_the_allowed_problems():
+    g = FoldGuard.for_model(_mouth_shape(), MOUTH)
+    pts = _lower_lip_at(3.5)  # flipped and crossed
+    tri, lips = g.problems(pts)
+    np.testing.assert_array_equal(np.flatnonzero(tri), [1, 5])
+    assert lips.tolist() == [True]
+    assert g.is_folded(pts) is True
+    assert g.is_folded(pts, (tri, lips)) is False
+    assert g.is_folded(pts, (tri, np.zeros(1, bool))) is True  # the lips still cross
+    assert g.is_folded(pts, (np.zeros(7, bool), lips)) is True  # the triangles still fold
+    assert g.is_folded(MOUTH_PTS) is False
+
+
+def test_unfolding_bisects_to_the_last_unfolded_factor():
+    shape = _mouth_shape()
+    g = FoldGuard.for_model(shape, MOUTH)
+    p, t = M.unfold_shape_params(shape, np.array([3.0, 0.0]), g)
+    t_star = THRESHOLD / 3.0
+    assert t_star - 2.0**-20 <= t <= t_star
+    np.testing.assert_allclose(p, [3.0 * t, 0.0], rtol=1e-15)
+    # three halvings: 0.5 (unfolded), 0.75 (folded), 0.625 (unfolded)
+    p, t = M.unfold_shape_params(shape, np.array([3.0, 0.0]), g, iterations=3)
+    assert t == 0.625
+    np.testing.assert_array_equal(p, [1.875, 0.0])
+
+
+def test_unfolding_toward_a_reference():
+    shape = _mouth_shape()
+    g = FoldGuard.for_model(shape, MOUTH)
+    toward = np.array([1.0, 0.0])
+    # 1 + 2 t: 0.5 -> 2.0 (folded), 0.25 -> 1.5, 0.375 -> 1.75
+    p, t = M.unfold_shape_params(shape, np.array([3.0, 0.0]), g, iterations=3, toward=toward)
+    assert t == 0.375
+    np.testing.assert_array_equal(p, [1.75, 0.0])
+    p, t = M.unfold_shape_params(shape, np.array([3.0, 0.0]), g, toward=toward)
+    assert (THRESHOLD - 1.0) / 2.0 - 2.0**-20 <= t <= (THRESHOLD - 1.0) / 2.0
+    np.testing.assert_allclose(p, [1.0 + 2.0 * t, 0.0], rtol=1e-15)
+
+
+def test_an_unfolded_or_allowed_face_is_kept():
+    shape = _mouth_shape()
+    g = FoldGuard.for_model(shape, MOUTH)
+    p0 = np.array([1.5, 0.5])
+    p, t = M.unfold_shape_params(shape, p0, g)
+    assert t == 1.0 and p is not p0
+    np.testing.assert_array_equal(p, p0)
+    folded = np.array([3.0, 0.0])
+    allowed = g.problems(shape.instance(folded))
+    p, t = M.unfold_shape_params(shape, folded, g, allowed)
+    assert t == 1.0
+    np.testing.assert_array_equal(p, folded)
+
+
+def test_the_neutral_face_closes_the_lips_as_far_as_the_guard_allows():
+    # gap(p) = -2 + p (mode 0 moves the lower lip 1 px per sd): closed at p = 2, where
+    # the inner-mouth triangles collapse; the guard takes it back to just below 1.998
+    n = M.neutral_shape_params(_mouth_shape(), MOUTH)
+    assert n.shape == (2,) and n[1] == 0.0
+    assert THRESHOLD - 2 * 2.0**-20 <= n[0] <= THRESHOLD
+    # mode 0 with sd 2: 2 px per sd, so half the parameter
+    n = M.neutral_shape_params(_mouth_shape(var0=4.0), MOUTH)
+    assert THRESHOLD / 2 - 2.0**-20 <= n[0] <= THRESHOLD / 2 and n[1] == 0.0
+
+
+def test_no_neutral_face_without_lips_or_modes_that_move_them():
+    plain = Template(name="mouth7", point_names=MOUTH.point_names, triangles=MOUTH_TRI)
+    np.testing.assert_array_equal(M.neutral_shape_params(_mouth_shape(), plain), [0.0, 0.0])
+    s = _mouth_shape()
+    corner_only = ShapeModel(s.mean, PCA(s.pca.mean, s.components[1:], np.array([4.0]), 4.0))
+    np.testing.assert_array_equal(M.neutral_shape_params(corner_only, MOUTH), [0.0])
+    none = ShapeModel(s.mean, PCA(s.pca.mean, np.zeros((0, 14)), np.zeros(0), 0.0))
+    assert M.neutral_shape_params(none, MOUTH).shape == (0,)
+    # a mode that opens the lips moves them apart: the neutral face is still where they meet
+    opening = ShapeModel(s.mean, PCA(s.pca.mean, -s.components[:1], np.ones(1), 1.0))
+    n = M.neutral_shape_params(opening, MOUTH)
+    assert -THRESHOLD <= n[0] <= -THRESHOLD + 2 * 2.0**-20
+
+
+# ============================================================================ "training" limits
+def _mouth_model() -> AAM:
+    base = BaseFrame.build(MOUTH_PTS, MOUTH_TRI, (11, 11))
+    n = base.n_pixels
+    seg = SegmentAppearance(
+        "face", np.arange(n), PCA(np.full(n, 0.5), _orthonormal(4, 2, n), np.array([1.0, 1.0]), 2.0)
+    )
+    return AAM(
+        template=MOUTH,
+        shape=_mouth_shape(),
+        appearance=AppearanceModel(base, 1, [seg]),
+        fit_levels=[],
+        training_shape_params=np.zeros((2, 2)),
+        training_appearance_params=np.zeros((2, 2)),
+        training_poses=np.zeros((2, 4)),
+    )
+
+
+def _frame_out(settings: Manipulation, p, lam, time_s: float = 0.0):
+    model = _mouth_model()
+    state = M.prepare(model, settings)
+    state.time_s = time_s
+    q = np.array([0.1, 0.2, 3.0, 4.0])
+    p2, lam2, q2 = M.manipulate_frame(model, np.array(p), np.array(lam), q, settings, state)
+    np.testing.assert_array_equal(q2, q)
+    return p2, lam2, state
+
+
+def _scaled_to(v: np.ndarray, r: float) -> np.ndarray:
+    n = math.sqrt(float(v @ v))
+    return v * (r / n) if n > r else v
+
+
+def test_training_limits_clamp_before_and_after_the_gains():
+    m = Manipulation(
+        limit_mode="training",
+        gain_reference="mean",
+        limit_sd=1.0,
+        shape_gain=0.5,
+        shape_mode_offsets=[0.25],
+        appearance_gain=2.0,
+        appearance_mode_offsets=[0.0, 0.1],
+    )
+    p, lam, _ = _frame_out(m, [2.5, -1.0], [3.0, -0.5])
+    # clamp to +-1: (1, -1); 0.5 (1, -1) + (0.25, 0) = (0.75, -0.5); within the limits
+    np.testing.assert_allclose(p, [0.75, -0.5], rtol=1e-15)
+    # clamp: (1, -0.5); 2 (1, -0.5) + (0, 0.1) = (2, -0.9); clamp: (1, -0.9)
+    np.testing.assert_allclose(lam, [1.0, -0.9], rtol=1e-15)
+
+
+def test_training_limits_with_a_joint_radius():
+    m = Manipulation(
+        limit_mode="training",
+        gain_reference="mean",
+        limit_sd=1.0,
+        joint_limit=0.5,
+        shape_gain=0.5,
+        shape_mode_offsets=[0.25],
+        appearance_gain=2.0,
+        appearance_mode_offsets=[0.0, 0.1],
+    )
+    p, lam, _ = _frame_out(m, [2.5, -1.0], [3.0, -0.5])
+    want_p = _scaled_to(np.array([1.0, -1.0]), 0.5) * 0.5 + [0.25, 0.0]
+    want_p = _scaled_to(np.clip(want_p, -1, 1), 0.5)
+    np.testing.assert_allclose(p, want_p, rtol=1e-12)
+    want_l = _scaled_to(np.array([1.0, -0.5]), 0.5) * 2.0 + [0.0, 0.1]
+    want_l = _scaled_to(np.clip(want_l, -1, 1), 0.5)
+    np.testing.assert_allclose(lam, want_l, rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(lam), 0.5, rtol=1e-12)
+
+
+def test_training_limits_follow_the_ramp():
+    m = Manipulation(
+        limit_mode="training",
+        gain_reference="mean",
+        limit_sd=3.0,
+        shape_gain=2.0,
+        appearance_gain=3.0,
+        ramp=Ramp(0.0, 1.0, 2.0),
+    )
+    # at 1 s of a 2 s ramp from 0 to 1 the raised cosine is 0.5: gains 1.0 and 1.5
+    p, lam, _ = _frame_out(m, [0.5, -0.25], [1.0, -1.0], time_s=1.0)
+    np.testing.assert_allclose(p, [0.5, -0.25], rtol=1e-12)
+    np.testing.assert_allclose(lam, [1.5, -1.5], rtol=1e-12)
+
+
+def test_training_limits_about_the_neutral_face():
+    m = Manipulation(
+        limit_mode="training", limit_sd=1.0, shape_gain=0.5, shape_mode_offsets=[-0.25]
+    )
+    p, lam, state = _frame_out(m, [2.5, -1.0], [0.0, 0.0])
+    assert THRESHOLD - 2 * 2.0**-20 <= state.shape_reference[0] <= THRESHOLD
+    # the reference clamped to +-1: (1, 0); p clamped (1, -1); 1 + 0.5 (1 - 1) - 0.25 = 0.75,
+    # 0 + 0.5 (-1 - 0) = -0.5
+    np.testing.assert_allclose(p, [0.75, -0.5], rtol=1e-12)
+
+
+def test_training_limits_unfold_toward_the_mean():
+    m = Manipulation(limit_mode="training", gain_reference="mean", shape_gain=1.5)
+    p, _, _ = _frame_out(m, [1.5, 0.0], [0.0, 0.0])
+    # 1.5 * 1.5 = 2.25 folds (flipped); shrunk toward the mean to just below 1.998
+    assert THRESHOLD - 2.25 * 2.0**-20 <= p[0] <= THRESHOLD and p[1] == 0.0
+
+
+def test_training_limits_unfold_toward_the_neutral_face():
+    m = Manipulation(limit_mode="training", shape_gain=-1.0)
+    p, _, state = _frame_out(m, [1.0, 0.0], [0.0, 0.0])
+    ref = state.shape_reference[0]
+    # ref - (1 - ref) = 2 ref - 1 ~ 2.996 folds; back toward the neutral face, not the mean
+    assert ref - 1e-12 <= p[0] <= THRESHOLD and p[1] == 0.0
