@@ -3,14 +3,20 @@
 For each clip (default: every shared clip; models and tracks from bench/realism_data.py,
 cached under /tmp/realism-cache), on every tracked frame whose inner lips are open (the
 strips apply; :meth:`studio.core.render_video.MouthStrips.split` returns 0.5 for a mouth
-nearly closed), the split's distance below the upper inner lip in canvas pixels,
-``f * opening``, is compared with its neighbours. A flicker is a frame whose split jumps
+nearly closed), the split point of the middle upper/lower pair (62/66 of iBUG-68), ``62 +
+f (66 - 62)``, is compared with its neighbours. A flicker is a frame whose split jumps
 away from the line through its two neighbours and back: the second difference
-``|s_i - (s_(i-1) + s_(i+1)) / 2|`` (steady motion of the lips gives ~0). It is printed
-in pixels and in units of the opening, next to the same figure for the opening itself
-(how much the lips jitter). Where a gain opens the mouth past the frame's, the canvas
-between two consecutive splits moves by the whole gap height between those frames, so a
-split that jumps by more than a pixel or two shows as teeth or tongue jumping.
+``|s_i - (s_(i-1) + s_(i+1)) / 2|`` (px; steady motion gives ~0), of
+
+* the split's fraction ``f`` times the opening (the split moving along the mouth by
+  itself, the lips held), and
+* the split point relative to the nose tip (point 30), next to the same figure for the
+  tracked inner-lip points 62 and 66: a split that moves no more than the lips it lies
+  between does not flicker on its own.
+
+Where a gain opens the mouth past the frame's, the canvas between two consecutive splits
+moves by the whole gap height between those frames, so a split that jumps by more than a
+pixel or two beyond the lips' motion shows as teeth or tongue jumping.
 
 Run:  .venv/bin/python bench/mouth_split_stability.py [--clips speaker-b,speaker-e]
 """
@@ -28,10 +34,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import realdata as R  # noqa: E402
 import realism_data as D  # noqa: E402
 
+UPPER, LOWER, NOSE = 62, 66, 30
 
-def splits(clip: D.Clip) -> tuple[np.ndarray, np.ndarray]:
-    """(n,) the split below the upper inner lip (canvas px, NaN where the lips are closed
-    or the face lost) and (n,) the mean opening (px)."""
+
+def splits(clip: D.Clip) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n,) the split's fraction ``f`` of the middle pair (NaN where the lips are closed or
+    the face lost), (n,) its opening (px), (n, 68, 2) the tracked shapes as the strips see
+    them (lips that cross moved together)."""
     from studio.core.render_video import RingMesh
     from studio.io.model_file import load_model
     from studio.pipeline.track_csv import read_track_csv
@@ -40,25 +49,28 @@ def splits(clip: D.Clip) -> tuple[np.ndarray, np.ndarray]:
     track = read_track_csv(clip.track_path)
     st = RingMesh(model).strips
     n = len(clip.frames)
-    s = np.full(n, np.nan)
+    f = np.full(n, np.nan)
     o = np.full(n, np.nan)
+    pts = np.full_like(track.points, np.nan)
     for i in range(n):
         p = track.points[i]
         if not np.all(np.isfinite(p)):
             continue
         src = st.uncross(p)
-        op = np.maximum(st._opening(src, st.sign), 0.0)
-        o[i] = op.mean()
-        if st._profile(clip.frames[i], src) is None:  # closed: no split to speak of
+        pts[i] = src
+        o[i] = float(np.linalg.norm(src[LOWER] - src[UPPER]))
+        if o[i] < 4.0:  # closed: split() has no profile and returns 0.5; no split to speak of
             continue
-        f = st.split(clip.frames[i], src)
-        s[i] = float((f * op).mean())
-    return s, o
+        f[i] = float(st.split(clip.frames[i], src)[1])
+    return f, o, pts
 
 
 def second_difference(x: np.ndarray) -> np.ndarray:
+    """(n,) ``|x_i - (x_(i-1) + x_(i+1)) / 2|`` (the norm for (n, 2) points); NaN at the ends."""
+    x = np.asarray(x, np.float64)
     d = np.full(len(x), np.nan)
-    d[1:-1] = np.abs(x[1:-1] - 0.5 * (x[:-2] + x[2:]))
+    r = x[1:-1] - 0.5 * (x[:-2] + x[2:])
+    d[1:-1] = np.linalg.norm(r, axis=1) if r.ndim == 2 else np.abs(r)
     return d
 
 
@@ -69,25 +81,34 @@ def main() -> None:
     print(R.machine())
     for stem in args.clips.split(","):
         clip = D.Clip(stem).prepare()
-        s, o = splits(clip)
-        ds = second_difference(s)
-        do = second_difference(o)
-        ok = np.isfinite(ds)
+        f, o, pts = splits(clip)
+        along = second_difference(f) * o  # f's own jumps, in px of this frame's opening
+        ok = np.isfinite(along)
         if not ok.any():
             print(f"{stem}: the lips never part: no split")
             continue
-        rel = ds[ok] / np.maximum(o[ok], 1e-9)
-        big = np.flatnonzero(ok & (ds > 2.0))
+        split_pt = pts[:, UPPER] + f[:, None] * (pts[:, LOWER] - pts[:, UPPER])
+        nose = pts[:, NOSE]
+        rel = {
+            "split": second_difference(split_pt - nose),
+            "62": second_difference(pts[:, UPPER] - nose),
+            "66": second_difference(pts[:, LOWER] - nose),
+        }
+
+        def q(x, ok=ok):
+            x = x[ok]
+            return (
+                f"median {np.median(x):.2f}, 95th pct {np.percentile(x, 95):.2f}, max {x.max():.2f}"
+            )
+
+        big = np.flatnonzero(ok & (along > 2.0))
+        print(f"{stem}: {int(ok.sum())} frames with open lips (and open neighbours), px:")
         print(
-            f"{stem}: {int(ok.sum())} frames with open lips (and open neighbours); split's "
-            f"second difference median {np.median(ds[ok]):.2f} px, 95th pct "
-            f"{np.percentile(ds[ok], 95):.2f} px, max {np.max(ds[ok]):.2f} px "
-            f"({100 * np.percentile(rel, 95):.1f}% / {100 * rel.max():.1f}% of the opening); "
-            f"the opening's own: median {np.nanmedian(do[ok]):.2f}, 95th pct "
-            f"{np.nanpercentile(do[ok], 95):.2f} px; frames jumping > 2 px: {len(big)} "
-            f"{big[:20].tolist()}"
+            f"  the split along the mouth (f's second difference x opening): {q(along)}; "
+            f"frames over 2 px: {len(big)} {big[:20].tolist()}"
         )
-        np.save(D.WORKDIR / stem / "split.npy", np.stack([s, o]))
+        for k, v in rel.items():
+            print(f"  {k:5s} relative to the nose tip: {q(v)}")
 
 
 if __name__ == "__main__":
