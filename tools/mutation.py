@@ -239,6 +239,15 @@ def main(argv: list[str] | None = None) -> int:
     bindir = Path(sys.executable).parent
     mutmut = str(bindir / "mutmut")
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen", PYTHONDONTWRITEBYTECODE="1")
+    # one BLAS / OpenCV thread per mutant: the machine is shared, and mutmut's timeout counts
+    # CPU time over all threads (OpenCV's pool made slow fits look like timeouts: "killed")
+    for var in (
+        "OMP_NUM_THREADS",
+        "OPENBLAS_NUM_THREADS",
+        "MKL_NUM_THREADS",
+        "OPENCV_FOR_THREADS_NUM",
+    ):
+        env.setdefault(var, "1")
     env["PATH"] = f"{bindir}{os.pathsep}{env.get('PATH', '')}"
 
     if not args.report_only:
