@@ -6,20 +6,29 @@ For each shared clip (default ``speaker-e.mp4``, 1080p, and ``speaker-f.mp4``, 7
    ``studio track`` with every option at its default (dlib's 68 landmarks through
    :mod:`studio.pipeline.autolandmark`, as bench/realdata.py does), cached in
    ``--cache`` (``/tmp/realism-cache/<clip>/``, shared with the realism benchmark);
-2. **decode alone**: every frame decoded to RGB (kept in memory for the next steps);
-3. **libx264 alone**: those frames encoded by :class:`studio.io.video.VideoWriter` with the
-   export's settings (crf, preset, pinned CPU flags; the RGB -> yuv420p conversion
-   included, as the export must do it too);
+2. **decode alone**: every frame decoded to RGB, and again to yuv420p planes (the
+   decoder's own, no colour conversion; kept in memory for the next steps);
+3. **libx264 alone**, two baselines, both through :class:`studio.io.video.VideoWriter`
+   with the export's settings (crf, preset, pinned CPU flags):
+
+   (a) fed the decoded RGB frames, its RGB -> yuv420p conversion included (the baseline
+       of the RGB export, which had to convert every frame);
+   (b) fed the decoded yuv420p planes: the encoder alone, the strict baseline now that the
+       export feeds yuv (the yuv passthrough);
 4. **the export**: :func:`studio.pipeline.export.export_video` at shape gain 1.5 with every
    other setting at its default (``render="video"``), from the file;
 5. **the stages alone**, one after the other in one thread, ms per frame: projection of the
-   frame onto the appearance model, the manipulation, the compositor.
+   frame onto the appearance model, the manipulation, the compositor, and the whole
+   per-frame renderer on RGB frames and on yuv planes (the passthrough: the box
+   conversions and the splice included).
 
-Steps 3 and 4 alternate ``--rounds`` times (each pair close in time, so the shared
-machine's changing load slows both alike). Printed: fps of each (wall time, and CPU time
-of all the process's threads per frame), the export's real-time factor and its speed over
-libx264 alone's (the median of the rounds' ratios; targets: >= 0.8 at 1080p, >= 1.5x real
-time at 720p), and the machine (the load average matters: the machine is shared).
+Steps 3 and 4 alternate ``--rounds`` times ((a), (b), the export; each triple close in
+time, so the shared machine's changing load slows them alike). Printed: fps of each (wall
+time, and CPU time of all the process's threads per frame), the export's real-time factor
+and its speed over each baseline (the median of the rounds' ratios; targets: >= 0.8 at
+1080p, >= 1.5x real time at 720p), the CPU-time bound on the ratio to (b) (the export's CPU
+per frame spread over the cores it may use, against (b)'s speed), and the machine (the
+load average matters: the machine is shared).
 
 Usage: ``.venv/bin/python bench/bench_export.py [--clips speaker-e,speaker-f]
 [--renderer gl] [--cache DIR]``.
@@ -28,6 +37,7 @@ Usage: ``.venv/bin/python bench/bench_export.py [--clips speaker-e,speaker-f]
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -74,7 +84,9 @@ def model_and_track(clip: str, cache: Path) -> tuple[Path, Path]:
     return model, track
 
 
-def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: int) -> dict:
+def stage_times(
+    frames, yuv_frames, model_path: Path, track_path: Path, renderer: str, k: int
+) -> dict:
     """ms per frame of projection, manipulation and compositing, each alone: wall and CPU
     time (of every thread of the process: the GL driver's included)."""
     from studio.core.texture import Projector
@@ -87,6 +99,7 @@ def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: in
     ok = ok[ok < len(frames)][:k]
     h, w = frames[0].shape[:2]
     s = E.ExportSettings(manipulation={"shape_gain": 1.5})
+    renderer_name = renderer
     fr = E.FrameRenderer(model, s, size=(w, h), renderer=renderer, fps=25.0, reference=None)
     proj = fr.project
     out: dict = {}
@@ -118,6 +131,15 @@ def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: in
                 format="yuv420p", dst_colorspace=Colorspace.ITU601, dst_color_range=ColorRange.MPEG
             )
 
+    def render_all(yuv: bool):
+        """The export's whole per-frame work (FrameRenderer.render) on RGB frames or on
+        yuv planes (the passthrough; copies made beforehand, as render fills them in)."""
+        f = E.FrameRenderer(model, s, size=(w, h), renderer=renderer_name, fps=25.0)
+        src = [yuv_frames[i].copy() for i in ok] if yuv else [frames[i] for i in ok]
+        name = "frame renderer, " + ("yuv planes" if yuv else "RGB frames")
+        timed(name, lambda: [f.render(int(i), img, pts[i]) for i, img in zip(ok, src)])
+        f.close()
+
     def to_rgb():  # what VideoReader does after the decoder
         import av
 
@@ -139,6 +161,9 @@ def stage_times(frames, model_path: Path, track_path: Path, renderer: str, k: in
         timed("compositor", compose)
         old = Projector(model)  # the whole frame shrunk, for comparison
         timed("projection (whole frame)", lambda: [old(frames[i], pts[i]) for i in ok])
+        render_all(False)
+        if yuv_frames is not None:
+            render_all(True)
     out["compositor_name"] = fr.info()
     fr.close()
     return out
@@ -170,6 +195,10 @@ def export_only(clip: str, args) -> None:
     )
 
 
+def _per_frame(t: float, n: int) -> str:
+    return f"{1e3 * t / n:6.1f}"
+
+
 def bench_clip(clip: str, args) -> None:
     if args.export_only:
         return export_only(clip, args)
@@ -177,54 +206,101 @@ def bench_clip(clip: str, args) -> None:
     model, track = model_and_track(clip, args.cache)
     s = E.ExportSettings(manipulation={"shape_gain": 1.5})
     with VideoReader(video) as r:
-        rate, size = r.rate, (r.width, r.height)
+        rate, size, colour = r.rate, (r.width, r.height), r.yuv_colour
         t, c = time.perf_counter(), time.process_time()
         frames = [img for _, _, img in r.frames()]
         t_dec, c_dec = time.perf_counter() - t, time.process_time() - c
+        yuv_frames = None
+        if colour is not None:
+            t, c = time.perf_counter(), time.process_time()
+            yuv_frames = [img for _, _, img in r.frames(yuv=True)]
+            t_dy, c_dy = time.perf_counter() - t, time.process_time() - c
     n = len(frames)
     fps = float(rate)
-    print(f"{clip}: {size[0]}x{size[1]} @ {fps:g} fps, {n} frames; crf {s.crf}, preset {s.preset}")
-    print(f"  decode alone        {n / t_dec:7.1f} fps  (CPU {1e3 * c_dec / n:6.1f} ms/frame)")
+    print(
+        f"{clip}: {size[0]}x{size[1]} @ {fps:g} fps, {n} frames; crf {s.crf}, preset "
+        f"{s.preset}; yuv passthrough: "
+        + (f"yes ({colour.matrix})" if colour is not None else "no (the RGB path)")
+    )
+    print(f"  decode alone, RGB   {n / t_dec:7.1f} fps  (CPU {_per_frame(c_dec, n)} ms/frame)")
+    if yuv_frames is not None:
+        print(f"  decode alone, yuv   {n / t_dy:7.1f} fps  (CPU {_per_frame(c_dy, n)} ms/frame)")
     with tempfile.TemporaryDirectory() as td:
         d = Path(td)
-        st = stage_times(frames, model, track, args.renderer, min(n, args.stage_frames))
-        # libx264 alone and the export in alternation, each pair close in time, so the
-        # shared machine's load changes both alike
-        pairs = []
-        for k in range(args.rounds):
+        st = stage_times(frames, yuv_frames, model, track, args.renderer, min(n, args.stage_frames))
+
+        def x264(images, col):
             t, c = time.perf_counter(), time.process_time()
-            with VideoWriter(d / "x264.mp4", rate, *size, crf=s.crf, preset=s.preset) as wr:
-                for img in frames:
+            with VideoWriter(
+                d / "x264.mp4", rate, *size, crf=s.crf, preset=s.preset, colour=col
+            ) as wr:
+                for img in images:
                     wr.write(img)
-            t_enc, c_enc = time.perf_counter() - t, time.process_time() - c
+            return time.perf_counter() - t, time.process_time() - c
+
+        # (a), (b) and the export in alternation, close in time, so the shared machine's
+        # load changes them alike
+        rounds = []
+        for k in range(args.rounds):
+            t_a, c_a = x264(frames, None)
+            t_b, c_b = x264(yuv_frames, colour) if yuv_frames is not None else (np.nan, np.nan)
             c = time.process_time()
             res = E.export_video(
                 video, model, track, d / "export.mp4", s, renderer=args.renderer, record=False
             )
             c_exp = time.process_time() - c
-            pairs.append((t_enc, c_enc, res.seconds, c_exp))
+            rounds.append((t_a, c_a, t_b, c_b, res.seconds, c_exp))
             print(
-                f"  round {k + 1}: libx264 alone {n / t_enc:6.1f} fps (CPU "
-                f"{1e3 * c_enc / n:5.1f} ms/frame), export {res.n_frames / res.seconds:6.1f} fps "
-                f"(CPU {1e3 * c_exp / res.n_frames:5.1f} ms/frame): {t_enc / res.seconds:4.2f} "
-                f"of libx264 alone; load {load_average()}"
+                f"  round {k + 1}: (a) {n / t_a:6.1f} fps, (b) {n / t_b:6.1f} fps, export "
+                f"{res.n_frames / res.seconds:6.1f} fps (CPU ms/frame {_per_frame(c_a, n)}, "
+                f"{_per_frame(c_b, n)}, {_per_frame(c_exp, n)}): {t_a / res.seconds:4.2f} of "
+                f"(a), {t_b / res.seconds:4.2f} of (b); load {load_average()}"
             )
-        del frames
-        t_enc, c_enc, t_exp, c_exp = (float(np.median(v)) for v in zip(*pairs))
-        ratio = float(np.median([a / c for a, _, c, _ in pairs]))
-        cpu_ratio = float(np.median([b / d_ for _, b, _, d_ in pairs]))
+        del frames, yuv_frames
+        t_a, c_a, t_b, c_b, t_exp, c_exp = (float(np.median(v)) for v in zip(*rounds))
+        ratio_a = float(np.median([r[0] / r[4] for r in rounds]))
+        ratio_b = float(np.median([r[2] / r[4] for r in rounds]))
+        cpu_a = float(np.median([r[1] / r[5] for r in rounds]))
+        cpu_b = float(np.median([r[3] / r[5] for r in rounds]))
+        print(f"  [medians of {args.rounds} rounds]")
         print(
-            f"  libx264 alone       {n / t_enc:7.1f} fps  ({n / t_enc / fps:4.2f}x real time; "
-            f"CPU {1e3 * c_enc / n:6.1f} ms/frame)   [medians of {args.rounds} rounds]"
+            f"  (a) libx264 alone, fed RGB  {n / t_a:7.1f} fps  ({n / t_a / fps:4.2f}x real "
+            f"time; CPU {_per_frame(c_a, n)} ms/frame, the RGB -> yuv420p conversion included)"
         )
         print(
-            f"  export              {n / t_exp:7.1f} fps  ({n / t_exp / fps:4.2f}x real time; "
-            f"CPU {1e3 * c_exp / n:6.1f} ms/frame; renderer {res.renderer})"
+            f"  (b) libx264 alone, fed yuv  {n / t_b:7.1f} fps  ({n / t_b / fps:4.2f}x real "
+            f"time; CPU {_per_frame(c_b, n)} ms/frame, the encoder alone)"
         )
         print(
-            f"  export / libx264 alone: {ratio:4.2f} in wall time (median of the rounds' "
-            f"ratios), {cpu_ratio:4.2f} in CPU time"
+            f"  export                      {n / t_exp:7.1f} fps  ({n / t_exp / fps:4.2f}x real "
+            f"time; CPU {_per_frame(c_exp, n)} ms/frame; renderer {res.renderer})"
         )
+        print(
+            f"  export / (a): {ratio_a:4.2f} in wall time (median of the rounds' ratios), "
+            f"{cpu_a:4.2f} in CPU time"
+        )
+        print(f"  export / (b): {ratio_b:4.2f} in wall time, {cpu_b:4.2f} in CPU time")
+        n_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2
+        if np.isfinite(c_b):
+            # the CPU arithmetic against (b): the export does x264's work plus its own on
+            # the same cores, so it cannot be faster than its CPU per frame spread over
+            # every core it may use
+            ms_exp, ms_b = 1e3 * c_exp / n, 1e3 * c_b / n
+            busy_b = c_b / t_b  # cores (b) kept busy
+            best = n_cores * 1e3 / ms_exp
+            print(
+                f"  CPU arithmetic against (b): the export takes {ms_exp:.1f} ms of CPU per "
+                f"frame, x264's {ms_b:.1f} plus {ms_exp - ms_b:.1f} of its own (decode, "
+                f"projection, manipulation, compositor, box conversions, splice). On "
+                f"{n_cores} cores it cannot exceed {n_cores} x 1000 / {ms_exp:.1f} = "
+                f"{best:.1f} fps. (b) kept {busy_b:.2f} cores busy ({n / t_b:.1f} fps), so "
+                f"the export reaches at most {best / (n / t_b):.2f} of (b) "
+                f"({n_cores} / {busy_b:.2f} x {ms_b:.1f} / {ms_exp:.1f}); if (b) kept all "
+                f"{n_cores} busy, at most {ms_b / ms_exp:.2f}. 0.8 of (b) needs <= "
+                f"{n_cores * ms_b / (0.8 * busy_b):.1f} ms of CPU per frame in all, i.e. "
+                f"<= {n_cores * ms_b / (0.8 * busy_b) - ms_b:.1f} ms besides x264 "
+                "(meaningful on a quiet machine, where (b) is not starved of cores)"
+            )
         if res.n_frames != n:
             print(f"  (the export wrote {res.n_frames} frames)")
     print("  stages alone, one after the other (ms per frame: wall, CPU):")
@@ -234,12 +310,17 @@ def bench_clip(clip: str, args) -> None:
         "projection (whole frame)",
         "manipulation",
         "compositor",
+        "frame renderer, RGB frames",
+        "frame renderer, yuv planes",
         "colour RGB -> yuv420p",
     ):
+        if k not in st:
+            continue
         w, c = st[k]
         print(f"    {k:26s} {1e3 * w:7.2f} {1e3 * c:7.2f}")
     print(f"    {'decode (with the colour)':26s} {1e3 * t_dec / n:7.2f} {1e3 * c_dec / n:7.2f}")
-    print(f"    {'encode (with the colour)':26s} {1e3 * t_enc / n:7.2f} {1e3 * c_enc / n:7.2f}")
+    print(f"    {'(a) encode with the colour':26s} {1e3 * t_a / n:7.2f} {1e3 * c_a / n:7.2f}")
+    print(f"    {'(b) encode alone':26s} {1e3 * t_b / n:7.2f} {1e3 * c_b / n:7.2f}")
     print(f"    compositor: {st['compositor_name']}")
     if res.notes:
         print(f"  notes: {res.notes}")

@@ -22,6 +22,7 @@ import contextlib
 import errno
 import math
 import platform
+import threading
 import weakref
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -33,7 +34,7 @@ from typing import Literal
 import av
 import cv2
 import numpy as np
-from av.video.reformatter import ColorRange, Colorspace
+from av.video.reformatter import ColorRange, Colorspace, VideoReformatter
 
 from studio.errors import FileWriteError, StudioError, VideoError
 from studio.io.atomic import atomic_path, write_error
@@ -1050,6 +1051,25 @@ class Yuv420:
         return Yuv420(self.y.copy(), self.u.copy(), self.v.copy(), self.colour)
 
 
+_SWS = threading.local()
+
+
+def _reformatter(direction: str) -> VideoReformatter:
+    """This thread's swscale context for one direction (``"rgb"``, ``"yuv"``), kept: a new
+    one per box (what ``frame.reformat`` makes), or one reconfigured for the other
+    direction or another size, costs about as much as converting a 1080p face's box
+    (measured: 2.2 ms of CPU per 600 x 560 box at a fixed size, 4.2 ms when the size
+    changes every call); its slice threads would compete with the export's other stages,
+    so boxes convert with threads=1."""
+    d = getattr(_SWS, "d", None)
+    if d is None:
+        d = _SWS.d = {}
+    r = d.get(direction)
+    if r is None:
+        r = d[direction] = VideoReformatter()
+    return r
+
+
 def _plane(frame: av.VideoFrame, k: int, h: int, w: int) -> np.ndarray:
     p = frame.planes[k]
     return np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:h, :w].copy()
@@ -1127,7 +1147,8 @@ def yuv420_to_rgb(
             yuv.v[ay // 2 : (by + 1) // 2, ax // 2 : (bx + 1) // 2],
             yuv.colour,
         )
-        rgb = f.to_ndarray(format="rgb24")[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
+        f = _reformatter("rgb").reformat(f, format="rgb24", threads=1)
+        rgb = f.to_ndarray()[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
     if out is None:
         return np.ascontiguousarray(rgb)
     out[y0:y1, x0:x1] = rgb
@@ -1153,8 +1174,15 @@ def rgb_to_yuv420(
     arr = np.asarray(rgb, np.uint8)
     if h % 2 or w % 2:
         arr = np.pad(arr, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
-    f = av.VideoFrame.from_ndarray(np.ascontiguousarray(arr), format="rgb24").reformat(
-        format="yuv420p", dst_colorspace=colour.sws, dst_color_range=ColorRange.MPEG
+    # swscale reads rgba 2.2x faster than rgb24 (its SIMD input path) and gives the same
+    # bytes (tests/io/test_video_yuv.py compares with the writer's rgb24 conversion)
+    rgba = cv2.cvtColor(arr, cv2.COLOR_RGB2RGBA)
+    f = _reformatter("yuv").reformat(
+        av.VideoFrame.from_ndarray(rgba, format="rgba"),
+        format="yuv420p",
+        dst_colorspace=colour.sws,
+        dst_color_range=ColorRange.MPEG,
+        threads=1,
     )
     ch, cw = (h + 1) // 2, (w + 1) // 2
     return _plane(f, 0, h, w), _plane(f, 1, ch, cw), _plane(f, 2, ch, cw)
@@ -1195,7 +1223,7 @@ def splice_rgb(yuv: Yuv420, rgb: np.ndarray, origin: tuple[int, int], changed: n
     ny, nu, nv = rgb_to_yuv420(rgb, yuv.colour)
     np.copyto(yuv.y[y0 : y0 + bh, x0 : x0 + bw], ny, where=changed)
     m = np.pad(changed, ((0, bh % 2), (0, bw % 2)))
-    m = m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3))
+    m = m[0::2, 0::2] | m[1::2, 0::2] | m[0::2, 1::2] | m[1::2, 1::2]  # (.any: 70x slower)
     cy, cx = y0 // 2, x0 // 2
     np.copyto(yuv.u[cy : cy + m.shape[0], cx : cx + m.shape[1]], nu, where=m)
     np.copyto(yuv.v[cy : cy + m.shape[0], cx : cx + m.shape[1]], nv, where=m)

@@ -317,3 +317,54 @@ def test_the_export_passes_the_planes_through(data, tmp_path, colour):
             assert _check_frame(out.image, a, b, rgb_in) > 500
     finally:
         fr.close()
+
+
+def test_quantised_boxes_stay_in_the_frame_and_cover_the_box():
+    from studio.pipeline.export.frame import BOX_QUANTUM, _quantised
+
+    rng = np.random.default_rng(2)
+    for size in ((1920, 1080), (191, 160), (33, 21), (20, 10)):
+        w, h = size
+        for _ in range(200):
+            x0, x1 = np.sort(rng.integers(0, w + 1, 2))
+            y0, y1 = np.sort(rng.integers(0, h + 1, 2))
+            if x1 == x0 or y1 == y0:
+                continue
+            q = _quantised((x0, y0, x1, y1), size)
+            assert q[0] % 2 == 0 and q[1] % 2 == 0
+            assert 0 <= q[0] <= x0 and 0 <= q[1] <= y0 and x1 <= q[2] <= w and y1 <= q[3] <= h
+            for lo, hi, n in ((q[0], q[2], w), (q[1], q[3], h)):
+                assert (hi - lo) % BOX_QUANTUM == 0 or (lo == 0 and hi == n) or hi == n
+
+
+def test_a_full_range_source_goes_through_rgb_and_says_so(data, tmp_path):
+    d = data
+    with VideoReader(d / "src.mp4") as r:
+        rgb = [img for _, _, img in r.frames()]
+    src = tmp_path / "full.mp4"
+    with av.open(str(src), "w") as c:  # a full-range file, as some webcams write
+        st = c.add_stream("libx264", rate=FPS, options={"crf": "0"})
+        st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+        st.codec_context.color_range = 2
+        for i, img in enumerate(rgb):
+            f = av.VideoFrame.from_ndarray(img, format="rgb24").reformat(
+                format="yuv420p", dst_color_range=2
+            )
+            f.pts = i
+            for p in st.encode(f):
+                c.mux(p)
+        for p in st.encode(None):
+            c.mux(p)
+    with VideoReader(src) as r:
+        assert r.yuv_colour is None
+    res = E.export_video(
+        src,
+        d / "A.npz",
+        d / "src.npy",
+        tmp_path / "out.mp4",
+        E.ExportSettings(crf=0, manipulation={"shape_gain": 1.5}),
+        renderer="cpu",
+        record=False,
+    )
+    assert res.n_frames == N and any("went through RGB" in n for n in res.notes)
+    assert _tags(res.path) == (6, 1, 6, 6)  # converted to BT.601 limited range, as before

@@ -181,6 +181,59 @@ class FaceBoxProjector(Projector):
         return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
 
 
+BOX_SLACK = 24
+"""Pixels the passthrough's RGB box reaches beyond the tracked shape's region (the
+manipulated face's ring moves out with its displacement; beyond the slack the rest is
+converted once the manipulated shape is known)."""
+
+BOX_QUANTUM = 32
+"""The passthrough's RGB box has its width and height rounded up to a multiple of this
+(where the frame allows), so swscale's contexts keep their size from frame to frame."""
+
+
+def _grow(box, m: int, size) -> tuple[int, int, int, int]:
+    """``box`` grown by ``m`` px on every side, its corner taken down to even, clipped."""
+    w, h = size
+    x0 = max(0, box[0] - m) // 2 * 2
+    y0 = max(0, box[1] - m) // 2 * 2
+    return x0, y0, min(w, box[2] + m), min(h, box[3] + m)
+
+
+def _union(a, b) -> tuple[int, int, int, int]:
+    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+
+
+def _inside(a, b) -> bool:
+    return b[0] <= a[0] and b[1] <= a[1] and a[2] <= b[2] and a[3] <= b[3]
+
+
+def _quantised(box, size, q: int = BOX_QUANTUM) -> tuple[int, int, int, int]:
+    """``box`` with its corner even and its width and height rounded up to multiples of
+    ``q`` (even), moved back inside the frame where it would leave it, clipped when the
+    frame is smaller."""
+    w, h = size
+    out = []
+    for lo, hi, n in ((box[0], box[2], w), (box[1], box[3], h)):
+        lo = max(0, lo) // 2 * 2
+        length = -(-(min(n, hi) - lo) // q) * q
+        hi = lo + length
+        if hi > n:  # move back to end at the frame's edge (the corner even), clipped
+            lo = max(0, (n - length) // 2 * 2)
+            hi = n
+        out.append((lo, hi))
+    (x0, x1), (y0, y1) = out
+    return x0, y0, x1, y1
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the pixels where two (h, w, 3) uint8 images differ (OpenCV: numpy's
+    ``(a != b).any(axis=2)`` takes 40x longer on a 1080p face's box)."""
+    import cv2
+
+    r, g, bl = cv2.split(cv2.absdiff(a, b))
+    return cv2.bitwise_or(cv2.bitwise_or(r, g), bl) > 0
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
 
@@ -420,7 +473,15 @@ class FrameRenderer:
         return RenderedFrame(int(i), image, True, o.pose, o.shape_params, o.appearance_params)
 
     def _render_yuv(self, i: int, yuv: Yuv420, points: np.ndarray | None) -> RenderedFrame:
-        """:meth:`render` of the yuv passthrough: video mode, the source frame as canvas."""
+        """:meth:`render` of the yuv passthrough: video mode, the source frame as canvas.
+
+        One box goes to RGB before the projection: the projector's box and the
+        compositor's region for the tracked shape, with :data:`BOX_SLACK` for the
+        manipulation's displacement and the splice's margin, its size rounded up to
+        :data:`BOX_QUANTUM` (swscale reconfigures for every new size); once the
+        manipulated shape is known, anything of its region beyond that box is converted
+        too. The compositor draws into the frame-sized RGB buffer (valid only there), and
+        the box goes back into the planes where it changed."""
         if points is None or not np.all(np.isfinite(points)):
             return RenderedFrame(int(i), yuv, False)
         w, h = self.size
@@ -430,9 +491,13 @@ class FrameRenderer:
             self._rgb = np.zeros((h, w, 3), np.uint8)
         buf = self._rgb  # valid only inside the boxes converted for this frame
         pts = np.asarray(points, dtype=np.float64)
+        guess = self.compositor.region(pts, pts)
+        box = self.project.box(pts, self.size)
+        if guess is not None:
+            box = _union(box, _grow(guess, BOX_SLACK, self.size))
+        box = _quantised(box, self.size)
+        yuv420_to_rgb(yuv, box, out=buf)
         p, q = self.model.shape.project(pts)
-        b1 = self.project.box(pts, self.size)
-        yuv420_to_rgb(yuv, b1, out=buf)
         lam = self.project(buf, pts)
         o = self.pipe.step(i, p, lam, q)
         dst = self.output_model.shape_instance(o.shape_params, o.pose)
@@ -440,17 +505,14 @@ class FrameRenderer:
         region = self.compositor.region(pts, dst)
         if region is None:  # the face misses the frame: the output is the frame
             return done
-        # the region and the splice's margin (chroma filter taps), corner even
-        x0 = max(0, region[0] - SPLICE_MARGIN) // 2 * 2
-        y0 = max(0, region[1] - SPLICE_MARGIN) // 2 * 2
-        x1 = min(w, region[2] + SPLICE_MARGIN)
-        y1 = min(h, region[3] + SPLICE_MARGIN)
-        if not (b1[0] <= x0 and b1[1] <= y0 and x1 <= b1[2] and y1 <= b1[3]):
-            yuv420_to_rgb(yuv, (x0, y0, x1, y1), out=buf)
+        need = _grow(region, SPLICE_MARGIN, self.size)  # the splice's chroma taps
+        if not _inside(need, box):  # a displacement beyond the slack (rare)
+            box = _union(box, need)
+            yuv420_to_rgb(yuv, box, out=buf)
         image = self.compositor.compose(buf, pts, dst, o.appearance_params, lam)
+        x0, y0, x1, y1 = box
         new = image[y0:y1, x0:x1]
-        changed = (new != buf[y0:y1, x0:x1]).any(axis=2)
-        splice_rgb(yuv, new, (x0, y0), changed)
+        splice_rgb(yuv, new, (x0, y0), _changed(new, buf[y0:y1, x0:x1]))
         return done
 
     def _background_appearance(self, i: int) -> np.ndarray:

@@ -174,6 +174,11 @@ def _export_video(
         rotation = reader.rotation if bg is None else bg.reader.rotation
         # the yuv passthrough: the source's planes from the decoder to the encoder
         colour = reader.yuv_colour if fr.yuv_passthrough else None
+        if fr.yuv_passthrough and colour is None:
+            notes.append(
+                "the source is not 8-bit limited-range 4:2:0 of an even height: its frames "
+                "went through RGB whole (slower than the yuv passthrough)"
+            )
         writer, x264_asm = _open_writer(
             out_path, rate, size, s, video if reader.has_audio else None, notes, rotation, colour
         )
