@@ -4,6 +4,8 @@ they are, and a splice leaves every byte outside the changed pixels alone."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import av
 import numpy as np
 import pytest
@@ -263,3 +265,23 @@ def test_the_splice_checks_its_box():
     before = yuv.copy()
     splice_rgb(yuv, rgb, (2, 2), np.zeros((10, 10), bool))
     np.testing.assert_array_equal(yuv.y, before.y)
+
+
+# ------------------------------------------------------------------ the shared clips
+REAL_VIDEO = Path(__file__).resolve().parents[3] / "shared" / "data" / "video"
+
+
+@pytest.mark.realdata
+@pytest.mark.skipif(not REAL_VIDEO.is_dir(), reason="../shared/data/video is absent")
+@pytest.mark.parametrize(("clip", "matrix"), [("speaker-e", "bt601"), ("speaker-f", "bt709")])
+def test_the_shared_clips_tags_and_boxes(clip, matrix):
+    """speaker-e is untagged (read as BT.601), speaker-f tagged BT.709: a face-sized box at
+    odd coordinates converts as the reader's whole frame does."""
+    with VideoReader(REAL_VIDEO / f"{clip}.mp4") as r:
+        assert r.yuv_colour is not None and r.yuv_colour.matrix == matrix
+        rgb = next(r.frames(stop=1))[2]
+        yuv = next(r.frames(stop=1, yuv=True))[2]
+    h, w = rgb.shape[:2]
+    box = (w // 3 + 1, h // 5 + 1, 2 * w // 3 + 1, 4 * h // 5 - 1)
+    x0, y0, x1, y1 = box
+    np.testing.assert_array_equal(yuv420_to_rgb(yuv, box), rgb[y0:y1, x0:x1])
