@@ -6,6 +6,12 @@
   optionally carrying over the audio of a source file, trimmed to the video.
 * :func:`probe` -- a :class:`VideoInfo` summary; :func:`file_sha256` -- a content hash for
   settings records.
+* 4:2:0 planes without colour conversion (the export's yuv passthrough):
+  ``VideoReader.frames(yuv=True)`` yields :class:`Yuv420` in the file's
+  :class:`VideoColour` (:attr:`VideoReader.yuv_colour`), :meth:`VideoWriter.write` takes
+  them as they are; :func:`yuv420_to_rgb` converts a box exactly as the whole frame
+  converts, :func:`rgb_to_yuv420` as the writer does, and :func:`splice_rgb` writes back
+  only the changed pixels of a box.
 
 Frame indices are 0-based positions in presentation order; timestamps are seconds since the
 first frame of the video stream. Images follow docs/dev/CONVENTIONS.md: RGB ``(H, W, 3)``
