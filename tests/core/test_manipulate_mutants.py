@@ -904,6 +904,16 @@ def test_folded_triangles_are_judged_relative_to_the_face_size():
     assert not g.folded_triangles(sliver_flipped).any()  # not checked
 
 
+def test_collapsed_means_strictly_below_the_area_ratio():
+    g = FoldGuard.for_model(_mouth_shape(), MOUTH, min_area_ratio=0.5)
+    pts = _lower_lip_at(5.0)  # triangles 1 and 5 at exactly half their area (2.5 of 5)
+    a, r = _areas(pts), _areas(MOUTH_PTS)
+    assert np.abs(a).sum() == np.abs(r).sum()  # the face size is unchanged: scale 1
+    np.testing.assert_array_equal(np.abs(a[[1, 5]]), [2.5, 2.5])
+    assert not g.folded_triangles(pts).any()
+    np.testing.assert_array_equal(np.flatnonzero(g.folded_triangles(_lower_lip_at(4.99))), [1, 5])
+
+
 def test_lips_cross_beyond_the_tolerance():
     g = FoldGuard.for_model(_mouth_shape(), MOUTH)
     assert g.lips_crossed(_lower_lip_at(4.0)).tolist() == [False]  # touching
@@ -948,6 +958,22 @@ def test_unfolding_toward_a_reference():
     p, t = M.unfold_shape_params(shape, np.array([3.0, 0.0]), g, toward=toward)
     assert (THRESHOLD - 1.0) / 2.0 - 2.0**-20 <= t <= (THRESHOLD - 1.0) / 2.0
     np.testing.assert_allclose(p, [1.0 + 2.0 * t, 0.0], rtol=1e-15)
+
+
+def test_unfolding_tolerates_the_allowed_problems_along_the_way():
+    # the tracked face: lips crossed and triangles 1, 5 flipped (mode 0 at 2.5), allowed;
+    # mode 1 at -6 moves the corner (10, 10) to x = -2 and flips triangle 3 (area
+    # 3.25 (10 + 2 q) at mode 0 = 2.5), which is not allowed: only mode 1 is shrunk,
+    # to just short of q = -5 (triangle 3 collapsed below 1e-3 of its area)
+    shape = _mouth_shape()
+    g = FoldGuard.for_model(shape, MOUTH)
+    allowed = g.problems(shape.instance(np.array([2.5, 0.0])))
+    np.testing.assert_array_equal(np.flatnonzero(allowed[0]), [1, 5])
+    toward = np.array([2.5, 0.0])
+    p, t = M.unfold_shape_params(shape, np.array([2.5, -6.0]), g, allowed, toward=toward)
+    assert p[0] == 2.5 and -5.0 < p[1] < -4.99
+    np.testing.assert_allclose(p[1], -6.0 * t, rtol=1e-15)
+    assert not g.is_folded(shape.instance(p), allowed)
 
 
 def test_an_unfolded_or_allowed_face_is_kept():
@@ -1045,19 +1071,29 @@ def test_training_limits_with_a_joint_radius():
         gain_reference="mean",
         limit_sd=1.0,
         joint_limit=0.5,
-        shape_gain=0.5,
+        shape_gain=2.0,
         shape_mode_offsets=[0.25],
         appearance_gain=2.0,
         appearance_mode_offsets=[0.0, 0.1],
     )
     p, lam, _ = _frame_out(m, [2.5, -1.0], [3.0, -0.5])
-    want_p = _scaled_to(np.array([1.0, -1.0]), 0.5) * 0.5 + [0.25, 0.0]
+    # clamp to +-1, onto the sphere of 0.5, gains, clamp, onto the sphere again
+    want_p = _scaled_to(np.array([1.0, -1.0]), 0.5) * 2.0 + [0.25, 0.0]
+    assert np.linalg.norm(want_p) > 0.5  # the second joint limit matters too
     want_p = _scaled_to(np.clip(want_p, -1, 1), 0.5)
     np.testing.assert_allclose(p, want_p, rtol=1e-12)
     want_l = _scaled_to(np.array([1.0, -0.5]), 0.5) * 2.0 + [0.0, 0.1]
     want_l = _scaled_to(np.clip(want_l, -1, 1), 0.5)
     np.testing.assert_allclose(lam, want_l, rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(lam), 0.5, rtol=1e-12)
+
+
+@pytest.mark.parametrize("reference", ["mean", "neutral"])
+def test_training_limits_keep_a_face_folded_as_tracked_at_gain_1(reference):
+    m = Manipulation(limit_mode="training", gain_reference=reference)
+    # 2.5: the inner-mouth triangles flipped and the lips crossed, as tracked
+    p, _, _ = _frame_out(m, [2.5, 0.0], [0.0, 0.0])
+    np.testing.assert_allclose(p, [2.5, 0.0], rtol=1e-15)
 
 
 def test_training_limits_follow_the_ramp():
