@@ -672,3 +672,42 @@ def test_lower_teeth_seen_through_an_open_mouth_go_with_the_jaw(synthetic_model)
     low = (dy >= 1.05 * o + 1) & (dy <= 1.45 * o)
     assert low.sum() >= 12 and np.abs(out[low] - 240).max() <= 8
     assert (out[(dy >= 1) & (dy <= 0.5 * o)] < 130).all()
+
+
+def test_the_upper_teeth_follow_a_raised_thinner_upper_lip(synthetic_model):
+    """What a gain of 1.5 about the neutral face draws on speaker-b's widest mouths: the
+    upper inner lip raised and the upper lip thinned (its outer edge raised less), the
+    lower lip dropped. The upper teeth keep the canvas's height right under the *drawn*
+    upper lip (the upper strip is carried whole with it: bench/lip_edges.py measures the
+    same on the export), the lip above the drawn inner lip stays lip, and below the teeth
+    the dark gap opens: a render that draws the shape, whatever dlib then reads."""
+    model, src, img = _teeth_scene(synthetic_model, ((0.14, 0.24), 5), ((0.24, 0.6), 240))
+    g = model.template.groups["mouth_inner"]
+    ring = rv.RingMesh(model)
+    o = ring.strips._opening(src, ring.strips.sign)
+    rise = 0.2 * float(o.mean())  # px the upper inner lip goes up
+    dst = src.copy()
+    dst[[g[1], g[2], g[3]], 1] -= rise
+    dst[[50, 51, 52], 1] -= 0.5 * rise  # the outer edge less: the lip thins
+    dst[[g[5], g[6], g[7]], 1] += 0.5 * o - rise  # opened 1.5x in all
+    dst[[55, 56, 57, 58, 59], 1] += 0.5 * float(o.mean()) - rise
+    # (the opening is taken along the corners' normal, a little off the vertical)
+    assert np.allclose(ring.strips._opening(dst, ring.strips.sign), 1.5 * o, rtol=1e-3)
+    mesh = ring.frame(src, dst, img)
+    k = model.n_appearance_modes
+    delta, _ = rv.change_for(model, Texturer(model))(np.zeros(k), np.zeros(k), False)
+    out = rv.render_video(img, mesh, delta, None)
+    x = int(round(src[g[2], 0]))
+    y_u = float(dst[g[2], 1])  # the drawn upper inner lip, under which the teeth hang
+    oc = float(o[1])
+    y = np.arange(int(np.floor(y_u - 0.5 * rise)), int(y_u + 1.5 * oc) + 1)
+    col = out[y, x].min(1).astype(int)
+    dy = y - y_u
+    teeth = (dy >= 0.24 * oc + 1) & (dy <= 0.6 * oc - 1)
+    assert teeth.sum() >= 12 and np.abs(col[teeth] - 240).max() <= 8  # whole, not stretched
+    shadow = (dy >= 0.14 * oc + 1) & (dy <= 0.24 * oc - 1)
+    assert shadow.sum() >= 2 and col[shadow].max() < 60  # the lip's shadow, moved up with it
+    lip = dy <= -1  # above the drawn inner lip: the (thinner) lip, not teeth
+    assert lip.sum() >= 3 and col[lip].max() < 200
+    gap = (dy >= 0.6 * oc + 1) & (dy <= 1.0 * oc)  # below the teeth the gap: no teeth there
+    assert gap.sum() >= 8 and col[gap].max() < 130
