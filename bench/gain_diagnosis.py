@@ -27,6 +27,7 @@ under /tmp/realism-cache), this prints
 
 Run:  .venv/bin/python bench/gain_diagnosis.py [--clips speaker-a,speaker-e] [--exports]
       [--studio-src DIR] (another copy of the package for the CLI, e.g. a git archive)
+      [--workdir DIR] (another cache: models and tracks made by this checkout's CLI)
 """
 
 from __future__ import annotations
@@ -147,6 +148,8 @@ def diagnose(clip: D.Clip, exports: bool, env: dict | None) -> dict:
         ]
     )
     res["test err/IOD median"] = float(np.median(et))
+    res["test err/IOD mean"] = float(np.mean(et))
+    res["test err/IOD p90"] = float(np.percentile(et, 90))
     # labelled frames: the tracked opening against the label's
     tr = clip.train[ok[clip.train]]
     res["train T/D opening (mean abs diff px)"] = float(np.mean(np.abs(T[tr] - Dop[tr])))
@@ -248,19 +251,32 @@ def main() -> None:
     ap.add_argument("--studio-src", type=Path, default=None)
     ap.add_argument("--tag", default="default")
     ap.add_argument("--build-args", default="")
+    ap.add_argument(
+        "--workdir",
+        type=Path,
+        default=D.WORKDIR,
+        help="cache folder (models, tracks); dlib's landmarks are copied from the default"
+        " cache when it has them",
+    )
     args = ap.parse_args()
     D.use_studio_src(args.studio_src)
     env = D.ENV
     print(R.machine())
     import shlex
+    import shutil
 
     allres = []
     for stem in args.clips.split(","):
-        clip = D.Clip(stem, tag=args.tag).prepare(shlex.split(args.build_args))
+        labels = args.workdir / stem / "dlib.npy"
+        if not labels.exists() and (D.WORKDIR / stem / "dlib.npy").exists():
+            labels.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(D.WORKDIR / stem / "dlib.npy", labels)
+        clip = D.Clip(stem, workdir=args.workdir, tag=args.tag)
+        clip.prepare(shlex.split(args.build_args))
         res = diagnose(clip, args.exports, env)
         show(res)
         allres.append(res)
-    R.write_json(D.WORKDIR / f"diagnosis.{args.tag}.json", {r["clip"]: r for r in allres})
+    R.write_json(args.workdir / f"diagnosis.{args.tag}.json", {r["clip"]: r for r in allres})
 
 
 if __name__ == "__main__":

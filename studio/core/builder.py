@@ -111,6 +111,7 @@ def build_aam(
     base_size: float = 128.0,
     fit_sizes: Sequence[float] = (32.0, 64.0),
     fit_variance: float = 0.98,
+    fit_templates: bool = True,
     person: str = "",
     names: Sequence[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -146,6 +147,9 @@ def build_aam(
         rendering resolution
     fit_sizes : face sizes of the fitter's levels, coarse to fine
     fit_variance : variance kept by the grey fitting appearance models
+    fit_templates : keep each training frame's grey appearance parameters at every fit
+        level, so the fitter linearises about the training appearance nearest the image
+        instead of the mean alone (:class:`studio.core.fitter.ProjectOutLevel`)
     """
     t_start = time.perf_counter()
     if len(images) != len(shapes):
@@ -226,7 +230,8 @@ def build_aam(
             segment_variance={},
             segment_modes={},
         )
-        levels.append(FitLevel(face_size=float(fs), appearance=app))
+        templates = np.stack([app.project(g) for g in G]) if fit_templates else None
+        levels.append(FitLevel(face_size=float(fs), appearance=app, templates=templates))
 
     shape_params = np.stack([shape.project(x)[0] for x in X])
     poses = np.stack([fit_similarity(shape.mean, x) for x in X])
@@ -251,6 +256,7 @@ def build_aam(
             "base_size": base_size,
             "fit_sizes": list(fit_sizes),
             "fit_variance": fit_variance,
+            "fit_templates": fit_templates,
         },
         "training_face_sizes": [face_size(x) for x in X],
     }

@@ -16,6 +16,37 @@ from a good start: on a webcam video with a model of the first half's frames, 10
 fits of the second half's frames from 5% starts went 15-55% of the face size astray, none
 with the check (bench/eval_fit.py).
 
+Two deviations more, both for the labelled frames a track must reproduce (issue 8: within
+1.5% of the interocular distance of each label; speaker-b had 17 of 20, speaker-d 18):
+
+* **The linearisation point.** The textbook algorithm takes the steepest-descent images
+  from the gradient of the mean appearance ``A0``. A person's mouth and jaw look very
+  different from their mean (open or closed, teeth, the jaw's shadow), and there the
+  mean's gradient points the step elsewhere: the backtracking then finds no step that
+  helps and the level stops short of a minimum that a plain search reaches (speaker-d's
+  labelled frame 52: stopped at 1.9% off its label, residual 0.0098; Powell's method from
+  the same point, same cost, goes to 0.56% and 0.0061). Every template ``A0 + sum c_i
+  A_i`` gives the same projected-out cost (they differ inside the projected-out
+  subspace), so each level now linearises about the appearance of its start, ``c`` the
+  start's error image projected onto the modes: SD is linear in the template, so
+  ``SD(c)`` and ``H(c)`` are sums of blocks precomputed with the model, and a level costs
+  one P x P inverse more than the textbook's, its iterations exactly as many products
+  (``linearise="appearance"``; ``"mean"`` is the textbook's).
+* **A second start.** The cost has other minima where the training labels disagree with
+  each other: on speaker-b dlib puts the left jaw contour sometimes on the cheek's edge,
+  sometimes on the ear, and a track that takes the ear on frame 28 keeps it for 30 frames
+  (the labelled frames 33 and 46 among them, 5-7% off on the jaw) although the cost is far
+  lower at their labels (0.0032 against 0.0053 at frame 33). After each fit a second fit
+  starts from the shape of the training frame nearest in appearance (of the three nearest,
+  the one whose start has the lowest residual), at the fit's pose, in the same crop; the
+  lower residual wins (``restart``; models with ``FitLevel.templates``, built since).
+
+With both, every labelled frame of the six shared clips is within 1.5% (docs/benchmarks.md,
+"Gains that do what they say"; bench/gain_diagnosis.py). Not the cause, measured: the shape
+model holds every label within 0.3-0.9%; a margin band of texture outside the jaw line, a
+third fit level, other fit variances (0.8-0.995) and anti-aliasing filters before the fit
+resolution all left speaker-b at 15-18 of 20.
+
 Roles (menpofit): :class:`ProjectOutLevel` is the algorithm at one resolution
 (``run(level_image, initial_points) -> (points, info)``), :class:`ProjectOutFitter` the
 multi-resolution fitter (``fit(image, initial_points) -> FitResult``).
@@ -65,6 +96,11 @@ __all__ = [
 
 _F32 = np.float32
 
+LINEARISATIONS = ("appearance", "mean")
+RESTART_CANDIDATES = 3
+"""The training frames nearest in appearance whose shapes :meth:`ProjectOutFitter.fit`
+compares as its second start."""
+
 
 # ------------------------------------------------------------------ results (plain data)
 
@@ -107,7 +143,9 @@ class FitResult:
         no face (the appearance model explains nothing), whatever the image's contrast
     converged : the finest level's update fell below the tolerance
     appearance_params : (n,) float64, grey appearance parameters (sd) of the finest level
-    levels : per-level information, coarse to fine
+    levels : per-level information, coarse to fine (of the returned start's fit)
+    restarted : the result is the fit from the second start (``ProjectOutFitter.restart``);
+        ``iterations`` and ``levels`` are that fit's
     """
 
     points: np.ndarray
@@ -119,6 +157,7 @@ class FitResult:
     converged: bool
     appearance_params: np.ndarray = field(default_factory=lambda: np.zeros(0))
     levels: list[LevelInfo] = field(default_factory=list)
+    restarted: bool = False
 
 
 # ------------------------------------------------------------------ precomputation pieces
@@ -381,9 +420,12 @@ class ProjectOutLevel:
         level: FitLevel,
         clamp_sd: float | None = 3.5,
         update: str = "containing",
+        linearise: str = "appearance",
     ):
         if update not in ("containing", "average", "parameters"):
             raise ValueError(f"unknown warp update {update!r}")
+        if linearise not in LINEARISATIONS:
+            raise ValueError(f"unknown linearisation {linearise!r}")
         self.update = update
         self.face_size = float(level.face_size)
         self.clamp_sd = clamp_sd
@@ -429,6 +471,35 @@ class ProjectOutLevel:
         R_q[:4] = np.linalg.solve(SD_q.T @ SD_q, SD_q.T)
         self.R_pose = R_q
         self._A_rows = A.astype(_F32)  # the model's appearance modes only
+        # ---- the linearisation about the image's own appearance (linearise="appearance"):
+        # the template A0 + sum c_i A_i differs from A0 inside the appearance subspace, so
+        # the projected-out error (the cost) is the same for every c; its gradient is not.
+        # SD is linear in the template, SD(c) = SD + sum c_i SD_i (extend_image's nearest
+        # fill is linear too), so H(c) = H + sum c_i (C_i + C_i^T) + sum c_i c_j D_ij from
+        # the P x P blocks below, and R(c) = H(c)^-1 (SD^T + sum c_i SD_i^T).
+        self.linearise = linearise
+        k_a = len(A)
+        if linearise == "appearance" and k_a:
+            P = self.n_params
+            grads = np.empty((k_a, m, 2))
+            for i, a in enumerate(A):  # the gradient as steepest_descent_images takes it
+                img = extend_image(base.to_image(a.astype(_F32)), base.mask).astype(np.float64)
+                gy, gx = np.gradient(img)
+                grads[i, :, 0], grads[i, :, 1] = base.from_image(gx), base.from_image(gy)
+            J = self.dW_dp  # (m, P, 2)
+            SD_i = grads[:, :, None, 0] * J[None, :, :, 0] + grads[:, :, None, 1] * J[None, :, :, 1]
+            SD_i -= np.matmul(Q.T, np.matmul(Q, SD_i))  # (k_a, m, P), projected out
+            X = SD_i.transpose(1, 0, 2).reshape(m, k_a * P)
+            # flat, contiguous: SD_i^T (k_a, P m); C_i = SD^T SD_i (k_a, P P); D_ij =
+            # SD_i^T SD_j (k_a, k_a P P)
+            self._SDT_i = SD_i.transpose(0, 2, 1).reshape(k_a, -1).astype(_F32)
+            self._SDT_0 = self.SD.T.reshape(-1).astype(_F32)
+            self._SDT_buf = np.empty_like(self._SDT_0)
+            self._SDT_tmp = np.empty_like(self._SDT_0)
+            C = (self.SD.T @ X).reshape(P, k_a, P).transpose(1, 0, 2)
+            self._C = np.ascontiguousarray(C).reshape(k_a, P * P)
+            D = (X.T @ X).reshape(k_a, P, k_a, P).transpose(0, 2, 1, 3)
+            self._D = np.ascontiguousarray(D).reshape(k_a, k_a * P * P)
 
         # ---- linear maps of the state (see the class docstring)
         def rot90(rows: np.ndarray) -> np.ndarray:  # (x, y) -> (-y, x) per point
@@ -578,12 +649,17 @@ class ProjectOutLevel:
             return v.reshape(n, 2), p, q, info
         np.subtract(self._warp_w(image, w), self.A0, out=err)
         res = self.residual(err)
+        H_inv, SDT = self.linearisation(err)
         it, done, upd, converged = 0, 0, np.inf, False
         while it < n_iterations:
             it += 1
             done += 1
-            R = self.R_pose if it <= pose_iterations else self.R
-            dp = (R @ err).astype(np.float64)
+            if it <= pose_iterations:
+                dp = (self.R_pose @ err).astype(np.float64)
+            elif H_inv is None:
+                dp = (self.R @ err).astype(np.float64)
+            else:
+                dp = H_inv @ (SDT @ err).astype(np.float64)
             if self.update == "parameters":
                 p1, q1 = self._update_parameters(p, q, dp)
             else:
@@ -621,6 +697,32 @@ class ProjectOutLevel:
                 break
         info = LevelInfo(self.face_size, done, res, upd, converged)
         return v.reshape(n, 2), p, q, info
+
+    def linearisation(self, err: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+        """``(H_inv, SD^T)`` of a level's run, from the error image ``err`` at its start:
+        each iteration's increment is ``dp = H_inv SD^T e``.
+
+        ``linearise="mean"``: ``(None, R)``, the precomputed ``R = H^-1 SD^T`` of the mean
+        appearance (the textbook project-out algorithm). ``"appearance"``: ``H`` and ``SD``
+        of the template ``A0 + sum c_i A_i``, ``c`` the start's appearance (the projection
+        of ``err`` onto the modes): ``SD^T`` is ``k_a`` scaled additions of (P, m) images
+        and ``H`` a sum of P x P blocks, then one P x P inverse.
+        """
+        if self.linearise != "appearance" or not len(self._A_rows):
+            return None, self.R
+        P, k_a = self.n_params, len(self._A_rows)
+        c = (self._A_rows @ err).astype(np.float64)  # the start's appearance, data units
+        Cc = (c @ self._C).reshape(P, P)
+        H = self.H + Cc + Cc.T + (c @ (c @ self._D).reshape(k_a, P * P)).reshape(P, P)
+        # a loop of scaled additions, not one (k_a, P m) product: a product that size is
+        # handed to the BLAS's threads, 30 times slower on a busy machine (measured)
+        SDT = self._SDT_buf
+        SDT[:] = self._SDT_0
+        tmp = self._SDT_tmp
+        for ci, row in zip(c.astype(_F32), self._SDT_i):
+            np.multiply(row, ci, out=tmp)
+            SDT += tmp
+        return np.linalg.inv(H), SDT.reshape(P, -1)
 
     def _update_parameters(
         self, p: np.ndarray, q: np.ndarray, dp: np.ndarray
@@ -699,13 +801,18 @@ class ProjectOutFitter:
         pose_iterations: int = 5,
         update: str = "containing",
         backtrack: int | None = 3,
+        linearise: str = "appearance",
+        restart: bool = True,
     ):
         if not model.fit_levels:
             raise ValueError("the model has no fit levels")
         idx = list(range(len(model.fit_levels))) if levels is None else list(levels)
         self.model = model
         self.level_indices = idx
-        self.levels = [ProjectOutLevel(model, model.fit_levels[i], clamp_sd, update) for i in idx]
+        self.levels = [
+            ProjectOutLevel(model, model.fit_levels[i], clamp_sd, update, linearise) for i in idx
+        ]
+        self.restart = bool(restart)
         self.n_iterations = self._iterations(n_iterations)
         self.tol = float(tol)
         self.pose_iterations = int(pose_iterations)
@@ -758,6 +865,62 @@ class ProjectOutFitter:
         crop, origin = _face_crop(img, pts)
         if crop is None:
             return self._failed(pts)
+        images: dict[int, tuple[np.ndarray, float]] = {}
+        r = self._fit_crop(crop, origin, pts, iters, tol, n_pose, images)
+        start = self.restart_shape(r, origin, images) if self.restart else None
+        if start is not None:
+            # the same crop and level images, so the two residuals compare like with like
+            r2 = self._fit_crop(crop, origin, start, iters, tol, n_pose, images)
+            r2.restarted = True
+            if r2.residual < r.residual:
+                return r2
+        return r
+
+    def restart_shape(
+        self,
+        r: FitResult,
+        origin: np.ndarray | None = None,
+        images: dict[int, tuple[np.ndarray, float]] | None = None,
+        n_candidates: int = RESTART_CANDIDATES,
+    ) -> np.ndarray | None:
+        """The second start of a fit (``restart``): a training frame's shape at the fit's
+        pose, of the ``n_candidates`` training frames whose grey appearance at the finest
+        level is nearest the fit's (Euclidean, in sd) the one whose start has the lowest
+        residual there (with ``images``, the fit's level images, and the crop's
+        ``origin``; else the nearest). None when the model keeps no training appearance
+        (``FitLevel.templates``), the fit failed, or the start is where the fit already is
+        (within 0.1% of the face size, RMS over points)."""
+        lam = self.model.fit_levels[self.level_indices[-1]].templates
+        train = self.model.training_shape_params
+        ok = np.isfinite(r.residual) and len(r.appearance_params)
+        if lam is None or not ok or len(lam) != len(train) or not len(lam):
+            return None
+        d = lam - r.appearance_params
+        near = np.argsort(np.einsum("ij,ij->i", d, d), kind="stable")[: max(1, n_candidates)]
+        starts = [self.shape.instance(train[c], r.pose) for c in near]
+        last = len(self.levels) - 1
+        if len(starts) > 1 and images is not None and last in images:
+            small, f = images[last]
+            lv = self.levels[-1]
+            res = [lv.run(small, scale_points(st - origin, f), 0)[3].residual for st in starts]
+            start = starts[int(np.argmin(res))]
+        else:
+            start = starts[0]
+        rms = float(np.sqrt(np.mean(np.sum((start - r.points) ** 2, axis=1))))
+        return None if rms < 1e-3 * face_size(r.points) else start
+
+    def _fit_crop(
+        self,
+        crop: np.ndarray,
+        origin: np.ndarray,
+        pts: np.ndarray,
+        iters: tuple[int, ...],
+        tol: float,
+        n_pose: int,
+        images: dict[int, tuple[np.ndarray, float]],
+    ) -> FitResult:
+        """Coarse to fine in ``crop`` (its origin in the image) from ``pts`` (image
+        pixels). ``images`` caches each level's image (made on the first call)."""
         pts = pts - origin
         infos: list[LevelInfo] = []
         total = 0
@@ -767,7 +930,9 @@ class ProjectOutFitter:
             if n_it == 0 and i < len(iters) - 1:  # a skipped level costs nothing
                 infos.append(LevelInfo(lv.face_size, 0, float("nan"), float("nan"), False))
                 continue
-            small, f = level_image(crop, face_size(pts), lv.face_size)
+            if i not in images:
+                images[i] = level_image(crop, face_size(pts), lv.face_size)
+            small, f = images[i]
             if small.shape[0] < 2 or small.shape[1] < 2:
                 return self._failed(pts + origin)
             pl = scale_points(pts, f)

@@ -242,10 +242,17 @@ class FitLevel:
 
     ``face_size`` is the mean face size (bounding box mean of width and height) of the mean
     shape in this level's base frame, in pixels.
+
+    ``templates`` (K, n_modes) float64, or None: appearance parameters (sd) of the
+    fitter's linearisation templates besides the mean, the training frames' own grey
+    appearance at this level (the builder stores them; see
+    :class:`studio.core.fitter.ProjectOutLevel`). None: the mean appearance only (models
+    built before them).
     """
 
     face_size: float
     appearance: AppearanceModel
+    templates: np.ndarray | None = None
 
     @property
     def base(self) -> BaseFrame:

@@ -57,6 +57,9 @@ def save_model(path: str | Path, model: AAM) -> Path:
         levels.append(
             {"face_size": lv.face_size, **_appearance_arrays(f"level{i}", lv.appearance, arrays)}
         )
+        if lv.templates is not None:  # optional: files without it load with None
+            arrays[f"level{i}.templates"] = lv.templates
+            levels[-1]["n_templates"] = len(lv.templates)
     arrays["training.shape_params"] = model.training_shape_params
     arrays["training.appearance_params"] = model.training_appearance_params
     arrays["training.poses"] = model.training_poses
@@ -301,6 +304,11 @@ def load_model(path: str | Path, template: Template | None = None) -> AAM:
             )
             for i, lv in enumerate(levels_info)
         ]
+        for i, (lv, level) in enumerate(zip(levels_info, levels)):
+            if "n_templates" in lv:
+                k = c.count(lv, "n_templates", f"fit_levels[{i}]")
+                shape_ = (k, level.appearance.n_modes)
+                level.templates = c.array(f"level{i}.templates", shape_)
         train = c.array("training.shape_params", (None, shape.n_modes))
         n_train = len(train)
         meta = header.get("meta", {})

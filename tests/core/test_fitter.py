@@ -359,7 +359,9 @@ def test_backtracking_rescues_overshooting_steps(synth):
     ((img, true),) = _test_faces(model, face, 1, seed=17)
     errs = {}
     for bt in (None, 3):
-        fitter = ProjectOutFitter(model, n_iterations=(0, 30), pose_iterations=0, backtrack=bt)
+        fitter = ProjectOutFitter(
+            model, n_iterations=(0, 30), pose_iterations=0, backtrack=bt, linearise="mean"
+        )
         for lv in fitter.levels:
             lv.R = lv.R * np.float32(2.5)
         r = fitter.fit(img, true + [6.0, -4.0])
@@ -372,7 +374,7 @@ def test_backtracking_stops_when_no_step_helps(synth):
     level stops at once, at its start, and says it stopped; without backtracking the
     fit runs away."""
     model, face = synth
-    fitter = ProjectOutFitter(model)
+    fitter = ProjectOutFitter(model, linearise="mean")  # the steps are R e
     img, true, lv, small, start = _level_start(model, face, fitter, seed=19)
     R = lv.R.copy()
     lv.R = -R
@@ -421,7 +423,7 @@ def test_a_level_at_its_optimum_costs_two_warps(synth, monkeypatch):
     """Started where it converged, a level samples the image twice (the start and one
     step) and stops: a step below the tolerance is not halved, whether or not it helps."""
     model, face = synth
-    fitter = ProjectOutFitter(model)
+    fitter = ProjectOutFitter(model, linearise="mean")  # the same R at both starts
     _, _, lv, small, start = _level_start(model, face, fitter, seed=31)
     done, *_ = lv.run(small, start, 50, 1e-4, 0, backtrack=3)
     calls = []
@@ -430,3 +432,115 @@ def test_a_level_at_its_optimum_costs_two_warps(synth, monkeypatch):
     pts, p, q, info = lv.run(small, done, 10, 0.05, 0, backtrack=3)
     assert info.converged and info.iterations == 1 and len(calls) == 2
     assert np.abs(pts - done).max() < 0.05
+
+
+# ------------------------------------------------------------------ linearisation, restart
+
+
+def test_appearance_linearisation_is_the_gradient_of_the_start_appearance(synth):
+    """``linearisation(err)`` is ``H^-1 SD^T`` of the template ``A0 + sum c_i A_i`` (``c``
+    the projection of ``err`` onto the modes), computed here directly from that template
+    with ``steepest_descent_images``, projected out and inverted."""
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    rng = np.random.default_rng(41)
+    for lv in fitter.levels:
+        A = lv._A_rows.astype(np.float64)
+        err = rng.normal(0, 0.05, lv.base.n_pixels).astype(np.float32)
+        H_inv, SDT = lv.linearisation(err)
+        c = A @ err.astype(np.float64)
+        SD, _ = steepest_descent_images(lv.base, lv.A0.astype(np.float64) + c @ A, lv.basis)
+        Q = lv.Q.astype(np.float64)
+        SD -= Q.T @ (Q @ SD)
+        want = np.linalg.inv(SD.T @ SD) @ SD.T
+        got = H_inv @ SDT.astype(np.float64)
+        np.testing.assert_allclose(got, want, atol=1e-4 * np.abs(want).max())
+        # an error with no appearance component gives the textbook (mean) step
+        e0 = (err - A.T @ c).astype(np.float32)
+        H0, S0 = lv.linearisation(e0)
+        R = lv.R.astype(np.float64)
+        np.testing.assert_allclose(H0 @ S0.astype(np.float64), R, atol=1e-4 * np.abs(R).max())
+    mean = ProjectOutFitter(model, linearise="mean").levels[-1]
+    H_inv, SDT = mean.linearisation(err)
+    assert H_inv is None and SDT is mean.R
+    with pytest.raises(ValueError, match="linearisation"):
+        ProjectOutFitter(model, linearise="median")
+
+
+def test_appearance_linearisation_fits_where_the_mean_has_no_gradient():
+    """Half the training frames contrast-inverted: the mean appearance is nearly flat, so
+    the textbook steps (the mean's gradient) go astray, while steps from the start's own
+    appearance (one mode: normal or inverted) recover the known shapes."""
+    images, shapes, _, face = make_training_set(20, seed=0, image_shape=SHAPE)
+    model = build_aam(
+        [255 - im if i % 2 else im for i, im in enumerate(images)], shapes, face.template
+    )
+    assert np.ptp(model.fit_levels[-1].appearance.mean) < 0.05  # grey levels in [0, 1]
+    errs = {}
+    for lin in ("mean", "appearance"):
+        fitter = ProjectOutFitter(model, linearise=lin, restart=False)
+        errs[lin] = [
+            np.linalg.norm(
+                fitter.fit(img, _perturb(np.random.default_rng(7), true)).points - true, axis=1
+            ).mean()
+            for img, true in _test_faces(model, face, 4, seed=5)
+        ]
+    assert max(errs["appearance"]) < 0.3 and min(errs["mean"]) > 5.0, errs
+
+
+def test_restart_starts_from_the_training_frame_nearest_in_appearance(synth):
+    model, face = synth
+    fitter = ProjectOutFitter(model)
+    lam = model.fit_levels[-1].templates
+    assert lam.shape == (len(model.training_shape_params), model.fit_levels[-1].appearance.n_modes)
+    ((img, true),) = _test_faces(model, face, 1, seed=43)
+    r = ProjectOutFitter(model, restart=False).fit(img, true)
+    for k in (0, 7):
+        r.appearance_params = lam[k] + 1e-3
+        pose = r.pose
+        got = fitter.restart_shape(r)  # no level images: the nearest frame
+        np.testing.assert_allclose(got, model.shape.instance(model.training_shape_params[k], pose))
+    # where the fit already is, no second start
+    r.points = model.shape.instance(model.training_shape_params[7], r.pose)
+    assert fitter.restart_shape(r) is None
+    r.appearance_params = np.zeros(0)
+    assert fitter.restart_shape(r) is None
+
+
+def test_restart_recovers_a_labelled_frame_from_another_basin(synth):
+    """A training image fitted from a start far in expression (the face of another training
+    frame at the right pose): the second start, that frame's own shape, lands on its label
+    and wins on residual; without it the fit stops farther away."""
+    model, face = synth
+    images, shapes, _, _ = make_training_set(20, seed=0, image_shape=SHAPE)
+    P = model.training_shape_params
+    k, j = (
+        int(i) for i in np.unravel_index(np.argmax(((P[:, None] - P[None]) ** 2).sum(-1)), (20, 20))
+    )
+    start = model.shape.instance(P[j], model.shape.project(shapes[k])[1])
+    on = ProjectOutFitter(model, n_iterations=(3, 5)).fit(images[k], start)
+    off = ProjectOutFitter(model, n_iterations=(3, 5), restart=False).fit(images[k], start)
+    e_on = np.linalg.norm(on.points - shapes[k], axis=1).mean()
+    e_off = np.linalg.norm(off.points - shapes[k], axis=1).mean()
+    assert on.restarted and on.residual < off.residual
+    assert e_on < 0.1 < e_off, (e_on, e_off)  # measured 0.06 and 0.21 px
+
+
+def test_builder_keeps_each_training_frame_appearance_per_level(synth):
+    """FitLevel.templates[i] is the level appearance model's projection of training frame
+    i sampled under its label (as the builder samples it); fit_templates=False keeps none."""
+    from studio.core.builder import _sample
+
+    model, face = synth
+    images, shapes, _, _ = make_training_set(20, seed=0, image_shape=SHAPE)
+    for lv in model.fit_levels:
+        for i in (0, 11):
+            g = _sample(to_grey(images[i]), shapes[i], lv.base, lv.face_size, channels=1)
+            np.testing.assert_allclose(lv.templates[i], lv.appearance.project(g), atol=1e-9)
+    none = build_aam(images[:6], shapes[:6], face.template, fit_templates=False)
+    assert all(lv.templates is None for lv in none.fit_levels)
+    assert none.meta["settings"]["fit_templates"] is False
+    assert (
+        ProjectOutFitter(none).restart_shape(ProjectOutFitter(none).fit(images[0], shapes[0]))
+        is None
+    )
