@@ -558,3 +558,23 @@ def test_fitter_settings_and_their_checks(tiny):
         F.ProjectOutFitter(empty)
     with pytest.raises(ValueError, match="unknown warp update 'sideways'"):
         F.ProjectOutLevel(model, model.fit_levels[0], update="sideways")
+
+
+def test_a_level_on_its_own_has_the_documented_defaults(tiny):
+    """ProjectOutLevel is public: clamp 3.5 sd, the "containing" update, and run() with no
+    tolerance (every iteration runs), no pose-only iterations and 3 halvings."""
+    model, synth = tiny
+    lv = F.ProjectOutLevel(model, model.fit_levels[1])
+    assert lv.clamp_sd == 3.5 and lv.update == "containing"
+    np.testing.assert_allclose(lv._lim, 3.5 * lv.sd)
+    rng = np.random.default_rng(14)
+    truth = _in_model_shape(model, rng, 20.0, (30.0, 30.0))
+    img = to_grey(synth.render(truth, (60, 60), background=70))
+    start = truth + [1.0, 0.5]
+    pts, p, q, info = lv.run(img, start, 6)
+    pts2, *_, info2 = lv.run(img, start, 6, 0.0, 0, 3)
+    np.testing.assert_array_equal(pts, pts2)
+    assert info == info2
+    # no tolerance: a converging run that never stalls uses all its iterations
+    _, *_, plain = lv.run(img, start, 6, backtrack=None)
+    assert plain.iterations == 6 and not plain.converged
