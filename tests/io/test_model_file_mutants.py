@@ -859,3 +859,80 @@ def test_a_file_that_cannot_be_read_is_named(tmp_path, monkeypatch, read, error,
     with pytest.raises(ModelFileError) as e:
         read(path)
     assert str(e.value) == f"{path}: cannot be read ({shown})"
+
+
+# ------------------------------------------------------------------ fit-level templates
+def _with_templates(h, a, k=3):
+    """Level 1 (3 modes) keeps ``k`` training frames' appearance parameters."""
+    h["fit_levels"][1]["n_templates"] = k
+    a["level1.templates"] = _values(90, k, 3)
+    h["arrays"] = sorted(a)
+
+
+def test_fit_level_templates_load_when_the_header_counts_them(tmp_path):
+    arrays, header = _edit()
+    _with_templates(header, arrays)
+    m = load_model(write(tmp_path / "tpl.npz", arrays, header))
+    assert m.fit_levels[0].templates is None  # a level without them
+    got = m.fit_levels[1].templates
+    _same(got, arrays["level1.templates"])
+    assert got.dtype == np.float64
+    assert_loaded_is_tiny(m, arrays, header)
+    arrays, header = _edit()
+    _with_templates(header, arrays, k=0)  # none kept: an empty (0, 3) array
+    assert load_model(write(tmp_path / "tpl0.npz", arrays, header)).fit_levels[
+        1
+    ].templates.shape == (0, 3)
+
+
+def test_the_writer_writes_fit_level_templates(tmp_path):
+    m = tiny_model()
+    m.fit_levels[1].templates = _values(90, 3, 3)
+    path = save_model(tmp_path / "tpl.npz", m)
+    with np.load(path, allow_pickle=False) as z:
+        header = json.loads(str(z["meta.json"]))
+        _same(z["level1.templates"], m.fit_levels[1].templates)
+        assert "level0.templates" not in z.files
+    assert header["fit_levels"][1]["n_templates"] == 3
+    assert "n_templates" not in header["fit_levels"][0]
+    assert "level1.templates" in header["arrays"]
+    _same(load_model(path).fit_levels[1].templates, m.fit_levels[1].templates)
+
+
+@pytest.mark.parametrize(
+    "change, problem",
+    [
+        (
+            lambda h, a: a.update({"level1.templates": np.zeros((3, 2))}),
+            "array 'level1.templates' has shape (3, 2), the header and template say (3, 3)",
+        ),
+        (
+            lambda h, a: a.update({"level1.templates": np.zeros((2, 3))}),
+            "array 'level1.templates' has shape (2, 3), the header and template say (3, 3)",
+        ),
+        (
+            lambda h, a: a.update({"level1.templates": np.full((3, 3), np.nan)}),
+            "array 'level1.templates' holds NaN or infinite values",
+        ),
+        (
+            lambda h, a: h["fit_levels"][1].update(n_templates=True),
+            "header fit_levels[1].n_templates is True, not a count",
+        ),
+        (
+            lambda h, a: h["fit_levels"][1].update(n_templates=-1),
+            "header fit_levels[1].n_templates is -1, not a count",
+        ),
+        (
+            lambda h, a: (a.pop("level1.templates"), h.update(arrays=sorted(a))),
+            "missing array 'level1.templates'",
+        ),
+    ],
+)
+def test_damaged_fit_level_templates_are_named(tmp_path, change, problem):
+    arrays, header = _edit()
+    _with_templates(header, arrays)
+    change(header, arrays)
+    path = write(tmp_path / "bad.npz", arrays, header)
+    with pytest.raises(ModelFileError) as e:
+        load_model(path)
+    assert str(e.value) == f"{path}: damaged model file: {problem}"
