@@ -867,7 +867,8 @@ class ProjectOutFitter:
             return self._failed(pts)
         images: dict[int, tuple[np.ndarray, float]] = {}
         r = self._fit_crop(crop, origin, pts, iters, tol, n_pose, images)
-        start = self.restart_shape(r, origin, images) if self.restart else None
+        # (a fit without iterations is the projection of its start: no second start)
+        start = self.restart_shape(r, origin, images) if self.restart and any(iters) else None
         if start is not None:
             # the same crop and level images, so the two residuals compare like with like
             r2 = self._fit_crop(crop, origin, start, iters, tol, n_pose, images)

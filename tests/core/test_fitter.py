@@ -505,6 +505,11 @@ def test_restart_starts_from_the_training_frame_nearest_in_appearance(synth):
     assert fitter.restart_shape(r) is None
     r.appearance_params = np.zeros(0)
     assert fitter.restart_shape(r) is None
+    # a fit without iterations is the projection of its start, with no second start
+    start = true + [2.0, -1.0]
+    r0 = fitter.fit(img, start, n_iterations=0)
+    np.testing.assert_allclose(r0.points, model.shape.reconstruct(start), atol=1e-6)
+    assert not r0.restarted
 
 
 def test_restart_recovers_a_labelled_frame_from_another_basin(synth):
