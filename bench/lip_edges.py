@@ -167,6 +167,11 @@ def main() -> None:
             f"  upper teeth's lower end - shape's upper point: source {q(te_s[has])}, "
             f"export {q(te_e[has])}"
         )
+        dt = np.abs(te_e[has] - te_s[has])
+        print(
+            f"  the same frame and pair, export - source: mean abs {dt.mean():.2f} px, 90th "
+            f"pct {np.percentile(dt, 90):.2f} px"
+        )
         print(
             f"  dlib's upper point - the teeth's lower end: source {q(ud_s[has] - te_s[has])}, "
             f"export {q(ud_e[has] - te_e[has])}"
