@@ -527,6 +527,7 @@ def test_fitter_settings_and_their_checks(tiny):
     f = F.ProjectOutFitter(model)
     assert f.n_iterations == (30, 30) and f.tol == 0.01 and f.pose_iterations == 5
     assert f.backtrack == 3 and f.level_indices == [0, 1] and f.shape is model.shape
+    assert f.model is model
     assert [lv.clamp_sd for lv in f.levels] == [3.5, 3.5]
     assert [lv.update for lv in f.levels] == ["containing"] * 2
     assert all(lv.composer.method == "containing" for lv in f.levels)

@@ -684,7 +684,10 @@ class FakeReader:
         self.closed = True
 
     def frames(self, start, end, grey=True, on_error="raise"):
+        import threading
+
         self.frames_args = (start, end, grey, on_error)
+        self.thread = threading.current_thread().name
         for i in range(start, min(end, self.decodable)):
             yield i, i / self.fps, np.full((H, W), i, np.uint8)
 
@@ -1013,3 +1016,43 @@ def test_jsonable_settings():
     assert T._jsonable(np.array([[1, 2]])) == [[1, 2]]
     assert T._jsonable((1, 2)) == [1, 2]
     assert T._jsonable("x") == "x" and T._jsonable(3) == 3
+
+
+@pytest.mark.parametrize("to_csv", [False, True])
+def test_both_entry_points_pass_their_arguments(tiny, fake_video, tmp_path, to_csv):
+    fake_video.update(n=10)
+    init = face_points(tiny)
+    calls = []
+
+    def run(*args, **kw):
+        if to_csv:
+            out = tmp_path / f"t{len(FakeReader.opened)}.csv"
+            T.track_video_to_csv("v.mp4", tiny, out, *args, **kw)
+            return T.read_track_csv(out)
+        return T.track_video("v.mp4", tiny, *args, **kw)
+
+    tr = run(
+        init,
+        lambda d, t: calls.append((d, t)),
+        lambda: False,
+        start=2,
+        stop=9,
+        detector="haar",
+        appearance=False,
+        prefetch=0,
+        tol=0.3,
+    )
+    reader, made = FakeReader.opened[-1], ScriptedTracker.made[-1]
+    assert reader.frames_args == (2, 9, True, "stop") and reader.thread == "MainThread"
+    assert made.init_points is init and made.detector == "haar" and made.options == {"tol": 0.3}
+    assert made.model is tiny and calls == [(7, 7)] and tr.appearance_params is None
+    assert tr.meta["settings"] == {"detector": "haar", "init_points": True, "tol": 0.3}
+    assert tr.meta["appearance"] is None and list(tr.frame_index) == list(range(2, 9))
+    # the defaults: the whole video from the detector, decoded ahead in a second thread
+    tr = run()
+    reader, made = FakeReader.opened[-1], ScriptedTracker.made[-1]
+    assert reader.frames_args == (0, 10, True, "stop") and reader.thread == "track-decode"
+    assert made.init_points is None and made.detector == "auto" and made.options == {}
+    assert tr.meta["settings"] == {"detector": "auto", "init_points": False}
+    assert tr.meta["appearance"] == "grey fit level" and tr.n_frames == 10
+    assert tr.appearance_params.shape == (10, tiny.fit_levels[-1].appearance.n_modes)
