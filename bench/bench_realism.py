@@ -268,7 +268,8 @@ def main() -> None:
     print(R.machine())
     tag = args.exports_tag or commit_tag()
     renders = args.renders.split(",")
-    print(f"studio at {tag}; exports under {D.WORKDIR}/<clip>/exports-{tag}/")
+    src = f" (the package from {args.studio_src})" if args.studio_src is not None else ""
+    print(f"studio at {tag}{src}; exports under {D.WORKDIR}/<clip>/exports-{tag}/")
     summary: dict = {}
     clips: dict[str, D.Clip] = {}
     t0 = time.perf_counter()
