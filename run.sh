@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Stimulus Studio: set up (idempotent) and run.
 #   ./run.sh demo        set up, then open the studio on its bundled demo session
-#   ./run.sh test        set up, then run the test suite (under Xvfb when available)
+#   ./run.sh test        set up, then run the test suite (under Xvfb when available, on two
+#                        worker processes: docs/dev/testing.md)
 #   ./run.sh setup       only set up (system packages when root, .venv, editable install)
 #   ./run.sh studio ARGS run the `studio` command with ARGS
 set -euo pipefail
@@ -59,10 +60,14 @@ case "$cmd" in
     test)
         setup
         export QT_QPA_PLATFORM=${QT_QPA_PLATFORM:-offscreen}
+        # two worker processes (pytest-xdist), each file on one worker so module fixtures
+        # are built once (docs/dev/testing.md); STUDIO_TEST_WORKERS=0 runs in this process,
+        # and a -n of your own (./run.sh test -n 4) wins over it.
+        par=(-n "${STUDIO_TEST_WORKERS:-2}" --dist loadfile)
         if command -v xvfb-run >/dev/null; then
-            exec xvfb-run -a -s "-screen 0 1600x1000x24" .venv/bin/python -m pytest "$@"
+            exec xvfb-run -a -s "-screen 0 1600x1000x24" .venv/bin/python -m pytest "${par[@]}" "$@"
         fi
-        exec .venv/bin/python -m pytest "$@"
+        exec .venv/bin/python -m pytest "${par[@]}" "$@"
         ;;
     studio) setup; exec .venv/bin/studio "$@" ;;
     *) echo "usage: ./run.sh [demo|test|setup|studio ARGS]" >&2; exit 2 ;;

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import resource
+import time
 from pathlib import Path
 
 import pytest
@@ -47,3 +49,83 @@ def shared_video():
         return p
 
     return get
+
+
+# --cpu-durations: where the suite's time goes when the machine is shared. Wall-clock
+# durations (--durations) grow with the load of other jobs; CPU seconds (this process's
+# threads plus the child processes it reaped during the phase) do not, so runs taken under
+# different loads compare. Works with and without pytest-xdist (the figures travel to the
+# controller in the reports' user_properties).
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--cpu-durations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="list the N tests (setup + call + teardown) that used the most CPU seconds "
+        "(process and reaped children), and the CPU total per file; 0 lists all",
+    )
+
+
+def _cpu_seconds() -> float:
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def _measured(item) -> bool:
+    return item.config.getoption("cpu_durations") is not None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    t0 = _cpu_seconds() if _measured(item) else None
+    yield
+    if t0 is not None:
+        item.user_properties.append(("cpu_setup", _cpu_seconds() - t0))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    t0 = _cpu_seconds() if _measured(item) else None
+    yield
+    if t0 is not None:
+        item.user_properties.append(("cpu_call", _cpu_seconds() - t0))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    t0 = _cpu_seconds() if _measured(item) else None
+    yield
+    if t0 is not None:
+        item.user_properties.append(("cpu_teardown", _cpu_seconds() - t0))
+
+
+_CPU: dict[str, dict[str, float]] = {}
+
+
+def pytest_runtest_logreport(report):
+    for name, value in getattr(report, "user_properties", ()):
+        if isinstance(name, str) and name.startswith("cpu_"):
+            _CPU.setdefault(report.nodeid, {})[name[4:]] = float(value)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    n = config.getoption("cpu_durations")
+    if n is None or not _CPU:
+        return
+    tr = terminalreporter
+    total = {k: sum(v.values()) for k, v in _CPU.items()}
+    tr.write_sep("=", f"CPU seconds: {sum(total.values()):.1f} over {len(total)} tests")
+    per_file: dict[str, float] = {}
+    for nodeid, secs in total.items():
+        f = nodeid.split("::", 1)[0]
+        per_file[f] = per_file.get(f, 0.0) + secs
+    for f, secs in sorted(per_file.items(), key=lambda kv: -kv[1])[: n or None]:
+        tr.write_line(f"{secs:8.2f}s  {f}")
+    tr.write_sep("-", "per test (setup / call / teardown)")
+    for nodeid, secs in sorted(total.items(), key=lambda kv: -kv[1])[: n or None]:
+        p = _CPU[nodeid]
+        parts = " / ".join(f"{p.get(k, 0.0):.2f}" for k in ("setup", "call", "teardown"))
+        tr.write_line(f"{secs:8.2f}s  ({parts})  {nodeid}")
