@@ -37,9 +37,9 @@ Two deviations more, both for the labelled frames a track must reproduce (issue 
   sometimes on the ear, and a track that takes the ear on frame 28 keeps it for 30 frames
   (the labelled frames 33 and 46 among them, 5-7% off on the jaw) although the cost is far
   lower at their labels (0.0032 against 0.0053 at frame 33). After each fit a second fit
-  starts from the shape of the training frame nearest in appearance (of the three nearest,
-  the one whose start has the lowest residual), at the fit's pose, in the same crop; the
-  lower residual wins (``restart``; models with ``FitLevel.templates``, built since).
+  starts from the shape of the training frame nearest in appearance, at the fit's pose, in
+  the same crop and level images; the lower residual wins (``restart``; for models with
+  ``FitLevel.templates``, built since).
 
 With both, every labelled frame of the six shared clips is within 1.5% (docs/benchmarks.md,
 "Gains that do what they say"; bench/gain_diagnosis.py). Not the cause, measured: the shape
@@ -97,9 +97,6 @@ __all__ = [
 _F32 = np.float32
 
 LINEARISATIONS = ("appearance", "mean")
-RESTART_CANDIDATES = 3
-"""The training frames nearest in appearance whose shapes :meth:`ProjectOutFitter.fit`
-compares as its second start."""
 
 
 # ------------------------------------------------------------------ results (plain data)
@@ -868,7 +865,7 @@ class ProjectOutFitter:
         images: dict[int, tuple[np.ndarray, float]] = {}
         r = self._fit_crop(crop, origin, pts, iters, tol, n_pose, images)
         # (a fit without iterations is the projection of its start: no second start)
-        start = self.restart_shape(r, origin, images) if self.restart and any(iters) else None
+        start = self.restart_shape(r) if self.restart and any(iters) else None
         if start is not None:
             # the same crop and level images, so the two residuals compare like with like
             r2 = self._fit_crop(crop, origin, start, iters, tol, n_pose, images)
@@ -877,36 +874,22 @@ class ProjectOutFitter:
                 return r2
         return r
 
-    def restart_shape(
-        self,
-        r: FitResult,
-        origin: np.ndarray | None = None,
-        images: dict[int, tuple[np.ndarray, float]] | None = None,
-        n_candidates: int = RESTART_CANDIDATES,
-    ) -> np.ndarray | None:
-        """The second start of a fit (``restart``): a training frame's shape at the fit's
-        pose, of the ``n_candidates`` training frames whose grey appearance at the finest
-        level is nearest the fit's (Euclidean, in sd) the one whose start has the lowest
-        residual there (with ``images``, the fit's level images, and the crop's
-        ``origin``; else the nearest). None when the model keeps no training appearance
+    def restart_shape(self, r: FitResult) -> np.ndarray | None:
+        """The second start of a fit (``restart``): the shape of the training frame whose
+        grey appearance at the finest level is nearest the fit's (Euclidean, in sd), at the
+        fit's pose. None when the model keeps no training appearance
         (``FitLevel.templates``), the fit failed, or the start is where the fit already is
-        (within 0.1% of the face size, RMS over points)."""
+        (within 0.1% of the face size, RMS over points). (Of the three nearest, the one
+        whose start has the lowest residual did worse: speaker-b's labelled frame 33 went
+        from 1.0% to 2.1% of the interocular distance.)"""
         lam = self.model.fit_levels[self.level_indices[-1]].templates
         train = self.model.training_shape_params
         ok = np.isfinite(r.residual) and len(r.appearance_params)
         if lam is None or not ok or len(lam) != len(train) or not len(lam):
             return None
         d = lam - r.appearance_params
-        near = np.argsort(np.einsum("ij,ij->i", d, d), kind="stable")[: max(1, n_candidates)]
-        starts = [self.shape.instance(train[c], r.pose) for c in near]
-        last = len(self.levels) - 1
-        if len(starts) > 1 and images is not None and last in images:
-            small, f = images[last]
-            lv = self.levels[-1]
-            res = [lv.run(small, scale_points(st - origin, f), 0)[3].residual for st in starts]
-            start = starts[int(np.argmin(res))]
-        else:
-            start = starts[0]
+        c = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        start = self.shape.instance(train[c], r.pose)
         rms = float(np.sqrt(np.mean(np.sum((start - r.points) ** 2, axis=1))))
         return None if rms < 1e-3 * face_size(r.points) else start
 

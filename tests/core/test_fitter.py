@@ -498,7 +498,7 @@ def test_restart_starts_from_the_training_frame_nearest_in_appearance(synth):
     for k in (0, 7):
         r.appearance_params = lam[k] + 1e-3
         pose = r.pose
-        got = fitter.restart_shape(r)  # no level images: the nearest frame
+        got = fitter.restart_shape(r)
         np.testing.assert_allclose(got, model.shape.instance(model.training_shape_params[k], pose))
     # where the fit already is, no second start
     r.points = model.shape.instance(model.training_shape_params[7], r.pose)
