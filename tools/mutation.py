@@ -214,8 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--reuse",
         action="store_true",
-        help="keep the workdir's copy of studio/ and its mutants (the snapshot of an earlier "
-        "run); copy only tests/ anew: the same mutants rated with today's tests",
+        help="keep the workdir's copy of studio/, tests/ and its mutants (the snapshot of an "
+        "earlier run); copy only the --refresh test files anew: the same mutants rated with "
+        "new tests (the others' tests may test code the snapshot does not have)",
+    )
+    ap.add_argument(
+        "--refresh",
+        nargs="+",
+        default=[],
+        help="with --reuse: test files to copy from the working tree into the snapshot",
     )
     ap.add_argument(
         "--timeout-multiplier",
@@ -252,7 +259,9 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.report_only:
         if args.reuse and (workdir / "mutants").is_dir():
-            copy_tests(workdir)
+            for t in args.refresh:
+                (workdir / t).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(ROOT / t, workdir / t)
             write_config(workdir, module, tests, args.timeout_multiplier)
         else:
             prepare(workdir, module, tests, args.timeout_multiplier)
