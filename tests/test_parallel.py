@@ -5,6 +5,7 @@ subprocess, as tests/test_timeout.py does for the serial run."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tomllib
@@ -38,13 +39,12 @@ def test_the_test_extra_installs_xdist():
 
 def test_under_two_workers_a_failure_shows_its_traceback_and_a_hang_times_out(tmp_path):
     (tmp_path / "test_scratch.py").write_text(SCRATCH, encoding="utf-8")
-    r = subprocess.run(
-        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-n", "2", "--timeout", "3"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    # only the two plugins under test (xdist, pytest-timeout): the others' start-up in three
+    # processes would cost more CPU than the check itself
+    cmd = [sys.executable, "-m", "pytest", "-p", "xdist.plugin", "-p", "pytest_timeout"]
+    cmd += ["-p", "no:cacheprovider", "-n", "2", "--timeout", "3"]
+    env = dict(os.environ, PYTEST_DISABLE_PLUGIN_AUTOLOAD="1")
+    r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env)
     out = r.stdout + r.stderr
     assert r.returncode == 1, out
     assert "2 failed, 1 passed" in out, out
