@@ -67,6 +67,9 @@ def test_limit_after_gains_clamps_each_mode_to_the_gain_limits():
     np.testing.assert_array_equal(got, [2.5, -3.0, 1.9, -3.25])
     np.testing.assert_array_equal(limit_after_gains(p, 2.0, np.False_, 1.5, MG, REF), got)
     np.testing.assert_array_equal(p, [4.0, -4.0, 1.9, -3.3])  # the input is not changed
+    # mode 2's gain 0.5 keeps its limits at +-2 (a gain of 1.5 there would allow -2.5)
+    got = limit_after_gains(np.array([0.0, 0.0, -2.4, 0.0]), 2.0, False, 1.5, MG, REF)
+    np.testing.assert_array_equal(got, [0.0, 0.0, -2.0, 0.0])
 
 
 def test_limit_after_gains_widens_to_hold_the_tracked_face():
@@ -118,7 +121,17 @@ def test_chi2_radius_of_one_mode_or_none_is_the_limit(n):
 
 @pytest.mark.parametrize(
     "n, limit_sd",
-    [(2, 3.0), (2, 1.0), (3, 2.0), (4, 2.0), (10, 3.0), (7, 2.5), (200, 1.0), (60, 4.0)],
+    [
+        (2, 3.0),
+        (2, 1.0),
+        (2, 0.5),  # a radius below 1
+        (3, 2.0),
+        (4, 2.0),
+        (10, 3.0),
+        (7, 2.5),
+        (200, 1.0),
+        (60, 4.0),
+    ],
 )
 def test_chi2_radius_is_scipys_quantile(n, limit_sd):
     np.testing.assert_allclose(chi2_radius(n, limit_sd), _chi2_radius(n, limit_sd), rtol=1e-10)
@@ -876,6 +889,12 @@ def test_the_lip_tolerance_includes_a_crossing_already_in_the_mean():
     assert g.lips_crossed(crossed).shape == (0,) and g.lips_crossed(crossed).dtype == bool
 
 
+def test_the_lip_tolerance_does_not_depend_on_where_the_face_is():
+    moved = MOUTH_PTS + [100.0, -50.0]
+    g = FoldGuard.for_model(_mouth_shape(mean=moved), MOUTH)
+    np.testing.assert_allclose(g.lip_tolerance, 0.05, rtol=1e-12)
+
+
 @pytest.mark.parametrize(
     "y, folded",
     [
@@ -1120,6 +1139,15 @@ def test_training_limits_about_the_neutral_face():
     # the reference clamped to +-1: (1, 0); p clamped (1, -1); 1 + 0.5 (1 - 1) - 0.25 = 0.75,
     # 0 + 0.5 (-1 - 0) = -0.5
     np.testing.assert_allclose(p, [0.75, -0.5], rtol=1e-12)
+
+
+def test_training_limits_bound_the_neutral_face_jointly_too():
+    m = Manipulation(limit_mode="training", joint_limit=1.0, shape_gain=0.5)
+    p, _, state = _frame_out(m, [0.5, 0.0], [0.0, 0.0])
+    ref = state.shape_reference
+    assert ref[0] > 1.9 and ref[1] == 0.0
+    # the neutral face limited to the radius 1: (1, 0); 1 + 0.5 (0.5 - 1) = 0.75
+    np.testing.assert_allclose(p, [0.75, 0.0], rtol=1e-12)
 
 
 def test_training_limits_unfold_toward_the_mean():
