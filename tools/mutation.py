@@ -130,7 +130,9 @@ def default_tests(module: str) -> list[str]:
     return found
 
 
-def mutmut_section(module: str, tests: list[str], timeout_multiplier: float = 15.0) -> str:
+def mutmut_section(
+    module: str, tests: list[str], timeout_multiplier: float = 15.0, isolation: str = "fork"
+) -> str:
     def toml_list(xs: list[str]) -> str:
         return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
 
@@ -142,6 +144,7 @@ def mutmut_section(module: str, tests: list[str], timeout_multiplier: float = 15
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "-x", "-q"]\n'
         f"pytest_add_cli_args_test_selection = {toml_list(tests)}\n"
         f"timeout_multiplier = {float(timeout_multiplier)}\n"
+        f'process_isolation = "{isolation}"\n'
     )
 
 
@@ -155,17 +158,25 @@ def copy_tests(workdir: Path) -> None:
     conftest.write_text(conftest.read_text(encoding="utf-8") + FIXTURE_CACHE_PLUGIN)
 
 
-def write_config(workdir: Path, module: str, tests: list[str], timeout_multiplier: float) -> None:
+def write_config(
+    workdir: Path, module: str, tests: list[str], timeout_multiplier: float, isolation: str = "fork"
+) -> None:
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     # drop the repository's [tool.mutmut] table (up to the next table) and put ours instead
     text = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", text)
     (workdir / "pyproject.toml").write_text(
-        text.rstrip() + "\n\n" + mutmut_section(module, tests, timeout_multiplier),
+        text.rstrip() + "\n\n" + mutmut_section(module, tests, timeout_multiplier, isolation),
         encoding="utf-8",
     )
 
 
-def prepare(workdir: Path, module: str, tests: list[str], timeout_multiplier: float = 15.0) -> None:
+def prepare(
+    workdir: Path,
+    module: str,
+    tests: list[str],
+    timeout_multiplier: float = 15.0,
+    isolation: str = "fork",
+) -> None:
     if workdir.exists():
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True)
@@ -173,7 +184,7 @@ def prepare(workdir: Path, module: str, tests: list[str], timeout_multiplier: fl
     for d in ("studio", "resources"):
         shutil.copytree(ROOT / d, workdir / d, ignore=ignore)
     copy_tests(workdir)
-    write_config(workdir, module, tests, timeout_multiplier)
+    write_config(workdir, module, tests, timeout_multiplier, isolation)
 
 
 def statuses(workdir: Path, mutmut: str, env: dict[str, str]) -> dict[str, str]:
@@ -219,6 +230,14 @@ def main(argv: list[str] | None = None) -> int:
         "new tests (the others' tests may test code the snapshot does not have)",
     )
     ap.add_argument(
+        "--isolation",
+        choices=["fork", "forkserver", "spawn"],
+        default="fork",
+        help="mutmut's process_isolation: 'forkserver' when the tests leave threads behind "
+        "(track.py's video tests: forked workers then hang on an inherited lock, and the "
+        "wall-clock limit records the hang as a 'timeout', i.e. killed)",
+    )
+    ap.add_argument(
         "--refresh",
         nargs="+",
         default=[],
@@ -262,9 +281,9 @@ def main(argv: list[str] | None = None) -> int:
             for t in args.refresh:
                 (workdir / t).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(ROOT / t, workdir / t)
-            write_config(workdir, module, tests, args.timeout_multiplier)
+            write_config(workdir, module, tests, args.timeout_multiplier, args.isolation)
         else:
-            prepare(workdir, module, tests, args.timeout_multiplier)
+            prepare(workdir, module, tests, args.timeout_multiplier, args.isolation)
         print(f"mutation: {module} with {' '.join(tests)} in {workdir}", flush=True)
         cmd = ["nice", "-n", "10", mutmut, "run", "--max-children", str(args.max_children)]
         if args.mutants is not None:
