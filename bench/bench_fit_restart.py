@@ -65,25 +65,31 @@ def main() -> None:
         ProjectOutFitter(model, n_iterations=(3, 5), pose_iterations=0, tol=0.05, **opts)
         init = time.perf_counter() - t0
         best = float("inf")
-        restarted = 0
+        restarted = (0, 0)
         for _ in range(args.repeat):
             tr = Tracker(model)
             tr.fitter = ProjectOutFitter(
                 model, n_iterations=(3, 5), pose_iterations=0, tol=0.05, **opts
             )
             tr.step(frames[0])  # the detection, not timed
-            fits = []
-            fit = tr.fitter.fit
+            fits, starts = [], []
+            fit, rs = tr.fitter.fit, tr.fitter.restart_shape
             tr.fitter.fit = lambda *a, _f=fit, _out=fits, **k: _out.append(_f(*a, **k)) or _out[-1]
+            tr.fitter.restart_shape = lambda r, _f=rs, _out=starts: _out.append(_f(r)) or _out[-1]
             t0 = time.perf_counter()
             for g in frames[1:]:
                 tr.step(g)
             best = min(best, time.perf_counter() - t0)
-            restarted = sum(r.restarted for r in fits)
+            restarted = (sum(s is not None for s in starts), sum(r.restarted for r in fits))
         ms = 1000 * best / (len(frames) - 1)
         print(
             f"  {name:11s} {ms:6.2f} ms/frame ({1000 / ms:6.1f} frames/s), fitter made in"
-            f" {1000 * init:6.1f} ms" + (f", restarted {restarted}" if restarted else "")
+            f" {1000 * init:6.1f} ms"
+            + (
+                f"; of {len(fits)} fits {restarted[0]} had a second start, {restarted[1]} kept it"
+                if opts["restart"]
+                else ""
+            )
         )
 
 

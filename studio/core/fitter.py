@@ -97,6 +97,11 @@ __all__ = [
 _F32 = np.float32
 
 LINEARISATIONS = ("appearance", "mean")
+RESTART_NEAR = 0.5
+"""A fit gets its second start when its squared appearance distance (sd) to the nearest
+training frame is below this share of the median squared distance from a training frame
+to its nearest other one (measured: the same labelled-frame figures as always, half the
+second fits on speaker-a and -d; ``ProjectOutFitter.restart_limit``)."""
 
 
 # ------------------------------------------------------------------ results (plain data)
@@ -475,7 +480,7 @@ class ProjectOutLevel:
         # fill is linear too), so H(c) = H + sum c_i (C_i + C_i^T) + sum c_i c_j D_ij from
         # the P x P blocks below, and R(c) = H(c)^-1 (SD^T + sum c_i SD_i^T).
         self.linearise = linearise
-        k_a = len(A)
+        k_a = self._k_lin = len(A)
         if linearise == "appearance" and k_a:
             P = self.n_params
             grads = np.empty((k_a, m, 2))
@@ -705,9 +710,9 @@ class ProjectOutLevel:
         of ``err`` onto the modes): ``SD^T`` is ``k_a`` scaled additions of (P, m) images
         and ``H`` a sum of P x P blocks, then one P x P inverse.
         """
-        if self.linearise != "appearance" or not len(self._A_rows):
+        if self.linearise != "appearance" or not self._k_lin:
             return None, self.R
-        P, k_a = self.n_params, len(self._A_rows)
+        P, k_a = self.n_params, self._k_lin
         c = (self._A_rows @ err).astype(np.float64)  # the start's appearance, data units
         Cc = (c @ self._C).reshape(P, P)
         H = self.H + Cc + Cc.T + (c @ (c @ self._D).reshape(k_a, P * P)).reshape(P, P)
@@ -810,6 +815,14 @@ class ProjectOutFitter:
             ProjectOutLevel(model, model.fit_levels[i], clamp_sd, update, linearise) for i in idx
         ]
         self.restart = bool(restart)
+        # the second start is tried only for an image nearer a training frame (in the
+        # finest level's appearance) than the training frames are to one another
+        lam = model.fit_levels[idx[-1]].templates
+        self.restart_limit = np.inf
+        if lam is not None and len(lam) >= 2:
+            d = np.sum((lam[:, None] - lam[None]) ** 2, axis=-1)
+            np.fill_diagonal(d, np.inf)
+            self.restart_limit = RESTART_NEAR * float(np.median(d.min(1)))
         self.n_iterations = self._iterations(n_iterations)
         self.tol = float(tol)
         self.pose_iterations = int(pose_iterations)
@@ -878,8 +891,9 @@ class ProjectOutFitter:
         """The second start of a fit (``restart``): the shape of the training frame whose
         grey appearance at the finest level is nearest the fit's (Euclidean, in sd), at the
         fit's pose. None when the model keeps no training appearance
-        (``FitLevel.templates``), the fit failed, or the start is where the fit already is
-        (within 0.1% of the face size, RMS over points). (Of the three nearest, the one
+        (``FitLevel.templates``), the fit failed, the fit is not near any training frame
+        (``restart_limit``), or the start is where the fit already is (within 0.1% of the
+        face size, RMS over points). (Of the three nearest, the one
         whose start has the lowest residual did worse: speaker-b's labelled frame 33 went
         from 1.0% to 2.1% of the interocular distance.)"""
         lam = self.model.fit_levels[self.level_indices[-1]].templates
@@ -888,7 +902,10 @@ class ProjectOutFitter:
         if lam is None or not ok or len(lam) != len(train) or not len(lam):
             return None
         d = lam - r.appearance_params
-        c = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        d2 = np.einsum("ij,ij->i", d, d)
+        c = int(np.argmin(d2))
+        if d2[c] >= self.restart_limit:
+            return None
         start = self.shape.instance(train[c], r.pose)
         rms = float(np.sqrt(np.mean(np.sum((start - r.points) ** 2, axis=1))))
         return None if rms < 1e-3 * face_size(r.points) else start

@@ -500,6 +500,20 @@ def test_restart_starts_from_the_training_frame_nearest_in_appearance(synth):
         pose = r.pose
         got = fitter.restart_shape(r)
         np.testing.assert_allclose(got, model.shape.instance(model.training_shape_params[k], pose))
+    # only near a training frame: nearer than half the median (squared, sd) distance
+    # from a training frame to its nearest other one
+    nn = [
+        min(np.sum((lam[i] - lam[j]) ** 2) for j in range(len(lam)) if j != i)
+        for i in range(len(lam))
+    ]
+    assert fitter.restart_limit == pytest.approx(0.5 * np.median(nn), rel=1e-12)
+    step = np.zeros_like(lam[7])
+    step[0] = np.sqrt(fitter.restart_limit)
+    r.appearance_params = lam[7] + 0.99 * step
+    assert fitter.restart_shape(r) is not None
+    r.appearance_params = lam[7] + 1e3 * step  # far from every training frame
+    assert fitter.restart_shape(r) is None
+    r.appearance_params = lam[7] + 1e-3
     # where the fit already is, no second start
     r.points = model.shape.instance(model.training_shape_params[7], r.pose)
     assert fitter.restart_shape(r) is None
