@@ -368,3 +368,32 @@ def test_a_full_range_source_goes_through_rgb_and_says_so(data, tmp_path):
     )
     assert res.n_frames == N and any("went through RGB" in n for n in res.notes)
     assert _tags(res.path) == (6, 1, 6, 6)  # converted to BT.601 limited range, as before
+
+
+def test_a_deferred_write_back_is_the_same_frame(data):
+    """The export's encode stage does the write-back (defer_splice): nothing is written
+    before finish(), the same bytes after it, also when the renderer has drawn the next
+    frame meanwhile."""
+    d = data
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    with VideoReader(d / "src.mp4") as r:
+        yuvs = [img for _, _, img in r.frames(yuv=True)]
+    settings = dict(manipulation={"shape_gain": 1.6})
+    now, later = _renderers(model, (W, H), settings)
+    later.defer_splice = True
+    try:
+        a0 = now.render(0, yuvs[0].copy(), pts_all[0]).image
+        a1 = now.render(1, yuvs[1].copy(), pts_all[1]).image
+        b0 = later.render(0, yuvs[0].copy(), pts_all[0])
+        b1 = later.render(1, yuvs[1].copy(), pts_all[1])
+        for p in ("y", "u", "v"):  # not yet written
+            np.testing.assert_array_equal(getattr(b0.image, p), getattr(yuvs[0], p))
+        for a, b in ((a0, b0.finish()), (a1, b1.finish())):
+            for p in ("y", "u", "v"):
+                np.testing.assert_array_equal(getattr(b, p), getattr(a, p))
+        assert (a0.y != yuvs[0].y).any()
+        assert b0.pending is None and b0.finish() is b0.image  # once
+    finally:
+        now.close()
+        later.close()

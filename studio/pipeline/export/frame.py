@@ -56,7 +56,8 @@ with the face (resampled as a whole), so no byte of a decoded frame passes throu
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -252,6 +253,9 @@ class RenderedFrame:
     pose : (4,) float64 manipulated similarity pose, output model frame -> image; None
         when not tracked
     shape_params, appearance_params : manipulated parameters of the output model, sd
+    pending : the work still to do on ``image`` (the passthrough's write-back when the
+        renderer defers it, :attr:`FrameRenderer.defer_splice`), or None; :meth:`finish`
+        does it
     """
 
     index: int
@@ -260,6 +264,14 @@ class RenderedFrame:
     pose: np.ndarray | None = None
     shape_params: np.ndarray | None = None
     appearance_params: np.ndarray | None = None
+    pending: Callable[[], None] | None = field(default=None, repr=False, compare=False)
+
+    def finish(self) -> Any:
+        """``image``, with the pending work done (once)."""
+        if self.pending is not None:
+            work, self.pending = self.pending, None
+            work()
+        return self.image
 
     def row(self) -> list[str]:
         """The frame's row of ``OUT.params.csv`` (see
@@ -374,6 +386,10 @@ class FrameRenderer:
         #: whether :meth:`render` can keep a Yuv420 frame as yuv (video mode on the source's
         #: own frames; see the module's docstring)
         self.yuv_passthrough = self.face == "video" and self.background is None
+        #: with the passthrough, leave each frame's write-back (the box's conversion to yuv
+        #: and :func:`~studio.io.video.splice_rgb`) to :meth:`RenderedFrame.finish`: the
+        #: export's encode stage calls it, beside the next frame's rendering
+        self.defer_splice = False
         self._rgb: np.ndarray | None = None  # the frame-sized RGB of the passthrough's boxes
 
     # ------------------------------------------------------------------ info
@@ -481,7 +497,8 @@ class FrameRenderer:
         :data:`BOX_QUANTUM` (swscale reconfigures for every new size); once the
         manipulated shape is known, anything of its region beyond that box is converted
         too. The compositor draws into the frame-sized RGB buffer (valid only there), and
-        the box goes back into the planes where it changed."""
+        the box goes back into the planes where it changed (at once, or in
+        :meth:`RenderedFrame.finish` with :attr:`defer_splice`)."""
         if points is None or not np.all(np.isfinite(points)):
             return RenderedFrame(int(i), yuv, False)
         w, h = self.size
@@ -511,8 +528,17 @@ class FrameRenderer:
             yuv420_to_rgb(yuv, box, out=buf)
         image = self.compositor.compose(buf, pts, dst, o.appearance_params, lam)
         x0, y0, x1, y1 = box
-        new = image[y0:y1, x0:x1]
-        splice_rgb(yuv, new, (x0, y0), _changed(new, buf[y0:y1, x0:x1]))
+        new = image[y0:y1, x0:x1]  # compose returns a new array: it stays as it is
+        changed = _changed(new, buf[y0:y1, x0:x1])  # buf is the next frame's soon
+
+        def splice() -> None:
+            splice_rgb(yuv, new, (x0, y0), changed)
+
+        if self.defer_splice:
+            new = new.copy()  # the box only, not the whole composited frame, waits
+            done.pending = splice
+        else:
+            splice()
         return done
 
     def _background_appearance(self, i: int) -> np.ndarray:

@@ -302,12 +302,14 @@ def _run_stages(
             item = stages.get(q_out)
             if item is END:
                 return
+            image = item.finish()  # the passthrough's write-back, off the render thread
             try:
-                writer.write(item)
+                writer.write(image)
             except (StudioError, OSError) as e:
                 raise ExportWriteError(_problem(e), out_path) from None
 
     done = 0
+    fr.defer_splice = yuv
     try:
         stages.start(decode, "export-decode")
         enc = stages.start(encode, "export-encode")
@@ -322,7 +324,7 @@ def _run_stages(
                 failed.append(i)
             if sink is not None:
                 sink(out.row() if out.tracked else out.row() + [""] * n_values)
-            stages.put(q_out, out.image, cancel)
+            stages.put(q_out, out, cancel)
             done += 1
             if progress is not None:
                 progress(done, n)
