@@ -14,6 +14,7 @@ relying on a fit's accuracy.
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -34,6 +35,13 @@ def tiny():
         images, shapes, face.template, base_size=32.0, fit_sizes=(12.0, 20.0), fit_variance=0.9
     )
     return model, face
+
+
+# The one-pass textbook path: newer fitters add a second start and a linearisation about
+# the start's appearance (options ``restart`` and ``linearise``, tested where they were
+# added); these tests pin the per-level bookkeeping, which both paths share.
+_OPTIONS = inspect.signature(F.ProjectOutFitter).parameters
+ONE_PASS = {k: v for k, v in {"restart": False, "linearise": "mean"}.items() if k in _OPTIONS}
 
 
 def _in_model_shape(model, rng, size, centre, sd=1.0):
@@ -123,7 +131,7 @@ def test_a_coarse_level_hands_its_shape_to_the_next(tiny, monkeypatch):
     truth = _in_model_shape(model, rng, 60.0, (64.0, 64.0))
     img = synth.render(truth, (128, 128), background=70)
     start = truth + [2.0, -1.5]
-    fitter = F.ProjectOutFitter(model)
+    fitter = F.ProjectOutFitter(model, **ONE_PASS)
     calls = []
     for lv in fitter.levels:
         run = lv.run
@@ -160,7 +168,7 @@ def test_schedule_tolerance_and_pose_iterations_reach_the_levels(tiny, monkeypat
     truth = _in_model_shape(model, rng, 30.0, (32.0, 32.0))
     img = synth.render(truth, (64, 64), background=70)
     fitter = F.ProjectOutFitter(
-        model, n_iterations=(3, 4), tol=0.02, pose_iterations=2, backtrack=1
+        model, n_iterations=(3, 4), tol=0.02, pose_iterations=2, backtrack=1, **ONE_PASS
     )
     calls = []
     for lv in fitter.levels:
@@ -419,7 +427,7 @@ def test_plain_steps_without_backtracking_are_all_taken(tiny):
     """backtrack=None: every Gauss-Newton step is applied (the plain algorithm), so n
     iterations are n plain steps from the start, each the vertex composition of R e."""
     model, synth = tiny
-    fitter = F.ProjectOutFitter(model)
+    fitter = F.ProjectOutFitter(model, **ONE_PASS)
     lv = fitter.levels[-1]
     rng = np.random.default_rng(11)
     truth = _in_model_shape(model, rng, 20.0, (30.0, 30.0))
