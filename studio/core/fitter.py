@@ -42,7 +42,11 @@ Two deviations more, both for the labelled frames a track must reproduce (issue 
   ``FitLevel.templates``, built since).
 
 With both, every labelled frame of the six shared clips is within 1.5% (docs/benchmarks.md,
-"Gains that do what they say"; bench/gain_diagnosis.py). Not the cause, measured: the shape
+"Gains that do what they say"; bench/gain_diagnosis.py). They cost time: the tracker took
+6.2 ms a frame on speaker-a before, 9.1 with the linearisation and 19.6 with the second
+start as well (bench/bench_fit_restart.py, load average 12 on two cores); a second start
+only at the finest level or only for fits nearer a training frame did not keep speaker-b's
+labelled frames within. Not the cause, measured: the shape
 model holds every label within 0.3-0.9%; a margin band of texture outside the jaw line, a
 third fit level, other fit variances (0.8-0.995) and anti-aliasing filters before the fit
 resolution all left speaker-b at 15-18 of 20.
@@ -100,8 +104,10 @@ LINEARISATIONS = ("appearance", "mean")
 RESTART_NEAR = 0.5
 """A fit gets its second start when its squared appearance distance (sd) to the nearest
 training frame is below this share of the median squared distance from a training frame
-to its nearest other one (measured: the same labelled-frame figures as always, half the
-second fits on speaker-a and -d; ``ProjectOutFitter.restart_limit``)."""
+to its nearest other one (``ProjectOutFitter.restart_limit``). Measured: at 0.5 the six
+shared clips' labelled frames are all within 1.5% and 70-95% of the fits get the second
+start; at 0.25 or 0.1 speaker-b is back to 17 of 20 (its track leaves the wrong jaw through
+second starts on the unlabelled frames around the labelled ones)."""
 
 
 # ------------------------------------------------------------------ results (plain data)
