@@ -45,8 +45,8 @@ With both, every labelled frame of the six shared clips is within 1.5% (docs/ben
 "Gains that do what they say"; bench/gain_diagnosis.py). They cost time: the tracker took
 6.2 ms a frame on speaker-a before, 9.1 with the linearisation and 19.6 with the second
 start as well (bench/bench_fit_restart.py, load average 12 on two cores); a second start
-only at the finest level or only for fits nearer a training frame did not keep speaker-b's
-labelled frames within. Not the cause, measured: the shape
+at the finest level only, or for fewer fits (``RESTART_NEAR`` 0.25), did not keep
+speaker-b's labelled frames within. Not the cause, measured: the shape
 model holds every label within 0.3-0.9%; a margin band of texture outside the jaw line, a
 third fit level, other fit variances (0.8-0.995) and anti-aliasing filters before the fit
 resolution all left speaker-b at 15-18 of 20.
