@@ -46,10 +46,10 @@ With both, every labelled frame of the six shared clips is within 1.5% (docs/ben
 6.2 ms a frame on speaker-a before, 9.1 with the linearisation and 19.6 with the second
 start as well (bench/bench_fit_restart.py, load average 12 on two cores); a second start
 at the finest level only, or for fewer fits (``RESTART_NEAR`` 0.25), did not keep
-speaker-b's labelled frames within. Not the cause, measured: the shape
-model holds every label within 0.3-0.9%; a margin band of texture outside the jaw line, a
-third fit level, other fit variances (0.8-0.995) and anti-aliasing filters before the fit
-resolution all left speaker-b at 15-18 of 20.
+speaker-b's labelled frames within. Not the cause, measured: the shape model holds every
+label within 0.4-0.9%; a margin band of texture outside the jaw line, a third fit level,
+other fit variances (0.5-0.995) and anti-aliasing filters before the fit resolution all
+left speaker-b at 15-18 of 20.
 
 Roles (menpofit): :class:`ProjectOutLevel` is the algorithm at one resolution
 (``run(level_image, initial_points) -> (points, info)``), :class:`ProjectOutFitter` the

@@ -243,11 +243,11 @@ class FitLevel:
     ``face_size`` is the mean face size (bounding box mean of width and height) of the mean
     shape in this level's base frame, in pixels.
 
-    ``templates`` (K, n_modes) float64, or None: appearance parameters (sd) of the
-    fitter's linearisation templates besides the mean, the training frames' own grey
-    appearance at this level (the builder stores them; see
-    :class:`studio.core.fitter.ProjectOutLevel`). None: the mean appearance only (models
-    built before them).
+    ``templates`` (n_train, n_modes) float64, or None: each training frame's grey
+    appearance parameters (sd) at this level, in training order (the builder stores them);
+    the fitter's second start is the shape of the training frame nearest in appearance
+    (:meth:`studio.core.fitter.ProjectOutFitter.restart_shape`). None: models built before
+    them, fitted without a second start.
     """
 
     face_size: float
