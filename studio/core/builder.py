@@ -148,8 +148,9 @@ def build_aam(
     fit_sizes : face sizes of the fitter's levels, coarse to fine
     fit_variance : variance kept by the grey fitting appearance models
     fit_templates : keep each training frame's grey appearance parameters at every fit
-        level, so the fitter linearises about the training appearance nearest the image
-        instead of the mean alone (:class:`studio.core.fitter.ProjectOutLevel`)
+        level (``FitLevel.templates``), so the fitter can start a second fit from the shape
+        of the training frame nearest in appearance
+        (:meth:`studio.core.fitter.ProjectOutFitter.restart_shape`)
     """
     t_start = time.perf_counter()
     if len(images) != len(shapes):
