@@ -582,6 +582,7 @@ def fake_detector(monkeypatch, tiny):
         return log["boxes"]
 
     def initial_shape_from_box(model, box, method):
+        assert model is tiny  # the tracker's model places the mean shape in the box
         log["init"].append((tuple(np.asarray(box, float)), method))
         return face_points(tiny) + box[0]
 
