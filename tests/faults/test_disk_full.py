@@ -85,14 +85,22 @@ except StudioError as e:
 
 
 def test_export_video_write(inputs, tmp_path):
-    """Export (helper B's code) through the CLI: the outcome only."""
+    """Export through the CLI: the video and its per-frame parameters CSV are written side
+    by side, and whichever reaches the limit first is the file the one line names; both
+    previous files stay as they were."""
     out = tmp_path / "stim.mp4"
+    params = tmp_path / "stim.params.csv"
     out.write_bytes(b"previous good stimulus")
+    params.write_bytes(b"previous good parameters")
     r = run_studio(
         ["export", inputs.video, "-m", inputs.model, "--track", inputs.track, "-o", out,
          "--renderer", "cpu", "--shape-gain", "1.5", "-q"],
         fsize=LIMIT,
     )  # fmt: skip
-    assert_one_clean_line(r, 1, "stim.mp4")
+    line = assert_one_clean_line(r, 1, "cannot be written", "File too large")
+    named = [p for p in (out, params) if f"{p}:" in line]
+    assert len(named) == 1, line
     assert out.read_bytes() == b"previous good stimulus"
+    assert params.read_bytes() == b"previous good parameters"
     _no_debris(tmp_path, "stim.mp4")
+    _no_debris(tmp_path, "stim.params.csv")
