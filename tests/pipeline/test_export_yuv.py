@@ -10,6 +10,8 @@ video take the RGB path; a BT.709 source comes out tagged and converted as BT.70
 
 from __future__ import annotations
 
+import json
+
 import av
 import numpy as np
 import pytest
@@ -266,9 +268,10 @@ def test_a_model_only_export_is_written_as_before(data, tmp_path):
         tmp_path / "m.mp4",
         E.ExportSettings(render="model", crf=0, manipulation={"shape_gain": 1.5}),
         renderer="cpu",
-        record=False,
     )
     assert _tags(res.path) == (6, 1, 6, 6)  # BT.601 (SMPTE 170M), as the RGB path writes
+    out_rec = json.loads(res.record_path.read_text())["output"]
+    assert (out_rec["pixels"], out_rec["matrix"]) == ("rgb", "bt601")
 
 
 # ------------------------------------------------------------------ the export
@@ -298,6 +301,9 @@ def test_the_export_passes_the_planes_through(data, tmp_path, colour):
     assert res.failed_frames == [LOST]
     expected_tags = (6, 1, 6, 6) if colour is None else (1, 1, 1, 1)
     assert _tags(res.path) == expected_tags
+    out_rec = json.loads(res.record_path.read_text())["output"]
+    assert out_rec["pixels"] == "yuv passthrough"
+    assert out_rec["matrix"] == ("bt601" if colour is None else "bt709")
     src_yuv = _yuv_frames(src)
     out_yuv = _yuv_frames(res.path)
     # the RGB path (the preview's): one FrameRenderer over the decoded RGB frames

@@ -83,8 +83,13 @@ def settings_record(
     target_model: tuple[Any, Path | None],
     renderer_requested: str,
     renderer_info: str,
+    colour: Any = None,
 ) -> dict[str, Any]:
-    """The settings record ``OUT.json`` of an export (see docs/file-formats.md)."""
+    """The settings record ``OUT.json`` of an export (see docs/file-formats.md).
+
+    ``colour`` is the source's :class:`studio.io.video.VideoColour` when its 4:2:0 planes
+    went to the encoder (the yuv passthrough: every byte outside the face is the decoded
+    source's), None when each frame went through RGB whole (written as BT.601)."""
     s = settings
     out_path = result.path
     bg = background
@@ -105,6 +110,8 @@ def settings_record(
             "crf": s.crf,
             "preset": s.preset,
             "x264_asm": x264_asm,
+            "pixels": "yuv passthrough" if colour is not None else "rgb",
+            "matrix": "bt601" if colour is None else colour.matrix,
         },
         "source": {
             "path": str(Path(video).resolve()),

@@ -231,6 +231,7 @@ def _export_video(
                         target_model=(tgt, tgt_path),
                         renderer_requested=renderer,
                         renderer_info=fr.info(),
+                        colour=colour,
                     )
                     with _atomic(result.record_path) as tmp_record:
                         tmp_record.write_text(json.dumps(rec, indent=2) + "\n", encoding="utf-8")
