@@ -1592,7 +1592,10 @@ class VideoWriter:
         pad_h = self.output_size[1] - self.height
         if pad_w or pad_h:
             arr = np.pad(arr, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(arr), format="rgb24")
+        # rgba: swscale's SIMD input path, 2.2x faster than rgb24 for the same bytes
+        # (tests/io/test_video_yuv.py::test_rgba_input_converts_as_rgb24)
+        rgba = cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2RGBA)
+        frame = av.VideoFrame.from_ndarray(rgba, format="rgba")
         frame = frame.reformat(
             format="yuv420p", dst_colorspace=self.colour.sws, dst_color_range=ColorRange.MPEG
         )

@@ -9,6 +9,7 @@ from pathlib import Path
 import av
 import numpy as np
 import pytest
+from av.video.reformatter import ColorRange
 
 from studio.io.synthvideo import synth_frame
 from studio.io.video import (
@@ -165,6 +166,22 @@ def test_rgb_to_yuv420_is_what_the_writer_encodes(tmp_path, w, h, colour):
     np.testing.assert_array_equal(y, yuv.y[:, :w])  # an odd width is padded in the file
     np.testing.assert_array_equal(u, yuv.u)
     np.testing.assert_array_equal(v, yuv.v)
+
+
+@pytest.mark.parametrize(("w", "h"), [(64, 48), (66, 50), (1920, 1080)])
+@pytest.mark.parametrize("colour", [VideoColour(), BT709], ids=["bt601", "bt709"])
+def test_rgba_input_converts_as_rgb24(w, h, colour):
+    """The writer and rgb_to_yuv420 hand swscale rgba (faster): the planes are those of
+    swscale's plain rgb24 input."""
+    rgb = _textured(w, h, 11)
+    f = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(
+        format="yuv420p", dst_colorspace=colour.sws, dst_color_range=ColorRange.MPEG
+    )
+    y, u, v = rgb_to_yuv420(rgb, colour)
+    for k, plane in enumerate((y, u, v)):
+        ph, pw = plane.shape
+        ref = np.frombuffer(f.planes[k], np.uint8).reshape(-1, f.planes[k].line_size)
+        np.testing.assert_array_equal(plane, ref[:ph, :pw])
 
 
 # ------------------------------------------------------------------ the writer
