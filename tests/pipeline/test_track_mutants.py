@@ -699,6 +699,7 @@ class ScriptedTracker:
 
     made: list = []
     lost: dict = {}
+    fitter_name = "scripted"  # what the run's metadata names as the fitter, where it does
 
     def __init__(self, model, init_points=None, detector="auto", **options):
         self.model, self.init_points, self.detector, self.options = (
@@ -729,6 +730,13 @@ class ScriptedTracker:
             reinitialised=(i % 4 == 0),
             reason=reason or "",
         )
+
+
+def _settings(meta):
+    """The run's settings but the fitter's name (newer trackers record it too)."""
+    out = dict(meta["settings"])
+    assert out.pop("fitter", "scripted") == "scripted"
+    return out
 
 
 @pytest.fixture
@@ -796,7 +804,7 @@ def test_track_video_rows_and_metadata(tiny, fake_video, prefetch):
         "no face detected": 1,
     }
     assert meta["n_reinitialised"] == sum(1 for i in frames if i % 4 == 0) == 4
-    assert meta["settings"] == {
+    assert _settings(meta) == {
         "detector": "dlib",
         "init_points": True,
         "tol": 0.2,
@@ -823,7 +831,7 @@ def test_range_is_clamped_and_counted_from_decoding(tiny, fake_video):
     assert FakeReader.opened[0].frames_args[:2] == (0, 10)
     assert tr.n_frames == 10 and tr.appearance_params is None
     assert (tr.meta["start"], tr.meta["stop"]) == (0, 10) and tr.meta["appearance"] is None
-    assert tr.meta["settings"] == {"detector": "auto", "init_points": False}
+    assert _settings(tr.meta) == {"detector": "auto", "init_points": False}
     assert calls == [(8, 10), (10, 10)]
     # fewer frames decode than the header promised: not truncated, not complete
     fake_video.update(n=12, decodable=9)
@@ -1047,13 +1055,62 @@ def test_both_entry_points_pass_their_arguments(tiny, fake_video, tmp_path, to_c
     assert reader.frames_args == (2, 9, True, "stop") and reader.thread == "MainThread"
     assert made.init_points is init and made.detector == "haar" and made.options == {"tol": 0.3}
     assert made.model is tiny and calls == [(7, 7)] and tr.appearance_params is None
-    assert tr.meta["settings"] == {"detector": "haar", "init_points": True, "tol": 0.3}
+    assert _settings(tr.meta) == {"detector": "haar", "init_points": True, "tol": 0.3}
     assert tr.meta["appearance"] is None and list(tr.frame_index) == list(range(2, 9))
     # the defaults: the whole video from the detector, decoded ahead in a second thread
     tr = run()
     reader, made = FakeReader.opened[-1], ScriptedTracker.made[-1]
     assert reader.frames_args == (0, 10, True, "stop") and reader.thread == "track-decode"
     assert made.init_points is None and made.detector == "auto" and made.options == {}
-    assert tr.meta["settings"] == {"detector": "auto", "init_points": False}
+    assert _settings(tr.meta) == {"detector": "auto", "init_points": False}
     assert tr.meta["appearance"] == "grey fit level" and tr.n_frames == 10
     assert tr.appearance_params.shape == (10, tiny.fit_levels[-1].appearance.n_modes)
+
+
+class _Clock:
+    """A fake ``time`` for track.py: ``perf_counter`` advances 7 ms per call."""
+
+    def __init__(self):
+        self.t = 50.0
+        self.strftime = __import__("time").strftime
+
+    def perf_counter(self):
+        self.t += 0.007
+        return self.t
+
+
+def test_run_timing_and_creation_time_in_the_metadata(tiny, fake_video, monkeypatch):
+    """The loop reads the clock once at its start and once at its end (the scripted
+    tracker reads none): 0.007 s for 17 frames, 2428.6 frames a second (one decimal);
+    ``created`` is an ISO 8601 local time with its offset."""
+    import re
+
+    monkeypatch.setattr(T, "time", _Clock())
+    fake_video.update(n=17)
+    tr = T.track_video("v.mp4", tiny)
+    assert tr.meta["seconds"] == 0.007
+    assert tr.meta["fps_end_to_end"] == 2428.6 == round(17 / 0.007, 1)
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d[+-]\d{4}", tr.meta["created"])
+
+
+def test_closing_the_prefetcher_closes_its_source():
+    class Source:
+        closed = False
+
+        def __init__(self):
+            self.items = iter([(i, 0.0, None) for i in range(1000)])
+
+        def __iter__(self):
+            return self
+
+        def __next__(self):
+            return next(self.items)
+
+        def close(self):
+            self.closed = True
+
+    src = Source()
+    it = T._prefetched(src, 2)
+    assert next(it)[0] == 0
+    it.close()
+    assert src.closed and not it._thread.is_alive()
