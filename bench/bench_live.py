@@ -53,6 +53,9 @@ from pathlib import Path
 import numpy as np
 from _machine import gl_renderer, print_machine
 
+#: the tracker's fitter (--fitter), set by main
+FITTER = ["adaptive"]
+
 ROOT = Path(__file__).resolve().parents[1]
 WEBCAM = ROOT.parent / "shared" / "data" / "video" / "webcam-c.mp4"
 HD = ROOT.parent / "shared" / "data" / "video" / "speaker-f.mp4"
@@ -209,6 +212,7 @@ def run_modes(path, model, init, gain, max_frames=None):
             settings={**_settings(gain), "render": mode},
             renderer="gl",
             init_points=init,
+            fitter=FITTER[0],
             monitor_sinks=[
                 lambda m, seen=seen: seen.append(
                     (m.frame_index, m.latency_ms, m.fit_ms, m.render_ms)
@@ -370,7 +374,12 @@ def main() -> int:
     ap.add_argument("--hd", type=Path, default=HD if HD.exists() else None)
     ap.add_argument("--hd-frames", type=int, default=300, help="frames of it to run")
     ap.add_argument("--hd-only", action="store_true", help="run only the 720p comparison")
+    ap.add_argument(
+        "--fitter", default="adaptive", choices=("adaptive", "paper"), help="the tracker's fitter"
+    )
     args = ap.parse_args()
+    FITTER[0] = args.fitter
+    print(f"fitter: {args.fitter}")
 
     print_machine(("GL_RENDERER", gl_renderer()))
     if args.hd is not None and args.hd.exists():

@@ -44,6 +44,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("-m", "--model", type=Path, required=True, help="the person's model file")
     p.add_argument("--init", type=Path, metavar="PTS", help="landmarks of the face in frame 0")
     p.add_argument("--detector", default="auto", choices=("auto", "haar", "dlib", "model"))
+    p.add_argument(
+        "--fitter",
+        default="adaptive",
+        choices=("adaptive", "paper"),
+        help="the tracker's fitter, as for studio track (paper: faster, about the mean "
+        "appearance, one start)",
+    )
     g = p.add_argument_group("manipulation")
     g.add_argument("--shape-gain", type=float, default=1.0, help="alpha (1 as tracked)")
     g.add_argument("--appearance-gain", type=float, default=1.0, help="beta (1 as tracked)")
@@ -120,6 +127,7 @@ def make_session(args: argparse.Namespace):
         background=args.background,
         pace=not args.no_pace,
         detector=args.detector,
+        fitter=args.fitter,
     )
 
 

@@ -35,6 +35,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         choices=("auto", "haar", "dlib", "model"),
         help="face detector for the first and lost frames (default auto)",
     )
+    p.add_argument(
+        "--fitter",
+        default="adaptive",
+        choices=("adaptive", "paper"),
+        help="adaptive (default): each fit level linearised about the appearance of its "
+        "start, and a second start from the training frame nearest in appearance (every "
+        "labelled frame of the shared clips within 1.5%% of the eye distance); paper: "
+        "Matthews & Baker's project-out fitter as published (about the mean appearance, "
+        "one start; 2-3 times faster)",
+    )
     return p
 
 
@@ -51,7 +61,13 @@ def run(args: argparse.Namespace) -> int:
         # rows go to a temporary file as they are fitted (constant memory), which replaces
         # the output at the end: a failed or interrupted run leaves the previous file
         run = track_video_to_csv(
-            args.video, model, args.output, init_points=init, progress=bar, detector=args.detector
+            args.video,
+            model,
+            args.output,
+            init_points=init,
+            progress=bar,
+            detector=args.detector,
+            fitter=args.fitter,
         )
     finally:
         bar.close()

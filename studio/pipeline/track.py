@@ -143,6 +143,14 @@ def _shape_limit(k: int, n: int, prob: float = 0.9999) -> float:
     return float(k * (n - 1) * (n + 1) / (n * (n - k)) * fdtri(k, n - k, prob))
 
 
+#: The tracker's fitter choices (``Tracker(fitter=...)``, ``studio track --fitter``) and
+#: the :class:`~studio.core.fitter.ProjectOutFitter` options each stands for.
+FITTERS = {
+    "adaptive": {"linearise": "appearance", "restart": True},
+    "paper": {"linearise": "mean", "restart": False},
+}
+
+
 class Tracker:
     """Frame-to-frame tracking with lost-frame detection (see the module docstring).
 
@@ -164,6 +172,12 @@ class Tracker:
         least every this many frames (it is the expensive part of a face-less stretch)
     min_face : smallest face width (pixels) the detector looks for; dlib's detector has to
         upsample the image (four times the work) below about 80
+    fitter : "adaptive" (default: each fit level linearised about its start's appearance,
+        and a second start from the training frame nearest in appearance, see
+        :class:`~studio.core.fitter.ProjectOutFitter`) or "paper" (Matthews & Baker's
+        project-out algorithm as published: linearised about the mean appearance, its
+        Hessian inverted once per model, one start; faster, less accurate on faces far
+        from the mean). :data:`FITTERS` maps each to the fitter's options.
 
     ``step(image)`` takes (h, w) grey uint8 or (h, w, 3) RGB uint8 frames in order.
     """
@@ -185,10 +199,16 @@ class Tracker:
         redetect_every: int = 5,
         min_face: float = 80.0,
         history: int = 60,
+        fitter: str = "adaptive",
     ):
         self.model = model
         self.detector = detector if detector == "auto" else resolve_method(detector)
-        self.fitter = ProjectOutFitter(model, n_iterations=n_iterations, pose_iterations=0, tol=tol)
+        if fitter not in FITTERS:
+            raise ValueError(f"fitter must be one of {', '.join(FITTERS)}, got {fitter!r}")
+        self.fitter_name = fitter
+        self.fitter = ProjectOutFitter(
+            model, n_iterations=n_iterations, pose_iterations=0, tol=tol, **FITTERS[fitter]
+        )
         self.init_iterations = self.fitter._iterations(init_iterations)
         self.max_relative_residual = float(max_relative_residual)
         self.recovery_factor = float(recovery_factor)
@@ -667,6 +687,7 @@ def _run_tracking(
         "settings": {
             "detector": detector,
             "init_points": init_points is not None,
+            "fitter": tracker.fitter_name,
             **{k2: _jsonable(v) for k2, v in tracker_options.items()},
         },
         "appearance": "grey fit level" if appearance else None,

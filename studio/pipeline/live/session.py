@@ -214,6 +214,7 @@ class LiveSession:
         pace: bool = True,
         frame_timeout: float = 2.0,
         detector: str = "auto",
+        fitter: str = "adaptive",
         blas_threads: int | None = 1,
         tracker: Any = None,
         participant_sinks: Iterable[Callable[[ParticipantFrame], None]] = (),
@@ -279,7 +280,7 @@ class LiveSession:
         if tracker is None:
             from studio.pipeline.track import Tracker
 
-            tracker = Tracker(self.model, init_points=init_points, detector=detector)
+            tracker = Tracker(self.model, init_points=init_points, detector=detector, fitter=fitter)
         self.tracker = tracker
         self._init_points = None if init_points is None else np.asarray(init_points, np.float64)
 
