@@ -290,8 +290,15 @@ def main() -> None:
         with VideoReader(video) as rd:
             k = sum(1 for _ in rd.frames(grey=True))
         decode.append(k / (time.perf_counter() - t0))
-    tracks = [track_video(video, model, init_points=truth[0]) for _ in range(args.repeats)]
-    best = min(tracks, key=lambda t: t.meta["seconds"])
+    # the paper's fitter first, then the default (whose track the comparisons below use)
+    by_fitter = {}
+    for name in ("paper", "adaptive"):
+        tracks = [
+            track_video(video, model, init_points=truth[0], fitter=name)
+            for _ in range(args.repeats)
+        ]
+        by_fitter[name] = (min(tracks, key=lambda t: t.meta["seconds"]), tracks)
+    best, tracks = by_fitter["adaptive"]
     err = np.linalg.norm(best.points - truth, axis=2).mean(1)
     runs = ", ".join(f"{n / t.meta['seconds']:.0f}" for t in tracks)
     # what the model can represent at best (its shape modes keep 95% of the variance)
@@ -305,7 +312,7 @@ def main() -> None:
     )
     print(f"  decoding alone (grey)                 {max(decode):6.0f} frames/s")
     print(
-        f"  studio tracking, end to end           {n / best.meta['seconds']:6.0f} frames/s "
+        f"  studio tracking (adaptive), e2e       {n / best.meta['seconds']:6.0f} frames/s "
         f"(decode + fit; best of {args.repeats}: "
         f"{runs})"
     )
@@ -313,6 +320,14 @@ def main() -> None:
         f"    fit alone                           {np.median(best.fit_ms):6.3f} ms/frame median "
         f"({1e3 / np.median(best.fit_ms):.0f} frames/s), mean {np.mean(best.fit_ms):.3f} ms "
         f"(with {best.meta['n_reinitialised']} detector restarts); 3 coarse + 5 fine iterations"
+    )
+    pb = by_fitter["paper"][0]
+    perr = np.linalg.norm(pb.points - truth, axis=2).mean(1)
+    print(
+        f"  --fitter paper (as published)         {n / pb.meta['seconds']:6.0f} frames/s end to "
+        f"end; fit {np.median(pb.fit_ms):.3f} ms/frame median "
+        f"({1e3 / np.median(pb.fit_ms):.0f} frames/s); mean {np.nanmean(perr):.3f} px, max "
+        f"{np.nanmax(perr):.3f} px"
     )
     print(
         f"    accuracy                            mean {np.nanmean(err):.3f} px, p95 "
