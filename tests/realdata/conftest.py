@@ -1,7 +1,7 @@
 """The real-footage tier builds, tracks and exports a whole shared clip in one module
-fixture (about 40 CPU seconds): more than the suite's default pytest-timeout of 120 s of
-wall time when the machine is shared or the suite runs on two workers. These tests get
-600 s; a hang still fails with its stack."""
+fixture: about 26 CPU seconds, but more than the suite's default pytest-timeout of 120 s of
+wall time on a shared machine (it timed out in a two-worker run at load 20). These tests
+get 600 s; a hang still fails with its stack."""
 
 from __future__ import annotations
 
