@@ -113,6 +113,12 @@ def test_limit_after_gains_joint_radius_holds_the_tracked_face():
     np.testing.assert_allclose(got, p2 * n / 15.0, rtol=1e-12)
 
 
+def test_limits_after_the_gains_of_a_model_without_modes():
+    for joint in (False, True, 2.0):
+        got = limit_after_gains(np.zeros(0), 3.0, joint, 1.5, None, None, np.zeros(0))
+        assert got.shape == (0,) and got.dtype == np.float64
+
+
 @pytest.mark.parametrize("n", [0, -2, 1])
 def test_chi2_radius_of_one_mode_or_none_is_the_limit(n):
     assert chi2_radius(n, 2.5) == 2.5 and type(chi2_radius(n, 2)) is float
@@ -938,6 +944,12 @@ def test_lips_cross_beyond_the_tolerance():
     assert g.lips_crossed(_lower_lip_at(4.0)).tolist() == [False]  # touching
     assert g.lips_crossed(_lower_lip_at(3.96)).tolist() == [False]  # 0.04 below
     assert g.lips_crossed(_lower_lip_at(3.94)).tolist() == [True]  # 0.06 below
+
+
+def test_lips_at_exactly_the_tolerance_do_not_cross():
+    g = dataclasses.replace(FoldGuard.for_model(_mouth_shape(), MOUTH), lip_tolerance=0.25)
+    assert g.lips_crossed(_lower_lip_at(3.75)).tolist() == [False]  # 4 - 3.75 = 0.25
+    assert g.lips_crossed(_lower_lip_at(3.5)).tolist() == [True]
 
 
 def test_is_folded_with_and_without_the_allowed_problems():
