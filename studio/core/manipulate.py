@@ -198,7 +198,8 @@ def limit_after_gains(
     if joint_limit is False or (isinstance(joint_limit, (bool, np.bool_)) and not joint_limit):
         return p
     w = float(np.max(np.abs(float(gain) * mode_vector(mode_gains, len(p), 1.0)), initial=1.0))
-    radius = chi2_radius(len(p), limit_sd) if joint_limit is True else float(joint_limit)
+    is_flag = isinstance(joint_limit, (bool, np.bool_))  # True or numpy's True: chi-square
+    radius = chi2_radius(len(p), limit_sd) if is_flag else float(joint_limit)
     radius *= max(1.0, w)
     if tracked is not None:
         radius = max(radius, float(np.linalg.norm(tracked)))

@@ -85,8 +85,9 @@ def test_limit_after_gains_joint_radius_grows_with_the_largest_gain():
     clipped = np.array([2.5, -3.0, 1.9, -3.25])
     radius = _chi2_radius(4, 2.0) * 1.5  # the largest |gain * mode gain| is 1.5
     assert np.linalg.norm(clipped) > radius
-    got = limit_after_gains(p, 2.0, True, 1.5, MG, REF)
-    np.testing.assert_allclose(got, clipped * radius / np.linalg.norm(clipped), rtol=1e-10)
+    for joint in (True, np.True_):  # numpy's True is the chi-square radius too, not 1.0
+        got = limit_after_gains(p, 2.0, joint, 1.5, MG, REF)
+        np.testing.assert_allclose(got, clipped * radius / np.linalg.norm(clipped), rtol=1e-10)
     got = limit_after_gains(p, 2.0, 2.0, 1.5, MG, REF)  # a radius: 2 sd times 1.5
     np.testing.assert_allclose(got, clipped * 3.0 / np.linalg.norm(clipped), rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(got), 3.0, rtol=1e-12)
