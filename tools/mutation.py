@@ -42,16 +42,20 @@ TESTS: dict[str, list[str]] = {
         "tests/core/test_gain_fidelity.py",
         "tests/property/test_manipulate_props.py",
         "tests/property/test_copy_map_props.py",
+        "tests/core/test_manipulate_mutants.py",
     ],
     "studio/core/fitter.py": [
         "tests/core/test_fitter.py",
         "tests/core/test_fitter_stopping.py",
         "tests/core/test_fitter_mutants.py",
+        "tests/pipeline/test_track_fitter_choice.py",
     ],
     "studio/io/model_file.py": [
         "tests/io/test_model_file.py",
         "tests/io/test_model_file_checks.py",
         "tests/property/test_roundtrip_props.py",
+        "tests/io/test_model_file_mutants.py",
+        "tests/io/test_model_file_templates.py",
     ],
     "studio/pipeline/track.py": [
         "tests/pipeline/test_track.py",
