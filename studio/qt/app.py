@@ -114,6 +114,10 @@ def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
     app = QApplication.instance() or QApplication([sys.argv[0] if sys.argv else "studio"])
     app.setApplicationName(APP_NAME)
     app.setOrganizationName("StimulusStudio")
+    from studio.qt.gc_guard import GuiThreadCollector
+
+    # garbage cycles (Qt objects among them) are freed in the GUI thread, never in a job's
+    collector = GuiThreadCollector(parent=app)
     shot = opts.screenshot
     ctx = StudioContext(show_dialogs=shot is None)
     kwargs: dict[str, Any] = {}
@@ -156,6 +160,7 @@ def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
             return int(app.exec())
         finally:
             sys.excepthook = previous_hook
+            collector.close()
     try:
         prepare_for_screenshot(window)
         w, h = save_screenshot(window, shot)
@@ -164,6 +169,7 @@ def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
     finally:
         window.shutdown()
         window.hide()  # (not close(): that would ask about unsaved changes)
+        collector.close()
         sys.excepthook = previous_hook
         if tmp is not None:
             # QSettings writes lazily (and again when it is destroyed): write it now, so

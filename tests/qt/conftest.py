@@ -28,6 +28,18 @@ def _isolated_qt_settings(tmp_path_factory):
     yield
 
 
+@pytest.fixture(autouse=True)
+def _gc_in_the_gui_thread(qapp):
+    """As in the studio (studio/qt/app.py): garbage cycles are collected in the GUI thread
+    only, never in a job's worker thread; automatic collection is back after each test."""
+    from studio.qt.gc_guard import GuiThreadCollector
+
+    collector = GuiThreadCollector(parent=qapp)
+    yield collector
+    collector.close()
+    collector.deleteLater()
+
+
 @pytest.fixture(scope="session")
 def demo_clip_files(tmp_path_factory):
     """(path, DemoClip): the astronaut clip, 40 frames, with the exact landmarks."""
