@@ -37,6 +37,21 @@ class Projector:
         self.sd = app.sd
         self.face_size = model.face_size
 
+    @staticmethod
+    def sample_box(points: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1), exclusive ends: the pixels of a (width, height) frame sampled
+        for ``points`` when the face needs no shrinking (its bounding box plus the bilinear
+        neighbours; the whole frame when that box is degenerate)."""
+        pts = np.asarray(points, dtype=np.float64)
+        w, h = int(size[0]), int(size[1])
+        x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, 0, w))
+        y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, 0, h))
+        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, 0, w))
+        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, 0, h))
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return 0, 0, w, h
+        return x0, y0, x1, y1
+
     def __call__(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
         from studio.core.model import level_image, scale_points
@@ -45,15 +60,8 @@ class Projector:
         pts = np.asarray(points, dtype=np.float64)
         fs = face_size(pts)
         if self.face_size / max(fs, 1e-6) >= 0.75:  # level_image's test: no shrinking
-            # no shrinking: only the face's bounding box (plus the bilinear neighbours) is
-            # ever sampled, so convert just that
             h, w = image.shape[:2]
-            x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, 0, w))
-            y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, 0, h))
-            x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, 0, w))
-            y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, 0, h))
-            if x1 - x0 < 2 or y1 - y0 < 2:
-                x0, y0, x1, y1 = 0, 0, w, h
+            x0, y0, x1, y1 = self.sample_box(pts, (w, h))
             small = image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / 255.0)
             pts = pts - [x0, y0]
         else:

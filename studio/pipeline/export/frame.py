@@ -126,21 +126,22 @@ class FaceBoxProjector(Projector):
         pts = np.asarray(points, dtype=np.float64)
         w, h = int(size[0]), int(size[1])
         f = self.face_size / max(face_size(pts), 1e-6)
-        if f >= 0.75:  # Projector's box
-            x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, 0, w))
-            y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, 0, h))
-            x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, 0, w))
-            y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, 0, h))
-            if x1 - x0 < 2 or y1 - y0 < 2:
-                return 0, 0, w, h
-            return x0, y0, x1, y1
-        m = int(np.ceil(2.0 / f)) + 2
+        if f >= 0.75:  # no shrinking: Projector's box
+            return self.sample_box(pts, (w, h))
+        return self._shrink_box(pts, f, w, h) or (0, 0, w, h)
+
+    def _shrink_box(
+        self, pts: np.ndarray, f: float, w: int, h: int
+    ) -> tuple[int, int, int, int] | None:
+        """The aligned box :meth:`__call__` shrinks by ``f`` (< 0.75), or None where it is
+        too small and the whole frame is shrunk instead."""
+        m = int(np.ceil(2.0 / f)) + 2  # bilinear neighbours of the samples, in source px
         x0 = self._aligned(int(np.clip(np.floor(pts[:, 0].min()) - m, 0, w)), f)
         y0 = self._aligned(int(np.clip(np.floor(pts[:, 1].min()) - m, 0, h)), f)
         x1 = int(np.clip(np.ceil(pts[:, 0].max()) + m + 1, 0, w))
         y1 = int(np.clip(np.ceil(pts[:, 1].max()) + m + 1, 0, h))
         if x1 - x0 < 4 or y1 - y0 < 4:
-            return 0, 0, w, h
+            return None
         return x0, y0, x1, y1
 
     def _aligned(self, lo: int, f: float) -> int:
@@ -165,13 +166,10 @@ class FaceBoxProjector(Projector):
         if f >= 0.75:  # no shrinking: the base class already converts only the box
             return super().__call__(image, pts)
         h, w = image.shape[:2]
-        m = int(np.ceil(2.0 / f)) + 2  # bilinear neighbours of the samples, in source px
-        x0 = self._aligned(int(np.clip(np.floor(pts[:, 0].min()) - m, 0, w)), f)
-        y0 = self._aligned(int(np.clip(np.floor(pts[:, 1].min()) - m, 0, h)), f)
-        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + m + 1, 0, w))
-        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + m + 1, 0, h))
-        if x1 - x0 < 4 or y1 - y0 < 4:
+        crop = self._shrink_box(pts, f, w, h)
+        if crop is None:
             return super().__call__(image, pts)
+        x0, y0, x1, y1 = crop
         box = image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / 255.0)
         small = cv2.resize(box, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
         # (x - x0 + 0.5) f - 0.5: the whole frame's shrunk coordinates minus x0 f
