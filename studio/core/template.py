@@ -254,7 +254,11 @@ def delaunay_template(
         raise TemplateError(f"a mesh needs at least 3 points, got {n}")
     tri = _delaunay(pts)
     if outline is not None:
-        poly = pts[np.asarray(outline)].astype(np.float32)
+        ring = np.asarray(outline)
+        tri = _constrain(pts, tri, [(int(a), int(b)) for a, b in zip(ring, np.roll(ring, -1))])
+        # every outline edge is now a mesh edge, so each triangle lies wholly inside or
+        # wholly outside the outline and its centroid tells which
+        poly = pts[ring].astype(np.float32)
         cent = pts[tri].mean(1)
         keep = [cv2.pointPolygonTest(poly, (float(c[0]), float(c[1])), False) >= 0 for c in cent]
         tri = tri[np.asarray(keep, dtype=bool)]
@@ -277,6 +281,81 @@ def _signed_area(pts: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return 0.5 * (
         (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
     )
+
+
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+
+def _crosses(pts: np.ndarray, u: int, v: int, a: int, b: int) -> bool:
+    """Whether segments u-v and a-b cross at a point inside both (shared ends excluded)."""
+    if len({u, v, a, b}) < 4:
+        return False
+    P = pts
+    d1, d2 = _cross(P[a], P[b], P[u]), _cross(P[a], P[b], P[v])
+    d3, d4 = _cross(P[u], P[v], P[a]), _cross(P[u], P[v], P[b])
+    return d1 * d2 < 0 and d3 * d4 < 0
+
+
+def _constrain(pts: np.ndarray, tri: np.ndarray, edges: list[tuple[int, int]]) -> np.ndarray:
+    """Make every edge of ``edges`` an edge of the triangulation by flipping the edges that
+    cross it (Sloan 1993: a constrained triangulation without new points).
+
+    Raises :class:`TemplateError` when a point lies on a constraint edge, or when two
+    constraint edges cross, since no triangulation of the points can then contain both.
+    """
+    tris = [tuple(int(i) for i in t) for t in tri]
+    span = face_size(pts) or 1.0
+    for k, (a, b) in enumerate(edges):
+        for c, d in edges[:k]:
+            if _crosses(pts, a, b, c, d):
+                raise TemplateError(f"outline edges {c}-{d} and {a}-{b} cross each other")
+        ab = pts[b] - pts[a]
+        length = float(np.hypot(*ab)) or 1.0
+        for i in range(len(pts)):
+            if i in (a, b):
+                continue
+            t = float(np.dot(pts[i] - pts[a], ab)) / length**2
+            if 0 < t < 1 and abs(_cross(pts[a], pts[b], pts[i])) / length < 1e-9 * span:
+                raise TemplateError(f"point {i} lies on the outline edge {a}-{b}")
+
+    def edge_map() -> dict[tuple[int, int], list[int]]:
+        m: dict[tuple[int, int], list[int]] = {}
+        for n, t in enumerate(tris):
+            for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+                m.setdefault((min(e), max(e)), []).append(n)
+        return m
+
+    for a, b in edges:
+        m = edge_map()
+        if (min(a, b), max(a, b)) in m:
+            continue
+        queue = [e for e in m if _crosses(pts, e[0], e[1], a, b)]
+        stall = 0
+        while queue:
+            if stall > len(queue) + 1:  # pragma: no cover - Sloan's flips always progress
+                raise TemplateError(f"the outline edge {a}-{b} could not be inserted")
+            u, v = queue.pop(0)
+            m = edge_map()
+            t1, t2 = (tris[n] for n in m[(u, v)])
+            w1 = next(i for i in t1 if i not in (u, v))
+            w2 = next(i for i in t2 if i not in (u, v))
+            # the quadrilateral u-w1-v-w2 is strictly convex when the diagonals cross
+            if not _crosses(pts, u, v, w1, w2):
+                queue.append((u, v))
+                stall += 1
+                continue
+            stall = 0
+            for n in sorted(m[(u, v)], reverse=True):
+                del tris[n]
+            for t in ((w1, w2, u), (w2, w1, v)):
+                # keep the orientation of the triangulation (counter-clockwise from Qhull)
+                if _cross(pts[t[0]], pts[t[1]], pts[t[2]]) < 0:
+                    t = (t[1], t[0], t[2])
+                tris.append(t)
+            if _crosses(pts, w1, w2, a, b):
+                queue.append((min(w1, w2), max(w1, w2)))
+    return np.asarray(tris, dtype=np.int32)
 
 
 def _delaunay(pts: np.ndarray) -> np.ndarray:

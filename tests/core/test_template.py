@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial import Delaunay
 
 from studio.core.template import (
     TEMPLATE_DIR,
@@ -279,16 +280,36 @@ def test_delaunay_template_without_outline_covers_the_convex_hull():
     assert area == pytest.approx(polygon_area(hull), rel=1e-5)  # hull in float32
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="delaunay_template drops triangles by centroid: an unconstrained Delaunay "
-    "triangle can still cut across a deep notch of the outline",
-)
-def test_delaunay_template_respects_a_deeply_concave_outline():
-    pts, outline = face58(0, dent=0.45)
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("dent", [0.45, 0.3])
+def test_delaunay_template_respects_a_deeply_concave_outline(seed, dent):
+    pts, outline = face58(seed, dent=dent)
+    # outline edges that plain Delaunay does not have (so the centroid filter alone fails)
+    missing = loop_edges(outline) - set(undirected_edges(Delaunay(pts).simplices))
     t = delaunay_template(pts, outline=outline)
-    a = np.abs(_signed_area(pts, t.triangles)).sum()
-    assert a == pytest.approx(polygon_area(pts[outline]), rel=1e-9)
+    a = _signed_area(pts, t.triangles)
+    assert np.all(a > 0)  # one orientation throughout
+    assert np.abs(a).sum() == pytest.approx(polygon_area(pts[outline]), rel=1e-9)
+    count = undirected_edges(t.triangles)
+    assert {e for e, c in count.items() if c == 1} == loop_edges(outline)
+    assert set(count.values()) <= {1, 2}
+    np.testing.assert_array_equal(np.unique(t.triangles), np.arange(58))
+    if seed == 0 and dent == 0.45:
+        # the case that needs the constraint: plain Delaunay cuts across the notch
+        assert missing
+
+
+def test_delaunay_template_refuses_an_outline_through_a_point():
+    # a square outline 0-1-2-3 with point 4 on the middle of edge 0-1
+    pts = np.array([[0, 0], [2, 0], [2, 2], [0, 2], [1, 0], [1, 1]], float)
+    with pytest.raises(TemplateError, match="point 4 lies on the outline edge 0-1"):
+        delaunay_template(pts, outline=np.array([0, 1, 2, 3]))
+
+
+def test_delaunay_template_refuses_a_self_crossing_outline():
+    pts = np.array([[0, 0], [2, 0], [0, 2], [2, 2], [1, 0.5]], float)  # a bow tie 0-1-2-3
+    with pytest.raises(TemplateError, match="cross each other"):
+        delaunay_template(pts, outline=np.array([0, 1, 2, 3]))
 
 
 def test_delaunay_template_refuses_too_few_points():
