@@ -37,6 +37,11 @@ def project_appearance_cropped(model: AAM, rgb: np.ndarray, points: np.ndarray) 
     the face is larger than the model's base frame the image is shrunk first, and the
     shrink factor of a crop rounds slightly differently); on a 1280 x 720 camera frame it
     saves most of the work. rgb : (H, W, 3) uint8; points : (n_points, 2) -> (n_modes,)
+
+    The live session no longer uses it: it projects with the export's
+    :class:`studio.pipeline.export.frame.FaceBoxProjector` (this crop's rounding of the
+    shrink differed from the export's by up to 0.12 sd, so the participant did not see
+    exactly what the export makes).
     """
     pts = np.asarray(points, dtype=np.float64)
     h, w = rgb.shape[:2]

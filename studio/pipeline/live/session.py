@@ -11,7 +11,10 @@ One frame of a :class:`LiveSession`:
    starts playing only after the warm-up, :meth:`LiveSession.begin`),
 2. the fit, started from the previous frame's fit, re-initialised from the face detector
    when tracking is lost (:class:`studio.pipeline.track.Tracker`),
-3. the colour appearance under the fitted shape, the manipulation with the settings in force
+3. the shape and colour appearance parameters of the fitted points, taken as the export
+   takes them from a track (the shape's projection and the export's face-box projector,
+   :class:`studio.pipeline.export.frame.FaceBoxProjector`, so a live frame equals the
+   export's frame of the same video and settings), the manipulation with the settings in force
    at the frame's time (:class:`LiveSettings`, changed by the GUI, hotkeys or a
    :class:`Schedule`; :func:`studio.core.manipulate.manipulate_frame`),
 4. the rendering through the one compositor (:class:`studio.render.compositor.Compositor`,
@@ -97,7 +100,6 @@ from studio.pipeline.live.log import SessionLog
 from studio.pipeline.live.rendering import (
     FaceRenderer,
     Identity,
-    project_appearance_cropped,
     video_allowed,
 )
 from studio.pipeline.live.schedule import Schedule, ScheduleError, default_conditions
@@ -283,6 +285,11 @@ class LiveSession:
             tracker = Tracker(self.model, init_points=init_points, detector=detector, fitter=fitter)
         self.tracker = tracker
         self._init_points = None if init_points is None else np.asarray(init_points, np.float64)
+        # the export's projection of a frame's appearance (the same class, so the
+        # participant sees what the export of the same video makes; see _process)
+        from studio.pipeline.export.frame import FaceBoxProjector
+
+        self._project = FaceBoxProjector(self.model)
 
         # what the participant sees; the manipulation states of every face the session
         # may show (the copy model and the map are computed here, not mid-session)
@@ -584,7 +591,7 @@ class LiveSession:
                 if iters is not None:
                     fitter.fit(grey, points, n_iterations=iters, pose_iterations=5, tol=0.01)
                 fitter.fit(grey, points)
-            project_appearance_cropped(self.model, image, points)
+            self._project(image, points)
         except Exception as e:  # noqa: BLE001 - tracking will meet the problem and say so
             self._note_once(f"warm-up of the fitter failed ({type(e).__name__}: {e})")
         self.warm_up_ms = 1e3 * (time.perf_counter() - t)
@@ -652,8 +659,6 @@ class LiveSession:
             lost = bool(tr.lost)
             if not lost:
                 points = np.asarray(tr.points, dtype=np.float64)
-                shape_params = np.asarray(tr.shape_params, dtype=np.float64)
-                pose = np.asarray(tr.pose, dtype=np.float64)
         except Exception as e:  # noqa: BLE001 - a failing fit must not show the camera
             self._note_once(f"tracking failed ({type(e).__name__}: {e}); holding the output")
             lost = True
@@ -663,9 +668,14 @@ class LiveSession:
         image = None
         if not lost:
             try:
+                # the parameters of the tracked points as the export takes them from a
+                # track (FrameRenderer.render): the shape's projection and the face box's
+                # appearance projection, so a live frame is the export's frame of the same
+                # video (tests/pipeline/test_live_export_agree.py)
+                shape_params, pose = self.model.shape.project(points)
                 if self.faces.reference_pose is None:
                     self.faces.set_reference_pose(pose)
-                app = project_appearance_cropped(self.model, rgb, points)
+                app = self._project(rgb, points)
                 image, mode = self.faces.render(sf, shape_params, app, pose, rgb, points)
                 self._last_pose = pose
             except Exception as e:  # noqa: BLE001 - hold the last good frame instead
