@@ -8,7 +8,10 @@
 
 uniform sampler2D u_canvas;   // the canvas (its region written), RGB + detail, frame-sized
 uniform sampler2D u_delta;    // appearance change, base frame, RGB32F
-uniform sampler2D u_fill;     // the model's own appearance, base frame, RGB32F
+uniform sampler2D u_fill;     // what the fill blends in, RGB32F: labelled-frame patches or
+                              // the model's own appearance (studio.core.fill_patches)
+uniform vec2 u_fill_origin;   // the base texel of u_fill's first texel (0 for the model's)
+uniform float u_fill_scale;   // u_fill's texels per base texel (1 for the model's)
 uniform vec3 u_cavity;        // the oral cavity colour
 
 noperspective in vec2 v_src;
@@ -26,7 +29,9 @@ void main() {
 #if FILL
     float wf = clamp(v_weight.y, 0.0, 1.0);
     if (wf > 0.0) {
-        c = c * (1.0 - wf) + sample_linear(u_fill, v_base) * wf;
+        // FillTexture.coords: texel (b - origin + 0.5) * scale - 0.5, normalised
+        vec2 q = (v_base - u_fill_origin + 0.5) * u_fill_scale;
+        c = c * (1.0 - wf) + texture(u_fill, q / vec2(textureSize(u_fill, 0))).rgb * wf;
     }
 #endif
     float wc = clamp(v_weight.z, 0.0, 1.0);

@@ -112,6 +112,8 @@ def build_aam(
     fit_sizes: Sequence[float] = (32.0, 64.0),
     fit_variance: float = 0.98,
     fit_templates: bool = True,
+    fill_patches: bool = True,
+    fill_scale: int | None = None,
     person: str = "",
     names: Sequence[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -151,6 +153,10 @@ def build_aam(
         level (``FitLevel.templates``), so the fitter can start a second fit from the shape
         of the training frame nearest in appearance
         (:meth:`studio.core.fitter.ProjectOutFitter.restart_shape`)
+    fill_patches : keep each training frame's own eye and inner-mouth pixels,
+        shape-normalised, for the video render's fill (:mod:`studio.core.fill_patches`)
+    fill_scale : their texels per base texel (None: the training faces' size over
+        ``base_size``, rounded, :func:`studio.core.fill_patches.default_scale`)
     """
     t_start = time.perf_counter()
     if len(images) != len(shapes):
@@ -234,6 +240,11 @@ def build_aam(
         templates = np.stack([app.project(g) for g in G]) if fit_templates else None
         levels.append(FitLevel(face_size=float(fs), appearance=app, templates=templates))
 
+    patches = None
+    if fill_patches:
+        from studio.core.fill_patches import build_fill_patches
+
+        patches = build_fill_patches(images, X, base, template, scale=fill_scale)
     shape_params = np.stack([shape.project(x)[0] for x in X])
     poses = np.stack([fit_similarity(shape.mean, x) for x in X])
     app_params = np.stack([appearance.project(c) for c in C])
@@ -258,6 +269,8 @@ def build_aam(
             "fit_sizes": list(fit_sizes),
             "fit_variance": fit_variance,
             "fit_templates": fit_templates,
+            "fill_patches": fill_patches,
+            "fill_scale": None if patches is None else patches.scale,
         },
         "training_face_sizes": [face_size(x) for x in X],
     }
@@ -270,6 +283,7 @@ def build_aam(
         training_appearance_params=app_params,
         training_poses=poses,
         meta=meta,
+        fill_patches=patches,
     )
     model.meta["build_seconds"] = round(time.perf_counter() - t_start, 3)
     return model

@@ -16,6 +16,7 @@ Every parameter in the public API is in units of the training standard deviation
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -24,6 +25,9 @@ from studio.core.pca import PCA
 from studio.core.shape import ShapeModel
 from studio.core.template import Template
 from studio.core.warp import BaseFrame
+
+if TYPE_CHECKING:  # pragma: no cover
+    from studio.core.fill_patches import FillPatches
 
 
 @dataclass
@@ -310,6 +314,10 @@ class AAM:
     training_appearance_params : (n_train, n_appearance_modes) sd units
     training_poses : (n_train, 4) similarity parameters of the training shapes
     meta : dict of JSON-able settings (person, build settings, studio version, ...)
+    fill_patches : FillPatches or None
+        The labelled frames' own eye and inner-mouth pixels, shape-normalised, for the
+        video render's fill (:mod:`studio.core.fill_patches`); None in models built
+        without them (model files of version 1).
     """
 
     template: Template
@@ -320,6 +328,7 @@ class AAM:
     training_appearance_params: np.ndarray
     training_poses: np.ndarray
     meta: dict = field(default_factory=dict)
+    fill_patches: FillPatches | None = None
 
     def __post_init__(self) -> None:
         # the segment-border blend is a build setting (meta "settings"), so a model file

@@ -79,6 +79,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from studio.core.fill_patches import FillTexture, PatchFill
 from studio.core.render_cpu import boundary_edges, rasterise_triangles, signed_areas
 from studio.core.template import face_size
 
@@ -306,6 +307,13 @@ def fill_regions(template: Template, exclude: np.ndarray | None = None) -> list[
     """The triangle sets (each (k,) int32) whose interiors the frame may lack: the inner
     mouth and each eye (triangles with all three vertices in the template's
     ``mouth_inner``, ``right_eye`` or ``left_eye`` point group), less ``exclude``."""
+    return [t for _, t in named_fill_regions(template, exclude)]
+
+
+def named_fill_regions(
+    template: Template, exclude: np.ndarray | None = None
+) -> list[tuple[str, np.ndarray]]:
+    """:func:`fill_regions` with each set's point group name."""
     tri = template.triangles
     out = []
     for g in ("mouth_inner", "right_eye", "left_eye"):
@@ -316,7 +324,7 @@ def fill_regions(template: Template, exclude: np.ndarray | None = None) -> list[
         if exclude is not None:
             inside[exclude] = False
         if inside.any():
-            out.append(np.nonzero(inside)[0].astype(np.int32))
+            out.append((g, np.nonzero(inside)[0].astype(np.int32)))
     return out
 
 
@@ -737,12 +745,14 @@ class RingMesh:
         self.ring_first = n + n_extra
         self.base_points = base_pts
         self.regions = []  # eyes (and the mouth without strips): indices into face
+        self.region_names = []  # their point groups
         if fill:
             exclude = None if self.strips is None else self.strips.replaced
             remap = -np.ones(len(tri), np.int64)
             remap[keep] = np.arange(int(keep.sum()))
-            for r in fill_regions(template, exclude):
+            for name, r in named_fill_regions(template, exclude):
                 self.regions.append(remap[r])
+                self.region_names.append(name)
         self.template_triangles = tri
         self.cavity_fallback = np.array([0.2, 0.08, 0.08])
         if self.strips is not None:
@@ -952,7 +962,7 @@ def render_video(
     canvas: np.ndarray,
     mesh: VideoMesh,
     delta: np.ndarray,
-    fill: np.ndarray | None = None,
+    fill: np.ndarray | FillTexture | None = None,
 ) -> np.ndarray:
     """The video pass on the CPU.
 
@@ -962,8 +972,9 @@ def render_video(
     mesh : VideoMesh
     delta : (hb, wb, 3) float32
         The appearance change in the base frame (:class:`AppearanceChange`).
-    fill : (hb, wb, 3) float32, optional
-        The model's own appearance, blended in by the fill weights; None skips the fill.
+    fill : FillTexture or (hb, wb, 3) float32, optional
+        What the fill weights blend in (:class:`FillSource`): the labelled frames' patches
+        or the model's own appearance (an array: in the base frame); None skips the fill.
 
     Returns
     -------
@@ -1005,10 +1016,13 @@ def render_video(
     wd = smoothstep(wgt[:, 0])
     v += wd[:, None] * sample_bilinear(delta, base[:, 0], base[:, 1])
     if fill is not None:
+        if not isinstance(fill, FillTexture):
+            fill = FillTexture(np.asarray(fill, np.float32), np.zeros(2), 1.0)
         wf = np.clip(wgt[:, 1], 0.0, 1.0)
         on = wf > 0
         if on.any():
-            f = sample_bilinear(fill, base[on, 0], base[on, 1])
+            qx, qy = fill.coords(base[on, 0], base[on, 1])
+            f = sample_bilinear(fill.image, qx, qy)
             v[on] = v[on] * (1.0 - wf[on, None]) + f * wf[on, None]
     wc = smoothstep(wgt[:, 2])
     on = wc > 0
@@ -1017,6 +1031,56 @@ def render_video(
     vals = np.clip(np.floor(np.clip(v, 0.0, 1.0) * 255.0 + 0.5), 0, 255).astype(np.uint8)
     out[ys + y0, xs + x0] = vals
     return out
+
+
+class FillSource:
+    """Per frame, the appearance change and what the fill weights blend in, for both video
+    renderers: where a stretched region has labelled-frame patches (the model's
+    ``fill_patches``), the nearest labelled frame's, colour-matched (:class:`PatchFill`);
+    else the model's own appearance (models without patches: as before them).
+
+    Parameters
+    ----------
+    model : AAM
+    mesh : RingMesh
+    change : AppearanceChange
+    """
+
+    def __init__(self, model: AAM, mesh: RingMesh, change: AppearanceChange):
+        self.mesh = mesh
+        self.change = change
+        self.patches = PatchFill(model, mesh.region_names)
+
+    @property
+    def texture_shape(self) -> tuple[int, int]:
+        """(h, w) of the fill texture (the patches' union box, or the base frame)."""
+        return tuple(self.patches.shape) if self.patches.active else self.change.shape[:2]
+
+    def __call__(
+        self,
+        canvas: np.ndarray,
+        canvas_points: np.ndarray,
+        out_points: np.ndarray,
+        mesh: VideoMesh,
+        out_appearance: np.ndarray,
+        canvas_appearance: np.ndarray,
+        fill: bool = True,
+    ) -> tuple[np.ndarray, FillTexture | None]:
+        """(the appearance change (hb, wb, 3) float32, the fill texture or None when no
+        fill weight is on)."""
+        n = self.mesh.n_template_kept
+        wf = mesh.weight[:n, :, 1]
+        on = [bool((wf[r] > 0).any()) for r in self.mesh.regions]
+        use = fill and any(on)
+        pf = self.patches
+        need_model = use and (not pf.active or any(o and not u for o, u in zip(on, pf.use)))
+        delta, model_fill = self.change(out_appearance, canvas_appearance, need_model)
+        if not use:
+            return delta, None
+        if not pf.active:
+            return delta, FillTexture(model_fill, np.zeros(2), 1.0)
+        tex = pf(canvas, canvas_points, out_points, on, delta, model_fill)
+        return delta, tex
 
 
 class VideoRenderer:
@@ -1033,11 +1097,11 @@ class VideoRenderer:
         self.fill = bool(options.fill)
         self.mesh = RingMesh(model, fill=self.fill)
         self.change = change_for(model, texturer)
+        self.fill_source = FillSource(model, self.mesh, self.change)
 
     def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
         mesh = self.mesh.frame(src, dst, canvas)
-        use_fill = self.fill and bool((mesh.weight[..., 1] > 0).any())
-        delta, fill = self.change(lam, lam_c, use_fill)
+        delta, fill = self.fill_source(canvas, src, dst, mesh, lam, lam_c, self.fill)
         return render_video(canvas, mesh, delta, fill)
 
     def close(self) -> None:

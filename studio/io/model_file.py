@@ -4,6 +4,12 @@ The header (key ``meta.json``, a 0-d unicode array) carries ``format``, ``versio
 template, the model's settings and the list of arrays. Arrays are plain numeric; the file is
 read with ``allow_pickle=False``, so a model from a colleague cannot run code. The file is
 written atomically at exactly the path given.
+
+Version 2 (this studio) adds the optional ``fill_patches`` header entry with its arrays
+``fill.shapes`` and ``fill.<region>.patches`` (uint8): the labelled frames' own eye and
+inner-mouth pixels (:mod:`studio.core.fill_patches`). Version 1 files have none and load
+with ``fill_patches`` None (the video render then fills from the model's appearance, as
+it did).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from studio.core.fill_patches import FillPatches
 from studio.core.model import AAM, AppearanceModel, FitLevel, SegmentAppearance
 from studio.core.pca import PCA
 from studio.core.shape import ShapeModel
@@ -25,7 +32,7 @@ from studio.io.atomic import write_npz_atomic
 from studio.io.files import _ARCHIVE_ERRORS, _describe, file_sha256, read_npz
 
 MODEL_FORMAT = "studio-aam"
-MODEL_VERSION = 1
+MODEL_VERSION = 2
 
 
 def _pca_arrays(prefix: str, pca: PCA, out: dict) -> dict:
@@ -43,6 +50,17 @@ def _appearance_arrays(prefix: str, app: AppearanceModel, out: dict) -> dict:
         info = _pca_arrays(f"{prefix}.seg{i}", s.pca, out)
         segs.append({"name": s.name, **info})
     return {"channels": app.channels, "base_shape": list(app.base.shape), "segments": segs}
+
+
+def _fill_arrays(fp: FillPatches | None, out: dict) -> dict | None:
+    if fp is None:
+        return None
+    out["fill.shapes"] = np.asarray(fp.shapes, np.float64)
+    regions = []
+    for name, box, patches in zip(fp.names, fp.boxes, fp.patches):
+        out[f"fill.{name}.patches"] = np.asarray(patches, np.uint8)
+        regions.append({"name": name, "box": [int(v) for v in box]})
+    return {"scale": int(fp.scale), "n_train": int(fp.n_train), "regions": regions}
 
 
 def save_model(path: str | Path, model: AAM) -> Path:
@@ -63,6 +81,7 @@ def save_model(path: str | Path, model: AAM) -> Path:
     arrays["training.shape_params"] = model.training_shape_params
     arrays["training.appearance_params"] = model.training_appearance_params
     arrays["training.poses"] = model.training_poses
+    fill_info = _fill_arrays(model.fill_patches, arrays)
     header = {
         "format": MODEL_FORMAT,
         "version": MODEL_VERSION,
@@ -74,6 +93,8 @@ def save_model(path: str | Path, model: AAM) -> Path:
         "meta": model.meta,
         "arrays": sorted(arrays),
     }
+    if fill_info is not None:  # absent when the model has none (as in version 1)
+        header["fill_patches"] = fill_info
     arrays["meta.json"] = np.array(json.dumps(header))
     write_npz_atomic(path, arrays)
     return path
@@ -247,6 +268,53 @@ class _Checker:
             )
         return AppearanceModel(base=base, channels=channels, segments=segs)
 
+    def fill_patches(self, info: object, tmpl: Template, base: BaseFrame) -> FillPatches:
+        """The ``fill_patches`` header entry and its arrays (version 2), checked."""
+        w = "fill_patches"
+        if not isinstance(info, dict):
+            self.fail(f"header {w} is not an object")
+        scale = self.count(info, "scale", w)
+        if not 1 <= scale <= 64:
+            self.fail(f"header {w}.scale is {scale}, not 1 to 64")
+        n = self.count(info, "n_train", w)
+        regions = info.get("regions")
+        if not isinstance(regions, list) or not regions:
+            self.fail(f"header {w}.regions lists no region")
+        shapes = self.array("fill.shapes", (n, tmpl.n_points, 2))
+        names, boxes, patches = [], [], []
+        hb, wb = base.shape
+        for i, r in enumerate(regions):
+            name = r.get("name") if isinstance(r, dict) else None
+            if not isinstance(name, str) or name not in tmpl.groups or name in names:
+                self.fail(f"header {w}.regions[{i}] names no point group of the template")
+            box = r.get("box")
+            ok = (
+                isinstance(box, list)
+                and len(box) == 4
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in box)
+            )
+            if not ok or not (0 <= box[0] < box[2] <= wb and 0 <= box[1] < box[3] <= hb):
+                self.fail(f"header {w}.regions[{i}].box is {box!r}, not a box in the base frame")
+            key = f"fill.{name}.patches"
+            a = self.A.get(key)
+            want = (n, (box[3] - box[1]) * scale, (box[2] - box[0]) * scale, 3)
+            if a is None:
+                self.fail(f"missing array {key!r}")
+            if a.shape != want:
+                self.fail(f"array {key!r} has shape {a.shape}, the header says {want}")
+            if a.dtype != np.uint8:
+                self.fail(f"array {key!r} has dtype {a.dtype}, expected uint8")
+            names.append(name)
+            boxes.append(box)
+            patches.append(a)
+        return FillPatches(
+            scale=scale,
+            names=tuple(names),
+            boxes=np.asarray(boxes, np.int64),
+            patches=tuple(patches),
+            shapes=shapes,
+        )
+
 
 def load_model(path: str | Path, template: Template | None = None) -> AAM:
     """Load a model file. With ``template`` given, a model built on another template is an
@@ -314,6 +382,9 @@ def load_model(path: str | Path, template: Template | None = None) -> AAM:
         meta = header.get("meta", {})
         if not isinstance(meta, dict):
             c.fail("header 'meta' is not an object")
+        fill = None
+        if "fill_patches" in header:
+            fill = c.fill_patches(header["fill_patches"], tmpl, app.base)
         model = AAM(
             template=tmpl,
             shape=shape,
@@ -325,6 +396,7 @@ def load_model(path: str | Path, template: Template | None = None) -> AAM:
             ),
             training_poses=c.array("training.poses", (n_train, 4)),
             meta=dict(meta),
+            fill_patches=fill,
         )
     except ModelFileError:
         raise

@@ -27,8 +27,10 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from studio.core.fill_patches import FillTexture
 from studio.core.render_video import (
     SHARPEN_GAIN,
+    FillSource,
     RingMesh,
     VideoMesh,
     change_for,
@@ -67,6 +69,7 @@ class VideoGL:
         self.fill = bool(options.fill)
         self.mesh = RingMesh(model, fill=self.fill)
         self.change = change_for(model, texturer)
+        self.fill_source = FillSource(model, self.mesh, self.change)
         self._own_ctx = ctx is None
         self.ctx = _gl.create_context() if ctx is None else ctx  # looked up at call time
         _make_current(self.ctx)
@@ -105,11 +108,14 @@ class VideoGL:
         self.depth_fbo = c.framebuffer(depth_attachment=self.depth)
         hb, wb = self.change.shape[:2]
         self.delta_tex = c.texture((wb, hb), 3, dtype="f4")
-        self.fill_tex = c.texture((wb, hb), 3, dtype="f4")
+        # the fill texture: the labelled frames' patches (their union box, finer than the
+        # base frame) or the model's appearance (the base frame); FillSource says which
+        hf, wf = self.fill_source.texture_shape
+        self.fill_tex = c.texture((wf, hf), 3, dtype="f4")
         for t in (self.delta_tex, self.fill_tex):
             t.filter = linear
             t.repeat_x = t.repeat_y = False
-        self.fill_tex.write(np.zeros((hb, wb, 3), np.float32).tobytes())
+        self.fill_tex.write(np.zeros((hf, wf, 3), np.float32).tobytes())
 
     @property
     def gl_renderer(self) -> str:
@@ -120,8 +126,7 @@ class VideoGL:
 
     def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
         mesh = self.mesh.frame(src, dst, canvas)
-        use_fill = self.fill and bool((mesh.weight[..., 1] > 0).any())
-        delta, fill = self.change(lam, lam_c, use_fill)
+        delta, fill = self.fill_source(canvas, src, dst, mesh, lam, lam_c, self.fill)
         return self.draw(canvas, mesh, delta, fill)
 
     def draw(
@@ -129,7 +134,7 @@ class VideoGL:
         canvas: np.ndarray,
         mesh: VideoMesh,
         delta: np.ndarray,
-        fill: np.ndarray | None = None,
+        fill: FillTexture | np.ndarray | None = None,
     ) -> np.ndarray:
         """:func:`studio.core.render_video.render_video` on the GPU (same arguments)."""
         mgl = self._mgl
@@ -161,9 +166,19 @@ class VideoGL:
         v[..., 6:9] = mesh.weight
         self.vbo.write(v.tobytes())
         self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
-        if fill is not None:
-            self.fill_tex.write(np.ascontiguousarray(fill, np.float32).tobytes())
         prog, vao = self.progs[fill is not None], self.vaos[fill is not None]
+        if fill is not None:
+            if not isinstance(fill, FillTexture):
+                fill = FillTexture(np.asarray(fill, np.float32), np.zeros(2), 1.0)
+            img = np.ascontiguousarray(fill.image, np.float32)
+            if (img.shape[1], img.shape[0]) != self.fill_tex.size:
+                self.fill_tex.release()
+                self.fill_tex = self.ctx.texture((img.shape[1], img.shape[0]), 3, dtype="f4")
+                self.fill_tex.filter = (mgl.LINEAR, mgl.LINEAR)
+                self.fill_tex.repeat_x = self.fill_tex.repeat_y = False
+            self.fill_tex.write(img.tobytes())
+            _set(prog, "u_fill_origin", tuple(float(v) for v in fill.origin))
+            _set(prog, "u_fill_scale", float(fill.scale))
         _set(prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
         _set(prog, "u_frame_size", (float(w), float(h)))
         self.canvas_tex.use(location=0)

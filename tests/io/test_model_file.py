@@ -49,7 +49,7 @@ def test_newer_version_is_a_clear_error(tmp_path, synthetic_model):
     src = save_model(tmp_path / "m.npz", synthetic_model)
     dst = tmp_path / "newer.npz"
     _rewrite_header(src, dst, lambda h: h.update(version=MODEL_VERSION + 1))
-    with pytest.raises(ModelFileError, match=r"newer.npz.*version 2 is newer"):
+    with pytest.raises(ModelFileError, match=rf"newer.npz.*version {MODEL_VERSION + 1} is newer"):
         load_model(dst)
 
 

@@ -39,7 +39,7 @@ def _with_header(tmp_path, arrays, name, **changes):
 
 def test_the_unchanged_file_loads(saved):
     path, _ = saved
-    assert read_header(path)["format"] == "studio-aam" and read_header(path)["version"] == 1
+    assert read_header(path)["format"] == "studio-aam" and read_header(path)["version"] == 2
     load_model(path)
 
 
@@ -69,7 +69,7 @@ def test_a_version_that_is_not_a_whole_number_from_1_is_refused(saved, tmp_path,
         assert f"version {shown}" in msg
 
 
-@pytest.mark.parametrize("version", [2, 17])
+@pytest.mark.parametrize("version", [3, 17])
 def test_a_newer_version_asks_for_an_update(saved, tmp_path, version):
     path = _with_header(tmp_path, saved[1], "new.npz", version=version)
     with pytest.raises(ModelFileError) as e:
