@@ -27,7 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import realdata as R  # noqa: E402
 
-WORKDIR = Path("/tmp/realism-cache")
+WORKDIR = Path(os.environ.get("STUDIO_REALISM_CACHE", "/tmp/realism-cache"))
+"""The cache (``STUDIO_REALISM_CACHE`` overrides it; a wrapper may also set this attribute
+before making clips: :class:`Clip` reads it when made)."""
 STUDIO = [sys.executable, "-m", "studio.cli.main"]
 ALL_CLIPS = ("speaker-a", "speaker-b", "speaker-d", "speaker-e", "speaker-f", "webcam-c")
 ENV: dict[str, str] | None = None
@@ -70,13 +72,13 @@ class Clip:
     opening : (n_frames,) dlib's inner-lip opening (62-66), pixels
     """
 
-    def __init__(self, stem: str, workdir: Path = WORKDIR, tag: str = "default"):
+    def __init__(self, stem: str, workdir: Path | None = None, tag: str = "default"):
         self.stem = stem
         self.tag = tag
         self.video = R.VIDEO_DIR / f"{stem}.mp4"
         if not self.video.is_file():
             raise SystemExit(f"no such video: {self.video}")
-        self.dir = workdir / stem
+        self.dir = (WORKDIR if workdir is None else Path(workdir)) / stem
         self.dir.mkdir(parents=True, exist_ok=True)
         self.log = self.dir / "commands.log"
         self.frames, self.fps = R.read_frames(self.video)
