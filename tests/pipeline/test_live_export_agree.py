@@ -21,14 +21,12 @@ import pytest
 
 from studio.core.template import face_size
 from studio.io.camera import CapturedFrame
-from studio.io.synthvideo import synth_frame
-from studio.io.video import VideoReader, VideoWriter
+from studio.io.video import VideoReader
 from studio.pipeline import export as E
 from studio.pipeline.export.frame import FaceBoxProjector
 from studio.pipeline.live import LiveSession
+from tests.pipeline.large_face_clip import FPS, H, N, W, record_large_face
 
-W, H, N, FPS = 400, 360, 5, 25.0
-SCALE = 260.0  # face size in the frame: twice the model's 128, so the projection shrinks
 GAINS = {"shape_gain": 1.4, "appearance_gain": 1.3}
 BACKGROUND = (128, 128, 128)
 
@@ -90,20 +88,8 @@ class KeptFrames:
 def recorded(synthetic_set, tmp_path_factory):
     """A lossless recording of the synthetic person talking, their face twice the model's
     size; returns (path, true points)."""
-    face = synthetic_set[3]
     path = tmp_path_factory.mktemp("live_export") / "recorded.mp4"
-    pts = []
-    with VideoWriter(path, FPS, W, H, preset="ultrafast", crf=0) as wr:
-        for i in range(N):
-            s = face.shape(
-                0.3 * np.sin(np.arange(5) + 0.5 * i),
-                scale=SCALE,
-                rotation_deg=3.0 * np.sin(i / 3),
-                centre=(W / 2 + 4 * np.sin(i / 4), H / 2 + 6),
-            )
-            wr.write(face.render(s, (H, W), background=synth_frame(i, W, H)))
-            pts.append(s)
-    return path, np.array(pts)
+    return path, record_large_face(path, synthetic_set[3])
 
 
 def _live(model, path, init, render, renderer):

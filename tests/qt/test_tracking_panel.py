@@ -206,8 +206,11 @@ def test_track_clip_runs_in_the_background_and_is_undoable(panel, panel_ctx, qtb
     i = int(np.flatnonzero(ok)[0])
     with VideoReader(preview_data.clip_path) as video:
         frame = video.read(i)
-    np.testing.assert_allclose(
-        track.appearance_params[i], model.project_appearance(frame, track.points[i])
+    # (the export's own projector at the points of the track's file)
+    from studio.pipeline.export.frame import FaceBoxProjector
+
+    np.testing.assert_array_equal(
+        track.appearance_params[i], FaceBoxProjector(model)(frame, np.round(track.points[i], 4))
     )
     assert not panel.cancel_button.isEnabled() and panel.track_button.isEnabled()
     doc.undo()

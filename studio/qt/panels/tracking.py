@@ -71,11 +71,15 @@ def colour_appearance(
     cancel: Any = None,
 ) -> np.ndarray:
     """(n_frames, n_appearance_modes) colour appearance parameters (sd) of every frame under
-    its tracked points (:meth:`AAM.project_appearance`, what the export computes); zeros
-    where the fit failed. Raises :class:`studio.errors.Cancelled` when ``cancel()``."""
+    its tracked points, projected by the export's own projector
+    (:class:`studio.pipeline.export.frame.FaceBoxProjector`, the same class, so the
+    preview's smoothing and delay step the values the export steps); zeros where the fit
+    failed. Raises :class:`studio.errors.Cancelled` when ``cancel()``."""
     from studio.errors import Cancelled
     from studio.io.video import VideoReader
+    from studio.pipeline.export.frame import FaceBoxProjector
 
+    project = FaceBoxProjector(model)
     n = len(points)
     out = np.zeros((n, model.n_appearance_modes))
     ok = np.asarray(success, bool) & np.all(np.isfinite(points.reshape(n, -1)), axis=1)
@@ -84,7 +88,7 @@ def colour_appearance(
             if cancel is not None and cancel():
                 raise Cancelled()
             if ok[i]:
-                out[i] = model.project_appearance(frame, points[i])
+                out[i] = project(frame, points[i])
             if progress is not None:
                 progress(i + 1, n)
     return out
@@ -126,7 +130,9 @@ def track_clip_job(
         if progress is not None:
             progress(n + done, 2 * n)
 
-    lam = colour_appearance(video_path, model, track.points, track.success, second, cancel)
+    # at the points as the export reads them from the track's file (track_points)
+    pts, _ = track_points(track)
+    lam = colour_appearance(video_path, model, pts, track.success, second, cancel)
     return DocTrack(
         points=track.points,
         success=track.success,
@@ -307,7 +313,7 @@ class PreviewEngine:
     # ------------------------------------------------------------------ rendering
     def _appearance(self, fr: Any, track: DocTrack, j: int, pts: np.ndarray) -> np.ndarray:
         """Frame ``j``'s appearance parameters: the track's own (the tracking job projects
-        every frame as the export does; equal to float32 precision), else projected from
+        every frame with the export's projector, :func:`colour_appearance`), else projected from
         the decoded frame (cached per track and frame)."""
         A = np.asarray(track.appearance_params, dtype=np.float64)
         n = fr.model.n_appearance_modes
