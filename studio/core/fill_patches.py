@@ -236,11 +236,12 @@ def nearest_patches(
 
 def ring_match(patch_ring: np.ndarray, frame_ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per channel gain and offset taking ``patch_ring`` (m, 3) to ``frame_ring`` (m, 3):
-    the gain is the ratio of their standard deviations (kept in ``GAIN_RANGE``), the offset
-    matches the means: ``frame ~ gain * patch + offset``."""
+    the gain is the ratio of their standard deviations (kept in ``GAIN_RANGE``; 1 where the
+    patch's ring is flat), the offset matches the means: ``frame ~ gain * patch + offset``."""
     mp, mf = patch_ring.mean(0), frame_ring.mean(0)
     sp, sf = patch_ring.std(0), frame_ring.std(0)
-    g = np.clip(sf / np.maximum(sp, 1e-6), *GAIN_RANGE)
+    flat = sp < 1e-3
+    g = np.where(flat, 1.0, np.clip(sf / np.where(flat, 1.0, sp), *GAIN_RANGE))
     return g, mf - g * mp
 
 
