@@ -101,11 +101,8 @@ def make_session(args: argparse.Namespace):
             target.meta["person"] = args.target.name.split(".")[0]
     elif args.transfer is not None:
         raise StudioError("--transfer needs --target (the model to carry the face onto)")
-    if args.render == "video" and args.transfer is not None:
-        raise StudioError(
-            "--render video is never used for a copy or map (--transfer): it would show the "
-            "tracked person's camera pixels"
-        )
+    # --render video with --transfer: refused by the session (VideoRenderRefused, a
+    # StudioError: one line naming the render, the copy or map and the target)
     init = None
     if args.init is not None:
         init = read_landmarks(args.init)

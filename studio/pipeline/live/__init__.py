@@ -31,6 +31,7 @@ from studio.pipeline.live.settings import (
     LiveSettings,
     LiveValues,
     SettingsFrame,
+    VideoRenderRefused,
 )
 from studio.pipeline.live.sources import FrameSource, open_source
 from studio.pipeline.live.virtualcam import VirtualCameraSink, VirtualCameraUnavailable
@@ -53,6 +54,7 @@ __all__ = [
     "ScheduleError",
     "SessionLog",
     "SettingsFrame",
+    "VideoRenderRefused",
     "VirtualCameraSink",
     "VirtualCameraUnavailable",
     "default_conditions",

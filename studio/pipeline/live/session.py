@@ -106,6 +106,7 @@ from studio.pipeline.live.schedule import Schedule, ScheduleError, default_condi
 from studio.pipeline.live.settings import (
     LiveSettings,
     LiveValues,
+    VideoRenderRefused,
     _target_name,
     implied_changes,
 )
@@ -248,9 +249,12 @@ class LiveSession:
         if isinstance(settings, LiveSettings):
             self.settings = settings
         else:
-            initial = LiveValues.coerce(settings)
-            if mode is not None and initial.target is None:
-                initial = initial.replace(target=next(iter(self.targets)), transfer=mode)
+            try:
+                initial = LiveValues.coerce(settings)
+                if mode is not None and initial.target is None:
+                    initial = initial.replace(target=next(iter(self.targets)), transfer=mode)
+            except VideoRenderRefused as e:
+                raise VideoRenderRefused(f"the session's start settings: {e.problem}") from None
             self.settings = LiveSettings(initial)
         if schedule is not None:
             missing = schedule.targets() - set(self.targets)
@@ -425,7 +429,12 @@ class LiveSession:
             else (None, None)
         )
         self.faces.identity(key)  # (made on the caller's thread, not mid-frame)
-        self.settings.request(changes, d, name or "", origin="hotkey" if name else "api")
+        try:
+            self.settings.request(changes, d, name or "", origin="hotkey" if name else "api")
+        except VideoRenderRefused as e:
+            if not name:
+                raise
+            raise VideoRenderRefused(f"condition {name!r}: {e.problem}") from None
 
     def reset_reference_pose(self) -> None:
         """Take the next tracked pose as the reference the pose gain scales about."""

@@ -14,6 +14,7 @@ from studio.core.manipulate import (
     ease,
     finite_float,
 )
+from studio.errors import StudioError
 
 if TYPE_CHECKING:
     from studio.pipeline.live.schedule import Schedule
@@ -31,6 +32,23 @@ VIDEO_REFUSED = (
     "the video-pixel render ('render': 'video') is never used for a copy or map: it would "
     "show the tracked person's camera pixels; a copy or map is drawn model-only"
 )
+
+
+class VideoRenderRefused(StudioError, ValueError):
+    """Live settings (the start settings, a setting, a condition) ask for the video-pixel
+    render while the face is carried onto another person (a copy or map), which is refused
+    (:data:`VIDEO_REFUSED`). The message names what asked for it and the target. A
+    :class:`~studio.errors.StudioError` (the control window and the CLI show it in one
+    line) and a ``ValueError`` (callers that catch refused settings as such still do)."""
+
+
+def video_refused(target: str | None, transfer: str, what: str = "") -> VideoRenderRefused:
+    """The error for ``render="video"`` with a ``transfer`` onto ``target``; ``what``
+    names who asked (e.g. ``"condition 'loud'"``), or nothing."""
+    head = f"{what}: " if what else ""
+    return VideoRenderRefused(
+        f"{head}render 'video' with a {transfer} onto {target!r} is refused: {VIDEO_REFUSED}"
+    )
 
 
 def _target_name(v: Any) -> str | None:
@@ -57,7 +75,7 @@ class LiveValues:
         How the face is carried onto the target (used only with a target).
     render : "model" or "video"
         How the participant image is drawn (:data:`LIVE_RENDER_MODES`); "video" only for
-        the own face (ValueError with a target).
+        the own face (:class:`VideoRenderRefused` with a target).
     condition : str
         Label of the condition in force (for the log), "" when none was named.
     """
@@ -80,7 +98,7 @@ class LiveValues:
         if self.render not in LIVE_RENDER_MODES:
             raise ValueError(f"render must be 'model' or 'video', got {self.render!r}")
         if self.render == "video" and self.target is not None:
-            raise ValueError(VIDEO_REFUSED)
+            raise video_refused(self.target, self.transfer)
         s(self, "condition", "" if self.condition is None else str(self.condition))
 
     @property
