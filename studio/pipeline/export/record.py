@@ -39,6 +39,16 @@ def params_path_of(out_path: Path) -> Path:
     return out_path.with_name(out_path.stem + ".params.csv")
 
 
+def _model_entry(model: Any, path: Path | None, sha256: str | None = None) -> dict | None:
+    """The record of a model and its file (hashed here unless ``sha256`` is given)."""
+    if sha256 is None or path is None:
+        return _model_record(model, path)
+    rec = _model_record(model, None)
+    if rec is not None:
+        rec.update(path=str(Path(path).resolve()), sha256=sha256)
+    return rec
+
+
 def params_header(n_shape: int, n_app: int) -> list[str]:
     """The columns of ``OUT.params.csv``: frame, tracked (1/0), the manipulated pose
     (a, b, tx, ty), shape and appearance parameters (sd) of the output model; a frame
@@ -79,13 +89,16 @@ def settings_record(
     n_source: int,
     track: Any,
     background: Any,
-    model: tuple[Any, Path | None],
-    target_model: tuple[Any, Path | None],
+    model: tuple[Any, ...],
+    target_model: tuple[Any, ...],
     renderer_requested: str,
     renderer_info: str,
     colour: Any = None,
 ) -> dict[str, Any]:
     """The settings record ``OUT.json`` of an export (see docs/file-formats.md).
+
+    ``model`` and ``target_model`` are ``(AAM or None, file or None[, sha256])``: the
+    file's SHA-256 is computed unless given.
 
     ``colour`` is the source's :class:`studio.io.video.VideoColour` when its 4:2:0 planes
     went to the encoder (the yuv passthrough: every byte outside the face is the decoded
@@ -132,8 +145,8 @@ def settings_record(
             "track_sha256": _sha256(bg.track_path),
             "frame": bg.frame,
         },
-        "model": _model_record(*model),
-        "target_model": _model_record(*target_model),
+        "model": _model_entry(*model),
+        "target_model": _model_entry(*target_model),
         "render": s.render,
         "face": face,
         "renderer": result.renderer,

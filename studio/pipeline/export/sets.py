@@ -24,8 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from studio.io.atomic import write_json_atomic
-
 from .inputs import _sha256
 from .record import _read_json
 from .settings import (
@@ -250,10 +248,12 @@ def plan_export_jobs(set_json: str | Path, renderer: str | None = None):
 
 def run_export_job(job, hashes: dict[str, str | None], cancel: Cancel | None = None) -> dict:
     """One condition (in a worker): export it with the worker's cached models; the record
-    names the model files and their SHA-256 as a single export's record does."""
+    names the model files and their SHA-256 (the hashes the models are cached by) as a
+    single export's record does, written so by the export itself (``model_file``)."""
     from studio.pipeline.batch import cached_model
 
-    src = cached_model(job.inputs["model"], hashes.get("model"))
+    src_path = job.inputs["model"]
+    src = cached_model(src_path, hashes.get("model"))
     tgt_path = job.inputs.get("target")
     tgt = None if tgt_path is None else cached_model(tgt_path, hashes.get("target"))
     res = export_video(
@@ -265,15 +265,9 @@ def run_export_job(job, hashes: dict[str, str | None], cancel: Cancel | None = N
         target_model=tgt,
         renderer=job.params.get("renderer", "gl"),
         cancel=cancel,
+        model_file=(src_path, hashes.get("model")),
+        target_model_file=None if tgt_path is None else (tgt_path, hashes.get("target")),
     )
-    # the models were handed over as objects (loaded once per worker): put their files in
-    # the record, as export_video does when it loads them itself
-    rec = json.loads(res.record_path.read_text(encoding="utf-8"))
-    for key, role in (("model", "model"), ("target_model", "target")):
-        if rec.get(key) and job.inputs.get(role):
-            rec[key]["path"] = str(Path(job.inputs[role]).resolve())
-            rec[key]["sha256"] = hashes.get(role)
-    write_json_atomic(res.record_path, rec)
     return {
         "path": str(res.path),
         "params": str(res.params_path),

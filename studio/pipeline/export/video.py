@@ -68,6 +68,9 @@ QUEUE_FRAMES = 4
 JOIN_TIMEOUT_S = 10.0
 """How long a failed export waits for its stages to leave."""
 
+ModelFile = str | Path | tuple[str | Path, str | None] | None
+"""The file a loaded model came from: a path, or (path, sha256) (see :func:`export_video`)."""
+
 
 def export_video(
     video: str | Path,
@@ -81,6 +84,8 @@ def export_video(
     cancel: Cancel | None = None,
     *,
     record: bool = True,
+    model_file: ModelFile = None,
+    target_model_file: ModelFile = None,
 ) -> ExportResult:
     """Export a stimulus: ``video`` re-rendered with the face manipulated.
 
@@ -99,6 +104,12 @@ def export_video(
     cancel : polled once per frame; True stops the export, removes the partial output and
         raises :class:`studio.errors.Cancelled`
     record : write ``OUT.json`` and ``OUT.params.csv``
+    model_file, target_model_file : the files ``model`` and ``target_model`` were loaded
+        from, when they are given as loaded models (AAM objects; e.g. the batch engine's
+        models, loaded once per worker): a path, or ``(path, sha256)`` when the caller
+        knows the file's hash (the batch engine keys its cached models by it). The record
+        names them as it names a file passed as ``model``; without them a loaded model is
+        recorded with no path or hash. Not with a model given as a file.
 
     Returns
     -------
@@ -117,11 +128,26 @@ def export_video(
             progress,
             cancel,
             record,
+            (model_file, target_model_file),
         )
 
 
+def _model_and_file(model, model_file: ModelFile, what: str):
+    """(AAM or None, path or None, sha256 or None) of ``model`` (an AAM or a file) and the
+    file it was loaded from (``model_file``, for an AAM)."""
+    m, path = _load_model(model)
+    if model_file is None:
+        return m, path, None
+    if not isinstance(model, AAM):
+        raise ValueError(f"{what}_file names the file of a loaded {what}; {what} is a file")
+    if isinstance(model_file, (str, Path)):
+        return m, Path(model_file), None
+    file, sha256 = model_file
+    return m, Path(file), sha256
+
+
 def _export_video(
-    video, model, track, out_path, settings, target_model, renderer, progress, cancel, record
+    video, model, track, out_path, settings, target_model, renderer, progress, cancel, record, files
 ) -> ExportResult:
     from studio.io.video import VideoReader
 
@@ -130,11 +156,11 @@ def _export_video(
     m = s.manipulation
     out_path = Path(out_path)
     video = Path(video)
-    src, src_path = _load_model(model)
-    tgt, tgt_path = _load_model(target_model)
+    src, src_path, src_sha = _model_and_file(model, files[0], "model")
+    tgt, tgt_path, tgt_sha = _model_and_file(target_model, files[1], "target_model")
     assert src is not None
     if m.transfer_target is None:
-        tgt, tgt_path = None, None
+        tgt, tgt_path, tgt_sha = None, None, None
     elif tgt is None:
         raise ExportError(
             f"the settings carry the face onto {m.transfer_target!r}; give that model "
@@ -227,8 +253,8 @@ def _export_video(
                         n_source=n,
                         track=tp,
                         background=bg,
-                        model=(src, src_path),
-                        target_model=(tgt, tgt_path),
+                        model=(src, src_path, src_sha),
+                        target_model=(tgt, tgt_path, tgt_sha),
                         renderer_requested=renderer,
                         renderer_info=fr.info(),
                         colour=colour,
