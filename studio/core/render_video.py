@@ -978,21 +978,46 @@ def render_video(
 
     Returns
     -------
-    (H, W, 3) uint8: the canvas outside the mesh, exactly.
+    (H, W, 3) uint8: the canvas outside the mesh, exactly (:func:`render_video_box`
+    pasted into a copy of the canvas).
+    """
+    out = canvas.copy()
+    box, pixels = render_video_box(canvas, mesh, delta, fill)
+    if box is not None:
+        x0, y0, x1, y1 = box
+        out[y0:y1, x0:x1] = pixels
+    return out
+
+
+def render_video_box(
+    canvas: np.ndarray,
+    mesh: VideoMesh,
+    delta: np.ndarray,
+    fill: np.ndarray | FillTexture | None = None,
+) -> tuple[tuple[int, int, int, int] | None, np.ndarray | None]:
+    """The video pass on the CPU, inside the output box only (arguments as
+    :func:`render_video`).
+
+    Returns
+    -------
+    box : (x0, y0, x1, y1), exclusive ends: ``mesh.box``, every pixel the mesh can cover;
+        None when the mesh misses the frame (the output is the canvas)
+    pixels : (y1 - y0, x1 - x0, 3) uint8, the output inside ``box`` (the canvas where the
+        mesh does not cover it); None with ``box``
     """
     h, w = canvas.shape[:2]
-    out = canvas.copy()
     box = mesh.box((w, h))
     if box is None:
-        return out
+        return None, None
     x0, y0, x1, y1 = box
+    out = canvas[y0:y1, x0:x1].copy()
     n_tri = len(mesh.dst)
     verts = (mesh.dst - [x0, y0]).reshape(-1, 2)  # integer offsets keep the snapping
     tri = np.arange(3 * n_tri, dtype=np.int32).reshape(n_tri, 3)
     labels = rasterise_triangles(verts, tri, (y1 - y0, x1 - x0))
     ys, xs = np.nonzero(labels >= 0)
     if len(xs) == 0:
-        return out
+        return box, out
     t = labels[ys, xs]
     # per triangle, the affine map from the output pixel to its attributes (canvas
     # position, base-frame position, weights): attrs (n_tri, 7, 3) @ inverse corners
@@ -1029,8 +1054,8 @@ def render_video(
     if on.any():
         v[on] = v[on] * (1.0 - wc[on, None]) + mesh.cavity[None, :] * wc[on, None]
     vals = np.clip(np.floor(np.clip(v, 0.0, 1.0) * 255.0 + 0.5), 0, 255).astype(np.uint8)
-    out[ys + y0, xs + x0] = vals
-    return out
+    out[ys, xs] = vals
+    return box, out
 
 
 class FillSource:
@@ -1100,9 +1125,17 @@ class VideoRenderer:
         self.fill_source = FillSource(model, self.mesh, self.change)
 
     def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
+        return render_video(canvas, *self.prepare(canvas, src, dst, lam, lam_c))
+
+    def box(self, canvas, src, dst, lam, lam_c):
+        """``(box, pixels)`` of :func:`render_video_box` for these shapes and parameters."""
+        return render_video_box(canvas, *self.prepare(canvas, src, dst, lam, lam_c))
+
+    def prepare(self, canvas, src, dst, lam, lam_c):
+        """The frame's mesh, appearance change and fill (None when no fill weight is on)."""
         mesh = self.mesh.frame(src, dst, canvas)
         delta, fill = self.fill_source(canvas, src, dst, mesh, lam, lam_c, self.fill)
-        return render_video(canvas, mesh, delta, fill)
+        return mesh, delta, fill
 
     def close(self) -> None:
         pass

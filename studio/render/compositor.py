@@ -302,11 +302,56 @@ class Compositor:
                 detail = self._texturer.residual(canvas_values, lam_c, o.detail)
             texture = self._texturer(lam, detail)
             return self._impl(texture, dst, canvas, o)
+        return self._impl(
+            canvas, *self._video_args(canvas, canvas_points, dst, lam, canvas_appearance)
+        )
+
+    def _video_args(self, canvas, canvas_points, dst, lam, canvas_appearance):
         if canvas is None:
             raise ValueError("video mode needs a canvas (the frame's own pixels)")
+        n = self.model.template.n_points
+        k = self.model.n_appearance_modes
         src = self._check("canvas_points", canvas_points, (n, 2))
         lam_c = self._check("canvas_appearance", canvas_appearance, (k,))
-        return self._impl(canvas, src, dst, lam, lam_c)
+        return src, dst, lam, lam_c
+
+    def compose_box(
+        self,
+        canvas: np.ndarray,
+        canvas_points: np.ndarray,
+        out_points: np.ndarray,
+        out_appearance: np.ndarray,
+        canvas_appearance: np.ndarray,
+    ) -> tuple[tuple[int, int, int, int] | None, np.ndarray | None]:
+        """Video mode: :meth:`compose`'s output inside the box of the pixels it may
+        change, without the copy of the whole frame (about 1-2 ms at 1080p) a caller that
+        only needs the face's pixels (the export's yuv passthrough) would throw away.
+
+        Parameters as :meth:`compose` (all needed).
+
+        Returns
+        -------
+        box : (x0, y0, x1, y1), exclusive ends, inside :meth:`region`; outside it
+            :meth:`compose`'s output is the canvas exactly. None when the face misses the
+            frame.
+        pixels : (y1 - y0, x1 - x0, 3) uint8, a new array: ``compose(...)[y0:y1, x0:x1]``
+            exactly; None with ``box``
+        """
+        if self.options.mode != "video":
+            raise ValueError("compose_box is for video mode; model mode draws the whole frame")
+        w, h = self.size
+        n = self.model.template.n_points
+        k = self.model.n_appearance_modes
+        dst = self._check("out_points", out_points, (n, 2))
+        lam = self._check("out_appearance", out_appearance, (k,))
+        canvas = np.asarray(canvas)
+        if canvas.shape != (h, w, 3) or canvas.dtype != np.uint8:
+            raise ValueError(
+                f"canvas must be ({h}, {w}, 3) uint8, got {canvas.shape} {canvas.dtype}"
+            )
+        return self._impl.box(
+            canvas, *self._video_args(canvas, canvas_points, dst, lam, canvas_appearance)
+        )
 
     def region(
         self, canvas_points: np.ndarray, out_points: np.ndarray

@@ -7,8 +7,14 @@ layer as alpha (:func:`studio.core.render_video.sharp_rgba`, OpenCV, ~1.6 ms for
 face) and written, at its place, into the sampled texture and into the colour target
 (pixels the mesh does not cover keep it); the appearance change (and, when an eye is
 stretched, the model's own texture) goes into small float textures of the base frame's
-size; one draw, and the output box is read back. The rest of the output frame is a copy
-of the canvas made on the CPU.
+size; one draw, and the output box is read back (:meth:`VideoGL.draw_box`; :meth:`draw`
+pastes it into a copy of the canvas).
+
+The triangles are drawn in reverse order with no depth buffer (painter's order: the
+lowest-numbered triangle is drawn last and wins where triangles overlap, as in the
+oracle): the same pixels as the depth test on the triangle index it replaced, without the
+depth clear and test, which cost llvmpipe about 3 ms of CPU per 1080p face
+(bench/profile_frame_renderer.py).
 
 Shaders: ``resources/shaders/video.vert.glsl`` and ``video.frag.glsl`` (with
 ``sharp.glsl``). Each sample is one fetch filtered by the texture unit, which quantises
@@ -93,7 +99,6 @@ class VideoGL:
             _set(prog, "u_canvas", 0)
             _set(prog, "u_delta", 1)
             _set(prog, "u_fill", 2)
-            _set(prog, "u_n_triangles", float(self.n_triangles))
             _set(prog, "u_sharpen", float(SHARPEN_GAIN))
         w, h = self.size
         linear = (moderngl.LINEAR, moderngl.LINEAR)
@@ -103,9 +108,7 @@ class VideoGL:
         self.canvas_tex.filter = linear
         self.canvas_tex.repeat_x = self.canvas_tex.repeat_y = False
         self.target_tex = c.texture((w, h), 4)
-        self.depth = c.depth_renderbuffer((w, h))
-        self.fbo = c.framebuffer([self.target_tex], self.depth)
-        self.depth_fbo = c.framebuffer(depth_attachment=self.depth)
+        self.fbo = c.framebuffer([self.target_tex])  # no depth: painter's order
         hb, wb = self.change.shape[:2]
         self.delta_tex = c.texture((wb, hb), 3, dtype="f4")
         # the fill texture: the labelled frames' patches (their union box, finer than the
@@ -125,9 +128,17 @@ class VideoGL:
         return self.gl_renderer
 
     def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
+        return self.draw(canvas, *self.prepare(canvas, src, dst, lam, lam_c))
+
+    def box(self, canvas, src, dst, lam, lam_c):
+        """``(box, pixels)`` of :meth:`draw_box` for these shapes and parameters."""
+        return self.draw_box(canvas, *self.prepare(canvas, src, dst, lam, lam_c))
+
+    def prepare(self, canvas, src, dst, lam, lam_c):
+        """The frame's mesh, appearance change and fill (None when no fill weight is on)."""
         mesh = self.mesh.frame(src, dst, canvas)
         delta, fill = self.fill_source(canvas, src, dst, mesh, lam, lam_c, self.fill)
-        return self.draw(canvas, mesh, delta, fill)
+        return mesh, delta, fill
 
     def draw(
         self,
@@ -137,15 +148,31 @@ class VideoGL:
         fill: FillTexture | np.ndarray | None = None,
     ) -> np.ndarray:
         """:func:`studio.core.render_video.render_video` on the GPU (same arguments)."""
+        out = canvas.copy()
+        box, pixels = self.draw_box(canvas, mesh, delta, fill)
+        if box is not None:
+            x0, y0, x1, y1 = box
+            out[y0:y1, x0:x1] = pixels
+        return out
+
+    def draw_box(
+        self,
+        canvas: np.ndarray,
+        mesh: VideoMesh,
+        delta: np.ndarray,
+        fill: FillTexture | np.ndarray | None = None,
+    ) -> tuple[tuple[int, int, int, int] | None, np.ndarray | None]:
+        """:func:`studio.core.render_video.render_video_box` on the GPU: ``(box,
+        pixels)``, the output inside ``mesh.box`` (outside it the output is the canvas),
+        or ``(None, None)`` when the mesh misses the frame."""
         mgl = self._mgl
         _make_current(self.ctx)
         h, w = canvas.shape[:2]
         if (w, h) != self.size:
             raise ValueError(f"canvas must be {self.size[1]}x{self.size[0]}, got {w}x{h}")
-        out = canvas.copy()
         box = mesh.box((w, h))
         if box is None:
-            return out
+            return None, None
         x0, y0, x1, y1 = box
         bw, bh = x1 - x0, y1 - y0
         sx0, sy0, sx1, sy1 = mesh.source_box((w, h))
@@ -159,11 +186,12 @@ class VideoGL:
         view = (ux0, uy0, ux1 - ux0, uy1 - uy0)
         self.canvas_tex.write(region, viewport=view)
         self.target_tex.write(region, viewport=view)
+        # reversed: the lowest-numbered triangle is drawn last (painter's order)
         v = np.empty((len(mesh.dst), 3, 9), np.float32)
-        v[..., 0:2] = mesh.dst
-        v[..., 2:4] = mesh.src
-        v[..., 4:6] = mesh.base
-        v[..., 6:9] = mesh.weight
+        v[..., 0:2] = mesh.dst[::-1]
+        v[..., 2:4] = mesh.src[::-1]
+        v[..., 4:6] = mesh.base[::-1]
+        v[..., 6:9] = mesh.weight[::-1]
         self.vbo.write(v.tobytes())
         self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
         prog, vao = self.progs[fill is not None], self.vaos[fill is not None]
@@ -186,20 +214,14 @@ class VideoGL:
         self.fill_tex.use(location=2)
         self.ctx.disable(mgl.BLEND)
         self.ctx.disable(mgl.CULL_FACE)
-        # clear only the depth, only in the box: the colour target holds the canvas
-        self.depth_fbo.viewport = (0, 0, w, h)
-        self.depth_fbo.clear(depth=1.0, viewport=(x0, y0, bw, bh))
+        self.ctx.disable(mgl.DEPTH_TEST)  # the colour target holds the canvas
         fbo = self.fbo
         fbo.use()
         fbo.viewport = (0, 0, w, h)
-        self.ctx.enable(mgl.DEPTH_TEST)
-        self.ctx.depth_func = "<"
         vao.render(mgl.TRIANGLES)
-        self.ctx.disable(mgl.DEPTH_TEST)
         data = fbo.read(viewport=(x0, y0, bw, bh), components=4, alignment=1)
         rgba = np.frombuffer(data, np.uint8).reshape(bh, bw, 4)
-        out[y0:y1, x0:x1] = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
-        return out
+        return box, cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
 
     def close(self) -> None:
         if self.ctx is None:
@@ -210,8 +232,6 @@ class VideoGL:
             self.vbo,
             *self.progs.values(),
             self.fbo,
-            self.depth_fbo,
-            self.depth,
             self.target_tex,
             self.canvas_tex,
             self.delta_tex,

@@ -403,3 +403,78 @@ def test_a_deferred_write_back_is_the_same_frame(data):
     finally:
         now.close()
         later.close()
+
+
+def test_splice_boxes_are_quantised_inside_the_converted_box_and_cover_the_change():
+    from studio.pipeline.export.frame import BOX_QUANTUM, _quantised_within
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        ox0, oy0 = 2 * rng.integers(0, 40, 2)
+        ow, oh = rng.integers(1, 300, 2)
+        outer = (int(ox0), int(oy0), int(ox0 + ow), int(oy0 + oh))  # odd ends too
+        x0 = int(ox0 + 2 * rng.integers(0, (ow + 1) // 2))
+        y0 = int(oy0 + 2 * rng.integers(0, (oh + 1) // 2))
+        if x0 >= outer[2] or y0 >= outer[3]:
+            continue
+        x1 = int(rng.integers(x0 + 1, outer[2] + 1))
+        y1 = int(rng.integers(y0 + 1, outer[3] + 1))
+        q = _quantised_within((x0, y0, x1, y1), outer)
+        assert q[0] % 2 == 0 and q[1] % 2 == 0
+        assert outer[0] <= q[0] <= x0 and outer[1] <= q[1] <= y0  # covers the box
+        assert x1 <= q[2] <= outer[2] and y1 <= q[3] <= outer[3]  # inside the outer one
+        for lo, hi, end in ((q[0], q[2], outer[2]), (q[1], q[3], outer[3])):
+            assert (hi - lo) % BOX_QUANTUM == 0 or hi == end
+
+
+def test_a_change_smaller_than_the_compositors_box_is_spliced_from_its_own_box(data, monkeypatch):
+    """Where the frame is flat, warping it changes nothing: with only the mouth textured,
+    the splice converts a box (the changed pixels' with the chroma margin, quantised)
+    that does not hold the compositor's; the frame is still the RGB path's inside and the
+    source outside."""
+    import studio.pipeline.export.frame as F
+
+    d = data
+    model = _model(d)
+    pts_all = np.load(d / "src.npy")
+    with VideoReader(d / "src.mp4") as r:
+        rgb_frames = [img for _, _, img in r.frames()]
+    spliced, composed = [], []
+    real_splice = F.splice_rgb
+
+    def splice(yuv, rgb, origin, changed):
+        spliced.append((origin, rgb.shape[:2]))
+        return real_splice(yuv, rgb, origin, changed)
+
+    monkeypatch.setattr(F, "splice_rgb", splice)
+    fr_rgb, fr_yuv = _renderers(model, (W, H), dict(manipulation={"shape_gain": 1.6}))
+    real_box = fr_yuv.compositor.compose_box
+
+    def compose_box(*a):
+        out = real_box(*a)
+        composed.append(out[0])
+        return out
+
+    fr_yuv.compositor.compose_box = compose_box
+    smaller = 0
+    try:
+        for i in (0, 2, 5):
+            pts = pts_all[i]
+            assert len(pts) == 68
+            mouth = pts[48:68]  # iBUG-68
+            x0, y0 = np.floor(mouth.min(0)).astype(int) - 2
+            x1, y1 = np.ceil(mouth.max(0)).astype(int) + 3
+            flat = np.full_like(rgb_frames[i], 120)
+            flat[y0:y1, x0:x1] = rgb_frames[i][y0:y1, x0:x1]
+            yuv_in = Yuv420(*rgb_to_yuv420(flat))
+            rgb_in = yuv420_to_rgb(yuv_in)
+            a = fr_rgb.render(i, rgb_in, pts)
+            b = fr_yuv.render(i, yuv_in.copy(), pts)
+            assert _check_frame(a.image, yuv_in, b.image, rgb_in) > 100
+            (sx, sy), (sh, sw) = spliced[-1]
+            cx0, cy0, cx1, cy1 = composed[-1]
+            smaller += not (sx <= cx0 and sy <= cy0 and cx1 <= sx + sw and cy1 <= sy + sh)
+    finally:
+        fr_rgb.close()
+        fr_yuv.close()
+    assert smaller == 3  # the case this test is about did occur

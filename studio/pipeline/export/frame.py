@@ -224,13 +224,36 @@ def _quantised(box, size, q: int = BOX_QUANTUM) -> tuple[int, int, int, int]:
     return x0, y0, x1, y1
 
 
+_ONES = np.ones((1, 3), np.float32)
+
+
+def _quantised_within(box, outer, q: int = BOX_QUANTUM) -> tuple[int, int, int, int]:
+    """``box`` (its corner even, inside ``outer``, whose corner is even) with its width and
+    height rounded up to multiples of ``q``, moved back to end at ``outer``'s end where it
+    would leave it (its corner even), clipped to ``outer``: swscale reconfigures its
+    context (twice the conversion's cost) whenever the size changes."""
+    out = []
+    for lo, hi, olo, ohi in (
+        (box[0], box[2], outer[0], outer[2]),
+        (box[1], box[3], outer[1], outer[3]),
+    ):
+        length = -(-(hi - lo) // q) * q
+        hi = lo + length
+        if hi > ohi:
+            lo, hi = max(olo, (ohi - length) // 2 * 2), ohi
+        out.append((lo, hi))
+    (x0, x1), (y0, y1) = out
+    return x0, y0, x1, y1
+
+
 def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(h, w) bool: the pixels where two (h, w, 3) uint8 images differ (OpenCV: numpy's
-    ``(a != b).any(axis=2)`` takes 40x longer on a 1080p face's box)."""
+    ``(a != b).any(axis=2)`` takes 40x longer on a 1080p face's box; the channels' absolute
+    differences summed, saturated to 8 bits, are 0 exactly where all three are, in one
+    call: 4x faster than splitting them and or-ing)."""
     import cv2
 
-    r, g, bl = cv2.split(cv2.absdiff(a, b))
-    return cv2.bitwise_or(cv2.bitwise_or(r, g), bl) > 0
+    return cv2.transform(cv2.absdiff(a, b), _ONES) > 0
 
 
 def _fmt(v: float) -> str:
@@ -524,16 +547,34 @@ class FrameRenderer:
         if not _inside(need, box):  # a displacement beyond the slack (rare)
             box = _union(box, need)
             yuv420_to_rgb(yuv, box, out=buf)
-        image = self.compositor.compose(buf, pts, dst, o.appearance_params, lam)
-        x0, y0, x1, y1 = box
-        new = image[y0:y1, x0:x1]  # compose returns a new array: it stays as it is
-        changed = _changed(new, buf[y0:y1, x0:x1])  # buf is the next frame's soon
+        import cv2
+
+        out_box, pixels = self.compositor.compose_box(buf, pts, dst, o.appearance_params, lam)
+        if out_box is None:
+            return done
+        ox0, oy0, ox1, oy1 = out_box
+        changed = _changed(pixels, buf[oy0:oy1, ox0:ox1])
+        rx, ry, rw, rh = cv2.boundingRect(changed.view(np.uint8))
+        if rw == 0:  # nothing changed (gain 1): the frame as decoded
+            return done
+        # the splice's box: the changed pixels' bounding box with the chroma filter's
+        # margin (inside ``need``, so inside the converted box), not the whole RGB box,
+        # its size quantised as that box's is
+        grown = _grow((ox0 + rx, oy0 + ry, ox0 + rx + rw, oy0 + ry + rh), SPLICE_MARGIN, self.size)
+        x0, y0, x1, y1 = _quantised_within(grown, box)
+        new = buf[y0:y1, x0:x1].copy()  # a new array: buf is the next frame's soon
+        mask = np.zeros(new.shape[:2], bool)
+        # where the two boxes overlap (every changed pixel is in both)
+        ix0, iy0, ix1, iy1 = max(x0, ox0), max(y0, oy0), min(x1, ox1), min(y1, oy1)
+        inner = (slice(iy0 - y0, iy1 - y0), slice(ix0 - x0, ix1 - x0))
+        outer = (slice(iy0 - oy0, iy1 - oy0), slice(ix0 - ox0, ix1 - ox0))
+        new[inner] = pixels[outer]
+        mask[inner] = changed[outer]
 
         def splice() -> None:
-            splice_rgb(yuv, new, (x0, y0), changed)
+            splice_rgb(yuv, new, (x0, y0), mask)
 
         if self.defer_splice:
-            new = new.copy()  # the box only, not the whole composited frame, waits
             done.pending = splice
         else:
             splice()
