@@ -174,9 +174,12 @@ def build_fill_patches(
 
 
 # ------------------------------------------------------------------- choosing a patch
-def _polygon_area(p: np.ndarray) -> float:
-    x, y = p[:, 0], p[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+def _polygon_areas(p: np.ndarray) -> np.ndarray:
+    """(...,) the areas of polygons (..., k, 2) (shoelace)."""
+    x, y = p[..., 0], p[..., 1]
+    return 0.5 * np.abs(
+        (x * np.roll(y, -1, axis=-1)).sum(-1) - (y * np.roll(x, -1, axis=-1)).sum(-1)
+    )
 
 
 def stable_points(template: Template) -> np.ndarray:
@@ -200,9 +203,9 @@ def aligned(points: np.ndarray, base_points: np.ndarray, stable: np.ndarray) -> 
 def region_descriptor(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, float, float]:
     """A region's shape for the nearest-shape choice: its (aligned) points less their
     centroid, its area and its width (the largest extent)."""
-    p = points[idx]
+    p = np.asarray(points, np.float64)[idx]
     width = max(float((p.max(0) - p.min(0)).max()), 1e-9)
-    return p - p.mean(0), _polygon_area(p), width
+    return p - p.mean(0), float(_polygon_areas(p)), width
 
 
 def nearest_patches(
@@ -222,9 +225,10 @@ def nearest_patches(
     next one, weighted ``exp(-(d - d_min) / NEAREST_SOFTNESS)``.
     """
     t, t_area, width = region_descriptor(target, idx)
-    desc = [region_descriptor(c, idx) for c in candidates]
-    areas = np.array([a for _, a, _ in desc])
-    dist = np.array([np.sqrt(((d - t) ** 2).sum(1).mean()) / width for d, _, _ in desc])
+    c = np.asarray(candidates, np.float64)[:, idx]  # (n, k, 2)
+    areas = _polygon_areas(c)
+    c = c - c.mean(axis=1, keepdims=True)
+    dist = np.sqrt(((c - t[None]) ** 2).sum(-1).mean(-1)) / width
     ok = np.nonzero(areas >= OPEN_FRACTION * t_area)[0]
     if len(ok) == 0:
         ok = np.argsort(-areas)[:3]
@@ -333,10 +337,11 @@ class PatchFill:
                 "idx": idx,
                 "box": (x0, y0, x1, y1),
                 "patches": patches,
-                "ring_px": ring_px,
+                "ring_vertices": base.pixel_vertices[ring_px],
+                "ring_bary": base.bary[ring_px],
+                "ring_rc": base.pixels[ring_px],
                 "patch_ring": patch_ring,
             }
-        self.base = base
 
     def __call__(
         self,
@@ -373,7 +378,6 @@ class PatchFill:
             img = np.zeros((*self.shape, 3), np.float32)
         img = np.ascontiguousarray(img, np.float32)
         target = None
-        base = self.base
         for r, u, flag in zip(self.regions, self.use, on):
             if not (u and flag):
                 continue
@@ -384,11 +388,11 @@ class PatchFill:
             patch = sum(w * part["patches"][j] for j, w in choice)
             p_ring = sum(w * part["patch_ring"][j] for j, w in choice)
             # the output's ring: the frame at the tracked shape, plus the appearance change
-            px = part["ring_px"]
-            corners = np.asarray(canvas_points, np.float64)[base.pixel_vertices[px]]
-            xy = np.einsum("mk,mkd->md", base.bary[px], corners)
+            corners = np.asarray(canvas_points, np.float64)[part["ring_vertices"]]
+            xy = np.einsum("mk,mkd->md", part["ring_bary"], corners)
             f_ring = sample_bilinear(canvas, xy[:, 0], xy[:, 1]) * np.float32(1.0 / 255.0)
-            d = delta[base.pixels[px, 0], base.pixels[px, 1]]
+            rc = part["ring_rc"]
+            d = delta[rc[:, 0], rc[:, 1]]
             f_ring = f_ring + (d if d.shape[-1] == 3 else np.repeat(d, 3, axis=-1))
             g, o = ring_match(p_ring, f_ring)
             x0, y0, x1, y1 = part["box"]
