@@ -607,7 +607,30 @@ class TrackSummary:
         return bool(self.meta.get("complete", True))
 
 
-def _run_tracking(
+TRACK_BLAS_THREADS = 1
+"""BLAS threads while a video is tracked (:func:`track_video`, :func:`track_video_to_csv`;
+the export, the batch engine and a live session cap them too). The fitter's products are
+small: OpenBLAS's second thread only competes with the decode-ahead thread and other jobs.
+bench/bench_track_blas.py (docs/benchmarks.md), two cores at load 10-13: capped, tracking
+took 0.55-0.93x the wall time (synthetic 360x288 0.73x, speaker-f 720p 0.55-0.72x,
+speaker-e 1080p 0.93x); a live session (capped by default) fits in 15.8 ms p50 against
+29.3 ms without the cap."""
+
+
+def _run_tracking(*args: Any, **kwargs: Any) -> dict:
+    """:func:`_track_frames` with BLAS capped at :data:`TRACK_BLAS_THREADS` threads
+    (process-wide, reference-counted, restored afterwards: :mod:`studio.core.threads`)."""
+    # the tracker's shape limit loads scipy's OpenBLAS: loaded first, so the cap (taken on
+    # the libraries loaded at that moment) reaches it too
+    import scipy.special  # noqa: F401
+
+    from studio.core.threads import limit_blas_threads
+
+    with limit_blas_threads(TRACK_BLAS_THREADS):
+        return _track_frames(*args, **kwargs)
+
+
+def _track_frames(
     video_path, model, init_points, progress, cancel, start, stop, detector, appearance,
     prefetch, tracker_options, on_frame, on_total=None,
 ) -> dict:  # fmt: skip
