@@ -3,7 +3,9 @@
 // the model's own appearance where an eye is stretched (fill weight; compiled in only with
 // FILL 1: llvmpipe pays for a texture fetch under a uniform branch) and with the cavity
 // colour in the mouth's gap (cavity weight). studio.render.video_gl prepends
-// "#version 330" and "#define FILL 0|1".
+// "#version 330" and "#define DELTA 0|1", "#define FILL 0|1", "#define CAVITY 0|1": each
+// run of triangles is drawn with only the terms its weights use (llvmpipe computes a
+// term under a branch for every pixel), the others being 0 there.
 #include "sharp.glsl"
 
 uniform sampler2D u_canvas;   // the canvas (its region written), RGB + detail, frame-sized
@@ -21,11 +23,13 @@ out vec4 f_colour;
 
 void main() {
     vec3 c = sample_sharp(u_canvas, v_src);
+#if DELTA
     float wd = clamp(v_weight.x, 0.0, 1.0);
     wd = wd * wd * (3.0 - 2.0 * wd);
     if (wd > 0.0) {
         c += wd * sample_linear(u_delta, v_base);
     }
+#endif
 #if FILL
     float wf = clamp(v_weight.y, 0.0, 1.0);
     if (wf > 0.0) {
@@ -34,10 +38,12 @@ void main() {
         c = c * (1.0 - wf) + texture(u_fill, q / vec2(textureSize(u_fill, 0))).rgb * wf;
     }
 #endif
+#if CAVITY
     float wc = clamp(v_weight.z, 0.0, 1.0);
     wc = wc * wc * (3.0 - 2.0 * wc);
     if (wc > 0.0) {
         c = c * (1.0 - wc) + u_cavity * wc;
     }
+#endif
     f_colour = vec4(clamp(c, 0.0, 1.0), 1.0);
 }

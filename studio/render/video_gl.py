@@ -80,26 +80,25 @@ class VideoGL:
         self.ctx = _gl.create_context() if ctx is None else ctx  # looked up at call time
         _make_current(self.ctx)
         c = self.ctx
-        vert = load_shader("video.vert.glsl")
-        frag = load_shader("video.frag.glsl")
+        self._vert = load_shader("video.vert.glsl")
+        self._frag = load_shader("video.frag.glsl")
         n_vert = 3 * len(self.mesh.triangles)
         self.n_triangles = len(self.mesh.triangles)
         self.vbo = c.buffer(reserve=n_vert * 9 * 4)
-        # two programs: without and with the eye fill (see video.frag.glsl)
-        self.progs, self.vaos = {}, {}
-        for fill in (False, True):
-            src = f"#version 330\n#define FILL {int(fill)}\n" + frag
-            prog = c.program(vertex_shader=vert, fragment_shader=src)
-            self.progs[fill] = prog
-            self.vaos[fill] = c.vertex_array(
-                prog,
-                [(self.vbo, "2f 2f 2f 3f", "in_pos", "in_src", "in_base", "in_weight")],
-                skip_errors=True,
-            )
-            _set(prog, "u_canvas", 0)
-            _set(prog, "u_delta", 1)
-            _set(prog, "u_fill", 2)
-            _set(prog, "u_sharpen", float(SHARPEN_GAIN))
+        # programs by the terms they compute (appearance change, fill, cavity; see
+        # video.frag.glsl), compiled when first drawn with
+        self.progs: dict[tuple[bool, bool, bool], object] = {}
+        self.vaos: dict[tuple[bool, bool, bool], object] = {}
+        # the triangles in drawing order (reversed) cut into runs of one kind (face,
+        # mouth strip, gap, ring): each run is drawn with the program holding only the
+        # terms its weights use, so the ring and the teeth (about half the pixels) skip
+        # the appearance change's float fetch, which llvmpipe computes for every pixel
+        # of a draw whatever the branch
+        kind = np.asarray(self.mesh.kind)[::-1]
+        cuts = np.flatnonzero(np.diff(kind)) + 1
+        self.runs = list(
+            zip(np.concatenate([[0], cuts]).tolist(), np.concatenate([cuts, [len(kind)]]).tolist())
+        )
         w, h = self.size
         linear = (moderngl.LINEAR, moderngl.LINEAR)
         # RGBA8: llvmpipe uploads and reads RGBA8 ~10x faster than RGB8 (a 860x760 box:
@@ -119,6 +118,28 @@ class VideoGL:
             t.filter = linear
             t.repeat_x = t.repeat_y = False
         self.fill_tex.write(np.zeros((hf, wf, 3), np.float32).tobytes())
+
+    def _program(self, key: tuple[bool, bool, bool]):
+        """The program and vertex array computing the terms ``key`` = (appearance change,
+        fill, cavity) says."""
+        if key not in self.progs:
+            delta, fill, cavity = (int(k) for k in key)
+            src = (
+                f"#version 330\n#define DELTA {delta}\n#define FILL {fill}\n"
+                f"#define CAVITY {cavity}\n" + self._frag
+            )
+            prog = self.ctx.program(vertex_shader=self._vert, fragment_shader=src)
+            self.progs[key] = prog
+            self.vaos[key] = self.ctx.vertex_array(
+                prog,
+                [(self.vbo, "2f 2f 2f 3f", "in_pos", "in_src", "in_base", "in_weight")],
+                skip_errors=True,
+            )
+            _set(prog, "u_canvas", 0)
+            _set(prog, "u_delta", 1)
+            _set(prog, "u_fill", 2)
+            _set(prog, "u_sharpen", float(SHARPEN_GAIN))
+        return self.progs[key], self.vaos[key]
 
     @property
     def gl_renderer(self) -> str:
@@ -187,15 +208,22 @@ class VideoGL:
         self.canvas_tex.write(region, viewport=view)
         self.target_tex.write(region, viewport=view)
         # reversed: the lowest-numbered triangle is drawn last (painter's order)
+        weight = mesh.weight[::-1]
         v = np.empty((len(mesh.dst), 3, 9), np.float32)
         v[..., 0:2] = mesh.dst[::-1]
         v[..., 2:4] = mesh.src[::-1]
         v[..., 4:6] = mesh.base[::-1]
-        v[..., 6:9] = mesh.weight[::-1]
+        v[..., 6:9] = weight
         self.vbo.write(v.tobytes())
-        self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
-        prog, vao = self.progs[fill is not None], self.vaos[fill is not None]
-        if fill is not None:
+        # per run, the terms its weights use (a zero weight adds nothing: the same pixels)
+        draws = []
+        for a, b in self.runs:
+            on = (weight[a:b] > 0).any(axis=(0, 1))
+            key = (bool(on[0]), bool(on[1]) and fill is not None, bool(on[2]))
+            draws.append((key, a, b))
+        if any(key[0] for key, _, _ in draws):
+            self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
+        if fill is not None and any(key[1] for key, _, _ in draws):
             if not isinstance(fill, FillTexture):
                 fill = FillTexture(np.asarray(fill, np.float32), np.zeros(2), 1.0)
             img = np.ascontiguousarray(fill.image, np.float32)
@@ -205,10 +233,6 @@ class VideoGL:
                 self.fill_tex.filter = (mgl.LINEAR, mgl.LINEAR)
                 self.fill_tex.repeat_x = self.fill_tex.repeat_y = False
             self.fill_tex.write(img.tobytes())
-            _set(prog, "u_fill_origin", tuple(float(v) for v in fill.origin))
-            _set(prog, "u_fill_scale", float(fill.scale))
-        _set(prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
-        _set(prog, "u_frame_size", (float(w), float(h)))
         self.canvas_tex.use(location=0)
         self.delta_tex.use(location=1)
         self.fill_tex.use(location=2)
@@ -218,7 +242,14 @@ class VideoGL:
         fbo = self.fbo
         fbo.use()
         fbo.viewport = (0, 0, w, h)
-        vao.render(mgl.TRIANGLES)
+        for key, a, b in draws:
+            prog, vao = self._program(key)
+            if key[1]:
+                _set(prog, "u_fill_origin", tuple(float(v) for v in fill.origin))
+                _set(prog, "u_fill_scale", float(fill.scale))
+            _set(prog, "u_cavity", tuple(float(c) for c in mesh.cavity))
+            _set(prog, "u_frame_size", (float(w), float(h)))
+            vao.render(mgl.TRIANGLES, vertices=3 * (b - a), first=3 * a)
         data = fbo.read(viewport=(x0, y0, bw, bh), components=4, alignment=1)
         rgba = np.frombuffer(data, np.uint8).reshape(bh, bw, 4)
         return box, cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)

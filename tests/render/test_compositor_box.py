@@ -129,3 +129,32 @@ def test_gl_draws_in_painters_order_the_lowest_numbered_triangle_wins(scene, gl_
             )
             assert both.sum() > 1000  # the overlap is large and is the first triangle's
             assert (out[both] == colour).all()
+
+
+@pytest.mark.gl
+def test_gl_runs_drawn_with_only_their_terms_are_the_all_terms_draw(scene, gl_ctx):
+    """Each run of triangles (face, mouth strips, gap, ring) is drawn with the program
+    holding only the terms its weights use: the same bytes as one draw with every term,
+    with the eyes stretched (the fill) and the mouth opened (the cavity)."""
+    model, canvas, tracked, p, q, lam = scene
+    groups = model.template.groups
+    with Compositor(model, (W, H), renderer="gl", ctx=gl_ctx) as gpu:
+        impl = gpu._impl
+        split = list(impl.runs)
+        assert len(split) >= 3  # face, the mouth's strips and gap, the ring
+        for g in (0.5, 1.5, 2.5):
+            dst = model.shape_instance(g * p, q)
+            for eye in ("right_eye", "left_eye"):
+                e = groups[eye]
+                c = dst[e].mean(0)
+                dst[e, 1] = c[1] + (dst[e, 1] - c[1]) * 2.5
+            mesh, delta, fill = impl.prepare(canvas, tracked, dst, g * lam, lam)
+            impl.runs = split
+            a = impl.draw_box(canvas, mesh, delta, fill)
+            impl.runs = [(0, impl.n_triangles)]
+            b = impl.draw_box(canvas, mesh, delta, fill)
+            assert a[0] == b[0]
+            np.testing.assert_array_equal(a[1], b[1])
+            assert (a[1] != canvas[a[0][1] : a[0][3], a[0][0] : a[0][2]]).any()
+        impl.runs = split
+        assert fill is not None and len(impl.progs) >= 3  # different programs were drawn

@@ -170,12 +170,15 @@ class FaceBoxProjector(Projector):
         if crop is None:
             return super().__call__(image, pts)
         x0, y0, x1, y1 = crop
-        box = image[y0:y1, x0:x1].astype(np.float32) * np.float32(1.0 / 255.0)
+        # shrunk and sampled in 0..255 and scaled to 0..1 after (both are linear): the
+        # scale costs a few thousand samples instead of the whole box (~1 ms at 1080p)
+        box = image[y0:y1, x0:x1].astype(np.float32)
         small = cv2.resize(box, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
         # (x - x0 + 0.5) f - 0.5: the whole frame's shrunk coordinates minus x0 f
         pts = (pts - [x0, y0] + 0.5) * f - 0.5
         xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
         vals = sample_points(small, xy.astype(np.float32, copy=False))
+        vals *= np.float32(1.0 / 255.0)
         self.last_values = vals
         return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
 
