@@ -11,7 +11,65 @@ import pytest
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 
+# Dask clusters in the tests (tests/pipeline/test_batch.py, tests/cli/test_batch_cli.py):
+# an idle LocalCluster of 2 workers used about 0.1 CPU s per second of wall time with Dask's
+# defaults (each process checks its event loop every 20 ms, samples the system every 0.5 s,
+# the nannies check memory every 0.1 s), 0.05 with these settings; under a loaded machine a
+# module's cluster lives for minutes. Nothing the tests check depends on them. Read when dask
+# is first imported; the workers inherit the environment and the nanny passes the config on.
+for _key, _value in {
+    "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "1s",
+    "DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL": "5s",
+    "DASK_DISTRIBUTED__WORKER__MEMORY__MONITOR_INTERVAL": "1s",
+}.items():
+    os.environ.setdefault(_key, _value)
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+# One compute thread per xdist worker (docs/dev/testing.md): two workers on two cores
+# otherwise run OpenBLAS and OpenCV with two threads each, and OpenBLAS's idle threads spin.
+# Only this process is capped (not through the environment: the Dask workers and the
+# `studio` subprocesses the tests start keep their own defaults and the engine's settings,
+# which tests check). Tests marked `blas_threads` (they check the studio's own thread caps)
+# run with the counts the libraries had before.
+_NATURAL_BLAS: list[int] = []
+
+
+def _blas_controls():
+    from studio.core.threads import _openblas_controls
+
+    return _openblas_controls()
+
+
+def pytest_configure(config):
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    import cv2
+    import numpy as np
+    import scipy.special  # noqa: F401 - loads scipy's own OpenBLAS now, so it is capped too
+
+    np.dot(np.ones((4, 4)), np.ones(4))
+    cv2.setNumThreads(1)
+    for get, put in _blas_controls():
+        _NATURAL_BLAS.append(int(get()))
+        put(1)
+
+
+@pytest.fixture(autouse=True)
+def _natural_blas_threads(request):
+    """For tests marked `blas_threads` under xdist: the uncapped thread counts."""
+    if not _NATURAL_BLAS or request.node.get_closest_marker("blas_threads") is None:
+        yield
+        return
+    controls = _blas_controls()
+    for (_, put), n in zip(controls, _NATURAL_BLAS):
+        put(n)
+    try:
+        yield
+    finally:
+        for _, put in controls:
+            put(1)
 
 
 @pytest.fixture(scope="session")

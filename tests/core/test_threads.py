@@ -13,6 +13,9 @@ from studio.core.threads import (
     release_blas_limit,
 )
 
+# the suite caps each xdist worker at one BLAS thread; these tests need the real counts
+pytestmark = pytest.mark.blas_threads
+
 
 @pytest.fixture
 def openblas():

@@ -49,15 +49,13 @@ def world(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """One LocalCluster of 2 single-threaded worker processes for the module."""
-    from distributed import Client, LocalCluster
+    """One cluster for the module: the engine's own LocalCluster (what ``workers=2`` starts:
+    2 single-threaded worker processes, the engine's worker environment and settings)."""
+    from distributed import Client
 
-    with (
-        LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
-        ) as c,
-        Client(c) as client,
-    ):
+    from studio.pipeline.batch.engine import local_cluster
+
+    with local_cluster(2) as c, Client(c) as client:
         yield client
 
 
@@ -84,35 +82,6 @@ def test_label_writes_diverse_frames_with_landmarks_near_the_truth(world):
 # ---------------------------------------------------------------------------- track sets
 def _bytes(paths):
     return [Path(p).read_bytes() for p in paths]
-
-
-@needs_predictor
-def test_track_set_serial_and_dask_are_byte_identical_and_as_studio_track(world, cluster):
-    from studio.io.model_file import load_model
-    from studio.pipeline.track import track_video, write_track_csv
-
-    d, clips, _ = world
-    videos = [clips["a"], clips["b"], clips["c"]]
-    serial = track_set(d / "ts_serial", videos, d / "A.npz", engine=SERIAL)
-    par = track_set(d / "ts_dask", [d / "videos"], d / "A.npz", client=cluster)
-    assert [e["status"] for e in serial.entries] == ["ok"] * 3
-    assert [e["status"] for e in par.entries] == ["ok"] * 3
-    names = [f"{k}.csv" for k in "abc"]
-    assert _bytes(d / "ts_serial" / n for n in names) == _bytes(d / "ts_dask" / n for n in names)
-    # what `studio track` computes: the same two pipeline calls in this process
-    ref = write_track_csv(d / "ref_b.csv", track_video(clips["b"], load_model(d / "A.npz")))
-    assert ref.read_bytes() == (d / "ts_dask" / "b.csv").read_bytes()
-    # the manifest: every job with status, time, worker and the output's hash
-    head, jobs = read_manifest(d / "ts_dask" / "track-set.manifest.json")
-    assert head["finished"] is True and head["counts"] == {"ok": 3}
-    workers = set()
-    for e, n in zip(jobs, names):
-        assert Path(e["output"]) == d / "ts_dask" / n
-        assert e["output_sha256"] == file_sha256(d / "ts_dask" / n)
-        assert e["seconds"] > 0 and e["worker"]
-        assert read_stamp(e["record"])["output_sha256"] == e["output_sha256"]
-        workers.add(e["worker"])
-    assert not any("pid" in w for w in workers)  # ran in the Dask workers
 
 
 @needs_predictor
@@ -173,48 +142,6 @@ def test_a_changed_input_redoes_its_job(world, tmp_path):
     r3 = track_set(tmp_path / "out", [tmp_path / "moved"], d / "A.npz", engine=SERIAL,
                    detector="haar")  # fmt: skip
     assert [e["status"] for e in r3.entries] == ["ok", "ok"]
-
-
-@needs_predictor
-def test_a_damaged_video_fails_alone_with_its_message(world, cluster, tmp_path):
-    d, clips, _ = world
-    bad = damaged_copy(clips["a"], tmp_path / "bad.mp4")
-    junk = tmp_path / "junk.mp4"
-    junk.write_bytes(b"this is not a video " * 20)
-    r = track_set(tmp_path / "out", [bad, clips["b"], junk], d / "A.npz", client=cluster)
-    st = {e["key"]: e for e in r.entries}
-    assert st["b"]["status"] == "ok" and (tmp_path / "out" / "b.csv").exists()
-    for key, path in (("bad", bad), ("junk", junk)):
-        assert st[key]["status"] == "failed"
-        assert str(path) in st[key]["error"]
-        assert "Traceback" not in st[key]["error"]
-    head, _ = read_manifest(tmp_path / "out" / "track-set.manifest.json")
-    assert head["counts"] == {"ok": 1, "failed": 2}
-    # the failed jobs are not stamped: a second run tries them again
-    r2 = track_set(tmp_path / "out", [bad, clips["b"], junk], d / "A.npz", engine=SERIAL)
-    assert [e["status"] for e in r2.entries] == ["failed", "skipped", "failed"]
-
-
-@needs_predictor
-def test_models_are_loaded_once_per_worker(world, tmp_path):
-    from distributed import Client, LocalCluster
-
-    from studio.pipeline.batch.jobs import model_loads
-
-    d, clips, _ = world
-    v = tmp_path / "v"
-    v.mkdir()
-    for i in range(4):
-        (v / f"clip{i}.mp4").write_bytes(clips["abc"[i % 3]].read_bytes())
-    with (
-        LocalCluster(
-            n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0"
-        ) as c,
-        Client(c) as client,
-    ):
-        r = track_set(tmp_path / "out", [v], d / "A.npz", client=client)
-        assert r.n_ok == 4
-        assert list(client.run(model_loads).values()) == [1]
 
 
 @needs_predictor
@@ -381,6 +308,146 @@ def _set(d: Path, name: str, **extra) -> Path:
     return p
 
 
+def test_one_set_one_render_mode(tmp_path):
+    from studio.pipeline.export import ExportError, read_export_set
+
+    spec = {
+        "format": "studio-export-set",
+        "version": 1,
+        "video": "a.mp4",
+        "model": "A.npz",
+        "track": "a.csv",
+        "conditions": {"render": ["video", "model"], "shape_gain": [1.0]},
+    }
+    p = tmp_path / "set.json"
+    p.write_text(json.dumps(spec))
+    with pytest.raises(ExportError, match="one render mode for all its conditions"):
+        read_export_set(p)
+    spec["conditions"] = {"shape_gain": [0.5, 1.0]}
+    spec["settings"] = {"render": "model"}
+    p.write_text(json.dumps(spec))
+    _, conds = read_export_set(p)
+    assert [c.settings["render"] for c in conds] == ["model", "model"]
+    spec["inputs"] = [{"video": "x.mp4"}]
+    p.write_text(json.dumps(spec))
+    _, conds = read_export_set(p)
+    assert conds[0].video == str(tmp_path / "x.mp4") and conds[0].track == str(tmp_path / "a.csv")
+    spec["inputs"] = []
+    p.write_text(json.dumps(spec))
+    with pytest.raises(ExportError, match="'inputs' must be a non-empty list"):
+        read_export_set(p)
+
+
+@needs_predictor
+def test_quick_resume_reads_no_file_and_trusts_size_and_time(world, tmp_path, monkeypatch):
+    import studio.io.files
+    from studio.pipeline.batch import jobs as J
+
+    d, clips, _ = world
+    v = tmp_path / "v"
+    v.mkdir()
+    for k in "ab":
+        (v / f"{k}.mp4").write_bytes(clips[k].read_bytes())
+    track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
+
+    def no_reading(path, *a, **k):
+        raise AssertionError(f"{path} was read")
+
+    J._HASHES.clear()
+    with monkeypatch.context() as m:
+        m.setattr(studio.io.files, "file_sha256", no_reading)
+        r = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL, quick=True)
+    assert [e["status"] for e in r.entries] == ["skipped", "skipped"]
+    # b's content replaced with c's, size and time kept: quick misses it, a full check not
+    b = v / "b.mp4"
+    st = b.stat()
+    data = (clips["c"].read_bytes() + b"\0" * st.st_size)[: st.st_size]  # b's size
+    b.write_bytes(data)
+    os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns))
+    J._HASHES.clear()
+    quick = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL, quick=True)
+    assert [e["status"] for e in quick.entries] == ["skipped", "skipped"]
+    full = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
+    assert full.entries[0]["status"] == "skipped" and full.entries[1]["status"] != "skipped"
+
+
+# ---------------------------------------------------------------------------- Dask runs
+# Last in the module and together, so the module's cluster lives only while they run (an idle
+# cluster costs CPU: its processes' event loops tick).
+
+
+@needs_predictor
+def test_track_set_serial_and_dask_are_byte_identical_and_as_studio_track(world, cluster):
+    from studio.io.model_file import load_model
+    from studio.pipeline.track import track_video, write_track_csv
+
+    d, clips, _ = world
+    videos = [clips["a"], clips["b"], clips["c"]]
+    serial = track_set(d / "ts_serial", videos, d / "A.npz", engine=SERIAL)
+    par = track_set(d / "ts_dask", [d / "videos"], d / "A.npz", client=cluster)
+    assert [e["status"] for e in serial.entries] == ["ok"] * 3
+    assert [e["status"] for e in par.entries] == ["ok"] * 3
+    names = [f"{k}.csv" for k in "abc"]
+    assert _bytes(d / "ts_serial" / n for n in names) == _bytes(d / "ts_dask" / n for n in names)
+    # what `studio track` computes: the same two pipeline calls in this process
+    ref = write_track_csv(d / "ref_b.csv", track_video(clips["b"], load_model(d / "A.npz")))
+    assert ref.read_bytes() == (d / "ts_dask" / "b.csv").read_bytes()
+    # the manifest: every job with status, time, worker and the output's hash
+    head, jobs = read_manifest(d / "ts_dask" / "track-set.manifest.json")
+    assert head["finished"] is True and head["counts"] == {"ok": 3}
+    workers = set()
+    for e, n in zip(jobs, names):
+        assert Path(e["output"]) == d / "ts_dask" / n
+        assert e["output_sha256"] == file_sha256(d / "ts_dask" / n)
+        assert e["seconds"] > 0 and e["worker"]
+        assert read_stamp(e["record"])["output_sha256"] == e["output_sha256"]
+        workers.add(e["worker"])
+    assert not any("pid" in w for w in workers)  # ran in the Dask workers
+
+
+@needs_predictor
+def test_a_damaged_video_fails_alone_with_its_message(world, cluster, tmp_path):
+    d, clips, _ = world
+    bad = damaged_copy(clips["a"], tmp_path / "bad.mp4")
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"this is not a video " * 20)
+    r = track_set(tmp_path / "out", [bad, clips["b"], junk], d / "A.npz", client=cluster)
+    st = {e["key"]: e for e in r.entries}
+    assert st["b"]["status"] == "ok" and (tmp_path / "out" / "b.csv").exists()
+    for key, path in (("bad", bad), ("junk", junk)):
+        assert st[key]["status"] == "failed"
+        assert str(path) in st[key]["error"]
+        assert "Traceback" not in st[key]["error"]
+    head, _ = read_manifest(tmp_path / "out" / "track-set.manifest.json")
+    assert head["counts"] == {"ok": 1, "failed": 2}
+    # the failed jobs are not stamped: a second run tries them again
+    r2 = track_set(tmp_path / "out", [bad, clips["b"], junk], d / "A.npz", engine=SERIAL)
+    assert [e["status"] for e in r2.entries] == ["failed", "skipped", "failed"]
+
+
+@needs_predictor
+def test_models_are_loaded_once_per_worker(world, cluster, tmp_path):
+    """4 jobs of one model on the module's 2 workers: every worker that ran jobs loaded the
+    model exactly once (one of them ran at least two: the cache was hit)."""
+    from studio.pipeline.batch.jobs import model_loads
+
+    d, clips, _ = world
+    v = tmp_path / "v"
+    v.mkdir()
+    for i in range(4):
+        (v / f"clip{i}.mp4").write_bytes(clips["abc"[i % 3]].read_bytes())
+    model = tmp_path / "M.npz"  # a path no worker has loaded yet
+    model.write_bytes((d / "A.npz").read_bytes())
+    before = cluster.run(model_loads)
+    r = track_set(tmp_path / "out", [v], model, client=cluster)
+    assert r.n_ok == 4
+    after = cluster.run(model_loads)
+    names = {a: w["name"] for a, w in cluster.scheduler_info()["workers"].items()}
+    jobs = {a: sum(e["worker"].endswith(f"/{n}") for e in r.entries) for a, n in names.items()}
+    assert sum(jobs.values()) == 4 and max(jobs.values()) >= 2, jobs
+    assert {a: after[a] - before[a] for a in after} == {a: int(k > 0) for a, k in jobs.items()}
+
+
 @needs_predictor
 def test_export_set_many_videos_serial_and_dask_identical_then_resumed(world, cluster):
     from studio.pipeline.export import export_set, iter_manifest, read_export_set, reproduce
@@ -425,36 +492,6 @@ def test_export_set_many_videos_serial_and_dask_identical_then_resumed(world, cl
     assert Path(e2[0]["path"]).read_bytes() == Path(e1[0]["path"]).read_bytes()
 
 
-def test_one_set_one_render_mode(tmp_path):
-    from studio.pipeline.export import ExportError, read_export_set
-
-    spec = {
-        "format": "studio-export-set",
-        "version": 1,
-        "video": "a.mp4",
-        "model": "A.npz",
-        "track": "a.csv",
-        "conditions": {"render": ["video", "model"], "shape_gain": [1.0]},
-    }
-    p = tmp_path / "set.json"
-    p.write_text(json.dumps(spec))
-    with pytest.raises(ExportError, match="one render mode for all its conditions"):
-        read_export_set(p)
-    spec["conditions"] = {"shape_gain": [0.5, 1.0]}
-    spec["settings"] = {"render": "model"}
-    p.write_text(json.dumps(spec))
-    _, conds = read_export_set(p)
-    assert [c.settings["render"] for c in conds] == ["model", "model"]
-    spec["inputs"] = [{"video": "x.mp4"}]
-    p.write_text(json.dumps(spec))
-    _, conds = read_export_set(p)
-    assert conds[0].video == str(tmp_path / "x.mp4") and conds[0].track == str(tmp_path / "a.csv")
-    spec["inputs"] = []
-    p.write_text(json.dumps(spec))
-    with pytest.raises(ExportError, match="'inputs' must be a non-empty list"):
-        read_export_set(p)
-
-
 def test_env_is_single_threaded_in_workers(cluster):
     """Dask's nanny gives each worker process one BLAS/OpenMP thread (the engine relies on
     it: N single-threaded processes, not N processes each as wide as the machine)."""
@@ -488,36 +525,3 @@ def test_cancel_on_dask_stops_the_rest_and_the_next_run_finishes_it(world, clust
         # a job that was running when the batch was cancelled may still have finished
         assert e["status"] == "skipped" if before == "ok" else e["status"] in ("ok", "skipped")
     assert r.count("ok") >= 1 and len(list((tmp_path / "out").glob("*.csv"))) == 6
-
-
-@needs_predictor
-def test_quick_resume_reads_no_file_and_trusts_size_and_time(world, tmp_path, monkeypatch):
-    import studio.io.files
-    from studio.pipeline.batch import jobs as J
-
-    d, clips, _ = world
-    v = tmp_path / "v"
-    v.mkdir()
-    for k in "ab":
-        (v / f"{k}.mp4").write_bytes(clips[k].read_bytes())
-    track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
-
-    def no_reading(path, *a, **k):
-        raise AssertionError(f"{path} was read")
-
-    J._HASHES.clear()
-    with monkeypatch.context() as m:
-        m.setattr(studio.io.files, "file_sha256", no_reading)
-        r = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL, quick=True)
-    assert [e["status"] for e in r.entries] == ["skipped", "skipped"]
-    # b's content replaced with c's, size and time kept: quick misses it, a full check not
-    b = v / "b.mp4"
-    st = b.stat()
-    data = (clips["c"].read_bytes() + b"\0" * st.st_size)[: st.st_size]  # b's size
-    b.write_bytes(data)
-    os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns))
-    J._HASHES.clear()
-    quick = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL, quick=True)
-    assert [e["status"] for e in quick.entries] == ["skipped", "skipped"]
-    full = track_set(tmp_path / "out", [v], d / "A.npz", engine=SERIAL)
-    assert full.entries[0]["status"] == "skipped" and full.entries[1]["status"] != "skipped"

@@ -650,6 +650,7 @@ def test_appearance_from_the_face_crop_equals_the_whole_frame(synthetic_model, c
     assert a.shape == (m.n_appearance_modes,) and np.all(np.isfinite(a))
 
 
+@pytest.mark.blas_threads
 def test_blas_threads_are_capped_while_the_session_runs(synthetic_model, clip):
     from studio.core.threads import blas_threads
 
