@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from _machine import load_average, print_machine
 
-from studio.core.threads import blas_threads, limit_blas_threads
+from studio.core.threads import blas_threads
 from studio.pipeline.track import track_video
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,13 +41,16 @@ CACHE = Path("/tmp/realism-cache-B")
 
 def _run(video: Path, model, init: np.ndarray, n: int, cap: bool) -> tuple[float, float, int]:
     """(wall s, CPU s, frames tracked) of one track_video run over ``n`` frames."""
-    w0, c0 = time.perf_counter(), time.process_time()
-    if cap:
-        with limit_blas_threads(1):
-            tr = track_video(video, model, init_points=init, stop=n)
-    else:
+    import studio.pipeline.track as T
+
+    kept = T.TRACK_BLAS_THREADS
+    T.TRACK_BLAS_THREADS = 1 if cap else None  # None: track_video leaves BLAS as it is
+    try:
+        w0, c0 = time.perf_counter(), time.process_time()
         tr = track_video(video, model, init_points=init, stop=n)
-    return time.perf_counter() - w0, time.process_time() - c0, int(np.sum(tr.success))
+        return time.perf_counter() - w0, time.process_time() - c0, int(np.sum(tr.success))
+    finally:
+        T.TRACK_BLAS_THREADS = kept
 
 
 def compare(name: str, video: Path, model, init: np.ndarray, n: int, repeats: int) -> None:
@@ -69,7 +72,14 @@ def compare(name: str, video: Path, model, init: np.ndarray, n: int, repeats: in
             f"  {label:<22}{n / wall:>14.1f}{wall:>9.2f}{cpu:>9.2f}{cpu / wall:>10.2f}"
             f"   tracked {tracked}"
         )
-    print(f"  capped / as started, wall: {med[True] / med[False]:.3f}")
+    cpu = {c: np.median([x[1] for x in res[c]]) for c in res}
+    print(
+        f"  capped / as started: wall {med[True] / med[False]:.3f}, "
+        f"CPU {cpu[True] / cpu[False]:.3f}"
+    )
+    for cap in (False, True):
+        runs = ", ".join(f"{n / x[0]:.1f}" for x in res[cap])
+        print(f"  {'capped' if cap else 'as started'} runs (frames/s): {runs}")
 
 
 class _Frames:

@@ -607,19 +607,22 @@ class TrackSummary:
         return bool(self.meta.get("complete", True))
 
 
-TRACK_BLAS_THREADS = 1
+TRACK_BLAS_THREADS: int | None = 1
 """BLAS threads while a video is tracked (:func:`track_video`, :func:`track_video_to_csv`;
 the export, the batch engine and a live session cap them too). The fitter's products are
 small: OpenBLAS's second thread only competes with the decode-ahead thread and other jobs.
 bench/bench_track_blas.py (docs/benchmarks.md), two cores at load 10-13: capped, tracking
-took 0.55-0.93x the wall time (synthetic 360x288 0.73x, speaker-f 720p 0.55-0.72x,
-speaker-e 1080p 0.93x); a live session (capped by default) fits in 15.8 ms p50 against
-29.3 ms without the cap."""
+used 11-25% less CPU time and 0.72-0.99x the wall time (synthetic 360x288, speaker-f 720p,
+speaker-e 1080p); a live session (capped by default) fits in 15 ms p50 against 29-34 ms
+without the cap."""
 
 
 def _run_tracking(*args: Any, **kwargs: Any) -> dict:
     """:func:`_track_frames` with BLAS capped at :data:`TRACK_BLAS_THREADS` threads
-    (process-wide, reference-counted, restored afterwards: :mod:`studio.core.threads`)."""
+    (process-wide, reference-counted, restored afterwards: :mod:`studio.core.threads`;
+    None: not capped, the benchmark's comparison)."""
+    if TRACK_BLAS_THREADS is None:
+        return _track_frames(*args, **kwargs)
     # the tracker's shape limit loads scipy's OpenBLAS: loaded first, so the cap (taken on
     # the libraries loaded at that moment) reaches it too
     import scipy.special  # noqa: F401

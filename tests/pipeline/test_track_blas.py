@@ -89,3 +89,12 @@ def test_a_batch_cap_around_it_is_kept(synthetic_model, clip, two_threads):
         T.track_video(path, synthetic_model, init_points=pts[0], stop=1)
         assert blas_threads() == [1] * two_threads
     assert blas_threads() == [2] * two_threads
+
+
+def test_none_leaves_blas_as_it_is(synthetic_model, clip, two_threads, monkeypatch):
+    """``TRACK_BLAS_THREADS = None``: the benchmark's comparison, no cap."""
+    path, pts = clip
+    monkeypatch.setattr(T, "TRACK_BLAS_THREADS", None)
+    seen: list[list[int]] = []
+    T.track_video(path, synthetic_model, init_points=pts[0], cancel=_during(seen))
+    assert seen == [[2] * two_threads] * N
