@@ -203,7 +203,7 @@ class VideoGL:
         ux1, uy1 = max(x1, sx1), max(y1, sy1)
         # RGB and the detail layer (the region holds the source box with its margin, so the
         # layer is the one the CPU oracle computes on the source box, where it is sampled)
-        region = sharp_rgba(canvas[uy0:uy1, ux0:ux1]).tobytes()
+        region = sharp_rgba(canvas[uy0:uy1, ux0:ux1])  # contiguous: written without a copy
         view = (ux0, uy0, ux1 - ux0, uy1 - uy0)
         self.canvas_tex.write(region, viewport=view)
         self.target_tex.write(region, viewport=view)
@@ -214,7 +214,7 @@ class VideoGL:
         v[..., 2:4] = mesh.src[::-1]
         v[..., 4:6] = mesh.base[::-1]
         v[..., 6:9] = weight
-        self.vbo.write(v.tobytes())
+        self.vbo.write(v)
         # per run, the terms its weights use (a zero weight adds nothing: the same pixels)
         draws = []
         for a, b in self.runs:
@@ -222,7 +222,7 @@ class VideoGL:
             key = (bool(on[0]), bool(on[1]) and fill is not None, bool(on[2]))
             draws.append((key, a, b))
         if any(key[0] for key, _, _ in draws):
-            self.delta_tex.write(np.ascontiguousarray(delta, np.float32).tobytes())
+            self.delta_tex.write(np.ascontiguousarray(delta, np.float32))
         if fill is not None and any(key[1] for key, _, _ in draws):
             if not isinstance(fill, FillTexture):
                 fill = FillTexture(np.asarray(fill, np.float32), np.zeros(2), 1.0)
