@@ -504,21 +504,7 @@ class MouthStrips:
         o = self._opening(src, self.sign)
         if canvas is None or o.mean() < 4.0:
             return None
-        import cv2
-
-        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
-        up, low = src[self.upper], src[self.lower]  # (3, 2) each
-        rows = up[None] + t[:, None, None] * (low - up)[None]  # (n_t, 3, 2)
-        # along each line across the mouth, 7 points per segment between the three pairs
-        s = np.linspace(0.0, 1.0, 7)[:-1]
-        pts = [
-            rows[:, k][:, None] + s[None, :, None] * (rows[:, k + 1] - rows[:, k])[:, None]
-            for k in range(2)
-        ]
-        pts = np.concatenate([*pts, rows[:, 2][:, None]], axis=1)  # (n_t, 13, 2)
-        xy = pts.astype(np.float32).reshape(1, -1, 2)
-        rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        rgb = rgb.reshape(len(t), -1, 3).astype(np.float64)
+        rgb = self._samples(canvas, src)
         # per_pair: the whiteness (the least channel: teeth are bright in all three, a
         # pink tongue is not); else the luminance
         lum = rgb.min(axis=2) if per_pair or white else rgb @ [0.299, 0.587, 0.114]
@@ -531,6 +517,31 @@ class MouthStrips:
             prof = np.concatenate([prof[:1], prof, prof[-1:]])
             prof = 0.25 * prof[:-2] + 0.5 * prof[1:-1] + 0.25 * prof[2:]
         return prof if per_pair else prof[:, 0]
+
+    def _samples(self, canvas: np.ndarray, src: np.ndarray) -> np.ndarray:
+        """(SPLIT_SAMPLES, 13, 3) float64: the canvas across the mouth, bilinear, along
+        each line from the upper inner lip to the lower (7 points per segment between the
+        three pairs). Inside :meth:`vertices` the three profiles of one frame share them."""
+        memo = getattr(self, "_memo", None)
+        if memo is not None and memo[0] is canvas and memo[1] is src:
+            return memo[2]
+        import cv2
+
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        up, low = src[self.upper], src[self.lower]  # (3, 2) each
+        rows = up[None] + t[:, None, None] * (low - up)[None]  # (n_t, 3, 2)
+        s = np.linspace(0.0, 1.0, 7)[:-1]
+        pts = [
+            rows[:, k][:, None] + s[None, :, None] * (rows[:, k + 1] - rows[:, k])[:, None]
+            for k in range(2)
+        ]
+        pts = np.concatenate([*pts, rows[:, 2][:, None]], axis=1)  # (n_t, 13, 2)
+        xy = pts.astype(np.float32).reshape(1, -1, 2)
+        rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        rgb = rgb.reshape(len(t), -1, 3).astype(np.float64)
+        if getattr(self, "_memo_on", False):
+            self._memo = (canvas, src, rgb)
+        return rgb
 
     def interior(self, canvas: np.ndarray | None, src: np.ndarray, f: np.ndarray) -> np.ndarray:
         """(3,) float64: per upper/lower pair, the fraction of the lower strip, from the
@@ -571,6 +582,13 @@ class MouthStrips:
         """The nine strip vertices (3 below the upper lip, 3 above the lower, 3 between
         them) in the canvas, the output and the base frame, each (9, 2) float64, and how
         far (canvas px, (3,)) the gap's middle reaches into the canvas's interior."""
+        self._memo_on, self._memo = True, None  # the three profiles share their samples
+        try:
+            return self._vertices(src, dst, base, canvas)
+        finally:
+            self._memo_on, self._memo = False, None
+
+    def _vertices(self, src, dst, base, canvas):
         o_c = np.maximum(self._opening(src, self.sign), 0.0)
         o_d = np.maximum(self._opening(dst, self.sign), 0.0)
         h = np.minimum(o_c, o_d)  # the strips' heights together (across the mouth), px
