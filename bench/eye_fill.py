@@ -81,6 +81,7 @@ def main() -> None:
     ap.add_argument("--before-tag", required=True)
     ap.add_argument("--gains", default="0.5,1.5")
     ap.add_argument("--crops", type=Path, default=None)
+    ap.add_argument("--min-weight", type=float, default=0.5, help="an eye counts as filled")
     args = ap.parse_args()
     from studio.io.model_file import load_model
     from studio.pipeline.track_csv import read_track_csv
@@ -119,9 +120,13 @@ def main() -> None:
         drawn = drawn_shapes(model, paths["after"].with_suffix(".params.csv"), len(clip.frames))
         ok = t[np.isfinite(drawn[t, 0, 0])]
         w = np.array([[fill_weight(track.points[i], drawn[i], e) for e in EYES] for i in ok])
-        filled = [(i, k) for n, i in enumerate(ok) for k in range(2) if w[n, k] > 0.5]
+        mw = args.min_weight
+        filled = [(i, k) for n, i in enumerate(ok) for k in range(2) if w[n, k] > mw]
         frames = {k: R.read_frames(p)[0] for k, p in paths.items()}
-        line = f"gain {g:g}: {len(filled)} eyes of {len(ok)} unseen frames filled (weight > 0.5)"
+        line = (
+            f"gain {g:g}: {len(filled)} eyes of {len(ok)} unseen frames filled (weight > "
+            f"{mw:g}; {int((w > 0).sum())} with any fill, the most {w.max():.2f})"
+        )
         if filled:
             for k in ("before", "after"):
                 e = [
@@ -134,7 +139,7 @@ def main() -> None:
         if args.crops is None:
             continue
         fs = R.face_size(track.points[ok[0]])
-        if filled:
+        if w.max() > 0:
             n = int(np.argmax(w.max(axis=1)))
             i, j = int(ok[n]), int(np.argmax(w[n]))
             c = drawn[i][EYES[j][0] : EYES[j][1]].mean(0)
