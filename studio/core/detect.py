@@ -29,7 +29,10 @@ ignore, and is the fallback when they find nothing.
 from __future__ import annotations
 
 import functools
+import os
+import tempfile
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Literal
 
 import cv2
@@ -95,7 +98,45 @@ def _dlib_detector():
         import dlib
     except ImportError:
         return None
-    return dlib.get_frontal_face_detector()
+    return _cached_dlib_detector(dlib, _dlib_cache_path(dlib))
+
+
+def _dlib_cache_path(dlib) -> Path:
+    """Where dlib's frontal face detector is kept between processes (the user cache)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    version = getattr(dlib, "__version__", "unknown")
+    return Path(base) / "stimulus-studio" / f"dlib-{version}-frontal-face.svm"
+
+
+def _cached_dlib_detector(dlib, path: Path):
+    """dlib's frontal face detector, read from ``path`` when a process has written it there.
+
+    ``dlib.get_frontal_face_detector()`` decodes the detector dlib carries inside itself:
+    1.06 s of CPU time, paid by every process that detects a face (each ``studio track``,
+    each batch worker, each live session), where reading the same detector back from its
+    own file (155 kB) takes 3 ms. The file holds the same detector (dlib's own
+    serialisation, keyed by dlib's version); one that cannot be read is written again, and
+    where nothing can be written the detector is simply decoded each time.
+    """
+    if path.is_file():
+        try:
+            return dlib.fhog_object_detector(str(path))
+        except RuntimeError:
+            pass  # damaged or foreign: replaced below
+    det = dlib.get_frontal_face_detector()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            det.save(tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except (OSError, RuntimeError):
+        pass
+    return det
 
 
 def _grey_u8(image: np.ndarray) -> np.ndarray:

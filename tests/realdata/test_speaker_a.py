@@ -11,8 +11,12 @@ the figures docs/benchmarks.md prints stay within their documented bounds.
   over the source's within 1.2-1.9 (documented 1.19-1.30 for speaker-a).
 
 The measurements are written here, not taken from bench/. Skipped when the shared data or
-the dlib predictor is absent. Every other unseen frame is measured (the clip has 199), to
-stay within about a minute.
+the dlib predictor is absent. Every fourth unseen frame is measured (45 of the clip's 179
+unseen frames; dlib on a 700 px frame is most of the tier's CPU time). Measured on all 179
+at 2026-12-17 (/tmp figures, not kept): error 1.43% of the IOD, face PSNR 40.2 dB, opening
+ratio 1.334; on every fourth frame, each of the four offsets: error 1.40-1.53%, PSNR
+40.21-40.25 dB, ratio 1.325-1.342 (every other frame, as before: 1.40-1.47%, 40.21-40.25,
+1.326-1.341), no frame lost, dlib finding every face.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ pytestmark = pytest.mark.realdata
 
 VIDEO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "video" / "speaker-a.mp4"
 N_TRAIN = 20
-EVERY = 2  # measure every other unseen frame
+EVERY = 4  # measure every fourth unseen frame
 
 
 @pytest.fixture(scope="module")
