@@ -86,7 +86,8 @@ class VideoGL:
         self.n_triangles = len(self.mesh.triangles)
         self.vbo = c.buffer(reserve=n_vert * 9 * 4)
         # programs by the terms they compute (appearance change, fill, cavity; see
-        # video.frag.glsl), compiled when first drawn with
+        # video.frag.glsl): the ones the mesh's kinds use compiled below, any other when
+        # first drawn with
         self.progs: dict[tuple[bool, bool, bool], object] = {}
         self.vaos: dict[tuple[bool, bool, bool], object] = {}
         # the triangles in drawing order (reversed) cut into runs of one kind (face,
@@ -99,6 +100,15 @@ class VideoGL:
         self.runs = list(
             zip(np.concatenate([[0], cuts]).tolist(), np.concatenate([cuts, [len(kind)]]).tolist())
         )
+        # the programs the mesh's kinds draw with, compiled now, as the two programs
+        # before them were (llvmpipe still JIT-compiles each at its first draw: live mode
+        # draws a warm-up frame): the face with and without the fill, the gap with the
+        # cavity, the strips and the ring plain
+        for key in ((True, False, False), (True, True, False), (False, False, True)):
+            if key[1] and not self.fill:
+                continue
+            self._program(key)
+        self._program((False, False, False))
         w, h = self.size
         linear = (moderngl.LINEAR, moderngl.LINEAR)
         # RGBA8: llvmpipe uploads and reads RGBA8 ~10x faster than RGB8 (a 860x760 box:

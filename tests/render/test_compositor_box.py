@@ -157,4 +157,10 @@ def test_gl_runs_drawn_with_only_their_terms_are_the_all_terms_draw(scene, gl_ct
             np.testing.assert_array_equal(a[1], b[1])
             assert (a[1] != canvas[a[0][1] : a[0][3], a[0][0] : a[0][2]]).any()
         impl.runs = split
-        assert fill is not None and len(impl.progs) >= 3  # different programs were drawn
+        assert fill is not None and len(impl.progs) >= 3  # compiled at the start: no late compile
+        assert set(impl.progs) >= {
+            (True, False, False),
+            (True, True, False),
+            (False, False, True),
+            (False, False, False),
+        }
