@@ -46,15 +46,21 @@ the ring the colour match is measured over (lids, the skin around the lips)."""
 MAX_SCALE = 6
 """Patch texels per base texel at most (a 1080p face of 500 px on a 128-texel base is 4)."""
 
-OPEN_FRACTION = 0.9
-"""Candidates for a fill are the labelled frames whose region (aligned to the base frame)
-is at least this fraction of the manipulated region's area: an eye is filled from an eye
-open at least about as wide, never stretched from a closed one."""
+OPEN_FRACTION = (0.8, 0.95)
+"""A labelled frame fills a region when its region (aligned to the base frame) is at least
+about as large as the manipulated one: its eligibility rises (smoothstep) from 0 at
+``OPEN_FRACTION[0]`` of the target's area to 1 at ``OPEN_FRACTION[1]``, so an eye is filled
+from an eye open about as wide, never stretched from a closed one, and a frame fades out
+of the choice as the target opens past it instead of dropping out (when no frame is open
+as wide, the areas count relative to the widest)."""
 
 NEAREST_SOFTNESS = 0.02
-"""The two nearest candidates are blended with weights ``exp(-d / NEAREST_SOFTNESS)``
-(``d``: shape distance in units of the region's width, beyond the nearest's), so the
-choice fades instead of popping as the shape moves between two labelled frames."""
+"""The candidates are weighted ``eligibility * exp(-d / NEAREST_SOFTNESS)`` (``d``: shape
+distance in units of the region's width): the nearest dominates, and the choice fades
+instead of popping as the shape moves from one labelled frame to another."""
+
+MAX_BLEND = 3
+"""At most this many labelled frames are blended (the heaviest; weights under 1e-3 drop)."""
 
 GAIN_RANGE = (0.8, 1.25)
 """The colour match's gain (ring spread over ring spread) is kept in this range."""
@@ -211,7 +217,8 @@ def region_descriptor(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, 
 def nearest_patches(
     target: np.ndarray, candidates: np.ndarray, idx: np.ndarray
 ) -> list[tuple[int, float]]:
-    """The labelled frames to fill a region from, with their weights (summing to 1).
+    """The labelled frames to fill a region from, with their weights (summing to 1),
+    heaviest first.
 
     Parameters
     ----------
@@ -219,23 +226,35 @@ def nearest_patches(
     candidates : (n_train, n_points, 2) float64, the labelled shapes aligned likewise
     idx : the region's point indices
 
-    The candidates are the frames whose region's area is at least ``OPEN_FRACTION`` of the
-    target's (else the three widest open); of those, the nearest in shape (the region's
-    points less their centroid, root mean square distance over the target's width) and the
-    next one, weighted ``exp(-(d - d_min) / NEAREST_SOFTNESS)``.
+    Each candidate's weight is its eligibility (its region's area over the target's,
+    through ``OPEN_FRACTION``; relative to the widest candidate when none is as wide as the
+    target) times ``exp(-d / NEAREST_SOFTNESS)``, ``d`` the root mean square distance
+    between the region's points less their centroid, over the target region's width; the
+    ``MAX_BLEND`` heaviest are kept. The weights are continuous in the target shape except
+    where a frame leaves the heaviest ``MAX_BLEND``.
     """
     t, t_area, width = region_descriptor(target, idx)
     c = np.asarray(candidates, np.float64)[:, idx]  # (n, k, 2)
     areas = _polygon_areas(c)
     c = c - c.mean(axis=1, keepdims=True)
     dist = np.sqrt(((c - t[None]) ** 2).sum(-1).mean(-1)) / width
-    ok = np.nonzero(areas >= OPEN_FRACTION * t_area)[0]
-    if len(ok) == 0:
-        ok = np.argsort(-areas)[:3]
-    order = ok[np.argsort(dist[ok], kind="stable")][:2]
-    w = np.exp(-(dist[order] - dist[order[0]]) / NEAREST_SOFTNESS)
-    w /= w.sum()
-    return [(int(j), float(v)) for j, v in zip(order, w) if v > 1e-3]
+    ratio = areas / max(t_area, 1e-12)
+    ratio = ratio / min(1.0, max(float(ratio.max()), 1e-12))  # none as wide: the widest is 1
+    lo, hi = OPEN_FRACTION
+    e = np.clip((ratio - lo) / (hi - lo), 0.0, 1.0)
+    e = e * e * (3.0 - 2.0 * e)
+    if not (e > 0).any():  # every candidate's region collapsed: by distance alone
+        e = np.ones_like(e)
+    # log-weights, shifted so the heaviest is exp(0): no underflow however far the frames
+    with np.errstate(divide="ignore"):
+        logw = np.log(e) - dist / NEAREST_SOFTNESS
+    logw -= logw.max()
+    w = np.exp(logw)
+    order = np.argsort(-w, kind="stable")[:MAX_BLEND]
+    w = w[order] / w[order].sum()
+    keep = w > 1e-3
+    order, w = order[keep], w[keep] / w[keep].sum()
+    return [(int(j), float(v)) for j, v in zip(order, w)]
 
 
 def ring_match(patch_ring: np.ndarray, frame_ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -154,6 +154,34 @@ def test_the_nearest_open_eye_is_chosen_never_a_closed_one():
     assert sum(got.values()) == pytest.approx(1.0)
 
 
+def test_the_choice_fades_as_the_eye_opens_it_does_not_pop():
+    """Opening the target eye from nearly shut to wider than any labelled frame: the
+    weights (over all frames) change continuously (halving the step halves the largest
+    change; a frame dropped at a hard threshold, as a first version did, jumps by its whole
+    weight at any step)."""
+    idx = face_template().groups["left_eye"]
+    L = face_layout() * 64.0
+    cands = np.stack([_eye_open(L, f) for f in (0.3, 0.7, 1.0, 1.3)])
+
+    def sweep(step):
+        prev, jump, seen = None, 0.0, set()
+        for f in np.arange(0.2, 1.8, step):
+            dense = np.zeros(len(cands))
+            for j, v in fpm.nearest_patches(_eye_open(L, f), cands, idx):
+                dense[j] = v
+            assert dense.sum() == pytest.approx(1.0)
+            seen.add(int(np.argmax(dense)))
+            if prev is not None:
+                jump = max(jump, float(np.abs(dense - prev).max()))
+            prev = dense
+        return jump, seen
+
+    coarse, seen = sweep(0.002)
+    fine, _ = sweep(0.001)
+    assert seen == {0, 1, 2, 3}  # each frame leads somewhere on the way
+    assert coarse < 0.1 and fine < 0.6 * coarse
+
+
 def test_the_ring_match_is_the_gain_and_offset_between_the_rings():
     rng = np.random.default_rng(1)
     patch = rng.uniform(0.2, 0.8, (200, 3))
