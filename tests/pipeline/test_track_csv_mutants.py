@@ -9,6 +9,7 @@ values, field by field, not by the module.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 from pathlib import Path
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 
 from studio.core.shape import similarity_from_pose
-from studio.errors import StudioError
+from studio.errors import FileWriteError, StudioError
 from studio.pipeline import track_csv as C
 from studio.pipeline.track import Track
 
@@ -361,3 +362,44 @@ def test_a_damaged_or_foreign_sidecar(tmp_path):
     side.write_bytes(b"\xff\xfe")
     with pytest.raises(C.TrackFileError, match="damaged track metadata"):
         C.read_track_csv(path)
+
+
+def _no_space(*args, **kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def _check_write_error(e, path: Path) -> None:
+    assert isinstance(e, FileWriteError) and e.path == path and e.errno == errno.ENOSPC
+    assert str(e).startswith(f"{path}: cannot be written (No space left on device")
+    assert str(e).endswith("; the previous file, if any, is unchanged")
+
+
+def test_a_write_failing_at_each_stage_is_one_file_write_error(tmp_path, monkeypatch):
+    path = _write_two(tmp_path / "t.csv", meta={"v": 1})
+    side = tmp_path / "t.csv.json"
+    before = path.read_bytes(), side.read_bytes()
+    args = (PTS, np.zeros(4), np.zeros(1), np.zeros(1))
+    # the temporary file cannot be opened
+    with monkeypatch.context() as mp:
+        mp.setattr(C, "open", _no_space, raising=False)
+        with pytest.raises(FileWriteError) as e:
+            C.TrackCsvWriter(path, 2, 1, 1)
+    _check_write_error(e.value, path)
+    # a block of rows cannot be written
+    w = C.TrackCsvWriter(path, 2, 1, 1)
+    w._f.write = _no_space
+    for i in range(C.TrackCsvWriter.BLOCK - 1):
+        w.add(i, 0.0, True, 0.0, *args)
+    with pytest.raises(FileWriteError) as e:
+        w.add(C.TrackCsvWriter.BLOCK, 0.0, True, 0.0, *args)
+    _check_write_error(e.value, path)
+    # the sidecar cannot be written
+    w = C.TrackCsvWriter(path, 2, 1, 1)
+    w.add(0, 0.0, True, 0.0, *args)
+    with monkeypatch.context() as mp:
+        mp.setattr(C, "write_json_atomic", _no_space)
+        with pytest.raises(FileWriteError) as e:
+            w.close()
+    _check_write_error(e.value, path)
+    assert (path.read_bytes(), side.read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.csv.json"]
