@@ -5,10 +5,13 @@ Per frame: the extended mesh (face, mouth strips, ring; three vertices per trian
 output box and the canvas pixels the samples reach is converted to RGBA with the detail
 layer as alpha (:func:`studio.core.render_video.sharp_rgba`, OpenCV, ~1.6 ms for a 1080p
 face) and written, at its place, into the sampled texture and into the colour target
-(pixels the mesh does not cover keep it); the appearance change (and, when an eye is
-stretched, the model's own texture) goes into small float textures of the base frame's
-size; one draw, and the output box is read back (:meth:`VideoGL.draw_box`; :meth:`draw`
-pastes it into a copy of the canvas).
+(pixels the mesh does not cover keep it); the appearance change goes into a small float
+texture of the base frame's size and, when an eye is stretched, the fill (the labelled
+frames' eye patches over their union box, finer than the base frame, or for models
+without patches the model's own texture: :class:`studio.core.fill_patches.FillTexture`,
+placed by the ``u_fill_origin`` / ``u_fill_scale`` uniforms) into another; one draw,
+and the output box is read back (:meth:`VideoGL.draw_box`; :meth:`draw` pastes it into a
+copy of the canvas).
 
 The triangles are drawn in reverse order with no depth buffer (painter's order: the
 lowest-numbered triangle is drawn last and wins where triangles overlap, as in the
