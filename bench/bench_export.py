@@ -20,7 +20,8 @@ For each shared clip (default ``speaker-e.mp4``, 1080p, and ``speaker-f.mp4``, 7
 5. **the stages alone**, one after the other in one thread, ms per frame: projection of the
    frame onto the appearance model, the manipulation, the compositor, and the whole
    per-frame renderer on RGB frames and on yuv planes (the passthrough: the box
-   conversions and the splice included).
+   conversions and the splice included), each renderer warmed up on two frames first
+   (llvmpipe compiles a program at its first draw, which an export pays once).
 
 Steps 3 and 4 alternate ``--rounds`` times ((a), (b), the export; each triple close in
 time, so the shared machine's changing load slows them alike). Printed: fps of each (wall
@@ -135,6 +136,9 @@ def stage_times(
         """The export's whole per-frame work (FrameRenderer.render) on RGB frames or on
         yuv planes (the passthrough; copies made beforehand, as render fills them in)."""
         f = E.FrameRenderer(model, s, size=(w, h), renderer=renderer_name, fps=25.0)
+        for i in ok[:2]:  # warmed up, as an export's first frames: llvmpipe compiles
+            f.render(int(i), yuv_frames[i].copy() if yuv else frames[i], pts[i])  # at draws
+        f.reset()
         src = [yuv_frames[i].copy() for i in ok] if yuv else [frames[i] for i in ok]
         name = "frame renderer, " + ("yuv planes" if yuv else "RGB frames")
         timed(name, lambda: [f.render(int(i), img, pts[i]) for i, img in zip(ok, src)])
@@ -154,6 +158,9 @@ def stage_times(
         )
 
     with limit_blas_threads(1):
+        for i in ok[:2]:  # warmed up, as an export's first frames (llvmpipe compiles at
+            fr.render(int(i), frames[i], pts[i])  # the first draws)
+        fr.reset()
         timed("colour RGB -> yuv420p", to_yuv)
         to_rgb()
         lams = timed("projection", lambda: [proj(frames[i], pts[i]) for i in ok])
