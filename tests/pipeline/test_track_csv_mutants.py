@@ -250,7 +250,7 @@ def test_reading_in_blocks_gives_the_same_track(tmp_path, monkeypatch):
     C.write_track_csv(path, _track(n_frames=7))
     whole = C.read_track_csv(path)
     assert C._READ_BLOCK == 4096
-    for block in (1, 2, 3, 7):
+    for block in (1, 2, 3, 4, 6, 7):  # (4 and 6: exactly two blocks, the second short)
         monkeypatch.setattr(C, "_READ_BLOCK", block)
         part = C.read_track_csv(path)
         for name in ("points", "residual", "pose", "shape_params", "appearance_params",
@@ -403,3 +403,16 @@ def test_a_write_failing_at_each_stage_is_one_file_write_error(tmp_path, monkeyp
     _check_write_error(e.value, path)
     assert (path.read_bytes(), side.read_bytes()) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.csv.json"]
+
+
+def test_a_read_failing_part_way_names_the_file(tmp_path, monkeypatch):
+    path = _write_two(tmp_path / "t.csv")
+
+    def io_error(reader, p):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(C, "_read_rows", io_error)
+    with pytest.raises(C.TrackFileError) as e:
+        C.read_track_csv(path)
+    assert str(e.value) == f"{path}: cannot read the track file (Input/output error)"
+    assert e.value.path == path
