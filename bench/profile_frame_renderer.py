@@ -22,6 +22,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import cv2
 import numpy as np
 import realdata as R
 from _machine import gl_renderer, load_average, print_machine
@@ -116,10 +117,19 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--renderer", default="gl", choices=("gl", "cpu"))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache-B"))
+    ap.add_argument(
+        "--cv-threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)"
+    )
     args = ap.parse_args()
+    if args.cv_threads is not None:
+        cv2.setNumThreads(args.cv_threads)
     import studio
 
-    print_machine(("gl", gl_renderer()), ("studio timed", str(Path(studio.__file__).parent)))
+    print_machine(
+        ("gl", gl_renderer()),
+        ("studio timed", str(Path(studio.__file__).parent)),
+        ("OpenCV threads", str(cv2.getNumThreads())),
+    )
     instrument()
     for clip in [c.strip() for c in args.clips.split(",") if c.strip()]:
         profile_clip(clip, args)
