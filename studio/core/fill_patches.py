@@ -11,12 +11,12 @@ built by :func:`build_fill_patches`, stored in the model file as uint8).
 
 At render time (:class:`PatchFill`) the fill texture of a stretched eye is the patch of the
 labelled frame whose eye shape is nearest the manipulated one among the frames whose eye is
-open at least as wide (:func:`nearest_patches`), colour-matched to the frame by a gain and
-an offset per channel that give the patch's ring (the box's texels around the region: lids
-and skin) the mean and the spread of the output's ring (:func:`ring_match`). Because the
-patch is stored in the base frame, the renderers' own piecewise-affine mapping from the
-output pixel to the base frame warps it to the manipulated eye shape; the fill weight of
-the renderers blends it in.
+open about as wide, the sharpest of near-ties (:func:`nearest_patches`), colour-matched to
+the frame by a gain and an offset per channel that give the patch's ring (the box's texels
+around the region: lids and skin) the mean and the spread of the output's ring
+(:func:`ring_match`). Because the patch is stored in the base frame, the renderers' own
+piecewise-affine mapping from the output pixel to the base frame warps it to the
+manipulated eye shape; the fill weight of the renderers blends it in.
 
 Patch texel coordinates: texel ``(i, j)`` of a region's patch has its centre at base-frame
 position ``x0 + (i + 0.5) / scale - 0.5`` (and likewise for y), ``(x0, y0)`` the box's
@@ -54,12 +54,20 @@ from an eye open about as wide, never stretched from a closed one, and a frame f
 of the choice as the target opens past it instead of dropping out (when no frame is open
 as wide, the areas count relative to the widest)."""
 
-NEAREST_SOFTNESS = 0.02
-"""The candidates are weighted ``eligibility * exp(-d / NEAREST_SOFTNESS)`` (``d``: shape
-distance in units of the region's width): the nearest dominates, and the choice fades
-instead of popping as the shape moves from one labelled frame to another."""
+NEAREST_SOFTNESS = 0.005
+"""The candidates are weighted ``eligibility * exp(-d / NEAREST_SOFTNESS + prior)``
+(``d``: shape distance in units of the region's width): the nearest dominates, and the
+choice fades instead of popping as the shape moves from one labelled frame to another."""
 
-MAX_BLEND = 3
+SHARPNESS_PRIOR = 2.0
+"""Each labelled frame's log-weight gets this times its region's fine-detail energy over
+the sharpest frame's (:func:`patch_sharpness`). Open eyes differ in shape by less than
+``NEAREST_SOFTNESS`` (speaker-e's three nearest to a blink opened at gain 0.5: within 0.005
+of the eye's width), so shape alone blended three eyes of different gaze into a doubled,
+softer one (0.49 of an open eye's detail against 0.52 from the nearest alone); the
+prior picks the sharpest of those near-ties, the same one from frame to frame."""
+
+MAX_BLEND = 2
 """At most this many labelled frames are blended (the heaviest; weights under 1e-3 drop)."""
 
 GAIN_RANGE = (0.8, 1.25)
@@ -215,7 +223,10 @@ def region_descriptor(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, 
 
 
 def nearest_patches(
-    target: np.ndarray, candidates: np.ndarray, idx: np.ndarray
+    target: np.ndarray,
+    candidates: np.ndarray,
+    idx: np.ndarray,
+    prior: np.ndarray | None = None,
 ) -> list[tuple[int, float]]:
     """The labelled frames to fill a region from, with their weights (summing to 1),
     heaviest first.
@@ -225,10 +236,11 @@ def nearest_patches(
     target : (n_points, 2) float64, the manipulated shape aligned to the base frame
     candidates : (n_train, n_points, 2) float64, the labelled shapes aligned likewise
     idx : the region's point indices
+    prior : (n_train,) float64, optional, added to each candidate's log-weight
 
     Each candidate's weight is its eligibility (its region's area over the target's,
     through ``OPEN_FRACTION``; relative to the widest candidate when none is as wide as the
-    target) times ``exp(-d / NEAREST_SOFTNESS)``, ``d`` the root mean square distance
+    target) times ``exp(-d / NEAREST_SOFTNESS + prior)``, ``d`` the root mean square distance
     between the region's points less their centroid, over the target region's width; the
     ``MAX_BLEND`` heaviest are kept. The weights are continuous in the target shape except
     where a frame leaves the heaviest ``MAX_BLEND``.
@@ -248,6 +260,8 @@ def nearest_patches(
     # log-weights, shifted so the heaviest is exp(0): no underflow however far the frames
     with np.errstate(divide="ignore"):
         logw = np.log(e) - dist / NEAREST_SOFTNESS
+    if prior is not None:
+        logw = logw + np.asarray(prior, np.float64)
     logw -= logw.max()
     w = np.exp(logw)
     order = np.argsort(-w, kind="stable")[:MAX_BLEND]
@@ -255,6 +269,26 @@ def nearest_patches(
     keep = w > 1e-3
     order, w = order[keep], w[keep] / w[keep].sum()
     return [(int(j), float(v)) for j, v in zip(order, w)]
+
+
+def patch_sharpness(patches: np.ndarray, frame: BaseFrame, idx: np.ndarray) -> np.ndarray:
+    """(n_train,) float64: each patch's fine-detail energy (the mean square of the
+    difference of Gaussians at 1 and 2 texels of its grey image) inside the region's
+    polygon (the base shape's ``idx`` points in the patch ``frame``)."""
+    import cv2
+
+    m = np.zeros(frame.shape, np.uint8)
+    poly = np.round(frame.base_points[idx] * 16).astype(np.int32)
+    cv2.fillPoly(m, [poly], 1, shift=4)
+    inside = m.astype(bool)
+    if not inside.any():
+        return np.zeros(len(patches))
+    out = []
+    for p in patches:
+        g = cv2.cvtColor(np.ascontiguousarray(p), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        band = cv2.GaussianBlur(g, (0, 0), 1.0) - cv2.GaussianBlur(g, (0, 0), 2.0)
+        out.append(float(np.mean(band[inside] ** 2)))
+    return np.asarray(out)
 
 
 def ring_match(patch_ring: np.ndarray, frame_ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -352,6 +386,8 @@ class PatchFill:
             from studio.core.render_video import sample_bilinear
 
             patch_ring = np.stack([sample_bilinear(p, qx, qy) for p in patches])
+            sharp = patch_sharpness(fp.patches[j], patch_frame(base, fp.boxes[j], k), idx)
+            prior = SHARPNESS_PRIOR * sharp / max(float(sharp.max()), 1e-12)
             self.parts[r] = {
                 "idx": idx,
                 "box": (x0, y0, x1, y1),
@@ -360,6 +396,7 @@ class PatchFill:
                 "ring_bary": base.bary[ring_px],
                 "ring_rc": base.pixels[ring_px],
                 "patch_ring": patch_ring,
+                "prior": prior,
             }
 
     def __call__(
@@ -403,7 +440,7 @@ class PatchFill:
             if target is None:
                 target = aligned(np.asarray(out_points, np.float64), self.base_points, self.stable)
             part = self.parts[r]
-            choice = nearest_patches(target, self.candidates, part["idx"])
+            choice = nearest_patches(target, self.candidates, part["idx"], part["prior"])
             patch = sum(w * part["patches"][j] for j, w in choice)
             p_ring = sum(w * part["patch_ring"][j] for j, w in choice)
             # the output's ring: the frame at the tracked shape, plus the appearance change
