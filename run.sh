@@ -62,8 +62,9 @@ case "$cmd" in
         export QT_QPA_PLATFORM=${QT_QPA_PLATFORM:-offscreen}
         # two worker processes (pytest-xdist), each file on one worker so module fixtures
         # are built once (docs/dev/testing.md); STUDIO_TEST_WORKERS=0 runs in this process,
-        # and a -n of your own (./run.sh test -n 4) wins over it.
-        par=(-n "${STUDIO_TEST_WORKERS:-2}" --dist loadfile)
+        # and a -n of your own (./run.sh test -n 4) wins over it. --no-loadscope-reorder:
+        # the files go out in the order tests/conftest.py gives them (heaviest first).
+        par=(-n "${STUDIO_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder)
         if command -v xvfb-run >/dev/null; then
             exec xvfb-run -a -s "-screen 0 1600x1000x24" .venv/bin/python -m pytest "${par[@]}" "$@"
         fi

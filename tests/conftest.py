@@ -72,6 +72,43 @@ def _natural_blas_threads(request):
             put(1)
 
 
+# Under xdist (`./run.sh test`: `--dist loadfile --no-loadscope-reorder`) the files are
+# handed to the workers in collection order; these go first, heaviest first (CPU seconds per
+# file from --cpu-durations, docs/dev/testing.md), the rest follow in their usual order. Left
+# to itself xdist hands out the files with the most tests first, so the few-test heavy files
+# (the real-footage tier, the batch CLI) came last while the other worker had nothing to do.
+HEAVY_FIRST = (
+    "tests/pipeline/test_batch.py",
+    "tests/cli/test_batch_cli.py",
+    "tests/qt/test_hd_trial_fixes.py",
+    "tests/realdata/test_speaker_a.py",
+    "tests/pipeline/test_live.py",
+    "tests/pipeline/test_track.py",
+    "tests/pipeline/test_export.py",
+    "tests/qt/test_tracking_panel.py",
+    "tests/qt/test_export_panel.py",
+    "tests/core/test_fitter.py",
+    "tests/qt/test_labelling_panel.py",
+    "tests/qt/test_app.py",
+    "tests/pipeline/test_export_yuv.py",
+    "tests/pipeline/test_export_render.py",
+    "tests/qt/test_labelling_flow.py",
+    "tests/qt/test_main_window.py",
+    "tests/qt/test_wheel_and_title.py",
+    "tests/qt/test_full_flow.py",
+    "tests/core/test_fitter_stopping.py",
+    "tests/pipeline/test_export_background.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    rank = {f: i for i, f in enumerate(HEAVY_FIRST)}
+    # stable: every file's tests stay together and in their order
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
+
+
 @pytest.fixture(scope="session")
 def synthetic_set():
     """20 synthetic training frames: (images, shapes, true params, face)."""

@@ -82,12 +82,12 @@ def test_label_build_track_set_export_set_with_two_workers(e2e, capsys):
 
 
 def test_a_local_cluster_through_scheduler_gives_the_same_files(e2e):
-    from distributed import LocalCluster
+    from studio.pipeline.batch.engine import local_cluster
 
     d = e2e
-    with LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
-    ) as cluster:
+    # the cluster `--workers 2` would start (single-threaded workers, the engine's settings),
+    # here started outside and reached through its address
+    with local_cluster(2) as cluster:
         addr = cluster.scheduler_address
         args = [str(d / "videos"), "-m", str(d / "A.npz"), "-o", str(d / "tracks_lc")]
         assert main(["track-set", *args, "--scheduler", addr]) == 0

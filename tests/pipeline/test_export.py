@@ -317,7 +317,9 @@ def test_export_set_makes_every_condition_and_a_manifest(data):
         "src_B_sg1.5.mp4",
     ]
     seen = []
-    manifest = E.export_set(d / "set.json", workers=2, progress=lambda i, n: seen.append((i, n)))
+    # in this process: Dask runs of export sets (worker processes, byte-identical to this)
+    # are tests/pipeline/test_batch.py's and tests/cli/test_batch_cli.py's
+    manifest = E.export_set(d / "set.json", workers=0, progress=lambda i, n: seen.append((i, n)))
     assert seen[-1] == (4, 4)
     entries = list(E.iter_manifest(manifest))
     assert len(entries) == 4
