@@ -78,26 +78,26 @@ def _natural_blas_threads(request):
 # to itself xdist hands out the files with the most tests first, so the few-test heavy files
 # (the real-footage tier, the batch CLI) came last while the other worker had nothing to do.
 HEAVY_FIRST = (
-    "tests/pipeline/test_batch.py",
     "tests/cli/test_batch_cli.py",
+    "tests/pipeline/test_batch.py",
     "tests/qt/test_hd_trial_fixes.py",
     "tests/realdata/test_speaker_a.py",
-    "tests/pipeline/test_live.py",
-    "tests/pipeline/test_track.py",
-    "tests/pipeline/test_export.py",
-    "tests/qt/test_tracking_panel.py",
+    "tests/pipeline/test_live.py",  # (and paced sessions: wall time beyond its CPU)
     "tests/qt/test_export_panel.py",
+    "tests/qt/test_tracking_panel.py",
+    "tests/pipeline/test_export.py",
+    "tests/pipeline/test_track.py",
     "tests/core/test_fitter.py",
-    "tests/qt/test_labelling_panel.py",
     "tests/qt/test_app.py",
+    "tests/qt/test_labelling_panel.py",
     "tests/pipeline/test_export_yuv.py",
-    "tests/pipeline/test_export_render.py",
     "tests/qt/test_labelling_flow.py",
+    "tests/pipeline/test_export_render.py",
     "tests/qt/test_main_window.py",
-    "tests/qt/test_wheel_and_title.py",
     "tests/qt/test_full_flow.py",
-    "tests/core/test_fitter_stopping.py",
+    "tests/qt/test_wheel_and_title.py",
     "tests/pipeline/test_export_background.py",
+    "tests/io/test_video.py",
 )
 
 
