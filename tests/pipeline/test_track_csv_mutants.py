@@ -416,3 +416,47 @@ def test_a_read_failing_part_way_names_the_file(tmp_path, monkeypatch):
         C.read_track_csv(path)
     assert str(e.value) == f"{path}: cannot read the track file (Input/output error)"
     assert e.value.path == path
+
+
+def test_a_failure_that_is_not_a_write_error_passes_through(tmp_path, monkeypatch):
+    """Only an OSError becomes a FileWriteError; anything else (a bug, or a FileWriteError
+    already) reaches the caller as it is, and the temporary file goes."""
+    path = tmp_path / "t.csv"
+    args = (PTS, np.zeros(4), np.zeros(1), np.zeros(1))
+    given = FileWriteError("cannot be written (test)", path, errno.EIO)
+    for error in (ValueError("a bug"), given):
+
+        def fail(*a, error=error):
+            raise error
+
+        monkeypatch.setattr(C, "_format_rows", fail)
+        w = C.TrackCsvWriter(path, 2, 1, 1)
+        w.add(0, 0.0, True, 0.0, *args)
+        with pytest.raises(type(error)) as e:
+            w.close()
+        assert e.value is error
+        assert list(tmp_path.iterdir()) == []
+
+
+def test_the_model_description_takes_the_finest_fit_level():
+    """``n_fit_appearance_modes`` and ``fit_levels`` of a model whose levels differ."""
+    from types import SimpleNamespace as NS
+
+    sizes = ((32.0, 3), (64.0, 5), (96.0, 7))
+    levels = [NS(face_size=s, appearance=NS(n_modes=k)) for s, k in sizes]
+    model = NS(
+        meta={},
+        template=NS(name="t", fingerprint=lambda: "f" * 8),
+        shape=NS(n_points=68),
+        n_shape_modes=4,
+        fit_levels=levels,
+    )
+    assert C._model_info(model) == {
+        "person": "",
+        "template": "t",
+        "template_fingerprint": "ffffffff",
+        "n_points": 68,
+        "n_shape_modes": 4,
+        "n_fit_appearance_modes": 7,
+        "fit_levels": [32.0, 64.0, 96.0],
+    }
