@@ -38,6 +38,8 @@ import realism_data as D  # noqa: E402
 from bench_realism import dog_energy  # noqa: E402
 from lip_edges import drawn_shapes  # noqa: E402
 
+from studio.core.fill_patches import nearest_patches as fpm_nearest  # noqa: E402
+
 EYES = ((36, 42), (42, 48))
 MOUTH = slice(48, 68)
 
@@ -136,6 +138,34 @@ def main() -> None:
                 ]
                 line += f"; {k}: eye sharpness {np.mean(e):.3f} (median {np.median(e):.3f})"
         print(line, flush=True)
+        if model.fill_patches is not None:
+            # which labelled frame fills each eye, frame after frame (all frames, in order)
+            from studio.core.fill_patches import PatchFill, aligned
+
+            pf = PatchFill(model, ["right_eye", "left_eye"])
+            seq = np.flatnonzero(np.isfinite(drawn[:, 0, 0]) & np.isfinite(track.points[:, 0, 0]))
+            for j, eye in enumerate(EYES):
+                name = ("right_eye", "left_eye")[j]
+                part = pf.parts[name]
+                lead, runs, prev_i, switches, pairs = [], 0, None, 0, 0
+                for i in seq:
+                    if fill_weight(track.points[i], drawn[i], eye) <= 0:
+                        prev_i = None
+                        continue
+                    tgt = aligned(drawn[i], pf.base_points, pf.stable)
+                    top = fpm_nearest(tgt, pf.candidates, part["idx"], part["prior"])[0][0]
+                    if prev_i is not None and i == prev_i + 1:
+                        pairs += 1
+                        switches += int(top != lead[-1])
+                    else:
+                        runs += 1
+                    lead.append(top)
+                    prev_i = i
+                print(
+                    f"  {name}: {len(lead)} frames with fill in {runs} runs; the leading labelled "
+                    f"frame changes {switches} times in {pairs} consecutive pairs "
+                    f"({len(set(lead))} different frames)"
+                )
         if args.crops is None:
             continue
         fs = R.face_size(track.points[ok[0]])

@@ -67,6 +67,13 @@ of the eye's width), so shape alone blended three eyes of different gaze into a 
 softer one (0.49 of an open eye's detail against 0.52 from the nearest alone); the
 prior picks the sharpest of those near-ties, the same one from frame to frame."""
 
+ELIGIBILITY_POWER = 4.0
+"""The eligibility enters the weight to this power, so neither the distance nor the
+sharpness prior lets a frame less open than the target (eligibility 0.3 at 0.85 of its
+area: weight 0.008) win over one open as wide: a half-shut eye's lash line is sharp too
+(speaker-a's opened blinks kept 0.275 of an open eye's detail with the power 1, against
+0.336 from the nearest open eye alone)."""
+
 MAX_BLEND = 2
 """At most this many labelled frames are blended (the heaviest; weights under 1e-3 drop)."""
 
@@ -240,8 +247,9 @@ def nearest_patches(
 
     Each candidate's weight is its eligibility (its region's area over the target's,
     through ``OPEN_FRACTION``; relative to the widest candidate when none is as wide as the
-    target) times ``exp(-d / NEAREST_SOFTNESS + prior)``, ``d`` the root mean square distance
-    between the region's points less their centroid, over the target region's width; the
+    target) to the power ``ELIGIBILITY_POWER`` times ``exp(-d / NEAREST_SOFTNESS + prior)``,
+    ``d`` the root mean square distance between the region's points less their centroid,
+    over the target region's width; the
     ``MAX_BLEND`` heaviest are kept. The weights are continuous in the target shape except
     where a frame leaves the heaviest ``MAX_BLEND``.
     """
@@ -259,7 +267,7 @@ def nearest_patches(
         e = np.ones_like(e)
     # log-weights, shifted so the heaviest is exp(0): no underflow however far the frames
     with np.errstate(divide="ignore"):
-        logw = np.log(e) - dist / NEAREST_SOFTNESS
+        logw = ELIGIBILITY_POWER * np.log(e) - dist / NEAREST_SOFTNESS
     if prior is not None:
         logw = logw + np.asarray(prior, np.float64)
     logw -= logw.max()
