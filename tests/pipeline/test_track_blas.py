@@ -16,6 +16,7 @@ from studio.pipeline import track as T
 from tests.pipeline.live_helpers import FPS, H, W, talking_clip
 
 N = 3
+pytestmark = pytest.mark.blas_threads  # (sets its own counts; see tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
