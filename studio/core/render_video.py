@@ -53,8 +53,7 @@ mouth closes more than the frame's, the strips keep their height and the canvas 
 them is left out. Inner lips that cross are drawn
 touching.
 
-Where an eye opens wider than the frame's, the model's own appearance ``A(lambda_out)``
-is blended in with the weight
+Where an eye opens wider than the frame's, a fill is blended in with the weight
 
     w_f = smoothstep(FILL_STRETCH[0], FILL_STRETCH[1], s)
 
@@ -62,8 +61,13 @@ of the local stretch ``s``: per vertex of the eye, the area of its incident eye 
 in the output over their area in the canvas (regularised by ``(0.01 face size)^2`` so a
 closed eye gives a finite ratio), interpolated linearly across each eye triangle. The
 weight lives on the eye's triangles only (triangle corners carry their own attributes),
-so the lids stay video pixels. (The base frame's eye is a few texels high, so the filled
-eye is soft: a blink opened by a gain shows a blurred iris.)
+so the lids stay video pixels. The fill (:class:`FillSource`) is the labelled frame's own
+eye nearest in shape among those open about as wide, kept in the model at about native
+resolution, shape-normalised, and colour-matched to the frame over the eye's ring
+(:mod:`studio.core.fill_patches`; speaker-e's blinks opened at gain 0.5 kept 0.06 of an open
+eye's fine detail with the model's eye, 0.53 with it); in models without patches (model
+files of version 1) it is the model's own appearance ``A(lambda_out)``, whose eye is a few
+texels high (a blink opened by a gain shows a blurred iris).
 
 Coverage and overlap follow :mod:`studio.core.render_cpu` (pixel centres at integers,
 vertices snapped to 1/256 px, top-left rule, lowest-numbered triangle wins: the face's
