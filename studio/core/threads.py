@@ -13,13 +13,17 @@ cap is held, a later holder's ``n`` is ignored.
 
 Only OpenBLAS is controlled (numpy's and scipy's wheels ship it), through its own
 ``openblas_set_num_threads`` functions found in ``/proc/self/maps``; elsewhere (no OpenBLAS
-loaded, no ``/proc``) everything here is a no-op.
+loaded, no ``/proc``) everything here is a no-op. A library loaded after the cap is taken
+would start with its own thread count, and scipy loads its OpenBLAS lazily (at the first
+``scipy.special``, ``scipy.linalg``, ...), so taking the cap loads scipy's first when scipy
+is installed.
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import importlib
 import re
 import threading
 from collections.abc import Callable, Iterator
@@ -60,6 +64,14 @@ def _openblas_controls() -> list[tuple[Callable[[], int], Callable[[int], None]]
     return out
 
 
+def _load_lazy_libraries() -> None:
+    """Load scipy's OpenBLAS (a separate library from numpy's) so the cap reaches it."""
+    try:
+        importlib.import_module("scipy.special")
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        pass
+
+
 def blas_threads() -> list[int]:
     """Thread counts of the loaded OpenBLAS libraries, in library path order (may be empty)."""
     return [int(get()) for get, _ in _openblas_controls()]
@@ -83,6 +95,7 @@ def acquire_blas_limit(n: int = 1) -> None:
         _users += 1
         if _users > 1:
             return
+        _load_lazy_libraries()
         controls = _openblas_controls()
         _restore = [(put, int(get())) for get, put in controls]
         for put, _ in _restore:
