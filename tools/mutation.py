@@ -56,16 +56,19 @@ TESTS: dict[str, list[str]] = {
         "tests/property/test_roundtrip_props.py",
         "tests/io/test_model_file_mutants.py",
         "tests/io/test_model_file_templates.py",
+        "tests/io/test_model_file_fill.py",
     ],
     "studio/pipeline/track.py": [
         "tests/pipeline/test_track.py",
         "tests/pipeline/test_track_schedule.py",
         "tests/pipeline/test_track_mutants.py",
+        "tests/pipeline/test_track_blas.py",
     ],
     "studio/pipeline/track_csv.py": [
         "tests/pipeline/test_track.py",
         "tests/pipeline/test_track_schedule.py",
         "tests/property/test_roundtrip_props.py",
+        "tests/pipeline/test_track_csv_mutants.py",
     ],
 }
 
