@@ -573,9 +573,19 @@ class LiveSession:
         points = self.model.shape_instance(zeros_p, pose)
         if self.video_render_used():
             try:
-                for _ in range(2):
+                # also from a canvas whose eyes and inner mouth are narrower than the output's,
+                # so the fill, cavity and teeth runs meet llvmpipe before a participant does
+                for canvas_points in (points, points, _narrowed(self.model, points)):
                     self._draw(
-                        (None, None), values, zeros_p, zeros_a, pose, "video", face, points, zeros_a
+                        (None, None),
+                        values,
+                        zeros_p,
+                        zeros_a,
+                        pose,
+                        "video",
+                        face,
+                        canvas_points,
+                        zeros_a,
                     )
             except Exception as e:  # noqa: BLE001
                 self._note_once(
@@ -863,3 +873,18 @@ class LiveSession:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _narrowed(model: AAM, points: np.ndarray, f: float = 0.4) -> np.ndarray:
+    """``points`` with the eyes and the inner mouth closed to ``f`` of their height about
+    their centres (a canvas against which the output's eyes and mouth are opened wider)."""
+    out = np.array(points, dtype=np.float64)
+    groups = getattr(model.template, "groups", None) or {}
+    for g in ("mouth_inner", "right_eye", "left_eye"):
+        idx = groups.get(g)
+        if idx is None or len(idx) < 3:
+            continue
+        idx = np.asarray(idx)
+        cy = out[idx, 1].mean()
+        out[idx, 1] = cy + f * (out[idx, 1] - cy)
+    return out
