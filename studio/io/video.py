@@ -1094,6 +1094,28 @@ def _av_frame(
     return f
 
 
+def _scratch(fmt: str, w: int, h: int) -> av.VideoFrame:
+    """This thread's reusable input frame of ``fmt`` and size (swscale reads it during
+    the call only): a new VideoFrame per box costs its allocation and, for
+    ``av.VideoFrame.from_ndarray``, a copy (0.3 ms for a 1080p face's box)."""
+    d = getattr(_SWS, "frames", None)
+    if d is None:
+        d = _SWS.frames = {}
+    key = (fmt, w, h)
+    f = d.get(key)
+    if f is None:
+        if len(d) >= 8:  # the passthrough's boxes are quantised: a few sizes
+            d.clear()
+        f = d[key] = av.VideoFrame(w, h, fmt)
+    return f
+
+
+def _rows(frame: av.VideoFrame, k: int, h: int, row_bytes: int) -> np.ndarray:
+    """(h, row_bytes) uint8 view of plane ``k`` of ``frame`` (writable, not copied)."""
+    p = frame.planes[k]
+    return np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:h, :row_bytes]
+
+
 def _to_yuv(frame: av.VideoFrame, colour: VideoColour) -> Yuv420:
     """The planes of a decoded frame (copied: the decoder keeps its buffers for the frames
     that refer to them). A frame not in ``colour`` (a stream that changes format midway)
@@ -1146,17 +1168,22 @@ def yuv420_to_rgb(
     bx, by = min(w, x1 + x1 % 2), min(h, y1 + y1 % 2)
     if x1 <= x0 or y1 <= y0:
         rgb = np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
-    else:
-        f = _av_frame(
-            yuv.y[ay:by, ax:bx],
-            yuv.u[ay // 2 : (by + 1) // 2, ax // 2 : (bx + 1) // 2],
-            yuv.v[ay // 2 : (by + 1) // 2, ax // 2 : (bx + 1) // 2],
-            yuv.colour,
-        )
-        f = _reformatter("rgb").reformat(f, format="rgb24", threads=1)
-        rgb = f.to_ndarray()[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
+        if out is None:
+            return rgb
+        return out
+    cw, ch = (bx - ax + 1) // 2, (by - ay + 1) // 2
+    f = _scratch("yuv420p", bx - ax, by - ay)
+    _rows(f, 0, by - ay, bx - ax)[:] = yuv.y[ay:by, ax:bx]
+    _rows(f, 1, ch, cw)[:] = yuv.u[ay // 2 : ay // 2 + ch, ax // 2 : ax // 2 + cw]
+    _rows(f, 2, ch, cw)[:] = yuv.v[ay // 2 : ay // 2 + ch, ax // 2 : ax // 2 + cw]
+    f.colorspace = yuv.colour.colorspace
+    f.color_range = ColorRange.MPEG
+    g = _reformatter("rgb").reformat(f, format="rgb24", threads=1)
+    # read from the converted frame's buffer in place (to_ndarray would copy it first)
+    rgb = _rows(g, 0, by - ay, 3 * (bx - ax)).reshape(by - ay, bx - ax, 3)
+    rgb = rgb[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
     if out is None:
-        return np.ascontiguousarray(rgb)
+        return rgb.copy()
     out[y0:y1, x0:x1] = rgb
     return out
 
@@ -1170,21 +1197,32 @@ def rgb_to_yuv420(
 
     Parameters
     ----------
-    rgb : (h, w, 3) uint8
+    rgb : (h, w, 3) uint8 RGB, or (h, w, 4) uint8 RGBA (the GL readback's layout: the
+        fourth channel is ignored, the planes are those of its first three), either
+        possibly a view with a row stride
 
     Returns
     -------
     y : (h, w) uint8; u, v : ((h + 1) // 2, (w + 1) // 2) uint8
     """
-    h, w = rgb.shape[:2]
-    arr = np.asarray(rgb, np.uint8)
+    arr = np.asarray(rgb)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.dtype != np.uint8:
+        raise ValueError(f"rgb must be (h, w, 3) or (h, w, 4) uint8, got {arr.shape} {arr.dtype}")
+    h, w, c = arr.shape
     if h % 2 or w % 2:
         arr = np.pad(arr, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    ph, pw = arr.shape[:2]
     # swscale reads rgba 2.2x faster than rgb24 (its SIMD input path) and gives the same
-    # bytes (tests/io/test_video_yuv.py compares with the writer's rgb24 conversion)
-    rgba = cv2.cvtColor(arr, cv2.COLOR_RGB2RGBA)
+    # bytes (tests/io/test_video_yuv.py compares with the writer's rgb24 conversion); the
+    # RGB -> RGBA conversion (or the RGBA copy) goes straight into a reused input frame
+    f = _scratch("rgba", pw, ph)
+    dst = _rows(f, 0, ph, 4 * pw).reshape(ph, pw, 4)
+    if c == 3:
+        cv2.cvtColor(arr, cv2.COLOR_RGB2RGBA, dst=dst)
+    else:
+        dst[:] = arr
     f = _reformatter("yuv").reformat(
-        av.VideoFrame.from_ndarray(rgba, format="rgba"),
+        f,
         format="yuv420p",
         dst_colorspace=colour.sws,
         dst_color_range=ColorRange.MPEG,
@@ -1192,6 +1230,19 @@ def rgb_to_yuv420(
     )
     ch, cw = (h + 1) // 2, (w + 1) // 2
     return _plane(f, 0, h, w), _plane(f, 1, ch, cw), _plane(f, 2, ch, cw)
+
+
+def _chroma_mask(changed: np.ndarray) -> np.ndarray:
+    """((bh + 1) // 2, (bw + 1) // 2) uint8, nonzero where any of the (up to) four pixels
+    a chroma sample covers is ``changed`` ((bh, bw) bool or 0/1 uint8): pairs of rows
+    or-ed by OpenCV, then each pair of bytes read as one uint16 (6x faster than four
+    strided numpy ors, 70x than ``.any`` over a reshape)."""
+    m = changed.view(np.uint8)
+    bh, bw = m.shape
+    if bh % 2 or bw % 2:
+        m = np.pad(m, ((0, bh % 2), (0, bw % 2)))
+    rows = cv2.bitwise_or(m[0::2], m[1::2])  # contiguous, an even number of columns
+    return cv2.compare(rows.view(np.uint16), 0, cv2.CMP_NE)
 
 
 def splice_rgb(yuv: Yuv420, rgb: np.ndarray, origin: tuple[int, int], changed: np.ndarray) -> None:
@@ -1210,7 +1261,8 @@ def splice_rgb(yuv: Yuv420, rgb: np.ndarray, origin: tuple[int, int], changed: n
     Parameters
     ----------
     yuv : Yuv420, modified
-    rgb : (bh, bw, 3) uint8, the box's RGB
+    rgb : (bh, bw, 3) uint8 RGB, or (bh, bw, 4) uint8 RGBA (the fourth channel ignored),
+        the box's pixels
     origin : (x0, y0), the box's top left corner in the frame; both even
     changed : (bh, bw) bool, the pixels to write
     """
@@ -1224,15 +1276,17 @@ def splice_rgb(yuv: Yuv420, rgb: np.ndarray, origin: tuple[int, int], changed: n
         )
     if changed.shape != (bh, bw):
         raise ValueError(f"changed must be {(bh, bw)}, got {changed.shape}")
+    changed = np.ascontiguousarray(changed, dtype=bool)
     if bh == 0 or bw == 0 or not changed.any():
         return
     ny, nu, nv = rgb_to_yuv420(rgb, yuv.colour)
-    np.copyto(yuv.y[y0 : y0 + bh, x0 : x0 + bw], ny, where=changed)
-    m = np.pad(changed, ((0, bh % 2), (0, bw % 2)))
-    m = m[0::2, 0::2] | m[1::2, 0::2] | m[0::2, 1::2] | m[1::2, 1::2]  # (.any: 70x slower)
+    # cv2.copyTo writes into the planes' views in place (5x np.copyto(where=))
+    cv2.copyTo(ny, changed.view(np.uint8), yuv.y[y0 : y0 + bh, x0 : x0 + bw])
+    m = _chroma_mask(changed)
     cy, cx = y0 // 2, x0 // 2
-    np.copyto(yuv.u[cy : cy + m.shape[0], cx : cx + m.shape[1]], nu, where=m)
-    np.copyto(yuv.v[cy : cy + m.shape[0], cx : cx + m.shape[1]], nv, where=m)
+    ch, cw = m.shape
+    cv2.copyTo(nu, m, yuv.u[cy : cy + ch, cx : cx + cw])
+    cv2.copyTo(nv, m, yuv.v[cy : cy + ch, cx : cx + cw])
 
 
 class _AudioCarrier:

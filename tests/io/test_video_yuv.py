@@ -302,3 +302,64 @@ def test_the_shared_clips_tags_and_boxes(clip, matrix):
     box = (w // 3 + 1, h // 5 + 1, 2 * w // 3 + 1, 4 * h // 5 - 1)
     x0, y0, x1, y1 = box
     np.testing.assert_array_equal(yuv420_to_rgb(yuv, box), rgb[y0:y1, x0:x1])
+
+
+# ------------------------------------------------------------------ RGBA and strided input
+@pytest.mark.parametrize(("w", "h"), [(64, 48), (65, 47), (33, 20)])
+@pytest.mark.parametrize("colour", [VideoColour(), BT709], ids=["bt601", "bt709"])
+def test_rgba_and_strided_views_give_the_planes_of_the_rgb(w, h, colour):
+    """rgb_to_yuv420 takes the GL readback's RGBA as it is (its fourth channel, here
+    random, ignored) and views with a row stride: the planes of the plain RGB array."""
+    rng = np.random.default_rng(3)
+    rgb = _textured(w, h, 4)
+    rgba = np.concatenate([rgb, rng.integers(0, 256, (h, w, 1), dtype=np.uint8)], axis=2)
+    big = np.zeros((h + 6, w + 10, 3), np.uint8)
+    big[3 : 3 + h, 5 : 5 + w] = rgb
+    want = rgb_to_yuv420(rgb.copy(), colour)
+    for img in (rgba, big[3 : 3 + h, 5 : 5 + w], rgba[:, :, :]):
+        got = rgb_to_yuv420(img, colour)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+    # and the writer's own rgb24 conversion, independently of rgb_to_yuv420
+    f = av.VideoFrame.from_ndarray(
+        np.pad(rgb, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge"), format="rgb24"
+    ).reformat(format="yuv420p", dst_colorspace=colour.sws, dst_color_range=ColorRange.MPEG)
+    for k, plane in enumerate(rgb_to_yuv420(rgba, colour)):
+        ph, pw = plane.shape
+        ref = np.frombuffer(f.planes[k], np.uint8).reshape(-1, f.planes[k].line_size)
+        np.testing.assert_array_equal(plane, ref[:ph, :pw])
+
+
+def test_rgb_to_yuv420_refuses_other_layouts():
+    with pytest.raises(ValueError, match="uint8"):
+        rgb_to_yuv420(np.zeros((8, 8, 2), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        rgb_to_yuv420(np.zeros((8, 8, 3), np.float32))
+
+
+@pytest.mark.parametrize(("w", "h"), [(120, 90), (121, 91)])
+def test_an_rgba_splice_is_the_rgb_splice(w, h):
+    """The splice of an RGBA box (random fourth channel) writes the bytes the RGB box's
+    splice writes, and its chroma mask is each 2x2 block's any (computed here by numpy)."""
+    rng = np.random.default_rng(5)
+    src = _random_yuv(rng, w, h, BT709)
+    changed = _blob(h, w, 0.55 * w, 0.5 * h, 0.3 * w, 0.25 * h)
+    changed[0, :7] = True  # a row of odd length at the top edge
+    changed[h - 1, w - 3 :] = True  # and at the bottom right corner
+    new = yuv420_to_rgb(src)
+    new[changed] = rng.integers(0, 256, (int(changed.sum()), 3), dtype=np.uint8)
+    rgba = np.concatenate([new, rng.integers(0, 256, (h, w, 1), dtype=np.uint8)], axis=2)
+    a, b = src.copy(), src.copy()
+    splice_rgb(a, new, (0, 0), changed)
+    splice_rgb(b, rgba, (0, 0), changed)
+    for p, q in ((a.y, b.y), (a.u, b.u), (a.v, b.v)):
+        np.testing.assert_array_equal(p, q)
+    # the expected planes from numpy alone: luma where changed, chroma where any of the
+    # block is, the source elsewhere
+    wy, wu, wv = rgb_to_yuv420(new, BT709)
+    m = np.pad(changed, ((0, h % 2), (0, w % 2)))
+    blocks = m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3))
+    np.testing.assert_array_equal(a.y, np.where(changed, wy, src.y))
+    np.testing.assert_array_equal(a.u, np.where(blocks, wu, src.u))
+    np.testing.assert_array_equal(a.v, np.where(blocks, wv, src.v))
+    assert blocks[0, 3] and blocks[-1, -1] and not blocks[0, 4]  # the edges are in the test
