@@ -478,3 +478,23 @@ def test_a_change_smaller_than_the_compositors_box_is_spliced_from_its_own_box(d
         fr_rgb.close()
         fr_yuv.close()
     assert smaller == 3  # the case this test is about did occur
+
+
+def test_the_changed_mask_sees_one_level_in_any_channel():
+    """frame._changed (OpenCV) against numpy: a difference of one level in one channel
+    counts, in each channel, on views with a row stride as the passthrough hands them."""
+    from studio.pipeline.export.frame import _changed
+
+    rng = np.random.default_rng(2)
+    big = rng.integers(0, 256, (70, 90, 3), dtype=np.uint8)
+    b = big[3:63, 5:85]
+    a = b.copy()
+    for k in range(3):
+        idx = rng.integers(0, a.shape[0] * a.shape[1], 150)
+        a.reshape(-1, 3)[idx, k] ^= 1  # one level up or down
+    a[0, 0] = b[0, 0] + np.array([0, 0, 1], np.uint8) * (b[0, 0, 2] < 255)
+    want = (a != b).any(axis=2)
+    got = _changed(a, b)
+    assert got.dtype == bool and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)
+    assert 300 < want.sum() < want.size and want[0, 0] == (b[0, 0, 2] < 255)

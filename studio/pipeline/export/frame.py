@@ -227,9 +227,6 @@ def _quantised(box, size, q: int = BOX_QUANTUM) -> tuple[int, int, int, int]:
     return x0, y0, x1, y1
 
 
-_ONES = np.ones((1, 3), np.float32)
-
-
 def _quantised_within(box, outer, q: int = BOX_QUANTUM) -> tuple[int, int, int, int]:
     """``box`` (its corner even, inside ``outer``, whose corner is even) with its width and
     height rounded up to multiples of ``q``, moved back to end at ``outer``'s end where it
@@ -250,13 +247,16 @@ def _quantised_within(box, outer, q: int = BOX_QUANTUM) -> tuple[int, int, int, 
 
 
 def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(h, w) bool: the pixels where two (h, w, 3) uint8 images differ (OpenCV: numpy's
-    ``(a != b).any(axis=2)`` takes 40x longer on a 1080p face's box; the channels' absolute
-    differences summed, saturated to 8 bits, are 0 exactly where all three are, in one
-    call: 4x faster than splitting them and or-ing)."""
+    """(h, w) bool: the pixels where two (h, w, 3) uint8 images differ, by OpenCV (numpy's
+    ``(a != b).any(axis=2)`` takes 40x longer on a 1080p face's box): the absolute
+    differences, each nonzero one set to 255, to grey: a pixel's grey is 0 exactly where
+    all three differences are (any one channel at 255 gives at least 29), 3-4x faster than
+    the float channel sum of ``cv2.transform`` it replaces."""
     import cv2
 
-    return cv2.transform(cv2.absdiff(a, b), _ONES) > 0
+    d = cv2.absdiff(a, b)
+    cv2.threshold(d, 0, 255, cv2.THRESH_BINARY, dst=d)
+    return cv2.cvtColor(d, cv2.COLOR_RGB2GRAY) > 0
 
 
 def _fmt(v: float) -> str:
