@@ -384,10 +384,11 @@ class Compositor:
         # the sampling taps and the bilinear neighbours of the mouth's profiles
         p = np.concatenate([src, dst, mesh.ring_points(src, dst)])
         m = TAP_MARGIN + 1
-        x0 = max(0, int(np.floor(p[:, 0].min())) - m)
-        y0 = max(0, int(np.floor(p[:, 1].min())) - m)
-        x1 = min(w, int(np.ceil(p[:, 0].max())) + 1 + m)
-        y1 = min(h, int(np.ceil(p[:, 1].max())) + 1 + m)
+        lo, hi = p.min(axis=0), p.max(axis=0)  # two reductions, not four (called twice a frame)
+        x0 = max(0, int(np.floor(lo[0])) - m)
+        y0 = max(0, int(np.floor(lo[1])) - m)
+        x1 = min(w, int(np.ceil(hi[0])) + 1 + m)
+        y1 = min(h, int(np.ceil(hi[1])) + 1 + m)
         if x1 <= x0 or y1 <= y0:
             return None
         return x0, y0, x1, y1
