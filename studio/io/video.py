@@ -1178,13 +1178,18 @@ def yuv420_to_rgb(
     _rows(f, 2, ch, cw)[:] = yuv.v[ay // 2 : ay // 2 + ch, ax // 2 : ax // 2 + cw]
     f.colorspace = yuv.colour.colorspace
     f.color_range = ColorRange.MPEG
-    g = _reformatter("rgb").reformat(f, format="rgb24", threads=1)
-    # read from the converted frame's buffer in place (to_ndarray would copy it first)
-    rgb = _rows(g, 0, by - ay, 3 * (bx - ax)).reshape(by - ay, bx - ax, 3)
-    rgb = rgb[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
+    # swscale writes rgba a third faster than rgb24, with the same RGB bytes (the reader's
+    # rgb24: tests/io/test_video_yuv.py); OpenCV drops the fourth channel on its way from
+    # the converted frame's buffer (read in place) to the result, in the copy there was
+    g = _reformatter("rgb").reformat(f, format="rgba", threads=1)
+    rgba = _rows(g, 0, by - ay, 4 * (bx - ax)).reshape(by - ay, bx - ax, 4)
+    rgba = rgba[y0 - ay : y1 - ay, x0 - ax : x1 - ax]
     if out is None:
-        return rgb.copy()
-    out[y0:y1, x0:x1] = rgb
+        return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
+    dst = out[y0:y1, x0:x1]
+    if cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB, dst=dst) is not dst:  # pragma: no cover
+        # OpenCV made a new array (an out it cannot write in place): copy it over
+        dst[:] = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
     return out
 
 

@@ -363,3 +363,20 @@ def test_an_rgba_splice_is_the_rgb_splice(w, h):
     np.testing.assert_array_equal(a.u, np.where(blocks, wu, src.u))
     np.testing.assert_array_equal(a.v, np.where(blocks, wv, src.v))
     assert blocks[0, 3] and blocks[-1, -1] and not blocks[0, 4]  # the edges are in the test
+
+
+@pytest.mark.parametrize("colour", [VideoColour(), BT709], ids=["bt601", "bt709"])
+def test_hd_boxes_convert_as_the_whole_frames_rgb24(colour):
+    """yuv420_to_rgb has swscale write rgba (faster) and drops the fourth channel: on a
+    random 1080p frame (swscale's SIMD widths) its boxes, returned and written into a
+    buffer, are PyAV's rgb24 conversion of the whole frame."""
+    rng = np.random.default_rng(21)
+    # every value, the out-of-range ones a decoder may give too
+    y, u, v = (rng.integers(0, 256, s, dtype=np.uint8) for s in ((1080, 1920), *[(540, 960)] * 2))
+    yuv = Yuv420(y, u, v, colour)
+    whole = _whole_frame_rgb(yuv)
+    buf = np.zeros((1080, 1920, 3), np.uint8)
+    for x0, y0, x1, y1 in ((611, 203, 1293, 1001), (0, 0, 1920, 1080), (1400, 900, 1920, 1080)):
+        np.testing.assert_array_equal(yuv420_to_rgb(yuv, (x0, y0, x1, y1)), whole[y0:y1, x0:x1])
+        yuv420_to_rgb(yuv, (x0, y0, x1, y1), out=buf)
+        np.testing.assert_array_equal(buf[y0:y1, x0:x1], whole[y0:y1, x0:x1])
