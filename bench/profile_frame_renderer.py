@@ -54,6 +54,7 @@ def wrap(owner, name: str, label: str) -> None:
 
 def instrument() -> None:
     import studio.core.render_video as RV
+    import studio.io.video as V
     import studio.pipeline.export.frame as F
     import studio.render.video_gl as VG
     from studio.core.manipulate import ManipulationPipeline
@@ -74,6 +75,8 @@ def instrument() -> None:
     wrap(VG, "sharp_rgba", "      sharp_rgba")
     wrap(F, "_changed", "  changed mask")
     wrap(F, "splice_rgb", "  splice (RGB -> yuv, write)")
+    # inside the splice (studio.io.video calls its own module's function)
+    wrap(V, "rgb_to_yuv420", "    RGB -> yuv (swscale)")
 
 
 def profile_clip(clip: str, args) -> None:
