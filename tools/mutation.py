@@ -57,6 +57,7 @@ TESTS: dict[str, list[str]] = {
         "tests/io/test_model_file_mutants.py",
         "tests/io/test_model_file_templates.py",
         "tests/io/test_model_file_fill.py",
+        "tests/io/test_model_file_fill_mutants.py",
     ],
     "studio/pipeline/track.py": [
         "tests/pipeline/test_track.py",
