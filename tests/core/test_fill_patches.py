@@ -197,8 +197,8 @@ def test_the_choice_fades_as_the_eye_opens_it_does_not_pop():
             prev = dense
         return jump, seen
 
-    coarse, seen = sweep(0.0005)
-    fine, _ = sweep(0.00025)
+    coarse, seen = sweep(0.002)  # largest change 0.26 here; 0.13 at half the step
+    fine, _ = sweep(0.001)
     assert seen == {0, 1, 2, 3}  # each frame leads somewhere on the way
     assert coarse < 0.5 and fine < 0.6 * coarse
 
