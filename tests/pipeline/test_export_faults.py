@@ -87,7 +87,7 @@ def test_failing_writer_stops_every_stage(data, monkeypatch):
         real(self, image)
 
     monkeypatch.setattr(VideoWriter, "write", write)
-    before = threading.active_count()
+    before = set(threading.enumerate())
     err = _run_watched(lambda: _export(d, out))
     assert isinstance(err, E.ExportWriteError), err
     assert str(out) in str(err) and "File too large" in str(err)
@@ -95,7 +95,9 @@ def test_failing_writer_stops_every_stage(data, monkeypatch):
     assert not (d / "writer.json").exists() and not (d / "writer.params.csv").exists()
     assert _leftovers(d, "writer.mp4") == []
     assert len(calls) == 3  # nothing was written after the failure
-    assert threading.active_count() == before  # the stages have ended
+    # the stages have ended: no thread started during the export is alive (threads of
+    # earlier tests in this worker may end meanwhile, so the count alone could drop)
+    assert [t for t in threading.enumerate() if t not in before] == []
 
 
 def test_failing_decoder_stops_every_stage(data, monkeypatch):
