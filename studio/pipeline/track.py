@@ -623,10 +623,7 @@ def _run_tracking(*args: Any, **kwargs: Any) -> dict:
     None: not capped, the benchmark's comparison)."""
     if TRACK_BLAS_THREADS is None:
         return _track_frames(*args, **kwargs)
-    # the tracker's shape limit loads scipy's OpenBLAS: loaded first, so the cap (taken on
-    # the libraries loaded at that moment) reaches it too
-    import scipy.special  # noqa: F401
-
+    # (taking the cap loads scipy's OpenBLAS first, which the tracker's shape limit uses)
     from studio.core.threads import limit_blas_threads
 
     with limit_blas_threads(TRACK_BLAS_THREADS):
