@@ -633,23 +633,6 @@ def test_session_record_beside_the_log(synthetic_model, clip, tmp_path):
     assert rec["initial_settings"]["render"] == "model" and rec["video_render_used"] is False
 
 
-def test_appearance_from_the_face_crop_equals_the_whole_frame(synthetic_model, clip):
-    from studio.pipeline.live import project_appearance_cropped
-
-    frames, pts = clip
-    m = synthetic_model
-    for i in (0, 7):
-        full = m.project_appearance(frames[i], pts[i])
-        np.testing.assert_allclose(
-            project_appearance_cropped(m, frames[i], pts[i]), full, atol=1e-5
-        )
-    # a face at the frame's edge: the crop is clipped to the frame
-    shifted = pts[0] - pts[0].min(0) + [0.5, 0.5]
-    img = np.roll(frames[0], (-int(pts[0][:, 1].min()), -int(pts[0][:, 0].min())), axis=(0, 1))
-    a = project_appearance_cropped(m, img, shifted)
-    assert a.shape == (m.n_appearance_modes,) and np.all(np.isfinite(a))
-
-
 @pytest.mark.blas_threads
 def test_blas_threads_are_capped_while_the_session_runs(synthetic_model, clip):
     from studio.core.threads import blas_threads

@@ -16,7 +16,6 @@ The package's parts (the session's loop is described in :mod:`.session`):
 from studio.core.manipulate import ease
 from studio.pipeline.live.frames import LiveSummary, MonitorFrame, ParticipantFrame, percentiles
 from studio.pipeline.live.log import LOG_COLUMNS, SessionLog, read_log
-from studio.pipeline.live.rendering import project_appearance_cropped
 from studio.pipeline.live.schedule import (
     Condition,
     Schedule,
@@ -61,6 +60,5 @@ __all__ = [
     "ease",
     "open_source",
     "percentiles",
-    "project_appearance_cropped",
     "read_log",
 ]

@@ -29,33 +29,6 @@ from studio.core.model import AAM
 from studio.pipeline.live.settings import VIDEO_REFUSED, LiveValues, SettingsFrame
 
 
-def project_appearance_cropped(model: AAM, rgb: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """:meth:`AAM.project_appearance` on the part of the frame round the face only.
-
-    The model samples only inside the face, so a crop with a margin (a quarter of the face
-    size, at least 8 px) gives the same parameters up to the resampling of the crop (when
-    the face is larger than the model's base frame the image is shrunk first, and the
-    shrink factor of a crop rounds slightly differently); on a 1280 x 720 camera frame it
-    saves most of the work. rgb : (H, W, 3) uint8; points : (n_points, 2) -> (n_modes,)
-
-    The live session no longer uses it: it projects with the export's
-    :class:`studio.pipeline.export.frame.FaceBoxProjector` (this crop's rounding of the
-    shrink differed from the export's by up to 0.12 sd, so the participant did not see
-    exactly what the export makes).
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    h, w = rgb.shape[:2]
-    lo, hi = pts.min(0), pts.max(0)
-    margin = max(8.0, 0.25 * float((hi - lo).mean()))
-    x0, y0 = (max(0, int(np.floor(v - margin))) for v in lo)
-    x1 = min(w, int(np.ceil(hi[0] + margin)) + 1)
-    y1 = min(h, int(np.ceil(hi[1] + margin)) + 1)
-    if x1 - x0 < 2 or y1 - y0 < 2:
-        return model.project_appearance(rgb, pts)
-    crop = np.ascontiguousarray(rgb[y0:y1, x0:x1])
-    return model.project_appearance(crop, pts - np.array([x0, y0], dtype=np.float64))
-
-
 def compose_options(mode: str, feather_px: float, background) -> Any:
     """The compositor's options for a live render mode (``"model"`` or ``"video"``)."""
     from studio.render.compositor import ComposeOptions

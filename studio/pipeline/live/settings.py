@@ -42,12 +42,11 @@ class VideoRenderRefused(StudioError, ValueError):
     line) and a ``ValueError`` (callers that catch refused settings as such still do)."""
 
 
-def video_refused(target: str | None, transfer: str, what: str = "") -> VideoRenderRefused:
-    """The error for ``render="video"`` with a ``transfer`` onto ``target``; ``what``
-    names who asked (e.g. ``"condition 'loud'"``), or nothing."""
-    head = f"{what}: " if what else ""
+def video_refused(target: str | None, transfer: str) -> VideoRenderRefused:
+    """The error for ``render="video"`` with a ``transfer`` onto ``target`` (the session
+    prefixes who asked: the start settings, a condition)."""
     return VideoRenderRefused(
-        f"{head}render 'video' with a {transfer} onto {target!r} is refused: {VIDEO_REFUSED}"
+        f"render 'video' with a {transfer} onto {target!r} is refused: {VIDEO_REFUSED}"
     )
 
 
