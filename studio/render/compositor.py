@@ -280,17 +280,8 @@ class Compositor:
         (H, W, 3) uint8, a new array
         """
         o = self.options
-        w, h = self.size
-        n = self.model.template.n_points
         k = self.model.n_appearance_modes
-        dst = self._check("out_points", out_points, (n, 2))
-        lam = self._check("out_appearance", out_appearance, (k,))
-        if canvas is not None:
-            canvas = np.asarray(canvas)
-            if canvas.shape != (h, w, 3) or canvas.dtype != np.uint8:
-                raise ValueError(
-                    f"canvas must be ({h}, {w}, 3) uint8, got {canvas.shape} {canvas.dtype}"
-                )
+        canvas, dst, lam = self._checked(canvas, out_points, out_appearance)
         if o.mode == "model":
             if canvas is None and o.colour_match != "none":
                 raise ValueError("colour matching needs a canvas")
@@ -305,6 +296,21 @@ class Compositor:
         return self._impl(
             canvas, *self._video_args(canvas, canvas_points, dst, lam, canvas_appearance)
         )
+
+    def _checked(self, canvas, out_points, out_appearance):
+        """(canvas as an array or None, out_points, out_appearance), checked."""
+        w, h = self.size
+        n = self.model.template.n_points
+        k = self.model.n_appearance_modes
+        dst = self._check("out_points", out_points, (n, 2))
+        lam = self._check("out_appearance", out_appearance, (k,))
+        if canvas is not None:
+            canvas = np.asarray(canvas)
+            if canvas.shape != (h, w, 3) or canvas.dtype != np.uint8:
+                raise ValueError(
+                    f"canvas must be ({h}, {w}, 3) uint8, got {canvas.shape} {canvas.dtype}"
+                )
+        return canvas, dst, lam
 
     def _video_args(self, canvas, canvas_points, dst, lam, canvas_appearance):
         if canvas is None:
@@ -339,16 +345,7 @@ class Compositor:
         """
         if self.options.mode != "video":
             raise ValueError("compose_box is for video mode; model mode draws the whole frame")
-        w, h = self.size
-        n = self.model.template.n_points
-        k = self.model.n_appearance_modes
-        dst = self._check("out_points", out_points, (n, 2))
-        lam = self._check("out_appearance", out_appearance, (k,))
-        canvas = np.asarray(canvas)
-        if canvas.shape != (h, w, 3) or canvas.dtype != np.uint8:
-            raise ValueError(
-                f"canvas must be ({h}, {w}, 3) uint8, got {canvas.shape} {canvas.dtype}"
-            )
+        canvas, dst, lam = self._checked(canvas, out_points, out_appearance)
         return self._impl.box(
             canvas, *self._video_args(canvas, canvas_points, dst, lam, canvas_appearance)
         )
