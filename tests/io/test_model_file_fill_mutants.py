@@ -12,21 +12,13 @@ import pytest
 
 from studio.errors import ModelFileError
 from studio.io.model_file import load_model, save_model
-from tests.io.test_model_file_fill import saved  # noqa: F401  (the module fixture)
+from tests.io.test_model_file_fill import _write, saved  # noqa: F401  (saved: the fixture)
 
 
 def _raw(path):
     with np.load(path, allow_pickle=False) as z:
         raw = {k: z[k] for k in z.files}
     return raw, json.loads(str(raw.pop("meta.json")))
-
-
-def _write(path, arrays, header):
-    out = dict(arrays)
-    out["meta.json"] = np.array(json.dumps(header))
-    with open(path, "wb") as f:
-        np.savez(f, **out)
-    return path
 
 
 def _with_region(saved, tmp_path, box, scale=None, region=0):  # noqa: F811
