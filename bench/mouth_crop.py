@@ -1,0 +1,114 @@
+"""1:1 crops of the mouth in the video-pixel render at several gains (issue 8, point 2).
+
+For one shared clip (its cached model and track, bench/realism_data.py) this renders the
+chosen frames exactly as ``studio export --render video --shape-gain G --appearance-gain G``
+would (the export's :class:`~studio.pipeline.export.FrameRenderer`, on the CPU oracle) and
+writes one PNG row per frame: the source, then the render at each gain, 1:1 crops round the
+mouth (``--zoom`` enlarges them by pixel repetition for looking at, never for docs). Without
+``--frames`` it takes the ``--widest`` frames whose tracked inner mouth opens most.
+
+Run it once with this checkout and once with ``PYTHONPATH=/tmp/<you>/old`` (a ``git
+archive`` of the commit before) to get a before / after pair; bench/make_fill_crop.py
+stacks rows into one picture.
+
+Run:  .venv/bin/python bench/mouth_crop.py --clip speaker-e --out /tmp/D/crops/after \\
+          [--gains 1,1.5,2] [--frames 60,61] [--widest 3] [--zoom 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import realdata as R  # noqa: E402
+
+MOUTH = slice(48, 68)
+INNER = ((61, 67), (62, 66), (63, 65))
+
+
+def opening(points: np.ndarray) -> float:
+    """The tracked inner mouth's opening (px): the mean of the three upper/lower pairs."""
+    return float(np.mean([np.linalg.norm(points[b] - points[a]) for a, b in INNER]))
+
+
+def crop(img: np.ndarray, centre: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    x0 = int(np.clip(round(centre[0] - w / 2), 0, img.shape[1] - w))
+    y0 = int(np.clip(round(centre[1] - h / 2), 0, img.shape[0] - h))
+    return img[y0 : y0 + h, x0 : x0 + w]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clip", default="speaker-e")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache-B"))
+    ap.add_argument("--out", type=Path, required=True, help="folder for the PNG rows")
+    ap.add_argument("--gains", default="1,1.5,2")
+    ap.add_argument("--frames", default=None, help="frame indices, comma-separated")
+    ap.add_argument("--widest", type=int, default=3)
+    ap.add_argument("--zoom", type=int, default=1)
+    ap.add_argument("--size", type=float, default=0.5, help="crop width, of the face size")
+    args = ap.parse_args()
+    import studio
+    from studio.io.model_file import load_model
+    from studio.io.video import VideoReader
+    from studio.pipeline import export as E
+    from studio.pipeline.track import read_track_csv
+
+    print(R.machine())
+    print(f"studio from {Path(studio.__file__).parent}")
+    d = args.cache / args.clip
+    model = load_model(d / f"{args.clip}.default.model.npz")
+    pts = np.asarray(read_track_csv(d / f"{args.clip}.default.track.csv").points, np.float64)
+    ok = np.all(np.isfinite(pts.reshape(len(pts), -1)), axis=1)
+    if args.frames:
+        idx = [int(v) for v in args.frames.split(",")]
+    else:
+        op = np.array([opening(p) if k else -1.0 for p, k in zip(pts, ok)])
+        idx = sorted(int(i) for i in np.argsort(-op)[: args.widest])
+    gains = [float(v) for v in args.gains.split(",")]
+    ref = E.track_reference(model, pts, ok)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with VideoReader(R.VIDEO_DIR / f"{args.clip}.mp4") as rd:
+        size, rate = (rd.width, rd.height), float(rd.rate)
+        frames = {i: rd.read(i) for i in idx}
+    renderers = {
+        g: E.FrameRenderer(
+            model,
+            E.ExportSettings(manipulation={"shape_gain": g, "appearance_gain": g}),
+            size=size,
+            renderer="cpu",
+            fps=rate,
+            reference=ref,
+        )
+        for g in gains
+    }
+    for i in idx:
+        fs = R.face_size(pts[i])
+        c = pts[i][MOUTH].mean(0)
+        box = (int(args.size * fs) // 2 * 2, int(0.6 * args.size * fs) // 2 * 2)
+        tiles = [crop(frames[i], c, box)]
+        for g in gains:
+            out = renderers[g].render(i, frames[i], pts[i])
+            tiles.append(crop(np.asarray(out.image), c, box))
+        row = np.concatenate(
+            [np.pad(t, ((0, 0), (0, 2), (0, 0)), constant_values=255) for t in tiles], 1
+        )
+        row = row[:, :-2]
+        if args.zoom > 1:
+            row = np.repeat(np.repeat(row, args.zoom, 0), args.zoom, 1)
+        path = args.out / f"{args.clip}.mouth.f{i}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
+        print(f"frame {i}: tracked opening {opening(pts[i]):.1f} px -> {path}")
+    for fr in renderers.values():
+        fr.close()
+
+
+if __name__ == "__main__":
+    main()
