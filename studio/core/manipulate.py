@@ -53,6 +53,7 @@ filter for noisy input in interactive systems. CHI '12.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import math
 from collections import deque
@@ -323,8 +324,15 @@ def chi2_radius(n_modes: int, limit_sd: float = 3.0) -> float:
     ``r**2`` the chi-square quantile (``n_modes`` degrees of freedom) at probability
     ``erf(limit_sd / sqrt 2)``. For one mode it is ``limit_sd`` itself; for 3 sd and ten
     modes about 5.2.
+
+    Remembered per ``(n_modes, limit_sd)``: the bisection costs 2-5 ms, and the joint limit
+    asks for the same radius on every frame (twice: shape and appearance).
     """
-    n = int(n_modes)
+    return _chi2_radius(int(n_modes), float(limit_sd))
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_radius(n: int, limit_sd: float) -> float:
     if n <= 0:
         return float(limit_sd)
     if n == 1:
@@ -414,9 +422,22 @@ class FoldGuard:
     _ref_area: np.ndarray = field(init=False, repr=False)
     _ref_total: float = field(init=False, repr=False)
 
+    _lean: dict[str, Any] = field(init=False, repr=False)
+
     def __post_init__(self) -> None:
         self._ref_area = signed_areas(self.reference, self.triangles)
         self._ref_total = float(np.abs(self._ref_area).sum())
+        # what _FoldTest takes from the guard: the same numbers, arranged for a flat shape
+        r = self._ref_area
+        tri = np.asarray(self.triangles).reshape(-1, 3).astype(np.intp)
+        xy = np.stack([2 * tri, 2 * tri + 1], axis=2).reshape(-1, 6).T  # ax, ay, bx, ...
+        self._lean = {
+            "corners": np.ascontiguousarray(xy),
+            "ref_sign": np.sign(r),
+            "ref_collapse": self.min_area_ratio * np.abs(r),
+            "tri_mask": np.asarray(self.checked, dtype=bool) & (r != 0),
+            "pairs": np.asarray(self.lip_pairs).reshape(-1, 2).astype(np.intp),
+        }
 
     @classmethod
     def for_model(
@@ -470,6 +491,59 @@ class FoldGuard:
         return bool(tri.any() or lips.any())
 
 
+class _FoldTest:
+    """``guard.is_folded(shape.instance(p), allowed)`` for many ``p`` of one shape model.
+
+    What does not change between the calls (the mean, the modes times their sd, the
+    reference's signs and collapse thresholds, the vertex indices, the masks of the
+    checked and the allowed problems) is taken once, and each call does the same
+    arithmetic as :meth:`ShapeModel.instance` and :meth:`FoldGuard.problems` on the same
+    numbers, so the answers are the same bit for bit. The fold guard's bisection asks 21
+    times per folded frame; through the public methods that cost ~90 us each (speaker-f at
+    gain 1.5 folds on a quarter of its frames: ~1.9 ms per such frame).
+    """
+
+    def __init__(
+        self,
+        shape: ShapeModel,
+        guard: FoldGuard,
+        allowed: tuple[np.ndarray, np.ndarray] | None,
+    ):
+        self.n_modes = shape.n_modes
+        # float64 as signed_areas takes it (the instance is float64 whenever there are modes)
+        self.mean = np.asarray(shape.mean, dtype=np.float64).reshape(-1)
+        self.sd = shape.sd
+        self.components = shape.components
+        lean = guard._lean
+        self.corners = lean["corners"]
+        self.ref_total = guard._ref_total
+        self.ref_sign, self.ref_collapse = lean["ref_sign"], lean["ref_collapse"]
+        tri_mask, pairs = lean["tri_mask"], lean["pairs"]
+        if allowed is not None:
+            tri_mask = tri_mask & ~allowed[0]
+            pairs = pairs[~np.asarray(allowed[1], dtype=bool)]  # only the pairs not allowed
+        self.tri_mask = tri_mask
+        self.upper, self.lower = 2 * pairs[:, 0] + 1, 2 * pairs[:, 1] + 1  # their y
+        self.lip_tolerance = guard.lip_tolerance
+
+    def __call__(self, params: np.ndarray) -> bool:
+        s = self.mean
+        if self.n_modes:  # ShapeModel.instance
+            p = params[: self.n_modes]
+            s = s + (p * self.sd[: len(p)]) @ self.components[: len(p)]
+        # FoldGuard.lips_crossed (count_nonzero: ndarray.any costs ~5 us in Python here)
+        if len(self.upper) and np.count_nonzero(
+            s.take(self.upper) - s.take(self.lower) > self.lip_tolerance
+        ):
+            return True
+        ax, ay, bx, by, cx, cy = s.take(self.corners)  # FoldGuard.folded_triangles
+        a = 0.5 * ((bx - ax) * (cy - ay) - (cx - ax) * (by - ay))
+        size = np.abs(a)
+        scale = float(size.sum()) / self.ref_total if self.ref_total > 0 else 1.0
+        bad = (np.sign(a) != self.ref_sign) | (size < self.ref_collapse * scale)
+        return bool(np.count_nonzero(bad & self.tri_mask))
+
+
 def unfold_shape_params(
     shape: ShapeModel,
     shape_params: np.ndarray,
@@ -492,14 +566,15 @@ def unfold_shape_params(
     that is folded as tracked is left as tracked at gain 1.
     """
     p = np.asarray(shape_params, dtype=np.float64)
-    if not guard.is_folded(shape.instance(p), allowed):
+    is_folded = _FoldTest(shape, guard, allowed)
+    if not is_folded(p):
         return p.copy(), 1.0
     r = np.zeros_like(p) if toward is None else np.asarray(toward, dtype=np.float64)
     d = p - r
     lo, hi = 0.0, 1.0
     for _ in range(int(iterations)):
         mid = 0.5 * (lo + hi)
-        if guard.is_folded(shape.instance(r + mid * d), allowed):
+        if is_folded(r + mid * d):
             hi = mid
         else:
             lo = mid
