@@ -8,11 +8,13 @@ export, live mode and the preview share one implementation.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
-from studio.core.warp import sample_points
+from studio.core.warp import REMAP_ROW
 
 if TYPE_CHECKING:
     from studio.core.model import AAM
@@ -23,13 +25,25 @@ __all__ = ["Projector", "Texturer", "fill_linear"]
 class Projector:
     """:meth:`AAM.project_appearance` with the per-frame work cut down: the pixels'
     vertices and barycentric weights are gathered once, and the (block-)orthonormal
-    appearance basis is one matrix."""
+    appearance basis is one matrix.
+
+    Where a frame's ~5 ms went (1080p, speaker-e, one BLAS thread) and what is left: the
+    sample positions (``w0 p[v0] + w1 p[v1] + w2 p[v2]`` per base-frame pixel) took 1.2 ms
+    as numpy's fancy indexing of (n_points, 2) rows and (m, 1) x (m, 2) broadcasts, whose
+    inner loops are two elements long; they are now the same products and sums on each
+    coordinate's (m,) arrays (``np.take``), the same float64 operations in the same order,
+    so the same float32 positions bit for bit (tests/core/test_projector_exact.py), in a
+    tenth of the time, written straight into the remap's maps (:meth:`sample`).
+    """
 
     def __init__(self, model: AAM):
         base = model.base
         tri = base.pixel_vertices
         self.v = [np.ascontiguousarray(tri[:, k]) for k in range(3)]
         self.w = [np.ascontiguousarray(base.bary[:, k : k + 1]) for k in range(3)]
+        # the same, as 1-D arrays for np.take and (m,) products (see the class docstring)
+        self._vi = [np.ascontiguousarray(v, dtype=np.intp) for v in self.v]
+        self._wi = [np.ascontiguousarray(w[:, 0]) for w in self.w]
         app = model.appearance
         self.channels = app.channels
         self.mean = app.mean.reshape(-1)
@@ -44,13 +58,49 @@ class Projector:
         neighbours; the whole frame when that box is degenerate)."""
         pts = np.asarray(points, dtype=np.float64)
         w, h = int(size[0]), int(size[1])
-        x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, 0, w))
-        y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, 0, h))
-        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, 0, w))
-        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, 0, h))
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        x0 = min(max(math.floor(lo[0]) - 2, 0), w)
+        y0 = min(max(math.floor(lo[1]) - 2, 0), h)
+        x1 = min(max(math.ceil(hi[0]) + 3, 0), w)
+        y1 = min(max(math.ceil(hi[1]) + 3, 0), h)
         if x1 - x0 < 2 or y1 - y0 < 2:
             return 0, 0, w, h
         return x0, y0, x1, y1
+
+    def maps(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The remap maps of the base-frame pixels for the shape ``points`` ((n_points, 2)
+        float64, in the sampled image's pixels): ``(mx, my)``, each (rows, REMAP_ROW)
+        float32, pixel ``j``'s position at flat index ``j`` (the rest 0), exactly
+        :meth:`studio.core.warp.BaseFrame.sample_coords`'s positions as the old per-row
+        gathers gave them."""
+        m = len(self._vi[0])
+        rows = -(-m // REMAP_ROW) if m > REMAP_ROW else 1
+        n = rows * REMAP_ROW if m > REMAP_ROW else m
+        out = np.empty((2, n), np.float32)
+        out[:, m:] = 0.0
+        (v0, v1, v2), (w0, w1, w2) = self._vi, self._wi
+        for c in range(2):
+            p = np.ascontiguousarray(points[:, c], dtype=np.float64)
+            acc = w0 * p.take(v0)
+            acc += w1 * p.take(v1)
+            acc += w2 * p.take(v2)
+            out[c, :m] = acc  # float64 -> float32, rounded as astype rounds
+        return out[0].reshape(rows, -1), out[1].reshape(rows, -1)
+
+    def sample(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Bilinear samples of ``image`` at the base-frame pixels for ``points`` (in
+        ``image``'s pixels): (m, C) or (m,) float32, as
+        :func:`studio.core.warp.sample_points` of the positions gives them."""
+        mx, my = self.maps(points)
+        out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        m = len(self._vi[0])
+        if out.ndim == 3:
+            return out.reshape(-1, out.shape[2])[:m]
+        return out.reshape(-1)[:m]
+
+    def _params(self, vals: np.ndarray) -> np.ndarray:
+        self.last_values = vals
+        return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
 
     def __call__(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
@@ -68,10 +118,7 @@ class Projector:
             img = image.astype(np.float32) * np.float32(1.0 / 255.0)
             small, f = level_image(img, fs, self.face_size)
             pts = scale_points(pts, f)
-        xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
-        vals = sample_points(small, xy.astype(np.float32, copy=False))
-        self.last_values = vals
-        return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
+        return self._params(self.sample(small, pts))
 
 
 def fill_linear(images: np.ndarray, mask: np.ndarray, rounds: int) -> np.ndarray:

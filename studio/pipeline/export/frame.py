@@ -56,6 +56,7 @@ with the face (resampled as a whole), so no byte of a decoded frame passes throu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -117,29 +118,48 @@ class FaceBoxProjector(Projector):
 
     ALIGN_SEARCH_PX = 96
 
+    def __init__(self, model: AAM):
+        super().__init__(model)
+        self._plans: tuple[bytes, tuple[int, int], tuple] | None = None
+
+    def _plan(self, pts: np.ndarray, w: int, h: int) -> tuple[float, tuple | None]:
+        """``(f, crop)`` for ``pts`` in a (w, h) frame: the shrink factor and the aligned
+        box of :meth:`_shrink_box` (None where there is none: no shrinking, or the box too
+        small). :meth:`box` and :meth:`__call__` of the same frame ask twice (the export
+        converts the box before projecting): the last answer is kept."""
+        from studio.core.template import face_size
+
+        key = pts.tobytes()
+        last = self._plans
+        if last is not None and last[0] == key and last[1] == (w, h):
+            return last[2]
+        f = self.face_size / max(face_size(pts), 1e-6)
+        plan = (f, self._shrink_box(pts, f, w, h) if f < 0.75 else None)
+        self._plans = (key, (w, h), plan)
+        return plan
+
     def box(self, points: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int, int]:
         """(x0, y0, x1, y1), exclusive ends: the pixels of a (width, height) frame that
         :meth:`__call__` reads for ``points`` (the whole frame where it falls back to
         shrinking all of it), so a caller holding the frame as yuv converts only these."""
-        from studio.core.template import face_size
-
         pts = np.asarray(points, dtype=np.float64)
         w, h = int(size[0]), int(size[1])
-        f = self.face_size / max(face_size(pts), 1e-6)
+        f, crop = self._plan(pts, w, h)
         if f >= 0.75:  # no shrinking: Projector's box
             return self.sample_box(pts, (w, h))
-        return self._shrink_box(pts, f, w, h) or (0, 0, w, h)
+        return crop or (0, 0, w, h)
 
     def _shrink_box(
         self, pts: np.ndarray, f: float, w: int, h: int
     ) -> tuple[int, int, int, int] | None:
         """The aligned box :meth:`__call__` shrinks by ``f`` (< 0.75), or None where it is
         too small and the whole frame is shrunk instead."""
-        m = int(np.ceil(2.0 / f)) + 2  # bilinear neighbours of the samples, in source px
-        x0 = self._aligned(int(np.clip(np.floor(pts[:, 0].min()) - m, 0, w)), f)
-        y0 = self._aligned(int(np.clip(np.floor(pts[:, 1].min()) - m, 0, h)), f)
-        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + m + 1, 0, w))
-        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + m + 1, 0, h))
+        m = math.ceil(2.0 / f) + 2  # bilinear neighbours of the samples, in source px
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        x0 = self._aligned(min(max(math.floor(lo[0]) - m, 0), w), f)
+        y0 = self._aligned(min(max(math.floor(lo[1]) - m, 0), h), f)
+        x1 = min(max(math.ceil(hi[0]) + m + 1, 0), w)
+        y1 = min(max(math.ceil(hi[1]) + m + 1, 0), h)
         if x1 - x0 < 4 or y1 - y0 < 4:
             return None
         return x0, y0, x1, y1
@@ -157,17 +177,10 @@ class FaceBoxProjector(Projector):
     def __call__(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
         import cv2
 
-        from studio.core.template import face_size
-        from studio.core.warp import sample_points
-
         pts = np.asarray(points, dtype=np.float64)
-        fs = face_size(pts)
-        f = self.face_size / max(fs, 1e-6)
-        if f >= 0.75:  # no shrinking: the base class already converts only the box
-            return super().__call__(image, pts)
         h, w = image.shape[:2]
-        crop = self._shrink_box(pts, f, w, h)
-        if crop is None:
+        f, crop = self._plan(pts, w, h)
+        if crop is None:  # no shrinking (the base class converts only the box), or too small
             return super().__call__(image, pts)
         x0, y0, x1, y1 = crop
         # shrunk and sampled in 0..255 and scaled to 0..1 after (both are linear): the
@@ -176,11 +189,9 @@ class FaceBoxProjector(Projector):
         small = cv2.resize(box, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
         # (x - x0 + 0.5) f - 0.5: the whole frame's shrunk coordinates minus x0 f
         pts = (pts - [x0, y0] + 0.5) * f - 0.5
-        xy = self.w[0] * pts[self.v[0]] + self.w[1] * pts[self.v[1]] + self.w[2] * pts[self.v[2]]
-        vals = sample_points(small, xy.astype(np.float32, copy=False))
+        vals = self.sample(small, pts)
         vals *= np.float32(1.0 / 255.0)
-        self.last_values = vals
-        return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
+        return self._params(vals)
 
 
 BOX_SLACK = 24
@@ -515,8 +526,9 @@ class FrameRenderer:
     def _render_yuv(self, i: int, yuv: Yuv420, points: np.ndarray | None) -> RenderedFrame:
         """:meth:`render` of the yuv passthrough: video mode, the source frame as canvas.
 
-        One box goes to RGB before the projection: the projector's box and the
-        compositor's region for the tracked shape, with :data:`BOX_SLACK` for the
+        One box goes to RGB before the projection: the projector's box and (a bound of,
+        :meth:`~studio.render.compositor.Compositor.region_bound`) the compositor's
+        region for the tracked shape, with :data:`BOX_SLACK` for the
         manipulation's displacement and the splice's margin, its size rounded up to
         :data:`BOX_QUANTUM` (swscale reconfigures for every new size); once the
         manipulated shape is known, anything of its region beyond that box is converted
@@ -532,7 +544,9 @@ class FrameRenderer:
             self._rgb = np.zeros((h, w, 3), np.uint8)
         buf = self._rgb  # valid only inside the boxes converted for this frame
         pts = np.asarray(points, dtype=np.float64)
-        guess = self.compositor.region(pts, pts)
+        # the tracked face's region, bounded without the ring (Compositor.region_bound):
+        # the exact region is computed once, for the manipulated shape, below
+        guess = self.compositor.region_bound(pts)
         box = self.project.box(pts, self.size)
         if guess is not None:
             box = _union(box, _grow(guess, BOX_SLACK, self.size))
