@@ -390,6 +390,46 @@ class Compositor:
             return None
         return x0, y0, x1, y1
 
+    def region_bound(self, canvas_points: np.ndarray) -> tuple[int, int, int, int] | None:
+        """A box holding :meth:`region` ``(canvas_points, canvas_points)`` (the face as
+        tracked, unmanipulated), found without the ring and the uncrossing (a fifth of
+        :meth:`region`'s cost): for a caller that must convert the canvas before it knows
+        the manipulated shape (the export's yuv passthrough projects the frame first, then
+        manipulates).
+
+        With the output shape the canvas's, the ring lies ``RING_FRACTION * face_size``
+        out along unit rays from the uncrossed outline, whose points, like the whole
+        uncrossed shape, stay inside the shape's bounding box (uncrossing moves a pair to
+        its midpoint), so its face size is at most the shape's: the box is the shape's
+        bounding box grown by that reach and :meth:`region`'s margin (and 1 px for the
+        rays' rounding), clipped. It is larger than :meth:`region` by the rays' slant at
+        the box's sides (a few px). Video mode; model mode: the whole frame. None when the
+        box misses the frame.
+
+        Parameters
+        ----------
+        canvas_points : (n_points, 2) float64, the tracked shape in the canvas
+        """
+        import math
+
+        w, h = self.size
+        if self.options.mode != "video":
+            return 0, 0, w, h
+        from studio.core.render_video import RING_FRACTION, TAP_MARGIN
+
+        src = np.asarray(canvas_points, dtype=np.float64)
+        lo, hi = src.min(axis=0), src.max(axis=0)
+        fs = 0.5 * float((hi[0] - lo[0]) + (hi[1] - lo[1]))  # studio.core.template.face_size
+        reach = RING_FRACTION * fs
+        m = TAP_MARGIN + 2
+        x0 = max(0, math.floor(lo[0] - reach) - m)
+        y0 = max(0, math.floor(lo[1] - reach) - m)
+        x1 = min(w, math.ceil(hi[0] + reach) + 1 + m)
+        y1 = min(h, math.ceil(hi[1] + reach) + 1 + m)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return x0, y0, x1, y1
+
     def close(self) -> None:
         """Free the renderer (GL objects and context)."""
         if self._impl is not None:
