@@ -774,6 +774,11 @@ def copy_model(source: AAM, target: AAM) -> AAM:
     The parameters keep the source's meaning and sd units, so the source's limits and gains
     apply unchanged. The returned model renders (``shape_instance``, ``appearance_image``)
     but has no fit levels: it is not for tracking.
+
+    Its fill patches (:mod:`studio.core.fill_patches`) are the target's: a copy shows the
+    target's face, and the patches are the target's labelled frames shape-normalised to
+    the target's base frame and mean shape, which are the copy's own; the video render
+    compares the copy's shape with the target's labelled shapes in that frame to pick one.
     """
     check_same_template(source, target)
     q = frame_alignment(source, target)
@@ -830,6 +835,7 @@ def copy_model(source: AAM, target: AAM) -> AAM:
         training_appearance_params=source.training_appearance_params,
         training_poses=source.training_poses,
         meta=meta,
+        fill_patches=target.fill_patches,
     )
 
 
