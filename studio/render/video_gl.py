@@ -105,13 +105,18 @@ class VideoGL:
         )
         # the programs the mesh's kinds draw with, compiled now, as the two programs
         # before them were (llvmpipe still JIT-compiles each at its first draw: live mode
-        # draws a warm-up frame): the face with and without the fill, the gap with the
-        # cavity, the strips and the ring plain
-        for key in ((True, False, False), (True, True, False), (False, False, True)):
+        # draws a warm-up frame): the face with and without the appearance change (none
+        # when it is zero: a shape gain alone) and the fill, the gap with the cavity, the
+        # strips and the ring plain; the first frame draws each (:meth:`draw_box`)
+        for key in ((True, False, False), (True, True, False), (False, True, False)):
             if key[1] and not self.fill:
                 continue
             self._program(key)
+        self._program((False, False, True))
         self._program((False, False, False))
+        self._cold = set(self.progs)  # compiled, not drawn yet
+        # the last draw_box's draws: (program key, first triangle, end), in drawing order
+        self.last_draws: list[tuple[tuple[bool, bool, bool], int, int]] = []
         w, h = self.size
         linear = (moderngl.LINEAR, moderngl.LINEAR)
         # RGBA8: llvmpipe uploads and reads RGBA8 ~10x faster than RGB8 (a 860x760 box:
@@ -228,12 +233,20 @@ class VideoGL:
         v[..., 4:6] = mesh.base[::-1]
         v[..., 6:9] = weight
         self.vbo.write(v)
-        # per run, the terms its weights use (a zero weight adds nothing: the same pixels)
+        # per run, the terms its weights use (a zero weight adds nothing: the same pixels),
+        # and no appearance change where it is zero everywhere (a shape gain alone: adding
+        # 0 is the same pixels, and the face, ~55% of the pixels, skips its float fetch);
+        # consecutive runs with one program are one draw
+        change = bool(np.any(delta))
         draws = []
         for a, b in self.runs:
             on = (weight[a:b] > 0).any(axis=(0, 1))
-            key = (bool(on[0]), bool(on[1]) and fill is not None, bool(on[2]))
-            draws.append((key, a, b))
+            key = (bool(on[0]) and change, bool(on[1]) and fill is not None, bool(on[2]))
+            if draws and draws[-1][0] == key:
+                draws[-1] = (key, draws[-1][1], b)
+            else:
+                draws.append((key, a, b))
+        self.last_draws = draws
         if any(key[0] for key, _, _ in draws):
             self.delta_tex.write(np.ascontiguousarray(delta, np.float32))
         if fill is not None and any(key[1] for key, _, _ in draws):
@@ -255,6 +268,17 @@ class VideoGL:
         fbo = self.fbo
         fbo.use()
         fbo.viewport = (0, 0, w, h)
+        # the compiled programs this frame does not use, each drawn once on the first
+        # triangle (which the first draw below covers again: the same pixels): llvmpipe
+        # JIT-compiles a program at its first draw, so all meet it at the first frame (a
+        # warm-up), not the first frame whose gains need them (an appearance gain after a
+        # shape gain alone, a stretched eye)
+        cold = self._cold - {key for key, _, _ in draws}
+        self._cold = set()
+        for key in sorted(cold):
+            prog, vao = self._program(key)
+            _set(prog, "u_frame_size", (float(w), float(h)))
+            vao.render(mgl.TRIANGLES, vertices=3, first=0)
         for key, a, b in draws:
             prog, vao = self._program(key)
             if key[1]:
