@@ -29,11 +29,11 @@ class Projector:
 
     Where a frame's ~5 ms went (1080p, speaker-e, one BLAS thread) and what is left: the
     sample positions (``w0 p[v0] + w1 p[v1] + w2 p[v2]`` per base-frame pixel) took 1.2 ms
-    as numpy's fancy indexing of (n_points, 2) rows and (m, 1) x (m, 2) broadcasts, whose
-    inner loops are two elements long; they are now the same products and sums on each
-    coordinate's (m,) arrays (``np.take``), the same float64 operations in the same order,
-    so the same float32 positions bit for bit (tests/core/test_projector_exact.py), in a
-    tenth of the time, written straight into the remap's maps (:meth:`sample`).
+    as numpy's fancy indexing of (n_points, 2) rows (``np.take`` is 15x faster) and
+    (m, 1) x (m, 2) broadcasts, whose inner loops are two elements long (the weights are
+    now stored repeated, (m, 2)); the same float64 operations in the same order, so the
+    same float32 positions bit for bit (tests/core/test_projector_exact.py), in a fifth of
+    the time, written straight into the remap's two-channel map (:meth:`maps`).
     """
 
     def __init__(self, model: AAM):
@@ -41,9 +41,10 @@ class Projector:
         tri = base.pixel_vertices
         self.v = [np.ascontiguousarray(tri[:, k]) for k in range(3)]
         self.w = [np.ascontiguousarray(base.bary[:, k : k + 1]) for k in range(3)]
-        # the same, as 1-D arrays for np.take and (m,) products (see the class docstring)
+        # the same for np.take of whole rows and (m, 2) products of contiguous arrays (the
+        # class docstring)
         self._vi = [np.ascontiguousarray(v, dtype=np.intp) for v in self.v]
-        self._wi = [np.ascontiguousarray(w[:, 0]) for w in self.w]
+        self._w2 = [np.repeat(w, 2, axis=1) for w in self.w]
         app = model.appearance
         self.channels = app.channels
         self.mean = app.mean.reshape(-1)
@@ -67,32 +68,31 @@ class Projector:
             return 0, 0, w, h
         return x0, y0, x1, y1
 
-    def maps(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The remap maps of the base-frame pixels for the shape ``points`` ((n_points, 2)
-        float64, in the sampled image's pixels): ``(mx, my)``, each (rows, REMAP_ROW)
-        float32, pixel ``j``'s position at flat index ``j`` (the rest 0), exactly
-        :meth:`studio.core.warp.BaseFrame.sample_coords`'s positions as the old per-row
-        gathers gave them."""
+    def maps(self, points: np.ndarray) -> np.ndarray:
+        """The remap map of the base-frame pixels for the shape ``points`` ((n_points, 2)
+        float64, in the sampled image's pixels): (rows, REMAP_ROW, 2) float32 (x, y),
+        pixel ``j``'s position at flat index ``j`` (the rest 0; (1, m, 2) for m up to
+        REMAP_ROW), exactly :meth:`studio.core.warp.BaseFrame.sample_coords`'s positions
+        as the old per-row gathers gave them."""
         m = len(self._vi[0])
-        rows = -(-m // REMAP_ROW) if m > REMAP_ROW else 1
-        n = rows * REMAP_ROW if m > REMAP_ROW else m
-        out = np.empty((2, n), np.float32)
-        out[:, m:] = 0.0
-        (v0, v1, v2), (w0, w1, w2) = self._vi, self._wi
-        for c in range(2):
-            p = np.ascontiguousarray(points[:, c], dtype=np.float64)
-            acc = w0 * p.take(v0)
-            acc += w1 * p.take(v1)
-            acc += w2 * p.take(v2)
-            out[c, :m] = acc  # float64 -> float32, rounded as astype rounds
-        return out[0].reshape(rows, -1), out[1].reshape(rows, -1)
+        n = -(-m // REMAP_ROW) * REMAP_ROW if m > REMAP_ROW else m
+        out = np.empty((n, 2), np.float32)
+        out[m:] = 0.0
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        (v0, v1, v2), (w0, w1, w2) = self._vi, self._w2
+        acc = w0 * np.take(pts, v0, axis=0)
+        acc += w1 * np.take(pts, v1, axis=0)
+        acc += w2 * np.take(pts, v2, axis=0)
+        out[:m] = acc  # float64 -> float32, rounded as astype rounds
+        return out.reshape(-1, min(n, REMAP_ROW), 2)
 
     def sample(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Bilinear samples of ``image`` at the base-frame pixels for ``points`` (in
         ``image``'s pixels): (m, C) or (m,) float32, as
         :func:`studio.core.warp.sample_points` of the positions gives them."""
-        mx, my = self.maps(points)
-        out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        out = cv2.remap(
+            image, self.maps(points), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        )
         m = len(self._vi[0])
         if out.ndim == 3:
             return out.reshape(-1, out.shape[2])[:m]

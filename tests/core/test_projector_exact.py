@@ -96,9 +96,10 @@ def test_maps_are_the_per_row_gathers_exactly(synthetic_model):
     for _ in range(5):
         pts = synthetic_model.base.base_points * rng.uniform(0.5, 4.0) + rng.uniform(-50, 300, 2)
         pts = pts + rng.normal(0, 3.0, pts.shape)
-        mx, my = proj.maps(pts)
-        assert mx.shape == my.shape == (rows, REMAP_ROW if m > REMAP_ROW else m)
-        assert mx.dtype == my.dtype == np.float32
+        xy = proj.maps(pts)
+        assert xy.shape == (rows, REMAP_ROW if m > REMAP_ROW else m, 2)
+        assert xy.dtype == np.float32
+        mx, my = xy[..., 0], xy[..., 1]
         want = _positions(synthetic_model, pts)
         np.testing.assert_array_equal(mx.reshape(-1)[:m], want[:, 0])
         np.testing.assert_array_equal(my.reshape(-1)[:m], want[:, 1])
