@@ -2,6 +2,7 @@
 
     studio build TRAIN_DIR -o MODEL [--template NAME|PATH] [--shape-variance 0.98]
         [--appearance-variance 0.95] [--base-size 128] [--segments] [--person NAME]
+        [--no-fill-patches]
 
 Every image (.png, .jpg, .jpeg, .bmp) in TRAIN_DIR with a landmark file ``<stem>.pts``
 beside it is a training frame. The template: ``--template`` (a shipped name or a template
@@ -61,6 +62,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="one appearance model per template segment (skin, eyes, nose, mouth)",
     )
     p.add_argument("--person", default="", help="the person's name, stored in the model")
+    p.add_argument(
+        "--no-fill-patches",
+        dest="fill_patches",
+        action="store_false",
+        help="leave out the labelled frames' own eye and inner-mouth pixels (the fill "
+        "patches). Lost: where the video render opens an eye wider than the frame's (a "
+        "blink at a shape gain below 1, a copy onto this person) it shows the model's "
+        "soft, blurred eye instead of a labelled frame's. The model file is smaller: "
+        "the patches are 0.4-1.9 MB of the shared clips' ~5 MB models, the more the "
+        "larger the labelled faces",
+    )
     return p
 
 
@@ -186,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
                 base_size=args.base_size,
                 person=args.person,
                 names=[p.name for p in paths],
+                fill_patches=args.fill_patches,
                 progress=bar,
             )
     except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError) as e:
