@@ -161,10 +161,30 @@ of the face size above the lower inner lip (blended from ``UPPER_CAVITY[0]``): a
 teeth from lip to lip is also what speaker-e's thin upper row touching the lower teeth
 looks like (frames 33, 54, 102), where the darkest line is right (:meth:`MouthStrips.split`)."""
 
-TEETH_LEVEL = 0.4
+CAVITY_LEVEL = 0.2
 """The reflection stops where the canvas below the split gets this far from the darkest
-so far to the whitest below the split (whiteness: the least of R, G, B; the lower teeth,
-not the tongue: :meth:`MouthStrips.interior`)."""
+so far to the whitest below the split (whiteness: the least of R, G, B): the end of the
+dark between the rows, before the tongue's lit surface, the lower teeth or the lower lip's
+inner edge, which a wider mouth moves down with the jaw (:meth:`MouthStrips.interior`).
+At 0.4 (the lower teeth's level: the reflection reached into the tongue) speaker-e's widest
+mouth at gains 1.5-2 showed the tongue's top mirrored, with the split's dark line repeated
+below it: a horizontal fold across the mouth (bench/mouth_crop.py,
+docs/images/mouth-crop.png)."""
+
+CAVITY_STRETCH = (1.0, 1.6)
+"""The gap's half height (output px) over the canvas depth it reflects: from the first the
+cavity colour starts to replace the reflection in the gap's middle, from the second it is
+all cavity there, and the reflection is drawn over at most the second times its depth,
+the rest of the gap's middle being the cavity colour (:meth:`MouthStrips.vertices`,
+:meth:`MouthStrips.cavity_weight`). A dark band of a few canvas rows drawn over tens of
+output rows repeats each of its rows over several output rows: its horizontal texture
+becomes vertical streaks (speaker-b's mouth at gain 2 before: 4.1 px of dark reflected
+into each half of a 36 px gap)."""
+
+CAVITY_RAMP = 0.015
+"""The cavity colour fades in over at least this fraction of the face size from each strip
+(the reflection's reach when the canvas has less dark to reflect: a hard edge at the
+upper teeth otherwise; :meth:`MouthStrips.vertices`)."""
 
 REFLECT_DEPTH = 0.5
 """The gap's middle samples the canvas this fraction of the way into the lower strip (the
@@ -384,17 +404,26 @@ class MouthStrips:
         a = first_vertex + np.arange(3)  # below the upper lip
         b = first_vertex + 3 + np.arange(3)  # above the lower lip
         c = first_vertex + 6 + np.arange(3)  # the middle of the gap
+        pa = first_vertex + 9 + np.arange(3)  # where the reflection from a ends
+        pb = first_vertex + 12 + np.arange(3)  # where the reflection from b ends
         c0, c4 = self.corners
         up = [c0, *self.upper.tolist(), c4]
         ach = [c0, *a.tolist(), c4]
         bch = [c0, *b.tolist(), c4]
         cch = [c0, *c.tolist(), c4]
+        pach = [c0, *pa.tolist(), c4]
+        pbch = [c0, *pb.tolist(), c4]
         lo = [c0, *self.lower.tolist(), c4]
         self.upper_tris = np.asarray(_strip(up, ach), np.int32)
-        self.gap_tris = np.asarray(_strip(ach, cch) + _strip(cch, bch), np.int32)
+        outer, inner = _strip(ach, pach), _strip(pach, cch) + _strip(cch, pbch)
+        self.gap_tris = np.asarray(outer + inner + _strip(pbch, bch), np.int32)
+        # the gap's triangles between the reflections' ends, all cavity when they part:
+        # their corners at the mouth's corners take the nearest pair's cavity weight (a
+        # corner's canvas point is one pixel: the wedge from it would be its streaks)
+        self.flat = len(outer) + np.arange(len(inner))
         self.lower_tris = np.asarray(_strip(bch, lo), np.int32)
-        self.middle = c  # the vertices where the gap is all cavity
-        self.n_vertices = 9
+        self.middle = np.concatenate([c, pa, pb])  # the vertices of the cavity's weight
+        self.n_vertices = 15
         bp = np.asarray(base_points, np.float64)
         self.sign = 1.0
         if self._opening(bp, 1.0).sum() < 0:
@@ -549,10 +578,10 @@ class MouthStrips:
 
     def interior(self, canvas: np.ndarray | None, src: np.ndarray, f: np.ndarray) -> np.ndarray:
         """(3,) float64: per upper/lower pair, the fraction of the lower strip, from the
-        split down, before the canvas turns white (``TEETH_LEVEL`` of the way from the
-        darkest so far to the whitest below the split: the lower teeth; the least of R, G,
-        B, so a pink tongue is not white), less two samples:
-        what the gap may reflect (0 without a profile)."""
+        split down, that stays dark (before the whiteness, the least of R, G, B, gets
+        ``CAVITY_LEVEL`` of the way from the darkest so far to the whitest below the split:
+        the tongue's lit surface, the lower teeth, the lower lip), less two samples: what
+        the gap may reflect (0 without a profile)."""
         prof = self._profile(canvas, src, per_pair=True)
         out = np.zeros(3)
         if prof is None:
@@ -563,7 +592,7 @@ class MouthStrips:
             f0 = float(f[k])
             below = t >= f0
             v = prof[below, k]
-            lim = np.minimum.accumulate(v) + TEETH_LEVEL * (v.max() - v.min())
+            lim = np.minimum.accumulate(v) + CAVITY_LEVEL * (v.max() - v.min())
             over = np.nonzero(v > lim)[0]
             t_lim = 1.0
             if len(over):  # the crossing, interpolated between samples (no frame-to-frame jumps)
@@ -583,9 +612,11 @@ class MouthStrips:
         base: np.ndarray,
         canvas: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The nine strip vertices (3 below the upper lip, 3 above the lower, 3 between
-        them) in the canvas, the output and the base frame, each (9, 2) float64, and how
-        far (canvas px, (3,)) the gap's middle reaches into the canvas's interior."""
+        """The fifteen strip vertices (3 below the upper lip, 3 above the lower, 3 in the
+        gap's middle, 3 where the reflection from the upper strip ends, 3 where the one
+        from the lower strip ends) in the canvas, the output and the base frame, each
+        (15, 2) float64, and how far (canvas px, (3,)) the gap's middle reaches into the
+        canvas's interior."""
         self._memo_on, self._memo = True, None  # the three profiles share their samples
         try:
             return self._vertices(src, dst, base, canvas)
@@ -613,13 +644,28 @@ class MouthStrips:
         s = cut(src, o_c)
         d = cut(dst, o_d)
         b = cut(base, o_c)  # the base frame follows the canvas's fractions
-        # the gap's middle samples the canvas's interior below the split (the tongue and
-        # whatever the lower strip shows first), reflected: the gap runs from the split
-        # line down into it and back, so it has the frame's own texture and colour and
-        # meets both strips without a step
+        # the gap samples the canvas's dark interior below the split (before the tongue's
+        # lit surface, the lower teeth, the lower lip: interior), reflected: it runs from
+        # the split line down into it and back, so it has the frame's own texture and
+        # colour and meets both strips without a step. Each reflection is drawn over at
+        # most CAVITY_STRETCH[1] times its canvas depth (vertices pa, pb); between them the
+        # gap is the cavity colour (cavity_weight), not a few canvas rows repeated
         r = np.minimum(self.reflection(o_c, o_d, f), self.interior(canvas, src, f))
-        s[6:] = s[3:6] + r[:, None] * (src[lo] - s[3:6])
+        s[6:9] = s[3:6] + r[:, None] * (src[lo] - s[3:6])
         depth = r * (1.0 - f) * np.minimum(o_c, o_d)  # canvas px
+        half = 0.5 * np.maximum(o_d - o_c, 0.0)
+        # (one reach across the mouth, from the pairs' least depth: the cavity's edge runs
+        # along the lips, where the pairs' own reaches drew it as a zigzag; at least
+        # CAVITY_RAMP of the face size, over which the cavity colour fades in)
+        fs = max(face_size(src), 1e-9)
+        reach_px = max(CAVITY_STRETCH[1] * float(depth.min()), CAVITY_RAMP * fs)
+        reach = np.clip(reach_px / np.maximum(half, 1e-9), 0.0, 1.0)
+        reach = np.where(half > 1e-9, reach, 1.0)[:, None]
+        s = np.concatenate([s, s[6:9], s[6:9]])
+        d = np.concatenate(
+            [d, d[0:3] + reach * (d[6:9] - d[0:3]), d[3:6] + reach * (d[6:9] - d[3:6])]
+        )
+        b = np.concatenate([b, b[6:9], b[6:9]])
         return s, d, b, depth
 
     def reflection(self, o_c: np.ndarray, o_d: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -632,12 +678,30 @@ class MouthStrips:
         depth = np.minimum(0.5 * gap, REFLECT_DEPTH * h_l)
         return np.where(h_l > 1e-9, depth / np.maximum(h_l, 1e-9), 0.0)
 
+    def half_gap(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """(3,) float64: half the gap's height per pair (output px): how far the output
+        opens wider than the canvas, halved (0 where it does not)."""
+        o_c = np.maximum(self._opening(src, self.sign), 0.0)
+        o_d = np.maximum(self._opening(dst, self.sign), 0.0)
+        return 0.5 * np.maximum(o_d - o_c, 0.0)
+
     @staticmethod
-    def cavity_weight(depth: np.ndarray, scale: float) -> np.ndarray:
+    def cavity_weight(
+        depth: np.ndarray, scale: float, half_gap: np.ndarray | None = None
+    ) -> np.ndarray:
         """(3,) float64: the cavity colour's weight at the gap's middle vertices for the
         reflection's ``depth`` into the canvas (px): 1 below a pixel (a closed mouth in the
-        canvas has no interior to show), 0 from ``CAVITY_DEPTH * scale`` px on."""
-        return 1.0 - smoothstep((np.asarray(depth) - 1.0) / max(CAVITY_DEPTH * scale, 1e-9))
+        canvas has no interior to show), 0 from ``CAVITY_DEPTH * scale`` px on; and, with
+        the gap's ``half_gap`` (output px), at least the weight of the reflection's stretch
+        ``half_gap / depth`` (0 up to ``CAVITY_STRETCH[0]``, 1 from ``CAVITY_STRETCH[1]``:
+        a few canvas rows drawn over many output rows are streaks)."""
+        depth = np.asarray(depth, np.float64)
+        keep = smoothstep((depth - 1.0) / max(CAVITY_DEPTH * scale, 1e-9))
+        if half_gap is not None:
+            stretch = np.asarray(half_gap, np.float64) / np.maximum(depth, 1e-9)
+            lo, hi = CAVITY_STRETCH
+            keep = keep * (1.0 - smoothstep((stretch - lo) / (hi - lo)))
+        return 1.0 - keep
 
 
 def cavity_colour(
@@ -847,8 +911,13 @@ class RingMesh:
         if self.strips is not None:  # the cavity: 0 at the gap's edges, 1 in its middle
             gap = self.kind == 2
             wc = np.zeros(len(src_all))
-            wc[self.strips.middle] = self.strips.cavity_weight(depth, face_size(src))
+            st = self.strips
+            w_mid = st.cavity_weight(depth, face_size(src), st.half_gap(src, dst))
+            wc[st.middle] = np.tile(w_mid, 3)
             weight[gap, :, 2] = wc[t[gap]]
+            flat = np.nonzero(gap)[0][st.flat]
+            for corner, w_k in ((st.corners[0], w_mid[0]), (st.corners[1], w_mid[2])):
+                weight[flat, :, 2] = np.where(t[flat] == corner, w_k, weight[flat, :, 2])
         cavity = self.cavity_fallback
         if self.strips is not None and canvas is not None:
             cavity = cavity_colour(canvas, src, self.strips, self.cavity_fallback)

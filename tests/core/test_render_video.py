@@ -396,10 +396,12 @@ def _gap_middle(setup, img, src, dst, out):
     return (np.abs(yy - mid[1]) <= gap_h / 8) & (np.abs(xx - mid[0]) <= 0.2 * width)
 
 
-def test_the_gap_shows_the_frames_own_tongue_not_a_flat_fill(setup, canvas):
-    """Opened past the frame, the gap's middle is the canvas's interior below the split
-    (the tongue: its colour and its texture), not a flat cavity colour, and never the
-    lower teeth."""
+def test_the_gap_is_the_dark_between_the_rows_not_the_tongue_mirrored(setup, canvas):
+    """Opened past the frame, the gap's middle is the cavity (the dark between the rows: its
+    reflection ends where the canvas below the split brightens, ``CAVITY_LEVEL``, and the
+    rest is the cavity colour), never the tongue reflected (which drew speaker-e's tongue
+    twice, with a fold between) nor the lower teeth; the tongue is below the gap, the
+    canvas's own, moved down with the lower lip."""
     model, src, _, _ = setup
     g = model.template.groups["mouth_inner"]
     o_c = float(np.mean(src[[g[7], g[6], g[5]], 1] - src[[g[1], g[2], g[3]], 1]))
@@ -408,10 +410,15 @@ def test_the_gap_shows_the_frames_own_tongue_not_a_flat_fill(setup, canvas):
     mid = _gap_middle(setup, img, src, dst, out)
     assert mid.sum() >= 12
     px = out[mid].astype(np.float64)
-    tongue = np.array([205.0, 110.0, 115.0])
-    assert np.abs(px.mean(0) - tongue).max() < 25  # the tongue's colour, no cast
-    assert px[:, 1].std() > 5  # with texture (the flat fill's std is ~0)
+    assert np.abs(np.median(px, axis=0) - mesh.cavity * 255).max() < 3
     assert px.min(axis=1).max() < 200  # no white (teeth) in it
+    # the tongue (pink, R - G ~95) right above the lower strip's teeth, where the lower lip
+    # took it: under the middle pair, from the output's lower inner lip up
+    x = int(round(src[g[2], 0]))
+    y_lo = float(dst[g[6], 1])
+    rows = np.arange(int(np.ceil(y_lo - 0.7 * o_c)), int(np.floor(y_lo - 0.25 * o_c)))
+    col = out[rows, x].astype(np.float64)
+    assert len(rows) >= 4 and (col[:, 0] - col[:, 1] > 60).all()
 
 
 def test_the_gap_is_the_cavity_colour_where_the_frame_shows_no_interior(setup, canvas):
