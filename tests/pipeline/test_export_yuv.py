@@ -427,6 +427,30 @@ def test_splice_boxes_are_quantised_inside_the_converted_box_and_cover_the_chang
             assert (hi - lo) % BOX_QUANTUM == 0 or hi == end
 
 
+def test_the_splice_box_is_the_frame_with_the_composed_pixels_pasted_in():
+    """frame._framed against copying the box and pasting: inner boxes touching each side,
+    a corner, the whole box, one pixel."""
+    from studio.pipeline.export.frame import _framed
+
+    rng = np.random.default_rng(4)
+    frame = rng.integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    box = (10, 6, 110, 80)
+    inners = [(10, 6, 110, 80), (10, 6, 40, 30), (70, 50, 110, 80), (33, 6, 90, 80)]
+    inners += [(10, 20, 110, 21), (50, 40, 51, 41)]
+    for _ in range(20):
+        ix0, ix1 = np.sort(rng.integers(box[0], box[2] + 1, 2))
+        iy0, iy1 = np.sort(rng.integers(box[1], box[3] + 1, 2))
+        if ix1 > ix0 and iy1 > iy0:
+            inners.append((int(ix0), int(iy0), int(ix1), int(iy1)))
+    for ix0, iy0, ix1, iy1 in inners:
+        pixels = rng.integers(0, 256, (iy1 - iy0, ix1 - ix0, 3), dtype=np.uint8)
+        want = frame[box[1] : box[3], box[0] : box[2]].copy()
+        want[iy0 - box[1] : iy1 - box[1], ix0 - box[0] : ix1 - box[0]] = pixels
+        got = _framed(frame, box, (ix0, iy0, ix1, iy1), pixels)
+        assert not np.shares_memory(got, frame)
+        np.testing.assert_array_equal(got, want)
+
+
 def test_a_change_smaller_than_the_compositors_box_is_spliced_from_its_own_box(data, monkeypatch):
     """Where the frame is flat, warping it changes nothing: with only the mouth textured,
     the splice converts a box (the changed pixels' with the chroma margin, quantised)

@@ -270,6 +270,22 @@ def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(d, cv2.COLOR_RGB2GRAY) > 0
 
 
+def _framed(frame: np.ndarray, box, inner, pixels: np.ndarray) -> np.ndarray:
+    """A new (y1 - y0, x1 - x0, 3) array: ``pixels`` at ``inner`` (a box inside ``box``,
+    frame coordinates) and ``frame``'s pixels around it; the same as copying the box out
+    of ``frame`` and pasting ``pixels`` in, without copying the inner box twice (it is
+    most of the splice's box)."""
+    x0, y0, x1, y1 = box
+    ix0, iy0, ix1, iy1 = inner
+    out = np.empty((y1 - y0, x1 - x0, *frame.shape[2:]), frame.dtype)
+    out[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0] = pixels
+    out[: iy0 - y0] = frame[y0:iy0, x0:x1]
+    out[iy1 - y0 :] = frame[iy1:y1, x0:x1]
+    out[iy0 - y0 : iy1 - y0, : ix0 - x0] = frame[iy0:iy1, x0:ix0]
+    out[iy0 - y0 : iy1 - y0, ix1 - x0 :] = frame[iy0:iy1, ix1:x1]
+    return out
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
 
@@ -579,13 +595,12 @@ class FrameRenderer:
         # its size quantised as that box's is
         grown = _grow((ox0 + rx, oy0 + ry, ox0 + rx + rw, oy0 + ry + rh), SPLICE_MARGIN, self.size)
         x0, y0, x1, y1 = _quantised_within(grown, box)
-        new = buf[y0:y1, x0:x1].copy()  # a new array: buf is the next frame's soon
-        mask = np.zeros(new.shape[:2], bool)
         # where the two boxes overlap (every changed pixel is in both)
         ix0, iy0, ix1, iy1 = max(x0, ox0), max(y0, oy0), min(x1, ox1), min(y1, oy1)
         inner = (slice(iy0 - y0, iy1 - y0), slice(ix0 - x0, ix1 - x0))
         outer = (slice(iy0 - oy0, iy1 - oy0), slice(ix0 - ox0, ix1 - ox0))
-        new[inner] = pixels[outer]
+        new = _framed(buf, (x0, y0, x1, y1), (ix0, iy0, ix1, iy1), pixels[outer])
+        mask = np.zeros(new.shape[:2], bool)
         mask[inner] = changed[outer]
 
         def splice() -> None:
