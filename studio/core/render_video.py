@@ -415,12 +415,13 @@ class MouthStrips:
         pbch = [c0, *pb.tolist(), c4]
         lo = [c0, *self.lower.tolist(), c4]
         self.upper_tris = np.asarray(_strip(up, ach), np.int32)
-        outer, inner = _strip(ach, pach), _strip(pach, cch) + _strip(cch, pbch)
-        self.gap_tris = np.asarray(outer + inner + _strip(pbch, bch), np.int32)
-        # the gap's triangles between the reflections' ends, all cavity when they part:
-        # their corners at the mouth's corners take the nearest pair's cavity weight (a
-        # corner's canvas point is one pixel: the wedge from it would be its streaks)
-        self.flat = len(outer) + np.arange(len(inner))
+        # (the cavity weight is 0 at the mouth's corners: giving the triangles between the
+        # reflections' ends the middle's weight there too drew the cavity colour as a
+        # hard-edged wedge into each corner on speaker-e's frame 122)
+        self.gap_tris = np.asarray(
+            _strip(ach, pach) + _strip(pach, cch) + _strip(cch, pbch) + _strip(pbch, bch),
+            np.int32,
+        )
         self.lower_tris = np.asarray(_strip(bch, lo), np.int32)
         self.middle = np.concatenate([c, pa, pb])  # the vertices of the cavity's weight
         self.n_vertices = 15
@@ -915,9 +916,6 @@ class RingMesh:
             w_mid = st.cavity_weight(depth, face_size(src), st.half_gap(src, dst))
             wc[st.middle] = np.tile(w_mid, 3)
             weight[gap, :, 2] = wc[t[gap]]
-            flat = np.nonzero(gap)[0][st.flat]
-            for corner, w_k in ((st.corners[0], w_mid[0]), (st.corners[1], w_mid[2])):
-                weight[flat, :, 2] = np.where(t[flat] == corner, w_k, weight[flat, :, 2])
         cavity = self.cavity_fallback
         if self.strips is not None and canvas is not None:
             cavity = cavity_colour(canvas, src, self.strips, self.cavity_fallback)
