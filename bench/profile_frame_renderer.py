@@ -12,7 +12,7 @@ slow every figure). To compare with an older studio in the same minutes, run it 
 ``PYTHONPATH=<a git archive of that commit>``.
 
 Usage: ``.venv/bin/python bench/profile_frame_renderer.py [--clips speaker-e,speaker-f]
-[--frames 40] [--renderer gl]``.
+[--frames 40] [--repeat 1] [--renderer gl]``.
 """
 
 from __future__ import annotations
@@ -63,7 +63,11 @@ def instrument() -> None:
     wrap(F.FrameRenderer, "render", "frame renderer (all)")
     wrap(F, "yuv420_to_rgb", "  yuv -> RGB (box)")
     wrap(F.FaceBoxProjector, "__call__", "  projection")
+    # inside the projection (the studio's Projector since 0f88b52; absent before)
+    wrap(F.FaceBoxProjector, "sample", "    sampling (maps + remap)")
+    wrap(F.FaceBoxProjector, "_params", "    basis product")
     wrap(F.FaceBoxProjector, "box", "  projector box")
+    wrap(Compositor, "region_bound", "  compositor.region_bound")
     wrap(ManipulationPipeline, "step", "  manipulation")
     wrap(Compositor, "region", "  compositor.region")
     wrap(Compositor, "compose", "  compositor.compose")
@@ -74,6 +78,7 @@ def instrument() -> None:
     wrap(RV, "render_video_box", "    draw (GL or CPU pass)")
     wrap(VG, "sharp_rgba", "      sharp_rgba")
     wrap(F, "_changed", "  changed mask")
+    wrap(F, "_framed", "  splice box (copy)")
     wrap(F, "splice_rgb", "  splice (RGB -> yuv, write)")
     # inside the splice (studio.io.video calls its own module's function)
     wrap(V, "rgb_to_yuv420", "    RGB -> yuv (swscale)")
@@ -101,12 +106,17 @@ def profile_clip(clip: str, args) -> None:
         fr.render(i, yuv[i].copy(), pts[i])
     fr.reset()
     TIMES.clear()
-    work = [yuv[i].copy() for i in idx]
     with limit_blas_threads(1):
-        for i, f in zip(idx, work):
-            fr.render(i, f, pts[i])
-    n = len(idx)
-    print(f"{clip}: {size[0]}x{size[1]}, {n} frames, renderer {fr.info()}; load {load_average()}")
+        for _ in range(args.repeat):
+            fr.reset()
+            work = [yuv[i].copy() for i in idx]
+            for i, f in zip(idx, work):
+                fr.render(i, f, pts[i])
+    n = len(idx) * args.repeat
+    print(
+        f"{clip}: {size[0]}x{size[1]}, {len(idx)} frames x {args.repeat}, renderer {fr.info()}; "
+        f"load {load_average()}"
+    )
     print(f"  {'part':34s} {'wall ms':>8s} {'CPU ms':>8s}  (per frame)")
     for label, (w, c, _) in TIMES.items():
         print(f"  {label:34s} {1e3 * w / n:8.2f} {1e3 * c / n:8.2f}")
@@ -119,6 +129,9 @@ def main() -> None:
     ap.add_argument("--clips", default="speaker-e,speaker-f")
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--renderer", default="gl", choices=("gl", "cpu"))
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="render the frames this many times (steadier)"
+    )
     ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache-B"))
     ap.add_argument(
         "--cv-threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)"
