@@ -352,7 +352,7 @@ class LiveSession:
             raise ValueError(f"no target model named {target!r} (target models: {have})")
 
     def _identity_keys(self) -> list[tuple[str | None, str | None]]:
-        keys = {(None, None), self.settings.values.identity}
+        keys = {(None, None), self.settings.values.identity, self.settings.upcoming().identity}
         changes = [c.changes for c in self.conditions.values()]
         if self.schedule is not None:
             changes += [e.changes for e in self.schedule.timeline]
@@ -371,9 +371,12 @@ class LiveSession:
         return self.faces.draw(key, values, p, lam, q, *args)
 
     def video_render_used(self) -> bool:
-        """Whether the initial settings, a condition or the schedule use ``render="video"``
-        (then the video-pixel compositor is made and drawn at the warm-up too)."""
+        """Whether the settings in force, those the next frame moves to (a slider's change
+        since the session was made: :meth:`LiveSettings.upcoming`), a condition or the
+        schedule use ``render="video"`` (then the video-pixel compositor is made and drawn
+        at the warm-up too)."""
         changes = [{"render": self.settings.values.render}]
+        changes.append({"render": self.settings.upcoming().render})
         changes += [c.changes for c in self.conditions.values()]
         if self.schedule is not None:
             changes += [e.changes for e in self.schedule.timeline]
@@ -559,6 +562,13 @@ class LiveSession:
         zeros_a = np.zeros(self.model.n_appearance_modes)
         pose = self.faces.default_pose()
         face = None
+        # a face a slider chose since the session was made (a target no condition names)
+        for key in self._identity_keys():
+            if key not in self._identities:
+                try:
+                    self.faces.identity(key)
+                except Exception as e:  # noqa: BLE001 - the frames will report it again
+                    self._note_once(f"warm-up of the face {key} failed ({type(e).__name__}: {e})")
         for key in list(self._identities):
             try:
                 for _ in range(2):  # (llvmpipe finishes some first-use work at the 2nd)

@@ -203,6 +203,28 @@ class _GainRamp:
         return self.start + (self.end - self.start) * ease((t - self.t0) / self.duration)
 
 
+def _resolved(values: LiveValues, ch: _Change) -> tuple[LiveValues, _Change, str]:
+    """``values`` after the change ``ch``: the new values, the change as applied and a note
+    for the log (what :meth:`LiveSettings.advance` applies and :meth:`LiveSettings.upcoming`
+    foresees)."""
+    try:
+        new = values.replace(**ch.changes)
+    except ValueError:
+        # Two requests that were each valid when made (a target, then the video-pixel
+        # render, both pending): the later render request is refused, never the rule.
+        kept = {k: v for k, v in ch.changes.items() if k != "render"}
+        ch = dataclasses.replace(ch, changes=kept)
+        new = values.replace(**kept)
+        refused = " (refused render=video: a copy or map is model-only)"
+    else:
+        refused = ""
+    if ch.condition is not None:
+        new = new.replace(condition=ch.condition)
+    elif ch.origin == "gui":
+        new = new.replace(condition="manual")
+    return new, ch, refused
+
+
 def _describe(change: _Change) -> str:
     parts = [f"{k}={'' if v is None else v}" for k, v in change.changes.items()]
     head = change.origin + (f":{change.condition}" if change.condition else "")
@@ -249,6 +271,17 @@ class LiveSettings:
         """The settings being moved to (the end values of any transition in progress)."""
         with self._lock:
             return self._dest
+
+    def upcoming(self) -> LiveValues:
+        """The settings the next frame will move to: :attr:`values` with the requests not
+        yet applied (a slider's, made since the last frame or before the session began)
+        applied in order as :meth:`advance` will apply them (a ``render="video"`` refused
+        with a copy or map left out), without applying them."""
+        with self._lock:
+            v = self._dest
+            for ch in self._pending:
+                v = _resolved(v, ch)[0]
+            return v
 
     def request(
         self,
@@ -326,21 +359,7 @@ class LiveSettings:
     def _apply(self, ch: _Change, t: float) -> str:
         """Apply one change at time ``t``; returns its description for the log."""
         d = ch.transition_s
-        try:
-            new = self._dest.replace(**ch.changes)
-        except ValueError:
-            # Two requests that were each valid when made (a target, then the video-pixel
-            # render, both pending): the later render request is refused, never the rule.
-            kept = {k: v for k, v in ch.changes.items() if k != "render"}
-            ch = dataclasses.replace(ch, changes=kept)
-            new = self._dest.replace(**kept)
-            refused = " (refused render=video: a copy or map is model-only)"
-        else:
-            refused = ""
-        if ch.condition is not None:
-            new = new.replace(condition=ch.condition)
-        elif ch.origin == "gui":
-            new = new.replace(condition="manual")
+        new, ch, refused = _resolved(self._dest, ch)
         for k in GAIN_KEYS:
             if k in ch.changes:
                 r = self._ramps[k]
