@@ -184,6 +184,15 @@ def _to_grey(frame: av.VideoFrame) -> np.ndarray:
     return frame.to_ndarray(format="gray")
 
 
+def _replay(kept: list, rest: Iterator) -> Iterator:
+    """The frames of ``kept`` (each let go once yielded), then those of ``rest``."""
+    kept.reverse()
+    while kept:
+        yield kept.pop()
+    del kept
+    yield from rest
+
+
 class _PacketError(Exception):
     """Internal: the decoder rejected a packet that belongs to the usable part of the file."""
 
@@ -258,6 +267,17 @@ class VideoReader:
     cache_size : int
         Number of decoded frames :meth:`read` keeps (as compact YUV frames, not RGB), so that
         stepping back and forth in a labelling UI's frame strip rarely decodes twice.
+    prime : bool
+        Keep the decoder that checked the first frames while opening, and the frames it
+        decoded, for the first :meth:`frames` call that starts at frame 0: a reader that
+        reads the file once from its start (an export) does not decode those frames twice
+        nor wait for a new decoder's first frame (at 1080p the check costs about 0.2 s of
+        CPU). A :meth:`frames` call from a later frame, or :meth:`close`, lets them go.
+    threads : int
+        Decoder threads of :meth:`frames` (and of the opening check): 0 lets FFmpeg choose
+        (frame threads over the machine's cores: the fastest decoding alone), 1 decodes
+        in the thread that iterates, which costs less CPU per frame and leaves the cores
+        to the other stages of a pipeline whose decoding is not its slowest part.
 
     Attributes
     ----------
@@ -311,9 +331,16 @@ class VideoReader:
     ...         print(video.problem)
     """
 
-    def __init__(self, path: str | Path, *, cache_size: int = 32):
+    def __init__(
+        self, path: str | Path, *, cache_size: int = 32, prime: bool = False, threads: int = 0
+    ):
         self.path = Path(path)
         self._closed = False
+        if int(threads) < 0:
+            raise ValueError(f"threads must be >= 0, not {threads}")
+        self._threads = int(threads)
+        #: (container, stream, frames decoded, their decoder) kept by the opening check
+        self._primed: tuple | None = None
         self._cache_size = max(1, int(cache_size))
         self._cache: OrderedDict[int, av.VideoFrame] = OrderedDict()
         self._truncated_at: int | None = None
@@ -330,7 +357,7 @@ class VideoReader:
             self._ra_stream = container.streams.video[self._stream_pos]
             self._ra_iter: Iterator[tuple[int, av.VideoFrame]] | None = None
             self._ra_next = 0
-            self._check_decoding()
+            self._check_decoding(prime=prime)
         except BaseException:
             container.close()
             raise
@@ -507,20 +534,34 @@ class VideoReader:
         self._last_dts = None
         self._times = np.arange(n, dtype=np.float64) / self.fps
 
-    def _check_decoding(self, n_check: int = 16) -> None:
+    def _set_threads(self, stream) -> None:
+        if self._threads == 1:
+            stream.thread_type = "NONE"
+            stream.codec_context.thread_count = 1
+        else:
+            stream.thread_type = "AUTO"
+            stream.codec_context.thread_count = self._threads
+
+    def _check_decoding(self, n_check: int = 16, prime: bool = False) -> None:
         """Decode the first frames: the stream must decode, and the frames' timestamps must
-        be the packets' in display order (else fall back to counting frames)."""
+        be the packets' in display order (else fall back to counting frames). ``prime``:
+        keep the container, the decoder and the frames (:attr:`_primed`)."""
         container = _open_input(self.path)
+        kept = False
         try:
             stream = container.streams.video[self._stream_pos]
-            stream.thread_type = "AUTO"
+            self._set_threads(stream)
             want = min(n_check, self.n_frames)
             got: list[int | None] = []
+            frames: list[av.VideoFrame] = []
             first = None
+            decoded = self._decoded(container, stream)
             try:
-                for frame in self._decoded(container, stream):
+                for frame in decoded:
                     first = frame if first is None else first
                     got.append(frame.pts)
+                    if prime:
+                        frames.append(frame)
                     if len(got) >= want:
                         break
             except _PacketError as e:
@@ -533,7 +574,24 @@ class VideoReader:
             self.yuv_colour = yuv_colour_of(first)
             if self._pts is not None and got != self._pts[: len(got)].tolist():
                 self._use_count_mode(self.n_frames)
+            if prime:
+                self._primed = (container, stream, frames, decoded)
+                kept = True
         finally:
+            if not kept:
+                container.close()
+
+    def _unprime(self) -> tuple | None:
+        """The primed decoder (see ``prime``), handed over once; None when there is none."""
+        primed, self._primed = self._primed, None
+        return primed
+
+    def _drop_primed(self) -> None:
+        primed = self._unprime()
+        if primed is not None:
+            container, _, kept, decoded = primed
+            kept.clear()
+            decoded.close()
             container.close()
 
     # -- public state -------------------------------------------------------------------------
@@ -667,22 +725,27 @@ class VideoReader:
             ) from None
 
     def _iter_from(
-        self, container, stream, target: int, fresh: bool = False
+        self, container, stream, target: int, fresh: bool = False, decoded=None
     ) -> Iterator[tuple[int, av.VideoFrame]]:
         """``(index, frame)`` in display order from the first frame with index >= target.
 
         Seeks to the keyframe at or before ``target`` (not needed for frame 0 of a ``fresh``,
         just opened container); if the demuxer lands after ``target`` (seen with some edit
-        lists), retries from an earlier keyframe, then from the start.
+        lists), retries from an earlier keyframe, then from the start. ``decoded``: the
+        frames of a ``fresh`` container from frame 0 (the primed decoder's), in place of
+        decoding it anew.
         """
         for point in self._seek_points(target):
             if not (fresh and point == 0):
                 self._seek(container, stream, point)
+                decoded = None
             fresh = False
             expected = point
             first = True
             overshot = False
-            for frame in self._decoded(container, stream):
+            if decoded is None:
+                decoded = self._decoded(container, stream)
+            for frame in decoded:
                 if self._index_of is None or frame.pts is None:
                     idx = expected
                 else:
@@ -698,6 +761,7 @@ class VideoReader:
                     yield idx, frame
             if not overshot:
                 return
+            decoded = None
 
     def _fetch(self, index: int) -> av.VideoFrame:
         """Decoded frame ``index`` for :meth:`read`: from the cache, by decoding on from the
@@ -782,14 +846,24 @@ class VideoReader:
     def _frames(self, start, stop, convert, on_error):
         if start >= stop:
             return
-        container = _open_input(self.path)
+        decoded = None  # the primed decoder's frames, when it is used
+        if start == 0 and self._primed is not None:
+            container, _, kept, rest = self._unprime()
+            decoded = _replay(kept, rest)
+            del kept, rest
+        else:
+            self._drop_primed()
+            container = _open_input(self.path)
         try:
             stream = container.streams.video[self._stream_pos]
-            stream.thread_type = "AUTO"
+            if decoded is None:
+                self._set_threads(stream)
             times = self._times
             expected = start
             try:
-                for idx, frame in self._iter_from(container, stream, start, fresh=True):
+                frames = self._iter_from(container, stream, start, fresh=True, decoded=decoded)
+                decoded = None
+                for idx, frame in frames:
                     if idx >= stop:
                         break
                     if self._closed:
@@ -916,6 +990,7 @@ class VideoReader:
         self._closed = True
         self._cache.clear()
         self._ra_iter = None
+        self._drop_primed()
         self._ra.close()
 
     def __enter__(self) -> VideoReader:
@@ -1056,6 +1131,18 @@ class Yuv420:
     def copy(self) -> Yuv420:
         return Yuv420(self.y.copy(), self.u.copy(), self.v.copy(), self.colour)
 
+    def _own_frame(self) -> av.VideoFrame | None:
+        """The yuv420p VideoFrame whose buffers the planes are (the reader's, see
+        :func:`_to_yuv`), so :class:`VideoWriter` encodes it without a copy; None when the
+        planes are other arrays (made so, or replaced since)."""
+        own = getattr(self, "_frame", None)
+        if own is None:
+            return None
+        frame, y, u, v = own
+        if self.y is not y or self.u is not u or self.v is not v:
+            return None
+        return frame
+
 
 _SWS = threading.local()
 
@@ -1119,16 +1206,34 @@ def _rows(frame: av.VideoFrame, k: int, h: int, row_bytes: int) -> np.ndarray:
 def _to_yuv(frame: av.VideoFrame, colour: VideoColour) -> Yuv420:
     """The planes of a decoded frame (copied: the decoder keeps its buffers for the frames
     that refer to them). A frame not in ``colour`` (a stream that changes format midway)
-    is converted to it."""
+    is converted to it.
+
+    The copy goes into a new yuv420p VideoFrame whose planes (views, when its rows have
+    no padding) the Yuv420 holds, so :meth:`VideoWriter.write` encodes that frame as it
+    is: one copy of the frame between decoder and encoder instead of two (0.4-0.5 ms of
+    CPU per 1080p frame each). The new frame carries none of the decoded one's
+    properties (picture type, side data), which libx264 would act on."""
     if yuv_colour_of(frame) != colour:
         frame = frame.reformat(
             format="yuv420p", dst_colorspace=colour.sws, dst_color_range=ColorRange.MPEG
         )
     h, w = frame.height, frame.width
     ch, cw = (h + 1) // 2, (w + 1) // 2
-    return Yuv420(
-        _plane(frame, 0, h, w), _plane(frame, 1, ch, cw), _plane(frame, 2, ch, cw), colour
-    )
+    own = av.VideoFrame(w, h, "yuv420p")
+    sizes = ((h, w), (ch, cw), (ch, cw))
+    if any(own.planes[k].line_size != sizes[k][1] for k in range(3)):
+        # rows with padding: plain arrays (the planes of a Yuv420 are contiguous)
+        return Yuv420(
+            _plane(frame, 0, h, w), _plane(frame, 1, ch, cw), _plane(frame, 2, ch, cw), colour
+        )
+    planes = []
+    for k, (ph, pw) in enumerate(sizes):
+        dst = _rows(own, k, ph, pw)
+        np.copyto(dst, _rows(frame, k, ph, pw))
+        planes.append(dst)
+    yuv = Yuv420(*planes, colour)
+    yuv._frame = (own, *planes)
+    return yuv
 
 
 def _clip_box(box, w: int, h: int) -> tuple[int, int, int, int]:
@@ -1672,6 +1777,12 @@ class VideoWriter:
         pad_h = self.output_size[1] - self.height
         if pad_w or pad_h:  # as write() pads RGB: the last column/row repeated
             y = np.pad(y, ((0, pad_h), (0, pad_w)), mode="edge")
+        else:
+            own = yuv._own_frame()
+            if own is not None:  # the reader's frame: encoded as it is (x264 copies it)
+                own.colorspace = self.colour.colorspace
+                own.color_range = ColorRange.MPEG
+                return own
         return _av_frame(y, yuv.u, yuv.v, self.colour)
 
     def _encode(self, frame: av.VideoFrame) -> None:
