@@ -126,6 +126,42 @@ class Stages:
         return [t for t in self.threads if t.is_alive()]
 
 
+class Beside:
+    """``fn()`` run in a daemon thread beside the caller's own work (e.g. the video opened
+    while the model loads; PyAV's decoding and zlib's inflating release the GIL).
+
+    :meth:`result` waits for it and returns its value or raises its error;
+    :meth:`discard` waits for it and passes a value nobody will use to ``dispose`` (a
+    reader to close), when the caller's own work failed first.
+    """
+
+    def __init__(self, fn: Callable[[], Any], name: str) -> None:
+        self._value: Any = None
+        self._error: BaseException | None = None
+
+        def run() -> None:
+            try:
+                self._value = fn()
+            except BaseException as e:  # noqa: BLE001 - handed to the caller by result()
+                self._error = e
+
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
+        self._thread.start()
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+        return self._value
+
+    def discard(self, dispose: Callable[[Any], None]) -> None:
+        self._thread.join()
+        if self._error is None and self._value is not None:
+            dispose(self._value)
+        self._value = self._error = None
+
+
 def _open_writer(
     path: Path,
     rate,
@@ -159,4 +195,4 @@ def _open_writer(
     return w, w.x264_asm
 
 
-__all__ = ["END", "POLL_S", "Stages", "Stopped", "StuckStage"]
+__all__ = ["END", "POLL_S", "Beside", "Stages", "Stopped", "StuckStage"]

@@ -59,11 +59,24 @@ from .settings import (
     ExportWriteError,
     Progress,
 )
-from .stages import END, Stages, StuckStage, _open_writer
+from .stages import END, Beside, Stages, StuckStage, _open_writer
 
 QUEUE_FRAMES = 4
-"""Frames each queue holds: enough to even out the stages' jitter; at 1080p a frame is 6 MB
-(RGB) or 3 MB (yuv)."""
+"""Frames the encode queue holds (and the decode queue at least): enough to even out the
+stages' jitter; at 1080p a frame is 6 MB (RGB) or 3 MB (yuv)."""
+
+DECODE_AHEAD_BYTES = 64 << 20
+"""How far the decoder may run ahead of the renderer, in bytes of decoded frames (up to
+:data:`DECODE_AHEAD_MAX` frames): at the start the renderer's first frame (llvmpipe compiles
+its programs at the first draw) leaves a core idle that the decoder can use."""
+
+DECODE_AHEAD_MAX = 16
+
+DECODE_THREADS = 1
+"""The source's decoder threads (:class:`~studio.io.video.VideoReader` ``threads``): one,
+in the decode stage's thread; FFmpeg's frame threads cost more CPU per frame and compete
+with x264's and llvmpipe's threads for the cores, and decoding alone is several times
+faster than the export (speaker-e, 1080p: about 8 ms of CPU per frame)."""
 
 JOIN_TIMEOUT_S = 10.0
 """How long a failed export waits for its stages to leave."""
@@ -156,18 +169,25 @@ def _export_video(
     m = s.manipulation
     out_path = Path(out_path)
     video = Path(video)
-    src, src_path, src_sha = _model_and_file(model, files[0], "model")
-    tgt, tgt_path, tgt_sha = _model_and_file(target_model, files[1], "target_model")
-    assert src is not None
-    if m.transfer_target is None:
-        tgt, tgt_path, tgt_sha = None, None, None
-    elif tgt is None:
-        raise ExportError(
-            f"the settings carry the face onto {m.transfer_target!r}; give that model "
-            f"(target_model / --target)"
-        )
+    # the video opens (its first frames decoded, kept for the decode stage: prime) while
+    # the models load; a model's error is still the one raised when both fail
+    opening = Beside(lambda: VideoReader(video, prime=True, threads=DECODE_THREADS), "export-open")
+    try:
+        src, src_path, src_sha = _model_and_file(model, files[0], "model")
+        tgt, tgt_path, tgt_sha = _model_and_file(target_model, files[1], "target_model")
+        assert src is not None
+        if m.transfer_target is None:
+            tgt, tgt_path, tgt_sha = None, None, None
+        elif tgt is None:
+            raise ExportError(
+                f"the settings carry the face onto {m.transfer_target!r}; give that model "
+                f"(target_model / --target)"
+            )
+    except BaseException:
+        opening.discard(lambda r: r.close())
+        raise
     notes: list[str] = []
-    reader = VideoReader(video)
+    reader = opening.result()
     bg: BackgroundVideo | None = None
     fr: FrameRenderer | None = None
     try:
@@ -314,7 +334,9 @@ def _run_stages(
     indices); each frame's params CSV row goes to ``sink`` (when not None). ``yuv``: the
     frames go as :class:`~studio.io.video.Yuv420` planes (the passthrough), else RGB."""
     stages = Stages()
-    q_in: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+    frame_bytes = reader.width * reader.height * (3 if not yuv else 1.5)
+    ahead = int(min(DECODE_AHEAD_MAX, max(QUEUE_FRAMES, DECODE_AHEAD_BYTES // frame_bytes)))
+    q_in: queue.Queue = queue.Queue(maxsize=ahead)
     q_out: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
     failed: list[int] = []
     n_values = fr.n_values
