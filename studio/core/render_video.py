@@ -42,16 +42,19 @@ iBUG-68): the upper teeth follow the upper lip and the tongue and lower teeth th
 lip, each at the canvas's own scale, split below the upper teeth when they hang right
 under the upper lip above a cavity, else at the darkest line across the canvas's mouth
 (where the teeth meet, or the shadow under the upper teeth of an open mouth;
-:meth:`MouthStrips.split`); the gap that
-opens between them is the oral cavity: the canvas reflected, from the split line down
-into the interior below it (the tongue; :meth:`MouthStrips.interior` stops before the
-lower teeth) and back, so the gap has the frame's own colour and texture (speaker-e's
-widest mouth at gain 1.5 showed a flat, purplish fill before); only where the canvas
-shows no interior (teeth meeting, a closed mouth) does it blend into the cavity colour
-(the darkest quarter of the canvas's mouth interior) towards the gap's middle. Where the
-mouth closes more than the frame's, the strips keep their height and the canvas between
-them is left out. Inner lips that cross are drawn
-touching.
+:meth:`MouthStrips.split`); the gap that opens between them is the oral cavity, what a
+wider mouth shows between the rows: the dark just below the split line reflected (from the
+line down until the canvas brightens, the tongue's lit surface, the lower teeth or the lower
+lip, :meth:`MouthStrips.interior`, and back), each reflection drawn over at most
+``CAVITY_STRETCH[1]`` times its canvas depth, and in the gap's middle beyond the
+reflections the cavity colour (the darkest quarter of the canvas's mouth interior), faded
+in over at least ``CAVITY_RAMP`` of the face size. The tongue and the lower teeth are drawn
+once, with the lower lip. (Reflecting the interior down to the lower teeth drew speaker-e's
+tongue twice, mirrored, with the split's dark line repeated between: a fold across the
+mouth at gain 1.5; a few canvas rows of dark drawn into a wide gap were vertical streaks at
+gain 2; bench/mouth_crop.py, docs/images/mouth-crop.png.) Where the mouth closes more than
+the frame's, the strips keep their height and the canvas between them is left out. Inner
+lips that cross are drawn touching.
 
 Where an eye opens wider than the frame's, a fill is blended in with the weight
 
@@ -387,11 +390,10 @@ class MouthStrips:
     mouth): the upper one (the upper teeth, fixed to the skull) follows the upper lip
     without stretching, the lower one (the tongue and the lower teeth, which move with
     the jaw) the lower lip, and the gap between them, where the output opens wider than
-    the canvas, is the oral cavity: the canvas from the line where the strips meet down
-    into the interior below it (not the lower teeth) and back, reflected; the cavity
-    colour towards the gap's middle only where the canvas has no interior to show. Where
-    the output opens less, the strips keep their height and the canvas around that line
-    is left out.
+    the canvas, is the oral cavity: the dark of the canvas below the line where the strips
+    meet, reflected, drawn over at most ``CAVITY_STRETCH[1]`` times its depth, and the
+    cavity colour in the gap's middle beyond it (:meth:`vertices`). Where the output opens
+    less, the strips keep their height and the canvas around that line is left out.
     """
 
     def __init__(self, template: Template, base_points: np.ndarray, first_vertex: int):
