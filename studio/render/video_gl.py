@@ -97,8 +97,13 @@ class VideoGL:
         # mouth strip, gap, ring): each run is drawn with the program holding only the
         # terms its weights use, so the ring and the teeth (about half the pixels) skip
         # the appearance change's float fetch, which llvmpipe computes for every pixel
-        # of a draw whatever the branch
-        kind = np.asarray(self.mesh.kind)[::-1]
+        # of a draw whatever the branch; the face's fill regions (the eyes' triangles) are
+        # runs of their own, so a stretched eye does not put the fill's float fetch on
+        # every face pixel (with no eye stretched they are drawn with the face, as one)
+        kind = np.asarray(self.mesh.kind).astype(np.int64)
+        for r, region in enumerate(self.mesh.regions):
+            kind[np.asarray(region, np.int64)] = 4 + r  # regions index the face's triangles
+        kind = kind[::-1]
         cuts = np.flatnonzero(np.diff(kind)) + 1
         self.runs = list(
             zip(np.concatenate([[0], cuts]).tolist(), np.concatenate([cuts, [len(kind)]]).tolist())

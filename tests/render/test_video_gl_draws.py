@@ -133,3 +133,41 @@ def test_the_first_frame_draws_every_compiled_program_and_the_same_bytes(scene, 
     assert expect[0] == first[0]
     d = np.abs(expect[1].astype(int) - first[1].astype(int))
     assert d.max() <= 2  # the oracle's tolerance (tests/render/test_compositor.py)
+
+
+def test_a_stretched_eye_puts_the_fill_on_the_eyes_triangles_only(scene, gl_ctx):
+    """The eyes' triangles are runs of their own: with an eye stretched only they are drawn
+    with the fill's program, and the output is the bytes of the face drawn as one run with
+    the fill (runs cut by kind only, as before the cut)."""
+    model, canvas, tracked, p, q, lam = scene
+    with Compositor(model, (W, H), renderer="gl", ctx=gl_ctx) as gpu:
+        impl = gpu._impl
+        n = impl.n_triangles
+        eyes = np.concatenate(impl.mesh.regions)
+        assert len(eyes) > 0
+        drawn_eyes = set((n - 1 - eyes).tolist())  # their places in drawing order
+        kind = np.asarray(impl.mesh.kind)[::-1]
+        cuts = [0, *(np.flatnonzero(np.diff(kind)) + 1).tolist(), n]
+        by_kind = list(zip(cuts[:-1], cuts[1:]))
+        split = list(impl.runs)
+        assert len(split) > len(by_kind)
+        for change in (False, True):
+            dst = _opened(model, p, q, 1.0, eyes=2.5)
+            mesh, delta, fill = impl.prepare(canvas, tracked, dst, lam, lam)
+            if change:
+                delta = _far_corner_change(impl, mesh)
+            assert fill is not None and (mesh.weight[..., 1] > 0).any()
+            impl.runs = split
+            box, got = impl.draw_box(canvas, mesh, delta, fill)
+            with_fill = set()
+            for key, a, b in impl.last_draws:
+                if key[1]:
+                    with_fill |= set(range(a, b))
+            assert with_fill and with_fill <= drawn_eyes
+            impl.runs = by_kind
+            box2, expect = impl.draw_box(canvas, mesh, delta, fill)
+            fill_draws = [(a, b) for key, a, b in impl.last_draws if key[1]]
+            assert sum(b - a for a, b in fill_draws) > len(drawn_eyes)  # the whole face
+            impl.runs = split
+            assert box == box2
+            np.testing.assert_array_equal(got, expect)
