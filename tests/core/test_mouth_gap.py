@@ -208,3 +208,44 @@ def test_the_cavity_starts_along_the_lips(synthetic_model):
     assert np.allclose(d[12:15], d[3:6] + reach[:, None] * (d[6:9] - d[3:6]), atol=1e-9)
     # both ends sample the canvas where the middle does (the reflection's deepest row)
     assert np.array_equal(s[9:12], s[6:9]) and np.array_equal(s[12:15], s[6:9])
+
+
+@pytest.fixture(scope="module")
+def gl_ctx():
+    from studio.render.gl import GLUnavailable, create_context
+
+    try:
+        c = create_context()
+    except GLUnavailable as e:
+        pytest.skip(f"no EGL OpenGL context: {e}")
+    yield c
+    c.release()
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("paint", [THIN_DARK, TONGUE], ids=["thin-dark", "tongue"])
+def test_the_gl_pass_draws_the_gap_as_the_oracle(synthetic_model, gl_ctx, paint):
+    """The gap's new vertices (the reflections' ends) and weights are mesh data only: the
+    GL pass draws the mouth opened 2x as the CPU oracle does (the texture unit's 8-bit
+    filtering: at most 2 levels, half a level on average over the changed pixels)."""
+    from studio.render.compositor import ComposeOptions
+    from studio.render.video_gl import VideoGL
+
+    model = synthetic_model
+    src, img = _scene(model, paint)
+    _, dst, mesh, _ = _opened(model, src, img, 2.0)
+    assert (mesh.weight[..., 2] == 1.0).any()  # a gap with its cavity colour
+    h, w = img.shape[:2]
+    k = model.n_appearance_modes
+    tex = Texturer(model)
+    delta, _ = rv.change_for(model, tex)(np.zeros(k), np.zeros(k), False)
+    gl = VideoGL(model, (w, h), ComposeOptions(mode="video"), tex, ctx=gl_ctx)
+    try:
+        b = gl.draw(img, mesh, delta, None)
+    finally:
+        gl.close()
+    a = rv.render_video(img, mesh, delta, None)
+    d = np.abs(a.astype(int) - b.astype(int))
+    changed = (a != img).any(axis=2)
+    assert changed.sum() > 500
+    assert d.max() <= 2 and d[changed].mean() <= 0.5
