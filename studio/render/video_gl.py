@@ -231,22 +231,22 @@ class VideoGL:
         self.canvas_tex.write(region, viewport=view)
         self.target_tex.write(region, viewport=view)
         # reversed: the lowest-numbered triangle is drawn last (painter's order)
-        weight = mesh.weight[::-1]
         v = np.empty((len(mesh.dst), 3, 9), np.float32)
-        v[..., 0:2] = mesh.dst[::-1]
-        v[..., 2:4] = mesh.src[::-1]
-        v[..., 4:6] = mesh.base[::-1]
-        v[..., 6:9] = weight
-        self.vbo.write(v)
+        v[..., 0:2] = mesh.dst
+        v[..., 2:4] = mesh.src
+        v[..., 4:6] = mesh.base
+        v[..., 6:9] = mesh.weight
+        self.vbo.write(np.ascontiguousarray(v[::-1]))
         # per run, the terms its weights use (a zero weight adds nothing: the same pixels),
         # and no appearance change where it is zero everywhere (a shape gain alone: adding
         # 0 is the same pixels, and the face, ~55% of the pixels, skips its float fetch);
         # consecutive runs with one program are one draw
         change = bool(np.any(delta))
+        used = (mesh.weight[::-1] > 0).any(axis=1)  # (n_tri, 3): the terms each uses
+        starts = [a for a, _ in self.runs]
         draws = []
-        for a, b in self.runs:
-            on = (weight[a:b] > 0).any(axis=(0, 1))
-            key = (bool(on[0]) and change, bool(on[1]) and fill is not None, bool(on[2]))
+        for (a, b), on in zip(self.runs, np.logical_or.reduceat(used, starts).tolist()):
+            key = (on[0] and change, on[1] and fill is not None, on[2])
             if draws and draws[-1][0] == key:
                 draws[-1] = (key, draws[-1][1], b)
             else:
