@@ -243,9 +243,10 @@ class VideoGL:
         # consecutive runs with one program are one draw
         change = bool(np.any(delta))
         used = (mesh.weight[::-1] > 0).any(axis=1)  # (n_tri, 3): the terms each uses
-        starts = [a for a, _ in self.runs]
+        n = len(used)  # the model's mesh; fewer triangles only in tests
+        runs = [(a, min(b, n)) for a, b in self.runs if a < n]
         draws = []
-        for (a, b), on in zip(self.runs, np.logical_or.reduceat(used, starts).tolist()):
+        for (a, b), on in zip(runs, np.logical_or.reduceat(used, [a for a, _ in runs]).tolist()):
             key = (on[0] and change, on[1] and fill is not None, on[2])
             if draws and draws[-1][0] == key:
                 draws[-1] = (key, draws[-1][1], b)
