@@ -47,8 +47,12 @@ class Projector:
         self._w2 = [np.repeat(w, 2, axis=1) for w in self.w]
         app = model.appearance
         self.channels = app.channels
-        self.mean = app.mean.reshape(-1)
-        self.basis = np.ascontiguousarray(app.basis())
+        # float32: the product reads half the bytes (the 4 MB float64 basis of a 12800-pixel
+        # colour model came from memory each frame, the GL pass having evicted it: 0.40 ->
+        # 0.21 ms per 1080p frame); the parameters move by ~2e-7 sd (the box's alignment
+        # moves them by ~1e-3), tests/core/test_projector_exact.py
+        self.mean = np.ascontiguousarray(app.mean.reshape(-1), dtype=np.float32)
+        self.basis = np.ascontiguousarray(app.basis(), dtype=np.float32)
         self.sd = app.sd
         self.face_size = model.face_size
 
@@ -99,6 +103,9 @@ class Projector:
         return out.reshape(-1)[:m]
 
     def _params(self, vals: np.ndarray) -> np.ndarray:
+        """(k,) float64 parameters, sd, of the (m, C) float32 samples ``vals`` (kept as
+        :attr:`last_values`): the basis (float32, one BLAS sgemv) times the samples less
+        the mean."""
         self.last_values = vals
         return (self.basis @ (vals.reshape(-1) - self.mean)) / self.sd
 

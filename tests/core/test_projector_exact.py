@@ -26,8 +26,27 @@ def _positions(model, pts):
 
 
 def _params(model, vals):
+    """The parameters in float64, and a bound on how far a float32 product of the same
+    numbers may be from them: every product's and sum's rounding (unit roundoff 2^-24)
+    over the n terms, and the float32 residual's."""
     app = model.appearance
-    return (app.basis() @ (vals.reshape(-1) - app.mean.reshape(-1))) / app.sd
+    B = app.basis()
+    r = vals.reshape(-1).astype(np.float64) - app.mean.reshape(-1)
+    u = 2.0**-24
+    n = B.shape[1]
+    bound = ((n + 2) * u / (1 - (n + 2) * u)) * (np.abs(B) @ np.abs(r)) / app.sd
+    bound += u * (np.abs(B) @ (np.abs(vals.reshape(-1)) + np.abs(app.mean.reshape(-1))))
+    return (B @ r) / app.sd, bound
+
+
+def _assert_params(got, want):
+    """The float32 product within its rounding bound of the float64 one, and within
+    1e-5 sd (what it is in practice: ~1e-7; the box's alignment alone moves the
+    parameters ~1e-3 sd)."""
+    value, bound = want
+    assert got.dtype == np.float64
+    assert np.all(np.abs(got - value) <= bound), np.abs(got - value) / bound
+    assert np.abs(got - value).max() < 1e-5
 
 
 def _expected_projector(model, image, pts):
@@ -113,7 +132,7 @@ def test_projector_is_its_algorithm_bit_for_bit(synthetic_set, synthetic_model, 
     vals, want = _expected_projector(synthetic_model, image, pts)
     got = proj(image, pts)
     np.testing.assert_array_equal(proj.last_values, vals)
-    np.testing.assert_array_equal(got, want)
+    _assert_params(got, want)
 
 
 @pytest.mark.parametrize(("shift", "pad"), [((0.0, 0.0), (0, 0)), ((0.43, 0.71), (157, 61))])
@@ -126,16 +145,14 @@ def test_face_box_projector_is_its_algorithm_bit_for_bit(
     assert proj.box(pts, (image.shape[1], image.shape[0])) == box
     got = proj(image, pts)
     np.testing.assert_array_equal(proj.last_values, vals)
-    np.testing.assert_array_equal(got, want)
+    _assert_params(got, want)
     # asked again, and for another frame size: the kept plan is only reused for the same
     # points in the same size
-    np.testing.assert_array_equal(proj(image, pts), want)
+    np.testing.assert_array_equal(proj(image, pts), got)
     moved = pts + [5.25, 3.5]
-    np.testing.assert_array_equal(
-        proj(image, moved), _expected_box_projector(synthetic_model, image, moved)[2]
-    )
-    small = np.ascontiguousarray(image[: box[3] - 20])
-    got_small = proj(small, pts)
-    np.testing.assert_array_equal(
-        got_small, _expected_box_projector(synthetic_model, small, pts)[2]
-    )
+    for img, p in ((image, moved), (np.ascontiguousarray(image[: box[3] - 20]), pts)):
+        b, v, w = _expected_box_projector(synthetic_model, img, p)
+        assert proj.box(p, (img.shape[1], img.shape[0])) == b
+        got = proj(img, p)
+        np.testing.assert_array_equal(proj.last_values, v)
+        _assert_params(got, w)

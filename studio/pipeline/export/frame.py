@@ -127,14 +127,14 @@ class FaceBoxProjector(Projector):
         box of :meth:`_shrink_box` (None where there is none: no shrinking, or the box too
         small). :meth:`box` and :meth:`__call__` of the same frame ask twice (the export
         converts the box before projecting): the last answer is kept."""
-        from studio.core.template import face_size
-
         key = pts.tobytes()
         last = self._plans
         if last is not None and last[0] == key and last[1] == (w, h):
             return last[2]
-        f = self.face_size / max(face_size(pts), 1e-6)
-        plan = (f, self._shrink_box(pts, f, w, h) if f < 0.75 else None)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        # studio.core.template.face_size (the mean of the two extents), from lo and hi
+        f = self.face_size / max(0.5 * float((hi[0] - lo[0]) + (hi[1] - lo[1])), 1e-6)
+        plan = (f, self._shrink_box(pts, f, w, h, (lo, hi)) if f < 0.75 else None)
         self._plans = (key, (w, h), plan)
         return plan
 
@@ -150,12 +150,13 @@ class FaceBoxProjector(Projector):
         return crop or (0, 0, w, h)
 
     def _shrink_box(
-        self, pts: np.ndarray, f: float, w: int, h: int
+        self, pts: np.ndarray, f: float, w: int, h: int, extent=None
     ) -> tuple[int, int, int, int] | None:
         """The aligned box :meth:`__call__` shrinks by ``f`` (< 0.75), or None where it is
-        too small and the whole frame is shrunk instead."""
+        too small and the whole frame is shrunk instead (``extent``: the points' minimum
+        and maximum, when known)."""
         m = math.ceil(2.0 / f) + 2  # bilinear neighbours of the samples, in source px
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        lo, hi = (pts.min(axis=0), pts.max(axis=0)) if extent is None else extent
         x0 = self._aligned(min(max(math.floor(lo[0]) - m, 0), w), f)
         y0 = self._aligned(min(max(math.floor(lo[1]) - m, 0), h), f)
         x1 = min(max(math.ceil(hi[0]) + m + 1, 0), w)
