@@ -11,6 +11,17 @@ Run it once with this checkout and once with ``PYTHONPATH=/tmp/<you>/old`` (a ``
 archive`` of the commit before) to get a before / after pair; bench/make_fill_crop.py
 stacks rows into one picture.
 
+docs/images/mouth-crop.png (rows: speaker-e frame 163 before / after, frame 122 before /
+after, speaker-b frame 73 before / after; tiles: source, gains 1, 1.5, 2; before = commit
+7a78d66, the gap reflecting the interior down to the lower teeth):
+
+    PYTHONPATH=/tmp/D/old .venv/bin/python bench/mouth_crop.py --clip speaker-e \
+        --frames 163,122 --size 0.5 --out B     (and --clip speaker-b --frames 73)
+    .venv/bin/python bench/mouth_crop.py ... --out A   (this checkout, the same frames)
+    .venv/bin/python bench/make_fill_crop.py docs/images/mouth-crop.png \
+        B/speaker-e.mouth.f163.png A/speaker-e.mouth.f163.png B/...f122.png A/...f122.png \
+        B/speaker-b.mouth.f73.png A/speaker-b.mouth.f73.png
+
 Run:  .venv/bin/python bench/mouth_crop.py --clip speaker-e --out /tmp/D/crops/after \\
           [--gains 1,1.5,2] [--frames 60,61] [--widest 3] [--zoom 2]
 """
