@@ -33,7 +33,11 @@ class Projector:
     (m, 1) x (m, 2) broadcasts, whose inner loops are two elements long (the weights are
     now stored repeated, (m, 2)); the same float64 operations in the same order, so the
     same float32 positions bit for bit (tests/core/test_projector_exact.py), in a fifth of
-    the time, written straight into the remap's two-channel map (:meth:`maps`).
+    the time, written straight into the remap's two-channel map (:meth:`maps`). The basis
+    product is float32 (see ``__init__``). Left: in
+    :class:`~studio.pipeline.export.frame.FaceBoxProjector`, the box's float conversion
+    and INTER_AREA shrink (~1.5 ms; the aligned box is 1.25-1.6x the face's), the remap
+    (~0.2 ms), the product (~0.2 ms).
     """
 
     def __init__(self, model: AAM):
@@ -76,8 +80,8 @@ class Projector:
         """The remap map of the base-frame pixels for the shape ``points`` ((n_points, 2)
         float64, in the sampled image's pixels): (rows, REMAP_ROW, 2) float32 (x, y),
         pixel ``j``'s position at flat index ``j`` (the rest 0; (1, m, 2) for m up to
-        REMAP_ROW), exactly :meth:`studio.core.warp.BaseFrame.sample_coords`'s positions
-        as the old per-row gathers gave them."""
+        REMAP_ROW): each pixel's ``w0 p[v0] + w1 p[v1] + w2 p[v2]`` (its triangle's
+        vertices and barycentric weights, float64, in that order) rounded to float32."""
         m = len(self._vi[0])
         n = -(-m // REMAP_ROW) * REMAP_ROW if m > REMAP_ROW else m
         out = np.empty((n, 2), np.float32)

@@ -150,7 +150,12 @@ class FaceBoxProjector(Projector):
         return crop or (0, 0, w, h)
 
     def _shrink_box(
-        self, pts: np.ndarray, f: float, w: int, h: int, extent=None
+        self,
+        pts: np.ndarray,
+        f: float,
+        w: int,
+        h: int,
+        extent: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[int, int, int, int] | None:
         """The aligned box :meth:`__call__` shrinks by ``f`` (< 0.75), or None where it is
         too small and the whole frame is shrunk instead (``extent``: the points' minimum
@@ -600,6 +605,7 @@ class FrameRenderer:
         ix0, iy0, ix1, iy1 = max(x0, ox0), max(y0, oy0), min(x1, ox1), min(y1, oy1)
         inner = (slice(iy0 - y0, iy1 - y0), slice(ix0 - x0, ix1 - x0))
         outer = (slice(iy0 - oy0, iy1 - oy0), slice(ix0 - ox0, ix1 - ox0))
+        # a new array (buf is the next frame's soon)
         new = _framed(buf, (x0, y0, x1, y1), (ix0, iy0, ix1, iy1), pixels[outer])
         mask = np.zeros(new.shape[:2], bool)
         mask[inner] = changed[outer]
