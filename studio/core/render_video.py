@@ -181,7 +181,7 @@ all cavity there, and the reflection is drawn over at most the second times its 
 the rest of the gap's middle being the cavity colour (:meth:`MouthStrips.vertices`,
 :meth:`MouthStrips.cavity_weight`). A dark band of a few canvas rows drawn over tens of
 output rows repeats each of its rows over several output rows: its horizontal texture
-becomes vertical streaks (speaker-b's mouth at gain 2 before: 4.1 px of dark reflected
+becomes vertical streaks (speaker-b frame 73 at gain 2 before: 2.7-4.3 px of dark reflected
 into each half of a 36 px gap)."""
 
 CAVITY_RAMP = 0.015

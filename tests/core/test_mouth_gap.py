@@ -97,7 +97,7 @@ def test_no_canvas_row_is_drawn_over_more_than_the_stretch_where_the_texture_sho
     where the canvas has less dark than the cavity colour's fade-in needs, than the
     fade-in's ``CAVITY_RAMP`` of the face size over the least depth): the smallest singular
     value of d(canvas)/d(output), from its corners, is at least the inverse (to 2%). (Before,
-    speaker-b-like thin dark bands were drawn 2-4x: 4.1 canvas px into 18 output px.)"""
+    speaker-b frame 73 at gain 2 drew 2.7-4.3 canvas px of dark into 18 output px.)"""
     model = synthetic_model
     src, img = _scene(model, paint)
     ring, dst, mesh, _ = _opened(model, src, img, factor)
