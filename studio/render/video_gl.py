@@ -9,9 +9,24 @@ face) and written, at its place, into the sampled texture and into the colour ta
 texture of the base frame's size and, when an eye is stretched, the fill (the labelled
 frames' eye patches over their union box, finer than the base frame, or for models
 without patches the model's own texture: :class:`studio.core.fill_patches.FillTexture`,
-placed by the ``u_fill_origin`` / ``u_fill_scale`` uniforms) into another; one draw,
-and the output box is read back (:meth:`VideoGL.draw_box`; :meth:`draw` pastes it into a
-copy of the canvas).
+placed by the ``u_fill_origin`` / ``u_fill_scale`` uniforms) into another; the
+triangles are drawn in runs, each with the program holding only the terms its weights use
+(the appearance change's term left out when the change is zero everywhere, as with a shape
+gain alone; the fill's only on the eyes' triangles), and the output box is read back
+(:meth:`VideoGL.draw_box`; :meth:`draw` pastes it into a copy of the canvas).
+
+What a frame costs (bench/profile_video_gl.py, bench/llvmpipe_pixel_cost.py): llvmpipe's
+pixels. Its plain program (the ring, the face without an appearance change) costs what one
+LINEAR RGBA8 fetch costs, 12-15 ns of CPU per pixel at the face's triangle sizes (4 ns in a
+rectangle of two triangles, which llvmpipe rasterises whole; the sharp term's arithmetic
+is free), and the appearance change's float fetch doubles it: a 1080p face of ~250k pixels
+(~45% of them the ring) is 3-4 ms of draws with a shape gain, ~5-6 ms with an appearance
+gain too, besides ~1.4 ms for the region's detail layer and ~1.2 ms for the uploads and
+the readback. Tried and not kept: the change in RGBA32F or RGBA16F (no faster; f16 moves
+pixels), the colour target filled by a GPU copy (no cheaper than the upload). Estimated
+and not built: a deferred pass (the mesh writing its sample positions, one rectangle of the
+box sampling them at the rectangle's rate: writing and reading the map, and the box's
+corners, cost about what it saves).
 
 The triangles are drawn in reverse order with no depth buffer (painter's order: the
 lowest-numbered triangle is drawn last and wins where triangles overlap, as in the
