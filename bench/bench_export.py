@@ -7,7 +7,9 @@ For each shared clip (default ``speaker-e.mp4``, 1080p, and ``speaker-f.mp4``, 7
    :mod:`studio.pipeline.autolandmark`, as bench/realdata.py does), cached in
    ``--cache`` (``/tmp/realism-cache/<clip>/``, shared with the realism benchmark);
 2. **decode alone**: every frame decoded to RGB, and again to yuv420p planes (the
-   decoder's own, no colour conversion; kept in memory for the next steps);
+   decoder's own, no colour conversion; kept in memory for the next steps), with FFmpeg's
+   frame threads; and to yuv420p with the export's decoder threads
+   (``studio.pipeline.export.video.DECODE_THREADS``: one, in the decode stage's thread);
 3. **libx264 alone**, two baselines, both through :class:`studio.io.video.VideoWriter`
    with the export's settings (crf, preset, pinned CPU flags):
 
@@ -53,6 +55,7 @@ from _machine import gl_renderer, load_average, print_machine
 from studio.core.threads import limit_blas_threads
 from studio.io.video import VideoReader, VideoWriter
 from studio.pipeline import export as E
+from studio.pipeline.export import video as EV
 
 STUDIO = [sys.executable, "-m", "studio.cli.main"]
 
@@ -176,30 +179,110 @@ def stage_times(
     return out
 
 
+class ThreadCPU:
+    """CPU time of each of this process's threads over a span (Linux: sampled from
+    ``/proc/self/task`` every ``interval`` s, so a thread that ends between two samples
+    loses at most that much), grouped by name: the export's stages by their Python
+    names, FFmpeg's and llvmpipe's threads by theirs (``av:h264:df0``, ``llvmpipe-0``),
+    and the unnamed native ones (x264's frame and lookahead threads) as ``unnamed``."""
+
+    def __init__(self, interval: float = 0.2) -> None:
+        import threading
+
+        self._ticks: dict[int, tuple[str, int]] = {}
+        self._first: dict[int, int] = {}
+        self._stop = threading.Event()
+        self._names: dict[int, str] = {}
+        self._interval = interval
+        self._hz = os.sysconf("SC_CLK_TCK")
+        self._sample()
+        self._first = {tid: t for tid, (_, t) in self._ticks.items()}
+        self._thread = threading.Thread(target=self._run, name="bench-sampler", daemon=True)
+
+    def _sample(self) -> None:
+        import threading
+
+        for t in threading.enumerate():
+            if t.native_id is not None:
+                self._names[t.native_id] = t.name
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                with open(f"/proc/self/task/{tid}/stat") as f:
+                    stat = f.read()
+                with open(f"/proc/self/task/{tid}/comm") as f:
+                    comm = f.read().strip()
+            except OSError:
+                continue
+            rest = stat[stat.rindex(")") + 2 :].split()
+            self._ticks[int(tid)] = (comm, int(rest[11]) + int(rest[12]))
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._interval):
+            self._sample()
+
+    def __enter__(self) -> ThreadCPU:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+
+    def groups(self) -> dict[str, float]:
+        """CPU seconds per group, largest first (the sampler's own left out)."""
+        out: dict[str, float] = {}
+        for tid, (comm, ticks) in self._ticks.items():
+            name = self._names.get(tid, comm)
+            if name == "bench-sampler":
+                continue
+            if name == "python" or name.startswith("python:"):
+                name = "unnamed"
+            name = name.rstrip("0123456789") + ("*" if name[-1:].isdigit() else "")
+            out[name] = out.get(name, 0.0) + (ticks - self._first.get(tid, 0)) / self._hz
+        return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
 def export_only(clip: str, args) -> None:
     """The export alone, wall and CPU time: runs on an older studio too (the *before*
-    figures: ``PYTHONPATH=<git archive of a commit> ... --export-only``)."""
+    figures: ``PYTHONPATH=<git archive of a commit> ... --export-only``). With
+    ``--by-thread``, the CPU of each group of threads too (Linux)."""
+    import contextlib
+
     import studio
 
     video = R.VIDEO_DIR / f"{clip}.mp4"
     model, track = model_and_track(clip, args.cache)
     s = E.ExportSettings(manipulation={"shape_gain": 1.5})
+    with VideoReader(video) as r:
+        size = (r.width, r.height)
+    from studio.io.model_file import load_model
+
+    # the imports and the GL driver's first start, which a bench_clip run has behind it
+    E.FrameRenderer(load_model(model), s, size=size, renderer=args.renderer, fps=25.0).close()
+    sampler = ThreadCPU() if args.by_thread else contextlib.nullcontext()
     c = time.process_time()
-    res = E.export_video(
-        video,
-        model,
-        track,
-        Path(tempfile.gettempdir()) / f"bench-export-{clip}.mp4",
-        s,
-        renderer=args.renderer,
-        record=False,
-    )
+    with sampler:
+        res = E.export_video(
+            video,
+            model,
+            track,
+            Path(tempfile.gettempdir()) / f"bench-export-{clip}.mp4",
+            s,
+            renderer=args.renderer,
+            record=False,
+        )
     c = time.process_time() - c
     print(
         f"{clip} (studio from {Path(studio.__file__).parent}): export "
         f"{res.n_frames / res.seconds:.1f} fps ({res.speed:.2f}x real time), CPU "
-        f"{1e3 * c / res.n_frames:.1f} ms/frame, renderer {res.renderer}"
+        f"{1e3 * c / res.n_frames:.1f} ms/frame, renderer {res.renderer}; load {load_average()}"
     )
+    if args.by_thread:
+        parts = ", ".join(
+            f"{k} {1e3 * v / res.n_frames:.1f}" for k, v in sampler.groups().items() if v > 0
+        )
+        print(f"  CPU ms/frame by thread: {parts}")
 
 
 def _per_frame(t: float, n: int) -> str:
@@ -222,6 +305,12 @@ def bench_clip(clip: str, args) -> None:
             t, c = time.perf_counter(), time.process_time()
             yuv_frames = [img for _, _, img in r.frames(yuv=True)]
             t_dy, c_dy = time.perf_counter() - t, time.process_time() - c
+    threads = getattr(EV, "DECODE_THREADS", None)  # None: a studio from before it
+    if colour is not None and threads is not None:
+        with VideoReader(video, threads=threads) as r:
+            t, c = time.perf_counter(), time.process_time()
+            n_e = sum(1 for _ in r.frames(yuv=True))
+            t_de, c_de = time.perf_counter() - t, time.process_time() - c
     n = len(frames)
     fps = float(rate)
     print(
@@ -232,6 +321,11 @@ def bench_clip(clip: str, args) -> None:
     print(f"  decode alone, RGB   {n / t_dec:7.1f} fps  (CPU {_per_frame(c_dec, n)} ms/frame)")
     if yuv_frames is not None:
         print(f"  decode alone, yuv   {n / t_dy:7.1f} fps  (CPU {_per_frame(c_dy, n)} ms/frame)")
+        if threads is not None:
+            print(
+                f"  decode alone, yuv, the export's {threads} decoder thread(s) "
+                f"{n_e / t_de:7.1f} fps  (CPU {_per_frame(c_de, n_e)} ms/frame)"
+            )
     with tempfile.TemporaryDirectory() as td:
         d = Path(td)
         st = stage_times(frames, yuv_frames, model, track, args.renderer, min(n, args.stage_frames))
@@ -341,6 +435,9 @@ def main() -> None:
     ap.add_argument("--stage-frames", type=int, default=40)
     ap.add_argument("--rounds", type=int, default=3, help="libx264/export pairs")
     ap.add_argument("--export-only", action="store_true", help="time the export alone")
+    ap.add_argument(
+        "--by-thread", action="store_true", help="with --export-only: CPU per thread group"
+    )
     ap.add_argument("--cache", type=Path, default=Path("/tmp/realism-cache"))
     args = ap.parse_args()
     if not R.VIDEO_DIR.exists():
