@@ -24,7 +24,11 @@ Decoding, compute/render and encoding run in three threads connected by small bo
 queues (PyAV releases the GIL while it decodes, converts colours and encodes; numpy, OpenCV
 and the GL driver do while they work), so on two cores the three stages overlap. A stage
 that fails stops the others (:mod:`.stages`): the first error is raised, the partial
-output removed and an older file at the output path left as it was.
+output removed and an older file at the output path left as it was. The video opens while
+the models load (:class:`.stages.Beside`), its opening check's decoder goes on into the
+decode stage (``VideoReader(prime=True)``: the first frames are decoded once), and the
+decoder runs in the decode stage's own thread (:data:`DECODE_THREADS`): FFmpeg's frame
+threads cost more CPU per frame and compete for the cores with x264's and llvmpipe's.
 
 In video mode on the source's own frames (:attr:`FrameRenderer.yuv_passthrough`) and a
 source in 8-bit 4:2:0 (:attr:`studio.io.video.VideoReader.yuv_colour`: limited range,
