@@ -249,3 +249,30 @@ def test_the_gl_pass_draws_the_gap_as_the_oracle(synthetic_model, gl_ctx, paint)
     changed = (a != img).any(axis=2)
     assert changed.sum() > 500
     assert d.max() <= 2 and d[changed].mean() <= 0.5
+
+
+@pytest.mark.parametrize("paint", [THIN_DARK, TONGUE], ids=["thin-dark", "tongue"])
+def test_the_gap_opens_without_jumps(synthetic_model, paint):
+    """Opening the mouth from the canvas's 1x to 2.5x in steps of 0.01 moves every strip
+    vertex (output and canvas side) and every cavity weight a little per step, never in a
+    jump (a stimulus video would flicker): the largest change per step at most 1 px (the
+    lower lip moves ~0.4 px a step) and 0.1 of weight."""
+    model = synthetic_model
+    g = model.template.groups["mouth_inner"]
+    src, img = _scene(model, paint)
+    st = rv.RingMesh(model).strips
+    o = st._opening(src, st.sign)
+    base = model.base.base_points
+    prev = None
+    worst_px = worst_w = 0.0
+    for factor in np.arange(1.0, 2.5 + 1e-9, 0.01):
+        dst = src.copy()
+        dst[[g[5], g[6], g[7]], 1] += (factor - 1.0) * o
+        s, d, _, depth = st.vertices(src, dst, base, img)
+        w = st.cavity_weight(depth, rv.face_size(src), st.half_gap(src, dst))
+        if prev is not None:
+            worst_px = max(worst_px, np.abs(d - prev[0]).max(), np.abs(s - prev[1]).max())
+            worst_w = max(worst_w, np.abs(w - prev[2]).max())
+        prev = (d, s, w)
+    assert 0.0 < worst_px <= 1.0
+    assert 0.0 < worst_w <= 0.1
