@@ -17,11 +17,12 @@ gain alone; the fill's only on the eyes' triangles), and the output box is read 
 
 What a frame costs (bench/profile_video_gl.py, bench/llvmpipe_pixel_cost.py): llvmpipe's
 pixels. Its plain program (the ring, the face without an appearance change) costs what one
-LINEAR RGBA8 fetch costs, 12-15 ns of CPU per pixel at the face's triangle sizes (4 ns in a
-rectangle of two triangles, which llvmpipe rasterises whole; the sharp term's arithmetic
-is free), and the appearance change's float fetch doubles it: a 1080p face of ~250k pixels
-(~45% of them the ring) is 3-4 ms of draws with a shape gain, ~5-6 ms with an appearance
-gain too, besides ~1.4 ms for the region's detail layer and ~1.2 ms for the uploads and
+LINEAR RGBA8 fetch costs: 12-15 ns of CPU per pixel at the face's triangle sizes when
+drawn again and again, 20-25 in the export's frames (4 in a rectangle of two triangles,
+which llvmpipe rasterises whole; the sharp term's arithmetic is free); the appearance
+change's float fetch makes a face pixel 1.5-2.2 times as dear. A 1080p face of ~250k pixels
+(~45% of them the ring) is ~5 ms of draws with a shape gain, ~7 ms with an appearance gain
+too, besides ~1.5 ms for the region's detail layer and ~1.2 ms for the uploads and
 the readback. Tried and not kept: the change in RGBA32F or RGBA16F (no faster; f16 moves
 pixels), the colour target filled by a GPU copy (no cheaper than the upload). Estimated
 and not built: a deferred pass (the mesh writing its sample positions, one rectangle of the
