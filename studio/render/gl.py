@@ -86,12 +86,17 @@ def load_shader(name: str) -> str:
     return "\n".join(out) + "\n"
 
 
+_made_context = False  # create_context has run in this process (see set_llvmpipe_threads)
+
+
 def create_context() -> moderngl.Context:
     """A standalone (headless) EGL context; raises :class:`GLUnavailable` when impossible."""
+    global _made_context
     try:
         import moderngl
     except ImportError as e:  # pragma: no cover
         raise GLUnavailable(f"moderngl is not installed: {e}") from None
+    _made_context = True
     try:
         ctx = moderngl.create_standalone_context(backend="egl")
     except Exception as e:
@@ -100,6 +105,32 @@ def create_context() -> moderngl.Context:
         ctx.release()
         raise GLUnavailable(f"OpenGL 3.3 is needed, the driver offers {ctx.version_code}")
     return ctx
+
+
+def set_llvmpipe_threads(n: int) -> bool:
+    """Have llvmpipe (Mesa's CPU renderer) rasterise with ``n`` worker threads, ``0`` for
+    none (the thread that draws rasterises), in every GL context of this process.
+
+    Mesa reads ``LP_NUM_THREADS`` once per process, when the first context is made (later
+    contexts share its screen, even after every context is released), so this sets the
+    variable only if :func:`create_context` has not run yet and the environment does not
+    set it already; it returns whether the count is now ``n`` for the contexts to come.
+    A batch export gains (its stages keep both cores busy: llvmpipe's threads only add
+    hand-offs; bench/profile_frame_renderer.py); live mode and the window do not want it
+    (the draw's latency). No effect on other drivers.
+    """
+    import os
+
+    n = int(n)
+    if n < 0:
+        raise ValueError(f"thread count must be >= 0, got {n}")
+    current = os.environ.get("LP_NUM_THREADS")
+    if current is not None:
+        return current.strip() == str(n)  # the user's (or an earlier call's) choice stands
+    if _made_context:
+        return False
+    os.environ["LP_NUM_THREADS"] = str(n)
+    return True
 
 
 def _clip_box(points: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int, int] | None:
