@@ -26,6 +26,7 @@ from PySide6.QtWidgets import (
     QApplication,
     QComboBox,
     QLabel,
+    QProxyStyle,
     QScrollBar,
     QWidget,
 )
@@ -44,29 +45,34 @@ def in_scroll_area(w: QWidget) -> bool:
 
 
 class WheelGuard(QObject):
-    """An application-wide event filter (see the module docstring).
+    """The wheel guard (see the module docstring): an event filter on each value widget.
 
-    A value widget in a scroll area gets the ``StrongFocus`` policy when it is first
-    polished (Qt would otherwise give it the focus on the wheel, before any filter runs),
-    and a wheel event reaching it while it has no focus is passed on to its parents (the
-    scroll area scrolls). A scroll bar is a slider too but is left alone.
+    When a value widget (not a scroll bar) is polished, which Qt does to every widget
+    before it is first shown, the application style's :class:`_GuardStyle` hands it to
+    :meth:`guard`: a widget with the ``WheelFocus`` policy gets ``StrongFocus`` (Qt would
+    otherwise give it the focus on the wheel, before any filter runs), and the filter is
+    installed on it, so a wheel event reaching it while it has no focus and sits in a
+    scroll area is passed on to its parents (the scroll area scrolls). Widgets made later
+    (a model's per-mode sliders) are polished when they are shown, so they are guarded as
+    they appear. Only the value widgets' own events go through Python: the application-wide
+    filter this was (up to 7a78d66) ran Python for every event of every object, ~13,000
+    per main window of the tests, 0.3 of its 1.9 CPU s (bench/qt_window_cost.py: 1.59 s
+    per window guarded per widget, 1.53 without a guard, under load 8-10).
     """
 
+    def guard(self, w: QWidget) -> bool:
+        """Guard ``w`` if it is a value widget (idempotent); returns whether it is one."""
+        if not isinstance(w, _VALUE_WIDGETS) or _is_scroll_bar(w):
+            return False
+        if w.focusPolicy() == Qt.FocusPolicy.WheelFocus:
+            w.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        w.installEventFilter(self)  # (installed again: moved to the front, never twice)
+        return True
+
     def eventFilter(self, obj: QObject, ev: QEvent) -> bool:  # noqa: N802 - Qt override
-        t = ev.type()
-        if t == QEvent.Type.Wheel:
-            if (
-                isinstance(obj, _VALUE_WIDGETS)
-                and not _is_scroll_bar(obj)
-                and not obj.hasFocus()
-                and in_scroll_area(obj)
-            ):
-                ev.ignore()  # not accepted: QApplication hands it to the parent
-                return True
-        elif t == QEvent.Type.Polish:
-            if isinstance(obj, _VALUE_WIDGETS) and not _is_scroll_bar(obj):
-                if obj.focusPolicy() == Qt.FocusPolicy.WheelFocus:
-                    obj.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        if ev.type() == QEvent.Type.Wheel and not obj.hasFocus() and in_scroll_area(obj):
+            ev.ignore()  # not accepted: QApplication hands it to the parent
+            return True
         return False
 
 
@@ -74,18 +80,43 @@ def _is_scroll_bar(obj: QObject) -> bool:
     return isinstance(obj, QScrollBar)
 
 
+class _GuardStyle(QProxyStyle):
+    """The application's own style (the same one, by name), which also hands every widget
+    it polishes to the wheel guard: the one place Qt passes each new widget through
+    before it is shown, without a filter on every event."""
+
+    def __init__(self, key: str, guard: WheelGuard):
+        if key:
+            super().__init__(key)
+        else:  # a style without a name: Qt's default one
+            super().__init__()
+        self._guard = guard
+
+    def polish(self, arg):  # noqa: ANN001 - QWidget, QApplication or QPalette (overloads)
+        super().polish(arg)
+        if isinstance(arg, QWidget):
+            self._guard.guard(arg)
+
+
 _guard: WheelGuard | None = None
+_style: _GuardStyle | None = None
 
 
 def install_wheel_guard() -> WheelGuard:
-    """Install the one :class:`WheelGuard` on the application (idempotent)."""
-    global _guard
+    """Install the one :class:`WheelGuard` (idempotent): the application's style becomes
+    a :class:`_GuardStyle` of the same style (which re-polishes the widgets that exist, so
+    they are guarded too), and every value widget polished from then on is guarded. An
+    application whose style is set again afterwards loses the guard for the widgets
+    polished after that (the studio never sets one)."""
+    global _guard, _style
     app = QApplication.instance()
     if app is None:
         raise RuntimeError("create the QApplication first")
     if _guard is None:
         _guard = WheelGuard(app)
-        app.installEventFilter(_guard)
+    if app.style() is not _style or _style is None:
+        _style = _GuardStyle(app.style().name(), _guard)
+        app.setStyle(_style)
     return _guard
 
 
