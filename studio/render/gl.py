@@ -115,9 +115,11 @@ def set_llvmpipe_threads(n: int) -> bool:
     contexts share its screen, even after every context is released), so this sets the
     variable only if :func:`create_context` has not run yet and the environment does not
     set it already; it returns whether the count is now ``n`` for the contexts to come.
-    A batch export gains (its stages keep both cores busy: llvmpipe's threads only add
-    hand-offs; bench/profile_frame_renderer.py); live mode and the window do not want it
-    (the draw's latency). No effect on other drivers.
+    Measured on the 2-core host under load 8-11 (bench/bench_export.py, two runs of two
+    rounds each way): ``0`` took 3-4% less CPU per exported frame (1080p 77.4 against
+    80.9 ms, 720p 40.1 against 41.4, medians), but the render stage then rasterises alone
+    and its wall time grows; so it is not the default anywhere. Live mode and the window
+    should keep llvmpipe's threads (the draw's latency). No effect on other drivers.
     """
     import os
 
