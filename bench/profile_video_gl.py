@@ -16,7 +16,8 @@ to be ``draw_box``'s bytes); finishing after each part costs a little, so their 
 little more than ``draw_box``.
 
 The machine is shared: the load average is printed with the figures; compare only figures
-taken in the same minutes (for an older studio: ``PYTHONPATH=<git archive of a commit>``).
+taken in the same minutes (for an older studio: ``PYTHONPATH=<git archive of a commit>``;
+one without ``VideoGL.last_draws`` gets the ``draw_box`` figure only).
 llvmpipe reads ``LP_NUM_THREADS`` when its context is made: set it in the environment to
 compare thread counts.
 
@@ -174,6 +175,10 @@ def profile_clip(clip: str, args) -> None:
     wall, cpu = (time.perf_counter() - t) / n, (time.process_time() - c) / n
     print(f"{clip}: {size[0]}x{size[1]}, {len(kept)} frames x {args.reps}; load {load_average()}")
     print(f"  draw_box: {1e3 * cpu:.2f} ms CPU, {1e3 * wall:.2f} ms wall per frame")
+    if not hasattr(vg, "last_draws"):  # an older studio: its parts are not timed
+        fr.close()
+        print()
+        return
     times: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
     pixels: dict[str, int] = defaultdict(int)
     for _ in range(args.reps):
