@@ -14,6 +14,7 @@ the form's (export options, not part of the session).
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -721,6 +722,15 @@ class ExportPanel(QWidget):
         except (StudioError, OSError) as e:
             self.ctx.report_error("Cannot export", e)
             return
+        if _same_file(out, clip.path):
+            self.ctx.report_error(
+                "Cannot export",
+                StudioError(
+                    f"{out}: this is the clip's own video; the export would overwrite the "
+                    "video it reads. Choose another file name."
+                ),
+            )
+            return
         if out.exists() and self.ctx.show_dialogs:
             answer = QMessageBox.question(
                 self, "Replace the stimulus?", f"{out} exists. Replace it?"
@@ -728,7 +738,12 @@ class ExportPanel(QWidget):
             if answer != QMessageBox.StandardButton.Yes:
                 return
         out.parent.mkdir(parents=True, exist_ok=True)
-        self.set_output_path(out)
+        # shown as written, but a suggested name stays a suggestion: it follows the next
+        # gains and the next clip (pinning it named the next clip's export after this one,
+        # e.g. the stimulus itself once it was imported as a clip)
+        auto = self._out_auto
+        self.out_edit.setText(str(out))
+        self._out_auto = auto
         try:  # the record names the track by path and sha256: it must be a file
             track_file = write_track_file(track, track_path_for(out), clip.fps)
         except (StudioError, OSError) as e:
@@ -1067,6 +1082,16 @@ def _product(conds: dict) -> list[tuple]:
 
     values = [v if isinstance(v, list) else [v] for v in conds.values()]
     return list(itertools.product(*values))
+
+
+def _same_file(a: Path, b: Path | str) -> bool:
+    """True when ``a`` and ``b`` name one file (``a`` need not exist)."""
+    try:
+        if a.exists() and Path(b).exists():
+            return os.path.samefile(a, b)
+        return a.resolve() == Path(b).resolve()
+    except OSError:
+        return False
 
 
 def track_path_for(out: Path) -> Path:
