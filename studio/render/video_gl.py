@@ -295,12 +295,12 @@ class VideoGL:
         # JIT-compiles a program at its first draw, so all meet it at the first frame (a
         # warm-up), not the first frame whose gains need them (an appearance gain after a
         # shape gain alone, a stretched eye)
-        cold = self._cold - {key for key, _, _ in draws}
-        self._cold = set()
-        for key in sorted(cold):
-            prog, vao = self._program(key)
-            _set(prog, "u_frame_size", (float(w), float(h)))
-            vao.render(mgl.TRIANGLES, vertices=3, first=0)
+        if self._cold and draws and draws[0][1] == 0:
+            for key in sorted(self._cold - {key for key, _, _ in draws}):
+                prog, vao = self._program(key)
+                _set(prog, "u_frame_size", (float(w), float(h)))
+                vao.render(mgl.TRIANGLES, vertices=3, first=0)
+            self._cold = set()
         for key, a, b in draws:
             prog, vao = self._program(key)
             if key[1]:
