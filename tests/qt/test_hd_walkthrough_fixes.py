@@ -56,3 +56,31 @@ def test_an_export_onto_the_clips_own_video_is_refused(export_panel, panel_ctx):
     title, message = panel_ctx.errors[0]
     assert title == "Cannot export" and str(video) in message and "own video" in message
     assert video.read_bytes() == before
+
+
+def test_a_long_manipulated_title_wraps_inside_its_view(qtbot, panel_ctx):
+    from PySide6.QtWidgets import QApplication
+
+    from studio.qt.panels.tracking import TrackingPanel
+
+    panel = TrackingPanel(panel_ctx)
+    qtbot.addWidget(panel)
+    panel.resize(1000, 650)  # (each view ~330 px wide, as at 1080p beside the docks)
+    panel.show()
+    qtbot.waitExposed(panel)
+    doc = panel_ctx.document
+    doc.set_manipulation(
+        shape_gain=1.5, pose_gain=0.5, transfer_target="B", transfer_mode="map", delay_frames=2
+    )
+    panel.render_now()
+    QApplication.processEvents()
+    view = panel.manipulated_view
+    full = "Manipulated (α 1.5, β 1, pose 0.5, map onto B, over time; model only)"
+    assert view.title.text == full and view.title.toolTip() == full
+    shown = view.title.item.toPlainText()
+    assert "\n" in shown or "\u2028" in shown  # wrapped onto lines ...
+    assert " ".join(shown.split()) == full  # ... with every word kept
+    assert view.title.item.boundingRect().width() <= view.width()  # and inside the view
+    panel.resize(2400, 650)  # room enough: one line again
+    QApplication.processEvents()
+    assert view.title.item.toPlainText() == full

@@ -23,7 +23,9 @@ are shown) instead of playing the clip in slow motion.
 
 from __future__ import annotations
 
+import html
 import logging
+import re
 import time
 from collections import OrderedDict, deque
 from typing import Any
@@ -31,6 +33,7 @@ from typing import Any
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QPointF, Qt, QTimer
+from PySide6.QtGui import QFontMetricsF
 from PySide6.QtWidgets import (
     QCheckBox,
     QComboBox,
@@ -438,6 +441,43 @@ class PreviewEngine:
 # ============================================================================ widgets
 
 
+class FittedLabel(pg.LabelItem):
+    """A view's title that wraps onto more lines (after a ", " or "; ", before a " (")
+    where it is wider than ``width_of()`` pixels, instead of running off the view's edges.
+    ``text`` stays the whole one-line text (also the tooltip)."""
+
+    def __init__(self, text: str, width_of, **args):
+        self._width_of = width_of
+        super().__init__(text, **args)
+
+    def setText(self, text: str, **args) -> None:  # noqa: N802 - pyqtgraph's name
+        self.opts.update(args)
+        super().setText(self._fitted(text))
+        self.text = text
+        self.setToolTip(text)
+
+    def refit(self) -> None:
+        self.setText(self.text)
+
+    def _fitted(self, text: str) -> str:
+        width = self._width_of() - 8
+        font = self.item.font()
+        size = str(self.opts.get("size", ""))
+        if size.endswith("pt"):
+            font.setPointSizeF(float(size[:-2]))
+        metrics = QFontMetricsF(font)
+        lines: list[str] = []
+        line = ""
+        for piece in re.split(r"(?<=[,;] )|(?= \()", text):
+            if line and metrics.horizontalAdvance(line + piece) > width:
+                lines.append(line.rstrip())
+                line = piece.lstrip()
+            else:
+                line += piece
+        lines.append(line)
+        return "<br>".join(html.escape(x) for x in lines)
+
+
 class ImageView(pg.GraphicsLayoutWidget):
     """A titled, aspect-locked image (pyqtgraph ImageItem, row-major RGB) with an overlay
     text for messages ("Lost frame", "Track the clip ...")."""
@@ -446,7 +486,8 @@ class ImageView(pg.GraphicsLayoutWidget):
         super().__init__(parent)
         self.setBackground((30, 30, 30))
         self.ci.layout.setContentsMargins(2, 2, 2, 2)
-        self.title = self.addLabel(title, row=0, col=0, color=(230, 230, 230), size="11pt")
+        self.title = FittedLabel(title, self.width, color=(230, 230, 230), size="11pt")
+        self.ci.addItem(self.title, row=0, col=0)
         self.view: pg.ViewBox = self.addViewBox(row=1, col=0, lockAspect=True, invertY=True)
         self.view.setMenuEnabled(False)
         self.image_item = pg.ImageItem(axisOrder="row-major")
@@ -459,6 +500,12 @@ class ImageView(pg.GraphicsLayoutWidget):
         self._size: tuple[int, int] | None = None
         self.auto_range = True  # False for views linked to another one (it frames them)
         self.setMinimumSize(200, 180)
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        title = getattr(self, "title", None)  # (None while pyqtgraph builds the widget)
+        if title is not None:
+            title.refit()
 
     @property
     def image(self) -> np.ndarray | None:
