@@ -53,6 +53,7 @@ from studio.document import (
 from studio.document.project import PROJECT_SUFFIX
 from studio.errors import StudioError
 from studio.qt.context import StudioContext
+from studio.qt.panels.style import hint_colour
 from studio.qt.widgets import install_wheel_guard
 
 log = logging.getLogger(__name__)
@@ -170,7 +171,7 @@ class WelcomePage(QWidget):
             "(Parameters) \u2192 6 export (Export). Help \u203a Quick Start explains each."
         )
         steps.setWordWrap(True)
-        steps.setStyleSheet("color: #909090;")
+        steps.setStyleSheet(f"color: {hint_colour()};")
         v.addWidget(steps)
         h = QHBoxLayout()
         h.addStretch(1)

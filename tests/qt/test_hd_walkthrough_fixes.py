@@ -3,6 +3,7 @@ test per fault found. Each failed before its fix."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from studio.qt.panels.export import ExportPanel
@@ -84,3 +85,96 @@ def test_a_long_manipulated_title_wraps_inside_its_view(qtbot, panel_ctx):
     panel.resize(2400, 650)  # room enough: one line again
     QApplication.processEvents()
     assert view.title.item.toPlainText() == full
+
+
+def _colours(text: str) -> list[tuple[int, int, int]]:
+    import re
+
+    out = []
+    for h in re.findall(r"color:\s*#([0-9a-fA-F]{6}|[0-9a-fA-F]{3})\b", text):
+        if len(h) == 3:
+            h = "".join(c * 2 for c in h)
+        out.append((int(h[0:2], 16), int(h[2:4], 16), int(h[4:6], 16)))
+    return out
+
+
+def test_every_hint_and_coloured_word_in_the_panels_is_readable(window, demo_clip_path, demo_clip):
+    """Each colour a panel's label sets (its style sheet or its rich text) has at least
+    4.5:1 contrast against what is behind it, and no hint is set below 11 px (the dlib
+    licence note was #a0a0a0 at 10 px: 2.3:1; the frame-selection note yellow: 1.3:1)."""
+    import re
+
+    from PySide6.QtGui import QPalette
+    from PySide6.QtWidgets import QApplication, QLabel
+
+    from studio.qt.panels.style import contrast
+    from studio.qt.widgets import ResultLine
+
+    cid = window.import_video(demo_clip_path, person="astronaut")
+    window.ctx.jobs.wait_all(10)
+    doc = window.document
+    panel = window.panels["Labelling"]
+    half = demo_clip.points[3].copy()
+    half[40:] = np.nan
+    doc.set_landmarks(cid, 3, half)  # (a partly labelled frame: the orange state)
+    for f in (5, 9):
+        doc.set_landmarks(cid, f, demo_clip.points[f])
+    panel.select_frames([5, 9])  # the frame-selection note
+    doc.set_current_frame(3)
+    QApplication.processEvents()
+    assert panel.frames_label.text() and "labelled 40/68" in panel.state_label.text()
+    w = QApplication.palette().color(QPalette.ColorRole.Window)
+    window_rgb = (w.red(), w.green(), w.blue())
+    checked = 0
+    for label in window.findChildren(QLabel):
+        if any(isinstance(p, ResultLine) for p in _ancestors(label)):
+            continue  # (studio/qt/widgets.py's, reported)
+        sheet = label.styleSheet()
+        bg = re.search(r"background(?:-color)?:\s*#([0-9a-fA-F]{6})", sheet)
+        back = (
+            window_rgb if bg is None else tuple(int(bg.group(1)[i : i + 2], 16) for i in (0, 2, 4))
+        )
+        for c in _colours(sheet) + _colours(label.text()):
+            assert contrast(c, back) >= 4.5, (label.text()[:60], sheet, c)
+            checked += 1
+        size = re.search(r"font-size:\s*(\d+)px", sheet)
+        assert size is None or int(size.group(1)) >= 11, (label.text()[:60], sheet)
+    assert checked >= 8  # (the hints, the licence note, the state, the selection note)
+
+
+def _ancestors(w):
+    p = w.parentWidget()
+    while p is not None:
+        yield p
+        p = p.parentWidget()
+
+
+def test_readable_keeps_the_hue_and_reaches_the_contrast():
+    from studio.qt.panels.style import contrast, readable
+
+    assert contrast((0, 0, 0), (255, 255, 255)) == pytest.approx(21.0)
+    assert contrast((119, 119, 119), (255, 255, 255)) == pytest.approx(4.48, abs=0.01)
+    light, dark = (239, 239, 239), (53, 53, 53)
+    for rgb in [(255, 214, 10), (52, 199, 89), (255, 45, 185), (160, 160, 160)]:
+        for bg in (light, dark):
+            h = readable(rgb, bg)
+            out = tuple(int(h[i : i + 2], 16) for i in (1, 3, 5))
+            assert contrast(out, bg) >= 4.5
+    assert readable((0, 0, 0), light) == "#000000"  # already readable: unchanged
+    y = readable((255, 214, 10), light)  # yellow darkened: red stays above green above blue
+    r, g, b = (int(y[i : i + 2], 16) for i in (1, 3, 5))
+    assert r > g > b
+
+
+def test_one_frame_of_delay_is_one_frame(qtbot, panel_ctx):
+    from studio.qt.panels.parameters import ParametersPanel, manipulation_summary
+
+    panel = ParametersPanel(panel_ctx)
+    qtbot.addWidget(panel)
+    doc = panel_ctx.document
+    doc.set_manipulation(delay_frames=1)
+    assert panel.delay_spin.text() == "1 frame"
+    assert manipulation_summary(doc.manipulation).endswith("delay 1 frame")
+    doc.set_manipulation(delay_frames=3)
+    assert panel.delay_spin.text() == "3 frames"
+    assert manipulation_summary(doc.manipulation).endswith("delay 3 frames")

@@ -75,6 +75,7 @@ from PySide6.QtWidgets import (
 
 from studio.document.commands import SetLandmarks
 from studio.errors import LandmarkFileError, StudioError
+from studio.qt.panels.style import HINT_FONT, hint_colour, readable
 from studio.qt.widgets import ResultLine
 
 # colours (RGB) used on the canvas, the guide and the strip
@@ -1212,7 +1213,7 @@ class LabellingPanel(QWidget):
         sv.addWidget(self.auto_all_btn)
         self.licence = QLabel("")
         self.licence.setWordWrap(True)
-        self.licence.setStyleSheet("color: #a0a0a0; font-size: 10px;")
+        self.licence.setStyleSheet(f"color: {hint_colour()}; {HINT_FONT}")
         sv.addWidget(self.licence)
         self.fit_btn = QPushButton("Fit from nearest labelled frame")
         self.fit_btn.setToolTip(
@@ -1277,7 +1278,7 @@ class LabellingPanel(QWidget):
         self.frames_label = QLabel("")
         self.frames_label.setWordWrap(True)
         self.frames_label.setTextFormat(Qt.TextFormat.RichText)
-        self.frames_label.setStyleSheet("color: #ffd60a;")
+        self.frames_label.setStyleSheet(f"color: {readable((255, 214, 10))};")
         self.frames_label.setVisible(False)
         sv.addWidget(self.frames_label)
         self.result_line = ResultLine()  # the last suggestion / auto-landmark batch
@@ -1308,7 +1309,7 @@ class LabellingPanel(QWidget):
             "\u00b7 \u2190 \u2192 PgUp PgDn: frames"
         )
         hint.setWordWrap(True)
-        hint.setStyleSheet("color: #9a9a9a; font-size: 10px;")
+        hint.setStyleSheet(f"color: {hint_colour()}; {HINT_FONT}")
         sv.addWidget(hint)
         sv.addStretch(1)
         # one width: the guide's height follows the column's width, and a column that
@@ -2208,17 +2209,18 @@ class LabellingPanel(QWidget):
                 " N: the next frame to label." if self.to_label() else " PageDown: the next frame."
             )
             self.next_label.setText(
-                "<b>All points placed.</b><br><span style='color:#a0a0a0'>Drag any point "
+                f"<b>All points placed.</b><br><span style='color:{hint_colour()}'>Drag any point "
                 f"that is off (Z zooms to the face).{more}</span>"
             )
             return
         name = pretty_name(self.doc.template.point_names[nxt])
-        col = "#{:02x}{:02x}{:02x}".format(*C_NEXT)
+        col = readable(C_NEXT)
+        grey = hint_colour()
         if not self.doc.labelled_frames(cid) and not self.suggested():
             auto = " and places their points" if self.can_auto_landmark() else ""
             self.next_label.setText(
                 f"<b>Start:</b> <i>Suggest frames\u2026</i> (below) picks the frames to "
-                f"label{auto}.<br><span style='color:#a0a0a0'>Or click to place point "
+                f"label{auto}.<br><span style='color:{grey}'>Or click to place point "
                 f"<b style='color:{col}'>{nxt} \u00b7 {name}</b>.</span>"
             )
             return
@@ -2235,7 +2237,7 @@ class LabellingPanel(QWidget):
                 tip = "<br>Or let <i>Auto-landmark</i> (A) place them all."
         self.next_label.setText(
             f"Next point: <b style='color:{col}'>{nxt} \u00b7 {name}</b><br>"
-            f"<span style='color:#a0a0a0'>{how} to place it.{tip}</span>"
+            f"<span style='color:{grey}'>{how} to place it.{tip}</span>"
         )
 
     def _update_state(self) -> None:
@@ -2249,10 +2251,10 @@ class LabellingPanel(QWidget):
         n = self.doc.n_points
         if pts is None:
             hint = "suggested: " if f in self.suggested() else ""
-            state = f"<span style='color:#a0a0a0'>{hint}not labelled</span>"
+            state = f"<span style='color:{hint_colour()}'>{hint}not labelled</span>"
         else:
             k = int(np.all(np.isfinite(pts), 1).sum())
-            col = "#%02x%02x%02x" % (C_COMPLETE if k == n else C_PARTIAL)
+            col = readable(C_COMPLETE if k == n else C_PARTIAL)
             state = f"<span style='color:{col}'>labelled {k}/{n} points</span>"
         self.state_label.setText(state)
         lab = self.doc.labelled_frames(cid)

@@ -47,6 +47,7 @@ from PySide6.QtWidgets import (
 from studio.core.defaults import DEFAULT_SHAPE_VARIANCE
 from studio.errors import Cancelled, StudioError
 from studio.qt.panels.labelling import training_frames
+from studio.qt.panels.style import HINT_FONT, hint_colour, readable
 from studio.qt.widgets import ResultLine
 
 VIEW_SIZE = 240
@@ -331,7 +332,7 @@ class ModelPanel(QWidget):
         self.plot.showGrid(y=True, alpha=0.2)
         gv.addWidget(self.plot)
         cap = QLabel("Bars: the variance each mode explains. Line: the running total.")
-        cap.setStyleSheet("color: #909090; font-size: 10px;")
+        cap.setStyleSheet(f"color: {hint_colour()}; {HINT_FONT}")
         gv.addWidget(cap)
         self.table = QLabel("")
         self.table.setTextFormat(Qt.TextFormat.RichText)
@@ -660,10 +661,11 @@ class ModelPanel(QWidget):
         self.comp_box.clear()
         if model is None:
             self.summary.setText(
-                "<span style='color:#a0a0a0'>No model yet. Label 3 or more frames, then "
+                f"<span style='color:{hint_colour()}'>No model yet. Label 3 or more frames, then "
                 "build one below.</span>"
                 if not self._load_error
-                else f"<span style='color:#ff6b6b'>Cannot load the model: {self._load_error}</span>"
+                else f"<span style='color:{readable((255, 107, 107))}'>Cannot load the model: "
+                f"{self._load_error}</span>"
             )
             self.view.setText("No model")
             self.look_box.setVisible(False)
