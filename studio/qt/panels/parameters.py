@@ -594,6 +594,7 @@ class ParametersPanel(QWidget):
         self.min_cutoff_spin.setEnabled(sm is not None)
         self.beta_spin.setEnabled(sm is not None)
         _set_quiet(self.delay_spin, m.delay_frames)
+        self.delay_spin.setSuffix(" frame" if m.delay_frames == 1 else " frames")
         clip = self.doc.current_clip
         fps = clip.fps if clip is not None else 25.0
         self.delay_ms.setText(f"= {1000.0 * m.delay_frames / fps:.0f} ms")
@@ -714,7 +715,7 @@ def manipulation_summary(m: Any, html: bool = False) -> str:
             f"one-euro smoothing ({m.smoothing.min_cutoff:g} Hz, beta {m.smoothing.beta:g})"
         )
     if m.delay_frames:
-        parts.append(f"delay {m.delay_frames} frames")
+        parts.append(f"delay {m.delay_frames} frame{'s' if m.delay_frames != 1 else ''}")
     if m.ramp is not None:
         r = m.ramp
         start = f" from {r.start_s:g} s" if r.start_s else ""
