@@ -33,7 +33,11 @@ the canvas and the output, so the displacement falls continuously to zero at the
 every pixel outside it is the canvas, untouched. The appearance change fades to zero
 inside the face, over a band of ``EDGE_FADE`` of the base face size along the base mesh's
 border (:class:`AppearanceChange`: the border texels mix face and background, their
-change is noise), so nothing is carried onto the ring and there is no colour step.
+change is noise), so nothing is carried onto the ring and there is no colour step. Where
+the mouth is drawn as strips (below), which carry no change, it fades to zero towards the
+inner lips too, over ``MOUTH_FADE`` of the face size (the lips' texels there mix lip and
+teeth: the change stopping at the strips drew speaker-a's inner lips as a white outline
+at appearance gain 2).
 
 Pixels the frame does not have. Where the manipulated mouth opens wider than the
 frame's, warping would stretch the frame's teeth. Instead the inner mouth is cut into
@@ -123,6 +127,16 @@ FILL_REGULARISER = 0.01
 EDGE_FADE = 0.06
 """The appearance change fades to 0 over this fraction of the base face size inside the
 base mesh's border (:class:`AppearanceChange`)."""
+
+MOUTH_FADE = 0.03
+"""With the mouth's strips, the appearance change also fades to 0 over this fraction of the
+base face size towards the inner lips, and the low-pass leaves the inner mouth's texels out
+(:func:`change_for`): the strips are drawn without the change, and the lips'
+texels next to them carry the interior's (the base frame's mouth is nearly closed, and a
+tracked inner lip lying on the teeth's or the saliva's highlight puts it in the lip's
+texels), so at appearance gain 2 the change stopped at the strips' edge in a step:
+speaker-a's frame 94 showed the inner-lip polygon as a white outline
+(bench/mouth_crop.py, docs/images/mouth-crop-a.png)."""
 
 CHANGE_SIGMA = 0.012
 """The appearance change is low-passed (a Gaussian of this fraction of the base face size,
@@ -956,6 +970,27 @@ def edge_fade(mask: np.ndarray, band: float) -> np.ndarray:
     return smoothstep((d - 0.5) / max(band, 1e-6)).astype(np.float32)
 
 
+def polygon_distance(polygon: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) float64: each pixel centre's distance from the ``polygon`` ((n, 2), x then y),
+    0 inside it (even-odd rule)."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    p = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)  # (m, 2)
+    a = np.asarray(polygon, np.float64)
+    b = np.roll(a, -1, axis=0)
+    e = b - a  # (n, 2)
+    t = ((p[:, None] - a[None]) * e[None]).sum(-1) / np.maximum((e * e).sum(-1), 1e-12)
+    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * e[None]
+    d = np.sqrt(((p[:, None] - q) ** 2).sum(-1)).min(axis=1)
+    # inside: the edges a horizontal ray to the right crosses
+    y0, y1 = a[None, :, 1], b[None, :, 1]
+    py, px = p[:, 1:2], p[:, 0:1]
+    spans = (y0 > py) != (y1 > py)
+    x_at = a[None, :, 0] + (py - y0) / np.where(y1 != y0, y1 - y0, 1.0) * e[None, :, 0]
+    inside = (spans & (x_at > px)).sum(axis=1) % 2 == 1
+    return np.where(inside, 0.0, d).reshape(h, w)
+
+
 def lowpass_in_mask(images: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
     """(k, hb, wb, c) float32: each of ``images`` (k, hb, wb, c) blurred by a Gaussian of
     ``sigma`` texels inside the base-frame ``mask`` only (normalised convolution: the blur of
@@ -1002,20 +1037,54 @@ class AppearanceChange:
         Width of the fade, texels.
     sigma : float
         The low-pass's standard deviation, texels (0: none).
+    inner : (n, 2) float64, optional
+        A polygon in the base frame drawn without the change (the mouth's strips' inner
+        lips): the texels inside it are left out of the low-pass, and the change fades to
+        0 towards it, a smoothstep of the texels' distance from it over ``inner_band``.
     """
 
-    def __init__(self, texturer: Texturer, mask: np.ndarray, band: float, sigma: float = 0.0):
+    def __init__(
+        self,
+        texturer: Texturer,
+        mask: np.ndarray,
+        band: float,
+        sigma: float = 0.0,
+        inner: np.ndarray | None = None,
+        inner_band: float = 0.0,
+    ):
         self.texturer = texturer
+        self._args = (mask, band, sigma)
+        self.inner = None if inner is None else np.asarray(inner, np.float64)
+        self.inner_band = float(inner_band)
         fade = edge_fade(mask, band)
+        m = np.asarray(mask, bool)
+        if inner is not None:
+            d = polygon_distance(inner, m.shape)
+            m = m & (d > 0)
+            fade = fade * smoothstep(d / max(inner_band, 1e-6)).astype(np.float32)
         k = texturer.modes.shape[0]
         c = texturer.shape[-1]
         modes = texturer.modes.reshape(k, *texturer.shape[:2], c)
         if sigma > 0 and k:
-            modes = lowpass_in_mask(modes, mask, sigma)
+            modes = lowpass_in_mask(modes, m, sigma)
         modes = modes * fade[None, :, :, None]
         self.modes = np.ascontiguousarray(modes.reshape(k, -1), np.float32)
         self.shape = texturer.shape
         self.fade = fade
+
+    def with_inner(self, inner: np.ndarray | None, inner_band: float) -> AppearanceChange:
+        """This change with ``inner`` (a base-frame polygon, (n, 2) float64, or None) as
+        what is drawn without it; itself when it has that already."""
+        same = (inner is None and self.inner is None) or (
+            inner is not None
+            and self.inner is not None
+            and np.array_equal(np.asarray(inner, np.float64), self.inner)
+            and inner_band == self.inner_band
+        )
+        if same:
+            return self
+        mask, band, sigma = self._args
+        return AppearanceChange(self.texturer, mask, band, sigma, inner, inner_band)
 
     def __call__(
         self, out_appearance: np.ndarray, canvas_appearance: np.ndarray, with_fill: bool
@@ -1042,11 +1111,26 @@ class AppearanceChange:
         return np.ascontiguousarray(delta, np.float32), fill
 
 
-def change_for(model: AAM, texturer: Texturer) -> AppearanceChange:
+def change_for(model: AAM, texturer: Texturer, fill: bool = True) -> AppearanceChange:
     """The renderers' :class:`AppearanceChange` for ``model``: the fade over ``EDGE_FADE``
-    and the low-pass at ``CHANGE_SIGMA`` of the base face size."""
+    and the low-pass at ``CHANGE_SIGMA`` of the base face size; with ``fill`` and a template
+    whose mouth is drawn as strips, the inner mouth left out and the change faded to 0
+    towards it over ``MOUTH_FADE`` (:func:`mouth_polygon`)."""
     fs = face_size(model.base.base_points)
-    return AppearanceChange(texturer, model.base.mask, EDGE_FADE * fs, CHANGE_SIGMA * fs)
+    inner = mouth_polygon(model, fill)
+    return AppearanceChange(
+        texturer, model.base.mask, EDGE_FADE * fs, CHANGE_SIGMA * fs, inner, MOUTH_FADE * fs
+    )
+
+
+def mouth_polygon(model: AAM, fill: bool = True) -> np.ndarray | None:
+    """(8, 2) float64: the base frame's inner-lip polygon, the outline of the mouth's strips,
+    which the renderers draw without the appearance change; None when they draw no strips
+    (no ``fill``, or a template without an 8-point ``mouth_inner`` group)."""
+    if not (fill and MouthStrips.applies(model.template)):
+        return None
+    g = list(model.template.groups["mouth_inner"])  # corner, upper lip, corner, lower lip
+    return np.asarray(model.base.base_points, np.float64)[g]
 
 
 def render_video(
@@ -1164,7 +1248,11 @@ class FillSource:
 
     def __init__(self, model: AAM, mesh: RingMesh, change: AppearanceChange):
         self.mesh = mesh
-        self.change = change
+        # the change as the mesh draws it: none on the mouth's strips, faded to 0 towards
+        # them (change_for makes it so when the mesh fills; here whatever was passed)
+        fs = face_size(model.base.base_points)
+        inner = mouth_polygon(model, mesh.strips is not None)
+        self.change = change.with_inner(inner, MOUTH_FADE * fs)
         self.patches = PatchFill(model, mesh.region_names)
 
     @property
@@ -1212,7 +1300,7 @@ class VideoRenderer:
         self.size = (int(size[0]), int(size[1]))
         self.fill = bool(options.fill)
         self.mesh = RingMesh(model, fill=self.fill)
-        self.change = change_for(model, texturer)
+        self.change = change_for(model, texturer, self.fill)
         self.fill_source = FillSource(model, self.mesh, self.change)
 
     def __call__(self, canvas, src, dst, lam, lam_c) -> np.ndarray:
