@@ -4,26 +4,32 @@ For one shared clip (its cached model and track, bench/realism_data.py) this ren
 chosen frames exactly as ``studio export --render video --shape-gain G --appearance-gain G``
 would (the export's :class:`~studio.pipeline.export.FrameRenderer`, on the CPU oracle) and
 writes one PNG row per frame: the source, then the render at each gain, 1:1 crops round the
-mouth (``--zoom`` enlarges them by pixel repetition for looking at, never for docs). Without
-``--frames`` it takes the ``--widest`` frames whose tracked inner mouth opens most.
+mouth (``--zoom`` enlarges them by pixel repetition for looking at, never for docs), each
+tile under its heading (source, gain 1, ...) and the row labelled on the left (the clip,
+the frame, and ``--label``: which code drew it). Without ``--frames`` it takes the
+``--widest`` frames whose tracked inner mouth opens most.
 
 Run it once with this checkout and once with ``PYTHONPATH=/tmp/<you>/old`` (a ``git
 archive`` of the commit before) to get a before / after pair; bench/make_fill_crop.py
 stacks rows into one picture.
 
 docs/images/mouth-crop.png (rows: speaker-e frame 163 before / after, frame 122 before /
-after, speaker-b frame 73 before / after; tiles: source, gains 1, 1.5, 2; before = commit
-7a78d66, the gap reflecting the interior down to the lower teeth):
+after, speaker-b frame 73 before / after; before = commit 7a78d66, the gap reflecting the
+interior down to the lower teeth):
 
     PYTHONPATH=/tmp/D/old .venv/bin/python bench/mouth_crop.py --clip speaker-e \
-        --frames 163,122 --size 0.5 --out B     (and --clip speaker-b --frames 73)
-    .venv/bin/python bench/mouth_crop.py ... --out A   (this checkout, the same frames)
+        --frames 163,122 --label "before 7a78d66" --out B   (and --clip speaker-b --frames 73)
+    .venv/bin/python bench/mouth_crop.py ... --label after --out A   (this checkout)
     .venv/bin/python bench/make_fill_crop.py docs/images/mouth-crop.png \
         B/speaker-e.mouth.f163.png A/speaker-e.mouth.f163.png B/...f122.png A/...f122.png \
         B/speaker-b.mouth.f73.png A/speaker-b.mouth.f73.png
 
+docs/images/mouth-crop-a.png (speaker-a frame 94, speaker-d frame 165; before = 67e4e03,
+the appearance change stopping at the strips' edge: the inner-lip polygon as a white
+outline at gain 2 on speaker-a), the same way with ``--label "before 67e4e03"``.
+
 Run:  .venv/bin/python bench/mouth_crop.py --clip speaker-e --out /tmp/D/crops/after \\
-          [--gains 1,1.5,2] [--frames 60,61] [--widest 3] [--zoom 2]
+          [--gains 1,1.5,2] [--frames 60,61] [--widest 3] [--zoom 2] [--label after]
 """
 
 from __future__ import annotations
@@ -55,6 +61,33 @@ def crop(img: np.ndarray, centre: np.ndarray, size: tuple[int, int]) -> np.ndarr
     return img[y0 : y0 + h, x0 : x0 + w]
 
 
+HEADING = 16
+"""Height (px) of the white strip above the tiles with their headings."""
+
+LABEL_WIDTH = 112
+"""Width (px) of the white strip left of the tiles with the row's label."""
+
+
+def _text(img: np.ndarray, text: str, org: tuple[int, int]) -> None:
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def labelled(tiles: list[np.ndarray], headings: list[str], label: list[str]) -> np.ndarray:
+    """One row: the tiles side by side (2 px white between), each under its heading, with
+    the row's label (one line per string) in a white strip on the left. (h, w, 3) uint8."""
+    h = max(t.shape[0] for t in tiles)
+    w = LABEL_WIDTH + sum(t.shape[1] for t in tiles) + 2 * (len(tiles) - 1)
+    row = np.full((HEADING + h, w, 3), 255, np.uint8)
+    x = LABEL_WIDTH
+    for t, head in zip(tiles, headings):
+        row[HEADING : HEADING + t.shape[0], x : x + t.shape[1]] = t
+        _text(row, head, (x + 2, HEADING - 4))
+        x += t.shape[1] + 2
+    for k, line in enumerate(label):
+        _text(row, line, (4, HEADING + 12 + 15 * k))
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clip", default="speaker-e")
@@ -65,6 +98,9 @@ def main() -> None:
     ap.add_argument("--widest", type=int, default=3)
     ap.add_argument("--zoom", type=int, default=1)
     ap.add_argument("--size", type=float, default=0.5, help="crop width, of the face size")
+    ap.add_argument(
+        "--label", default="", help="the row's last label line (e.g. 'before 7a78d66', 'after')"
+    )
     args = ap.parse_args()
     import studio
     from studio.io.model_file import load_model
@@ -108,12 +144,11 @@ def main() -> None:
         for g in gains:
             out = renderers[g].render(i, frames[i], pts[i])
             tiles.append(crop(np.asarray(out.image), c, box))
-        row = np.concatenate(
-            [np.pad(t, ((0, 0), (0, 2), (0, 0)), constant_values=255) for t in tiles], 1
-        )
-        row = row[:, :-2]
         if args.zoom > 1:
-            row = np.repeat(np.repeat(row, args.zoom, 0), args.zoom, 1)
+            tiles = [np.repeat(np.repeat(t, args.zoom, 0), args.zoom, 1) for t in tiles]
+        heads = ["source"] + [f"gain {g:g}" for g in gains]
+        label = [args.clip, f"frame {i}"] + ([args.label] if args.label else [])
+        row = labelled(tiles, heads, label)
         path = args.out / f"{args.clip}.mouth.f{i}.png"
         cv2.imwrite(str(path), cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
         print(f"frame {i}: tracked opening {opening(pts[i]):.1f} px -> {path}")
