@@ -17,13 +17,16 @@ Per frame, ``render_composited`` uploads the part of the frame under the face's 
 box into the colour target, uploads the vertex positions and boundary segments (a few KB),
 draws the mesh once (the feathering is computed per fragment from the boundary segments,
 the blending is fixed-function) and reads the bounding box back; the rest of the output is
-a copy of the input frame. Colour matching adds a second upload of that region (into a
-texture the statistics pass samples), one mesh draw into the depth buffer alone that sums
-the band statistics with integer atomics (OpenGL 4.3), and a read of that 16 KB buffer;
-the gain and offset are computed on the CPU (:func:`render_cpu.colour_transfer`, the
-oracle's own formula) and the composite draw reuses the resolved depths (depth test
-EQUAL). (Computing the gain on the GPU, to spare the CPU the wait, was tried: no faster
-on llvmpipe.)
+a copy of the input frame. The face is drawn in the coordinates of its own box (the points
+translated by whole pixels, in a viewport whose size depends on the box's size only), so the
+same face gives the same bytes wherever it lies and whatever the frame's size: live's
+model-only face, drawn in a box round it, is the export's. Colour matching adds a second
+upload of that region (into a texture the statistics pass samples), one mesh draw into the
+depth buffer alone that sums the band statistics with integer atomics (OpenGL 4.3), and a
+read of that 16 KB buffer; the gain and offset are computed on the CPU
+(:func:`render_cpu.colour_transfer`, the oracle's own formula) and the composite draw
+reuses the resolved depths (depth test EQUAL). (Computing the gain on the GPU, to spare
+the CPU the wait, was tried: no faster on llvmpipe.)
 
 A context belongs to the thread that created it: make and use a renderer in one thread.
 
@@ -146,6 +149,19 @@ def _clip_box(points: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int,
     if x1 <= x0 or y1 <= y0:
         return None
     return x0, y0, x1 - x0, y1 - y0
+
+
+def _face_box(points: np.ndarray) -> tuple[int, int, int, int]:
+    """(x, y, w, h) of the pixels that can be covered by a mesh with these vertices,
+    unclipped (:func:`_clip_box` before the clipping)."""
+    lo = np.floor(points.min(0)).astype(np.int64) - 1
+    hi = np.ceil(points.max(0)).astype(np.int64) + 2
+    return int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1])
+
+
+def _pow2(n: int) -> int:
+    """The smallest power of two >= n (and >= 16)."""
+    return max(16, 1 << (int(n) - 1).bit_length())
 
 
 def _set(prog: Any, name: str, value: Any) -> None:
@@ -577,15 +593,39 @@ class GLRenderer:
         self.background = tuple(int(c) for c in background)
         _make_current(self.ctx)
         self.drawer = FaceDrawer(self.ctx)
-        size = (self.width, self.height)
+        self._reference: moderngl.Texture | None = None  # frame copy when the canvas is plain
+        self._plain_fbos: dict[str, moderngl.Framebuffer] = {}
+        self._targets: tuple[int, int] = (0, 0)
+        self._fit_targets(self.width, self.height)
+
+    def _fit_targets(self, width: int, height: int) -> None:
+        """Render targets of at least (width, height) pixels: the frame's size, or a face's
+        box larger than the frame (:meth:`render_composited` draws the face at the targets'
+        origin); they only grow."""
+        tw, th = self._targets
+        if width <= tw and height <= th:
+            return
+        if tw:  # grown: a face larger than the frame
+            width, height = -(-max(tw, width) // 64) * 64, -(-max(th, height) // 64) * 64
+            self._release_targets()
+        size = (int(width), int(height))
         self._depth = self.ctx.depth_renderbuffer(size)
         # composited output: RGB8 colour texture holding the frame, blended into in place
         self._canvas = self.ctx.texture(size, 3)
         self._canvas_fbo = self.ctx.framebuffer([self._canvas], self._depth)
         # clears depth only
         self._depth_fbo = self.ctx.framebuffer(depth_attachment=self._depth)
-        self._reference: moderngl.Texture | None = None  # frame copy when the canvas is plain
-        self._plain_fbos: dict[str, moderngl.Framebuffer] = {}
+        self._targets = size
+
+    def _release_targets(self) -> None:
+        objs = [self._canvas_fbo, self._depth_fbo, self._canvas, self._depth, self._reference]
+        for fbo in self._plain_fbos.values():
+            objs += [fbo, *fbo.color_attachments]
+        for o in objs:
+            if o is not None:
+                o.release()
+        self._plain_fbos = {}
+        self._reference = None
 
     @property
     def gl_renderer(self) -> str:
@@ -667,7 +707,7 @@ class GLRenderer:
 
     def _plain_fbo(self, key: str) -> moderngl.Framebuffer:
         if key not in self._plain_fbos:
-            tex = self.ctx.texture((self.width, self.height), 4, dtype=key)
+            tex = self.ctx.texture(self._targets, 4, dtype=key)
             self._plain_fbos[key] = self.ctx.framebuffer([tex], self._depth)
         return self._plain_fbos[key]
 
@@ -679,12 +719,13 @@ class GLRenderer:
         ``(mean_face, std_face, mean_frame, std_frame)`` or None when the band is empty."""
         self.drawer.set_points(dst_points)
         ref = self._reference_texture()
-        ref.write(np.ascontiguousarray(self._check_frame(frame)).tobytes())
-        return self.drawer.band_statistics(ref, (self.width, self.height), band_px, self._depth_fbo)
+        size = (self.width, self.height)
+        ref.write(np.ascontiguousarray(self._check_frame(frame)).tobytes(), viewport=(0, 0, *size))
+        return self.drawer.band_statistics(ref, size, band_px, self._depth_fbo, (0, 0, *size))
 
     def _reference_texture(self) -> moderngl.Texture:
         if self._reference is None:
-            self._reference = self.ctx.texture((self.width, self.height), 3)
+            self._reference = self.ctx.texture(self._targets, 3)
         return self._reference
 
     @_in_own_context
@@ -732,48 +773,69 @@ class GLRenderer:
             out[:] = np.asarray(colour, np.uint8)
         else:
             out = frame.copy()
-        self.drawer.set_points(pts)
-        box = _clip_box(pts, (w, h))
+        box = _clip_box(pts, (w, h)) if np.all(np.isfinite(pts)) else None
         if box is None:
+            self.drawer.set_points(pts)  # (raises on bad points)
             return out
         x, y, bw, bh = box
+        # The face is drawn at the targets' origin, in the coordinates of its own box
+        # (``_face_box``: integer-translated points), in a viewport of a power-of-two size
+        # that depends on the box's size only: the rasteriser and the shaders then see the
+        # same numbers wherever the face is and whatever the frame's size, so a face drawn
+        # in a box round it (live, studio.pipeline.live.rendering.BoxedCompositor) is the
+        # whole frame's face byte for byte. The scissor keeps the frame's part of the box.
+        ox, oy, fw, fh = _face_box(pts)
+        self._fit_targets(fw, fh)
+        self.drawer.set_points(pts - np.array([ox, oy], np.float64))
+        view = _pow2(max(fw, fh))
+        inner = (x - ox, y - oy, bw, bh)  # the frame's part of the face's box, box pixels
         fbo = self._canvas_fbo
-        fbo.viewport = (0, 0, w, h)
+        fbo.viewport = (0, 0, view, view)
+        fbo.scissor = inner
         if plain:
             fbo.use()
-            fbo.clear(*(c / 255.0 for c in colour), 1.0, viewport=box)
+            fbo.clear(*(c / 255.0 for c in colour), 1.0, viewport=inner)
         else:
             self._canvas.write(
-                np.ascontiguousarray(frame[y : y + bh, x : x + bw]).tobytes(), viewport=box
+                np.ascontiguousarray(frame[y : y + bh, x : x + bw]).tobytes(), viewport=inner
             )
         gain, offset = (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
         depth = "less"
-        if colour_match != "none":
-            # the statistics pass reads a separate copy of the frame (sampling the canvas
-            # while it is a render target makes llvmpipe flush it) and leaves the resolved
-            # depths in the shared depth buffer, so the composite pass tests "equal"
-            ref = self._reference_texture()
-            ref.write(np.ascontiguousarray(frame[y : y + bh, x : x + bw]).tobytes(), viewport=box)
-            bwidth = default_band_px(feather_px) if band_px is None else float(band_px)
-            stats = self.drawer.band_statistics(ref, (w, h), bwidth, self._depth_fbo, box)
-            if stats is not None:
-                g, o = colour_transfer(colour_match, *stats)
-                gain, offset = tuple(g), tuple(o)
-            depth = "equal"
-        elif not plain:  # (the plain canvas clear above cleared the depth too)
-            self._depth_fbo.viewport = (0, 0, w, h)
-            self._depth_fbo.clear(depth=1.0, viewport=box)
-        fbo.use()
-        self.drawer.draw_face(
-            fbo,
-            (w, h),
-            mode="composite",
-            feather_px=feather_px,
-            gain=gain,
-            offset=offset,
-            depth=depth,
-        )
-        data = fbo.read(viewport=box, components=3, dtype="f1", alignment=1)
+        dfbo = self._depth_fbo
+        dfbo.scissor = inner
+        try:
+            if colour_match != "none":
+                # the statistics pass reads a separate copy of the frame (sampling the canvas
+                # while it is a render target makes llvmpipe flush it) and leaves the resolved
+                # depths in the shared depth buffer, so the composite pass tests "equal"
+                ref = self._reference_texture()
+                ref.write(
+                    np.ascontiguousarray(frame[y : y + bh, x : x + bw]).tobytes(), viewport=inner
+                )
+                bwidth = default_band_px(feather_px) if band_px is None else float(band_px)
+                stats = self.drawer.band_statistics(ref, (view, view), bwidth, dfbo, inner)
+                if stats is not None:
+                    g, o = colour_transfer(colour_match, *stats)
+                    gain, offset = tuple(g), tuple(o)
+                depth = "equal"
+            elif not plain:  # (the plain canvas clear above cleared the depth too)
+                dfbo.viewport = (0, 0, view, view)
+                dfbo.clear(depth=1.0, viewport=inner)
+            fbo.scissor = inner
+            fbo.use()
+            self.drawer.draw_face(
+                fbo,
+                (view, view),
+                mode="composite",
+                feather_px=feather_px,
+                gain=gain,
+                offset=offset,
+                depth=depth,
+            )
+            data = fbo.read(viewport=inner, components=3, dtype="f1", alignment=1)
+        finally:
+            fbo.scissor = None
+            dfbo.scissor = None
         out[y : y + bh, x : x + bw] = np.frombuffer(data, np.uint8).reshape(bh, bw, 3)
         return out
 
@@ -783,13 +845,7 @@ class GLRenderer:
             return
         _make_current(self.ctx)
         self.drawer.release()
-        objs = [self._canvas_fbo, self._depth_fbo, self._canvas, self._depth, self._reference]
-        for fbo in self._plain_fbos.values():
-            objs += [fbo, *fbo.color_attachments]
-        for o in objs:
-            if o is not None:
-                o.release()
-        self._plain_fbos = {}
+        self._release_targets()
         if self._own_ctx:
             self.ctx.release()
         self.ctx = None

@@ -8,6 +8,10 @@ writer is replaced by one that keeps the frames it is given). The face is larger
 model's base frame, so both shrink it before projecting the appearance: there the live
 session's old crop projection (``project_appearance_cropped``) differed from the export's
 face-box projector by up to 0.12 sd and the frames by a few grey levels.
+
+At 720p the model-only faces are compared directly, wherever the face is: live draws them
+in a box round the face, the export in the whole frame (on GL they differed by one grey
+level on a few pixels a frame until both drew the face in its own box's coordinates).
 """
 
 from __future__ import annotations
@@ -23,8 +27,9 @@ from studio.core.template import face_size
 from studio.io.camera import CapturedFrame
 from studio.io.video import VideoReader
 from studio.pipeline import export as E
-from studio.pipeline.export.frame import FaceBoxProjector
+from studio.pipeline.export.frame import FaceBoxProjector, FrameRenderer
 from studio.pipeline.live import LiveSession
+from studio.pipeline.live.rendering import BoxedCompositor, FaceRenderer
 from tests.pipeline.large_face_clip import FPS, H, N, W, record_large_face
 
 GAINS = {"shape_gain": 1.4, "appearance_gain": 1.3}
@@ -172,3 +177,48 @@ def test_the_live_frame_is_the_exported_frame(
     for i, image in enumerate(exported):
         assert not np.array_equal(image, live_frames[i])  # the gains changed the face
         np.testing.assert_array_equal(live_images[i], image, err_msg=f"frame {i}")
+
+
+@pytest.mark.parametrize("renderer", ["cpu", pytest.param("gl", marks=pytest.mark.gl)])
+def test_the_live_model_face_is_the_exported_face_at_720p(synthetic_model, renderer):
+    """Live's model-only compositor (a :class:`BoxedCompositor`, the face drawn in a box
+    round it) and the export's (the whole frame) give the same bytes at 720p for faces at
+    random places and scales (every fraction of a pixel), at the frame's four edges
+    (partly outside) and one that outgrows live's box."""
+    renderer = _renderer(renderer)
+    m = synthetic_model
+    w, h = 1280, 720
+    faces = FaceRenderer(m, {}, renderer=renderer, background=BACKGROUND, feather_px=4.0)
+    faces.resize((w, h))
+    live = faces.compositor(faces.identity((None, None)), "model")
+    settings = E.ExportSettings.from_dict(
+        {
+            **GAINS,
+            "render": "model",
+            "background": "plain",
+            "background_colour": list(BACKGROUND),
+            "feather_px": 4.0,
+        }
+    )
+    export = FrameRenderer(m, settings, size=(w, h), renderer=renderer).compositor
+    try:
+        assert isinstance(live, BoxedCompositor) and live.name == export.name == renderer
+        rng = np.random.default_rng(8)
+        base = m.base.base_points - m.base.base_points.mean(0)
+        cases = []
+        for _ in range(12):
+            cases.append(base * rng.uniform(1.5, 3.0) + rng.uniform([150, 150], [w - 150, h - 150]))
+        s = 2.0
+        cases += [base * s + [20, h / 2], base * s + [w / 2, 15], base * s + [w - 25, h / 2]]
+        cases += [base * s + [w / 2, h - 10], base * s + [-40.3, -30.7]]
+        cases.append(base * 4.5 + [w / 2 + 0.37, h / 2 - 0.61])  # past live's box
+        for k, dst in enumerate(cases):
+            lam = rng.normal(0, 0.7, m.n_appearance_modes)
+            a = live.compose(None, None, dst, lam)
+            b = export.compose(None, None, dst, lam)
+            assert (b != BACKGROUND).any(axis=2).sum() > 500, k  # a face was drawn
+            np.testing.assert_array_equal(a, b, err_msg=f"face {k}")
+        assert live.remade == 1 and live.box[0] * live.box[1] < w * h
+    finally:
+        faces.release()
+        export.close()
