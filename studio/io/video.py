@@ -1602,6 +1602,12 @@ def x264_asm_flags() -> str | None:
     return None
 
 
+_WRITER_SWS_THREADS = 1
+"""swscale threads of :meth:`VideoWriter.write`'s RGB conversion: one, in the writer's
+thread (as :func:`rgb_to_yuv420`): slice threads cost more CPU per frame and compete with
+the encoder's threads for the cores; the bytes are the same either way."""
+
+
 class VideoWriter:
     """Write an H.264 video (libx264, yuv420p) at an exact frame rate, atomically.
 
@@ -1695,6 +1701,8 @@ class VideoWriter:
         self.n_written = 0
         self._closed = False
         self._audio = None
+        self._rgba: av.VideoFrame | None = None  # RGB frames' reused input (see write)
+        self._sws: VideoReformatter | None = None
         if audio_from is not None:
             self._audio = _AudioCarrier(Path(audio_from), fmt, audio_start)
         self._atomic = atomic_path(self.path, suffix=self.path.suffix)
@@ -1752,18 +1760,34 @@ class VideoWriter:
                 f"expected a ({self.height}, {self.width}, 3) uint8 RGB image, "
                 f"got {arr.shape} {arr.dtype}"
             )
-        pad_w = self.output_size[0] - self.width
-        pad_h = self.output_size[1] - self.height
-        if pad_w or pad_h:
-            arr = np.pad(arr, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-        # rgba: swscale's SIMD input path, 2.2x faster than rgb24 for the same bytes
-        # (tests/io/test_video_yuv.py::test_rgba_input_converts_as_rgb24)
-        rgba = cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2RGBA)
-        frame = av.VideoFrame.from_ndarray(rgba, format="rgba")
-        frame = frame.reformat(
-            format="yuv420p", dst_colorspace=self.colour.sws, dst_color_range=ColorRange.MPEG
+        self._encode(self._rgb_frame(arr))
+
+    def _rgb_frame(self, arr: np.ndarray) -> av.VideoFrame:
+        """The yuv420p frame of an RGB image, as :func:`rgb_to_yuv420` converts: RGB ->
+        RGBA straight into the writer's reused input frame (swscale's SIMD input path,
+        2.2x faster than rgb24 for the same bytes: tests/io/test_video_yuv.py::
+        test_rgba_input_converts_as_rgb24), an odd last column/row repeated there, and
+        the writer's own swscale context (kept: a new one per frame costs its set-up)."""
+        pw, ph = self.output_size
+        if self._rgba is None:
+            self._rgba = av.VideoFrame(pw, ph, "rgba")
+            self._sws = VideoReformatter()
+        dst = _rows(self._rgba, 0, ph, 4 * pw).reshape(ph, pw, 4)
+        h, w = self.height, self.width
+        inner = dst[:h, :w]
+        if cv2.cvtColor(arr, cv2.COLOR_RGB2RGBA, dst=inner) is not inner:  # pragma: no cover
+            inner[:] = cv2.cvtColor(arr, cv2.COLOR_RGB2RGBA)
+        if pw > w:  # as np.pad(mode="edge"): the last column, then the last row, repeated
+            dst[:h, w] = dst[:h, w - 1]
+        if ph > h:
+            dst[h] = dst[h - 1]
+        return self._sws.reformat(
+            self._rgba,
+            format="yuv420p",
+            dst_colorspace=self.colour.sws,
+            dst_color_range=ColorRange.MPEG,
+            threads=_WRITER_SWS_THREADS,
         )
-        self._encode(frame)
 
     def _yuv_frame(self, yuv: Yuv420) -> av.VideoFrame:
         if (yuv.height, yuv.width) != (self.height, self.width):

@@ -168,6 +168,35 @@ def test_rgb_to_yuv420_is_what_the_writer_encodes(tmp_path, w, h, colour):
     np.testing.assert_array_equal(v, yuv.v)
 
 
+@pytest.mark.parametrize(("w", "h"), [(64, 48), (65, 48), (64, 49), (33, 21)])
+def test_the_writer_reuses_its_input_frame_without_leaking_a_frame_into_the_next(tmp_path, w, h):
+    """The writer converts RGB into one reused RGBA frame: each decoded frame (crf 0) is
+    swscale's rgb24 conversion of its own image, padded by repeating the last column and
+    row (np.pad, independently), whatever came before; a strided view converts as its copy."""
+    rng = np.random.default_rng(21)
+    wide = rng.integers(0, 256, (h, w + 5, 3), dtype=np.uint8)
+    images = [
+        _textured(w, h, 1),
+        np.zeros((h, w, 3), np.uint8),  # a flat frame after a textured one
+        wide[:, 2 : 2 + w],  # a view with a row stride
+        _textured(w, h, 2)[:, ::-1],  # a view with a negative column stride
+        np.full((h, w, 3), 255, np.uint8),
+    ]
+    path = _lossless(tmp_path / "s.mkv", images)
+    with VideoReader(path) as r:
+        back = [yuv for _, _, yuv in r.frames(yuv=True)]
+    assert len(back) == len(images)
+    for img, yuv in zip(images, back, strict=True):
+        padded = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+        ref = av.VideoFrame.from_ndarray(np.ascontiguousarray(padded), format="rgb24").reformat(
+            format="yuv420p", dst_colorspace=VideoColour().sws, dst_color_range=ColorRange.MPEG
+        )
+        for k, plane in enumerate((yuv.y, yuv.u, yuv.v)):
+            ph, pw = plane.shape
+            want = np.frombuffer(ref.planes[k], np.uint8).reshape(-1, ref.planes[k].line_size)
+            np.testing.assert_array_equal(plane, want[:ph, :pw])
+
+
 @pytest.mark.parametrize(("w", "h"), [(64, 48), (66, 50), (1920, 1080)])
 @pytest.mark.parametrize("colour", [VideoColour(), BT709], ids=["bt601", "bt709"])
 def test_rgba_input_converts_as_rgb24(w, h, colour):
