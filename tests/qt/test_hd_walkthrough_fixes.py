@@ -1,7 +1,10 @@
-"""The desktop studio walked through on HD footage (speaker-f, 720p; session five): one
-test per fault found. Each failed before its fix."""
+"""The desktop studio walked through on HD footage (speaker-f, 720p; session five): a test
+per fault found, each failing before its fix, and beside some a test of what the fix keeps
+(a name the user chose, the hue of a darkened colour)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -178,3 +181,24 @@ def test_one_frame_of_delay_is_one_frame(qtbot, panel_ctx):
     doc.set_manipulation(delay_frames=3)
     assert panel.delay_spin.text() == "3 frames"
     assert manipulation_summary(doc.manipulation).endswith("delay 3 frames")
+
+
+def test_the_suggested_name_tells_per_mode_and_render_conditions_apart(
+    export_panel, panel_ctx, tmp_path
+):
+    """At gain 1.5 with shape mode 2 at +1.2 sd the panel proposed the plain gain-1.5
+    stimulus's name (so 'Replace it?'): the name now carries what else differs."""
+    doc, panel = panel_ctx.document, export_panel
+    stem = doc.current_clip_id
+    d = tmp_path / "proj" / "stimuli"
+    doc.set_manipulation(shape_gain=1.5)
+    assert panel.out_edit.text() == str(d / f"{stem}_shape1.5.mp4")
+    doc.set_manipulation(shape_mode_offsets=np.array([0.0, 1.2]))
+    assert panel.out_edit.text() == str(d / f"{stem}_shape1.5_s2+1.2.mp4")
+    doc.set_manipulation(appearance_mode_gains=np.array([1.0, 1.0, 2.0]), delay_frames=2)
+    assert panel.out_edit.text() == str(d / f"{stem}_shape1.5_s2+1.2_a3x2_delay2.mp4")
+    panel.render_combo.setCurrentIndex(panel.render_combo.findData("model"))
+    assert panel.out_edit.text() == str(d / f"{stem}_shape1.5_s2+1.2_a3x2_delay2_model.mp4")
+    doc.set_manipulation(shape_mode_offsets=np.array([0.5, 0.5, 0.5, 0.5, 0.5]))
+    name = Path(panel.out_edit.text()).name
+    assert name.startswith(f"{stem}_shape1.5_modes-") and name.endswith("_delay2_model.mp4")

@@ -13,6 +13,7 @@ the form's (export options, not part of the session).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -523,7 +524,34 @@ class ExportPanel(QWidget):
         ]
         if m.transfer_target:
             parts.append(f"{m.transfer_mode}-{m.transfer_target}")
-        stem = re.sub(r"[^A-Za-z0-9_.\-]+", "_", "_".join([clip.id, *parts]))
+        # per-mode settings, the time filters and the form make other stimuli too: named,
+        # two conditions differing only there would otherwise propose one file
+        modes = [
+            f"{tag}{i + 1}{v:+g}"
+            for field, tag in (("shape_mode_offsets", "s"), ("appearance_mode_offsets", "a"))
+            for i, v in enumerate(getattr(m, field))
+            if v
+        ] + [
+            f"{tag}{i + 1}x{v:g}"
+            for field, tag in (("shape_mode_gains", "s"), ("appearance_mode_gains", "a"))
+            for i, v in enumerate(getattr(m, field))
+            if v != 1.0
+        ]
+        if len(modes) > 4:  # (a long list: a short digest of it)
+            modes = ["modes-" + hashlib.sha1("_".join(modes).encode()).hexdigest()[:6]]
+        parts += modes
+        if m.smoothing is not None:
+            parts.append("smooth")
+        if m.delay_frames:
+            parts.append(f"delay{m.delay_frames}")
+        if m.ramp is not None:
+            parts.append("ramp")
+        o = form_options(self.doc)
+        if o["render"] == "model":
+            parts.append("model")
+        if o["background"] == "plain":
+            parts.append("plain")
+        stem = re.sub(r"[^A-Za-z0-9_.+\-]+", "_", "_".join([clip.id, *parts]))
         return self._stimuli_dir(clip) / f"{stem if parts else clip.id + '_rerendered'}.mp4"
 
     def _refresh_targets(self, source: str | None) -> None:
@@ -577,6 +605,9 @@ class ExportPanel(QWidget):
     def _on_panel_state_changed(self, event) -> None:
         if event.panel == FORM_PANEL:
             self._show_form()
+            clip = self.doc.current_clip
+            if self._out_auto and clip is not None:
+                self.out_edit.setText(str(self._default_out(clip)))  # (model / plain)
 
     def _show_form(self) -> None:
         """Show the session's form state in the combos (without echoing it back)."""
