@@ -94,11 +94,14 @@ def settings_record(
     renderer_requested: str,
     renderer_info: str,
     colour: Any = None,
+    sha256s: dict[Path, str] | None = None,
 ) -> dict[str, Any]:
     """The settings record ``OUT.json`` of an export (see docs/file-formats.md).
 
     ``model`` and ``target_model`` are ``(AAM or None, file or None[, sha256])``: the
-    file's SHA-256 is computed unless given.
+    file's SHA-256 is computed unless given. ``sha256s``: hashes already computed (the
+    source and background videos, hashed beside the export), by path; any other file is
+    hashed here.
 
     ``colour`` is the source's :class:`studio.io.video.VideoColour` when its 4:2:0 planes
     went to the encoder (the yuv passthrough: every byte outside the face is the decoded
@@ -106,6 +109,13 @@ def settings_record(
     s = settings
     out_path = result.path
     bg = background
+    known = {} if sha256s is None else sha256s
+
+    def sha256_of(path: Path | None) -> str | None:
+        if path is not None and Path(path) in known:
+            return known[Path(path)]
+        return _sha256(path)
+
     return {
         "format": EXPORT_FORMAT,
         "version": EXPORT_VERSION,
@@ -113,7 +123,7 @@ def settings_record(
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "output": {
             "path": str(out_path.resolve()),
-            "sha256": _sha256(out_path),
+            "sha256": sha256_of(out_path),
             "codec": "h264",
             "n_frames": result.n_frames,
             "fps": float(rate),
@@ -128,21 +138,21 @@ def settings_record(
         },
         "source": {
             "path": str(Path(video).resolve()),
-            "sha256": _sha256(Path(video)),
+            "sha256": sha256_of(Path(video)),
             "n_frames": n_source,
         },
         "track": {
             "path": None if track.path is None else str(track.path.resolve()),
-            "sha256": _sha256(track.path),
+            "sha256": sha256_of(track.path),
             "n_tracked": int(np.asarray(track.ok).sum()),
         },
         "background_video": None
         if bg is None
         else {
             "path": str(bg.path.resolve()),
-            "sha256": _sha256(bg.path),
+            "sha256": sha256_of(bg.path),
             "track": None if bg.track_path is None else str(bg.track_path.resolve()),
-            "track_sha256": _sha256(bg.track_path),
+            "track_sha256": sha256_of(bg.track_path),
             "frame": bg.frame,
         },
         "model": _model_entry(*model),

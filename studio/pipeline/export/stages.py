@@ -162,6 +162,53 @@ class Beside:
         self._value = self._error = None
 
 
+HASH_BLOCK = 1 << 20
+"""Bytes :class:`HashBeside` reads at a time (its stop flag is checked between blocks)."""
+
+
+class HashBeside:
+    """The SHA-256 of a file, computed in a daemon thread beside the export (hashlib
+    releases the GIL over each block), so a long source's hash costs no wall time at the
+    end; :meth:`stop` ends it within a block when the export fails or is cancelled.
+
+    :meth:`result` waits for it and returns the hash (as
+    :func:`studio.io.files.file_sha256` gives it), or raises that function's
+    :class:`~studio.errors.StudioError` naming the file when it cannot be read.
+    """
+
+    def __init__(self, path: str | Path, name: str = "export-hash") -> None:
+        self.path = Path(path)
+        self._stop = threading.Event()
+        self._beside = Beside(self._hash, name)
+
+    def _hash(self) -> str | None:
+        import hashlib
+
+        from studio.io.files import file_sha256
+
+        digest = hashlib.sha256()
+        try:
+            with open(self.path, "rb") as f:
+                while block := f.read(HASH_BLOCK):
+                    if self._stop.is_set():
+                        return None
+                    digest.update(block)
+        except OSError:
+            # the one-line error naming the file, worded as every record's hash words it
+            return file_sha256(self.path)
+        return digest.hexdigest()
+
+    def result(self) -> str:
+        value = self._beside.result()
+        assert value is not None, "the hash was stopped"
+        return value
+
+    def stop(self) -> None:
+        """Stop hashing (within one block) and wait for the thread to leave."""
+        self._stop.set()
+        self._beside.discard(lambda _: None)
+
+
 def _open_writer(
     path: Path,
     rate,
@@ -195,4 +242,4 @@ def _open_writer(
     return w, w.x264_asm
 
 
-__all__ = ["END", "POLL_S", "Beside", "Stages", "Stopped", "StuckStage"]
+__all__ = ["END", "POLL_S", "Beside", "HashBeside", "Stages", "Stopped", "StuckStage"]

@@ -13,8 +13,9 @@ unmodified and flagged (see :mod:`.frame` for a copy or map).
 Next to ``OUT.mp4`` the export writes
 
 * ``OUT.json``: the settings record (every setting, the sha256 of the source video, the
-  track and the model files, studio version, renderer, frame count); :func:`reproduce`
-  re-runs an export from it;
+  track and the model files, studio version, renderer, frame count; the videos are hashed
+  beside the export, :class:`.stages.HashBeside`); :func:`reproduce` re-runs an export
+  from it;
 * ``OUT.params.csv``: the manipulated shape, appearance and pose parameters per frame.
 
 :func:`export_set` runs a condition matrix (e.g. gains x targets) across processes and writes
@@ -63,7 +64,7 @@ from .settings import (
     ExportWriteError,
     Progress,
 )
-from .stages import END, Beside, Stages, StuckStage, _open_writer
+from .stages import END, Beside, HashBeside, Stages, StuckStage, _open_writer
 
 QUEUE_FRAMES = 4
 """Frames the encode queue holds (and the decode queue at least): enough to even out the
@@ -194,7 +195,12 @@ def _export_video(
     reader = opening.result()
     bg: BackgroundVideo | None = None
     fr: FrameRenderer | None = None
+    # the record's hashes of the videos, computed beside the export (a long source's
+    # hash would otherwise cost its whole read at the end)
+    hashes: dict[Path, HashBeside] = {}
     try:
+        if record:
+            hashes[video] = HashBeside(video)
         n = reader.n_frames
         rate = reader.rate
         size = (reader.width, reader.height)
@@ -208,6 +214,8 @@ def _export_video(
                 s.background_video, s.background_track, out_model, s.background_frame
             )
             size = bg.size
+            if record and bg.path not in hashes:
+                hashes[bg.path] = HashBeside(bg.path, "export-hash-background")
         fr = FrameRenderer(
             src,
             s,
@@ -282,6 +290,7 @@ def _export_video(
                         renderer_requested=renderer,
                         renderer_info=fr.info(),
                         colour=colour,
+                        sha256s={p: h.result() for p, h in hashes.items()},
                     )
                     with _atomic(result.record_path) as tmp_record:
                         tmp_record.write_text(json.dumps(rec, indent=2) + "\n", encoding="utf-8")
@@ -293,6 +302,8 @@ def _export_video(
             writer.abort()
             raise
     finally:
+        for h in hashes.values():
+            h.stop()  # at once: a failed or cancelled export does not wait for its hash
         if fr is not None:
             fr.close()
         reader.close()
