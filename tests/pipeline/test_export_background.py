@@ -307,3 +307,41 @@ def test_cli_background_and_detail_options():
         args = ap.parse_args(f"v.mp4 -m A.npz --track t.csv -o o.mp4 {bad}".split())
         with pytest.raises(E.ExportError, match="background"):
             cli.settings_from_args(args)
+
+
+@pytest.mark.parametrize(("cache", "n_decoded"), [(32, 2 * CN), (4, 2 * CN + 2)])
+def test_a_canvas_sequence_is_decoded_once_and_as_read_by_index(
+    data, monkeypatch, cache, n_decoded
+):
+    """The sequence's frames come from the opening check's decoder, then in order (a canvas
+    frame is decoded once per loop, not twice as the check's and the reader's by index); a
+    canvas the reader's cache holds is looped from it (its second loop decoded by index,
+    then no more). Every frame equals VideoReader.read's, also out of order."""
+    import studio.io.video as V
+    import studio.pipeline.export.inputs as I
+    from studio.pipeline.export.inputs import BackgroundVideo
+
+    d, _, _ = data
+    with VideoReader(d / "canvas.mp4") as r:
+        want = [r.read(k) for k in range(CN)]
+    decoded = []
+    real = V.VideoReader._decoded
+
+    def counted(self, container, stream):
+        for f in real(self, container, stream):
+            decoded.append(f.pts)
+            yield f
+
+    monkeypatch.setattr(V.VideoReader, "_decoded", counted)
+    monkeypatch.setattr(I, "BACKGROUND_CACHE_FRAMES", cache)
+    bg = BackgroundVideo(d / "canvas.mp4", d / "canvas.npy", load_model(d / "B.npz"))
+    try:
+        for i in range(2 * CN + 2):  # loops twice over the canvas
+            for _ in range(2):  # a frame asks for its canvas more than once
+                np.testing.assert_array_equal(bg.canvas(i), want[i % CN])
+        assert len(decoded) == n_decoded
+        for j in (5, 2, 6, 0):  # out of order
+            np.testing.assert_array_equal(bg.canvas(j), want[j])
+    finally:
+        bg.close()
+    assert bg._seq is None

@@ -87,6 +87,16 @@ def _points_of_track(track: Any) -> tuple[np.ndarray, np.ndarray]:
     return full, full_ok
 
 
+BACKGROUND_DECODE_THREADS = 1
+"""Decoder threads of the background video (read in the render thread, frame by frame):
+one, as the source's (:data:`studio.pipeline.export.video.DECODE_THREADS`)."""
+
+
+BACKGROUND_CACHE_FRAMES = 32
+"""Decoded frames the background video's reader keeps (its ``cache_size``, as before): a
+canvas this short is decoded once, then looped from the cache."""
+
+
 class BackgroundVideo:
     """The canvas of ``background="video"``: frames of another video, typically the target
     person's own for a map or copy (the source's behaviour on the target's face, in a video
@@ -124,7 +134,19 @@ class BackgroundVideo:
         from studio.io.video import VideoReader
 
         self.path = Path(video)
-        self.reader = VideoReader(self.path)
+        # a sequence is read once from its start: the opening check's decoder goes on into
+        # it (prime: its first frames decoded once), in the render thread (one decoder
+        # thread, as the source's); a still frame is read once (nothing kept)
+        self.reader = VideoReader(
+            self.path,
+            prime=frame is None,
+            threads=BACKGROUND_DECODE_THREADS,
+            cache_size=BACKGROUND_CACHE_FRAMES,
+        )
+        self._looped = False  # the sequence has reached its last frame once
+        self._seq: Any = None  # the sequence's frames() iterator
+        self._seq_next = 0  # the canvas frame it yields next
+        self._last: tuple[int, np.ndarray] | None = None  # the canvas read last
         try:
             n = self.reader.n_frames
             self.size = (self.reader.width, self.reader.height)
@@ -154,6 +176,7 @@ class BackgroundVideo:
             self._shape = model.shape
             self._anchor: dict[int, np.ndarray] = {}
             self.n_frames = n
+            self._short = n <= BACKGROUND_CACHE_FRAMES
         except BaseException:
             self.reader.close()
             raise
@@ -163,10 +186,40 @@ class BackgroundVideo:
         return self.frame if self.frame is not None else int(i) % self.n_frames
 
     def canvas(self, i: int) -> np.ndarray:
-        """(h, w, 3) uint8 canvas for output frame ``i`` (do not modify it)."""
+        """(h, w, 3) uint8 canvas for output frame ``i`` (do not modify it).
+
+        A sequence is decoded in order (:meth:`VideoReader.frames`, from frame 0 again
+        when it loops; from the frame asked for when the frames are asked out of order),
+        the last canvas kept for the frame's further calls."""
         if self.frame is not None:
             return self._still
-        return self.reader.read(self.index(i))
+        j = self.index(i)
+        if self._last is not None and self._last[0] == j:
+            return self._last[1]
+        # a canvas the reader's cache holds whole is decoded by index after its first
+        # loop (from the cache, once it has them all)
+        img = None if self._looped and self._short else self._next_in_sequence(j)
+        if img is None:  # out of order, or the file ended early: decode it by index
+            self._end_sequence()
+            img = self.reader.read(j)
+        self._looped |= j == self.n_frames - 1
+        self._last = (j, img)
+        return img
+
+    def _next_in_sequence(self, j: int) -> np.ndarray | None:
+        if self._seq is None or j != self._seq_next:
+            self._end_sequence()
+            self._seq, self._seq_next = self.reader.frames(j, on_error="stop"), j
+        item = next(self._seq, None)
+        if item is None or item[0] != j:
+            return None
+        self._seq_next = j + 1
+        return item[2]
+
+    def _end_sequence(self) -> None:
+        if self._seq is not None:
+            self._seq.close()  # its decoder's container closes
+            self._seq = None
 
     def anchor(self, i: int) -> np.ndarray:
         """(4,) pose ``A_i`` of the canvas face for output frame ``i``."""
@@ -221,6 +274,8 @@ class BackgroundVideo:
         return pts @ move[:2, :2].T + move[:2, 2]
 
     def close(self) -> None:
+        self._end_sequence()
+        self._last = None
         self.reader.close()
 
 
