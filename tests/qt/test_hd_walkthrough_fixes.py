@@ -202,3 +202,45 @@ def test_the_suggested_name_tells_per_mode_and_render_conditions_apart(
     doc.set_manipulation(shape_mode_offsets=np.array([0.5, 0.5, 0.5, 0.5, 0.5]))
     name = Path(panel.out_edit.text()).name
     assert name.startswith(f"{stem}_shape1.5_modes-") and name.endswith("_delay2_model.mp4")
+
+
+def test_while_the_clip_is_tracked_the_views_say_so(qtbot, panel_ctx, monkeypatch):
+    """During Track clip (17 s on speaker-f) the re-rendered and manipulated views said
+    'Not tracked yet. Press Track clip' beside the running progress bar."""
+    import threading
+
+    import studio.pipeline.track as pipeline_track
+    from studio.errors import Cancelled
+    from studio.qt.panels.tracking import TrackingPanel
+
+    release = threading.Event()
+
+    def slow_track_video(video_path, model, init_points=None, progress=None, cancel=None):
+        while not release.wait(0.01):
+            if cancel is not None and cancel():
+                break
+        raise Cancelled()
+
+    monkeypatch.setattr(pipeline_track, "track_video", slow_track_video)
+    doc = panel_ctx.document
+    doc.set_track("clip", None)
+    panel = TrackingPanel(panel_ctx)
+    qtbot.addWidget(panel)
+    panel.show()
+    panel.render_now()
+
+    def said():
+        return (
+            panel.rerendered_view.message.textItem.toPlainText(),
+            panel.manipulated_view.message.textItem.toPlainText(),
+        )
+
+    assert all(m.startswith("Not tracked yet") for m in said())
+    panel.track_button.click()
+    panel.render_now()
+    assert all(m.startswith("Tracking …") for m in said())
+    assert panel.tracking_clip() == "clip"
+    release.set()
+    qtbot.waitUntil(lambda: panel.job is None, timeout=10000)
+    panel.render_now()
+    assert all(m.startswith("Not tracked yet") for m in said())  # (cancelled: as before)

@@ -886,7 +886,12 @@ class TrackingPanel(QWidget):
         if dirty & {"frame", "overlay"}:
             self._update_mesh(track, i)
         if track is None or i >= track.n_frames:
-            msg = "Not tracked yet.\nPress “Track clip”." if track is None else "Beyond the track"
+            if track is None and self.tracking_clip() == clip.id:
+                msg = "Tracking …\n(the views fill in when it is done)"
+            elif track is None:
+                msg = "Not tracked yet.\nPress “Track clip”."
+            else:
+                msg = "Beyond the track"
             self.rerendered_view.set_image(frame, msg)
             self.manipulated_view.set_image(frame, msg)
             return
@@ -1172,10 +1177,18 @@ class TrackingPanel(QWidget):
             on_done=lambda track: self._on_tracked(clip_id, track),
             on_error=lambda e: self.ctx.report_error(f"Tracking {clip_id} failed", e),
         )
+        self._job_clip = clip_id
         self.ctx.jobs.progress.connect(self._on_job_progress)
         self.cancel_button.setEnabled(True)
         self.track_button.setEnabled(False)
+        self._schedule("frame")  # ("Tracking …" over the views, not "Press Track clip")
         self.ctx.status(f"Tracking {clip_id} with {name} ...", 3000)
+
+    def tracking_clip(self) -> str | None:
+        """The id of the clip the panel's Track clip job is tracking (None: no job)."""
+        if self._job is not None and self._job.is_running:
+            return getattr(self, "_job_clip", None)
+        return None
 
     def cancel_tracking(self) -> None:
         if self._job is not None:
@@ -1226,7 +1239,7 @@ class TrackingPanel(QWidget):
             pass
         self.progress.setVisible(False)
         self.cancel_button.setEnabled(False)
-        self._schedule("controls")
+        self._schedule("controls", "frame")
 
     @property
     def job(self) -> Any:
