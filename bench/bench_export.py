@@ -126,14 +126,15 @@ def stage_times(
             dst = model.shape_instance(o.shape_params, o.pose)
             fr.compositor.compose(frames[i], pts[i], dst, o.appearance_params, lam)
 
-    def to_yuv():  # what VideoWriter.write does before x264
-        import av
-        from av.video.reformatter import ColorRange, Colorspace
-
-        for i in ok:
-            av.VideoFrame.from_ndarray(frames[i], format="rgb24").reformat(
-                format="yuv420p", dst_colorspace=Colorspace.ITU601, dst_color_range=ColorRange.MPEG
-            )
+    def to_yuv():  # what VideoWriter.write does before x264 (its reused input frame)
+        h, w = frames[ok[0]].shape[:2]
+        with tempfile.TemporaryDirectory() as td:
+            wr = VideoWriter(Path(td) / "c.mp4", 25, w, h)
+            try:
+                for i in ok:
+                    wr._rgb_frame(frames[i])
+            finally:
+                wr.abort()
 
     def render_all(yuv: bool):
         """The export's whole per-frame work (FrameRenderer.render) on RGB frames or on

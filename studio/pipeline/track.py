@@ -617,6 +617,13 @@ speaker-e 1080p); a live session (capped by default) fits in 15 ms p50 against 2
 without the cap."""
 
 
+TRACK_DECODE_THREADS = 1
+"""Decoder threads while the frames are decoded ahead (``prefetch`` > 0): one, in the
+decode-ahead thread, which overlaps the fitting on the second core; without
+``prefetch`` the decoder takes FFmpeg's frame threads (decoding and fitting then take
+turns, and the frame threads use the idle core)."""
+
+
 def _run_tracking(*args: Any, **kwargs: Any) -> dict:
     """:func:`_track_frames` with BLAS capped at :data:`TRACK_BLAS_THREADS` threads
     (process-wide, reference-counted, restored afterwards: :mod:`studio.core.threads`;
@@ -641,7 +648,11 @@ def _track_frames(
     path = Path(video_path)
     t_start = time.perf_counter()
     tracker = Tracker(model, init_points=init_points, detector=detector, **tracker_options)
-    with VideoReader(path) as reader:
+    # from frame 0 the opening check's decoder goes on into the tracking (its first frames
+    # decoded once: prime); decoding ahead in its own thread, the decoder takes one thread
+    # (FFmpeg's frame threads cost more CPU per frame and compete with the fitting)
+    threads = TRACK_DECODE_THREADS if prefetch else 0
+    with VideoReader(path, prime=max(0, int(start)) == 0, threads=threads) as reader:
         start = max(0, int(start))
         end = reader.n_frames if stop is None else min(int(stop), reader.n_frames)
         total = max(0, end - start)  # from the packets; the count itself comes from decoding
