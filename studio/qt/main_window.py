@@ -228,6 +228,14 @@ class JobStatus(QWidget):
         if jobs and jobs[-1].name == name:
             self.bar.setRange(0, max(total, 1))
             self.bar.setValue(done)
+            self._set_label(jobs, done, total)
+
+    def _set_label(self, jobs, done: int, total: int) -> None:
+        """``Name… 7 / 20 (+1)``: the count beside the bar (the bar alone did not say how
+        far a 20-frame auto-landmark batch or a 282-frame track had got)."""
+        more = f" (+{len(jobs) - 1})" if len(jobs) > 1 else ""
+        count = f" {done} / {total}" if total else ""
+        self.label.setText(f"{jobs[-1].name}\u2026{count}{more}")
 
     def _refresh(self) -> None:
         jobs = self.ctx.jobs.jobs()
@@ -235,9 +243,8 @@ class JobStatus(QWidget):
             self.setVisible(False)
             return
         job = jobs[-1]
-        more = f" (+{len(jobs) - 1})" if len(jobs) > 1 else ""
-        self.label.setText(f"{job.name}\u2026{more}")
         done, total = job.progress
+        self._set_label(jobs, done, total)
         if total:
             self.bar.setRange(0, total)
             self.bar.setValue(done)

@@ -244,3 +244,27 @@ def test_while_the_clip_is_tracked_the_views_say_so(qtbot, panel_ctx, monkeypatc
     qtbot.waitUntil(lambda: panel.job is None, timeout=10000)
     panel.render_now()
     assert all(m.startswith("Not tracked yet") for m in said())  # (cancelled: as before)
+
+
+def test_the_status_bar_counts_a_running_job(window, qtbot):
+    """The status bar showed a bar and 'Auto-landmark suggested frames…' but not how far
+    the batch had got."""
+    import threading
+    import time
+
+    release = threading.Event()
+
+    import studio.qt.jobs as jobs_mod
+
+    def job(progress=None, cancel=None):
+        for k in range(3):  # (spaced: the runner passes one report per interval)
+            time.sleep(jobs_mod._PROGRESS_INTERVAL_S + 0.02)
+            progress(k + 1, 20)
+        release.wait(10)
+        return None
+
+    window.ctx.jobs.start("Auto-landmark suggested frames", job)
+    qtbot.waitUntil(lambda: " 3 / 20" in window.job_status.label.text(), timeout=5000)
+    assert window.job_status.label.text() == "Auto-landmark suggested frames\u2026 3 / 20"
+    release.set()
+    assert window.ctx.jobs.wait_all(10)
