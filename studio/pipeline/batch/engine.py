@@ -212,6 +212,44 @@ def local_cluster(n_workers: int):
         )
 
 
+def _probe_scheduler(address: str, timeout_s: float) -> None:
+    """Connect to the scheduler at ``address`` once and hang up; ``OSError`` (or
+    ``TimeoutError``) when it does not answer within ``timeout_s``.
+
+    Before a ``Client`` is made for it: a ``Client`` whose connection fails raises from its
+    constructor with its event-loop thread ("IO loop") already started and no object left
+    to close it, so every failed attempt left a thread running for the rest of the process
+    (distributed 2026.11). The probe runs on a thread of its own (its own asyncio loop, also
+    when the caller's thread runs one, as in Jupyter) that has ended when this returns."""
+    import asyncio
+    import threading
+
+    from distributed.comm import connect
+    from distributed.security import Security
+
+    args = Security().get_connection_args("client")  # the TLS the config asks for, as Client
+
+    async def probe() -> None:
+        comm = await connect(address, timeout=f"{timeout_s}s", **args)
+        await comm.close()
+
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            asyncio.run(probe())
+        except BaseException as e:  # noqa: BLE001 - raised on the caller's thread
+            failure.append(e)
+
+    t = threading.Thread(target=run, name="studio: Dask scheduler probe", daemon=True)
+    t.start()
+    t.join(timeout_s + 30.0)  # connect() gives up after timeout_s
+    if t.is_alive():
+        raise TimeoutError(f"no answer within {timeout_s:g} s")
+    if failure:
+        raise failure[0]
+
+
 @contextlib.contextmanager
 def open_client(options: EngineOptions) -> Iterator[Any]:
     """A ``distributed.Client`` for ``options`` (not for serial runs); the cluster it
@@ -224,8 +262,9 @@ def open_client(options: EngineOptions) -> Iterator[Any]:
     try:
         if options.scheduler:
             try:
+                _probe_scheduler(options.scheduler, options.connect_timeout)
                 client = Client(options.scheduler, timeout=f"{options.connect_timeout}s")
-            except (OSError, TimeoutError) as e:
+            except (OSError, TimeoutError, ValueError) as e:  # (ValueError: a bad address)
                 raise BatchError(
                     f"cannot reach the Dask scheduler at {options.scheduler} ({e})"
                 ) from None
