@@ -746,8 +746,10 @@ def fake_video(monkeypatch):
     ScriptedTracker.lost = {}
     settings = {}
 
-    def reader(path):
-        return FakeReader(path, **settings)
+    def reader(path, **options):
+        r = FakeReader(path, **settings)
+        r.options = options  # prime, threads
+        return r
 
     monkeypatch.setattr(video_mod, "VideoReader", reader)
     monkeypatch.setattr(T, "Tracker", ScriptedTracker)
@@ -775,6 +777,8 @@ def test_track_video_rows_and_metadata(tiny, fake_video, prefetch):
     del totals
     (reader,) = FakeReader.opened
     assert reader.frames_args == (2, 19, True, "stop") and reader.closed
+    # from frame 2 the opening check's decoder is not kept; decoding ahead, one thread
+    assert reader.options == {"prime": False, "threads": 1 if prefetch else 0}
     (made,) = ScriptedTracker.made
     assert made.model is tiny and made.init_points is init and made.detector == "dlib"
     assert set(made.options) == {"tol", "n_iterations", "weights"}
@@ -829,6 +833,7 @@ def test_range_is_clamped_and_counted_from_decoding(tiny, fake_video):
         appearance=False,
     )
     assert FakeReader.opened[0].frames_args[:2] == (0, 10)
+    assert FakeReader.opened[0].options == {"prime": True, "threads": 1}  # -4 is frame 0
     assert tr.n_frames == 10 and tr.appearance_params is None
     assert (tr.meta["start"], tr.meta["stop"]) == (0, 10) and tr.meta["appearance"] is None
     assert _settings(tr.meta) == {"detector": "auto", "init_points": False}
