@@ -555,6 +555,33 @@ def _in_own_context(method):
     return wrapper
 
 
+class _FaceTargets:
+    """:meth:`GLRenderer.render_composited`'s render targets, ``size`` (w, h): an RGB8
+    canvas holding the frame's part under the face (blended into in place) and a depth
+    buffer, framebuffers on both and on the depth alone, and a copy of the frame's part for
+    colour matching (made when first needed)."""
+
+    def __init__(self, ctx: moderngl.Context, size: tuple[int, int]):
+        self.ctx = ctx
+        self.size = (int(size[0]), int(size[1]))
+        self.depth = ctx.depth_renderbuffer(self.size)
+        self.canvas = ctx.texture(self.size, 3)
+        self.fbo = ctx.framebuffer([self.canvas], self.depth)
+        self.depth_fbo = ctx.framebuffer(depth_attachment=self.depth)
+        self.reference: moderngl.Texture | None = None
+
+    def reference_texture(self) -> moderngl.Texture:
+        if self.reference is None:
+            self.reference = self.ctx.texture(self.size, 3)
+        return self.reference
+
+    def release(self) -> None:
+        for o in (self.fbo, self.depth_fbo, self.canvas, self.depth, self.reference):
+            if o is not None:
+                o.release()
+        self.reference = None
+
+
 class GLRenderer:
     """Offscreen face renderer with readback, for export and tests.
 
@@ -593,39 +620,27 @@ class GLRenderer:
         self.background = tuple(int(c) for c in background)
         _make_current(self.ctx)
         self.drawer = FaceDrawer(self.ctx)
-        self._reference: moderngl.Texture | None = None  # frame copy when the canvas is plain
-        self._plain_fbos: dict[str, moderngl.Framebuffer] = {}
-        self._targets: tuple[int, int] = (0, 0)
-        self._fit_targets(self.width, self.height)
-
-    def _fit_targets(self, width: int, height: int) -> None:
-        """Render targets of at least (width, height) pixels: the frame's size, or a face's
-        box larger than the frame (:meth:`render_composited` draws the face at the targets'
-        origin); they only grow."""
-        tw, th = self._targets
-        if width <= tw and height <= th:
-            return
-        if tw:  # grown: a face larger than the frame
-            width, height = -(-max(tw, width) // 64) * 64, -(-max(th, height) // 64) * 64
-            self._release_targets()
-        size = (int(width), int(height))
+        size = (self.width, self.height)
+        # frame-sized targets for ``render`` and ``band_statistics``
         self._depth = self.ctx.depth_renderbuffer(size)
-        # composited output: RGB8 colour texture holding the frame, blended into in place
-        self._canvas = self.ctx.texture(size, 3)
-        self._canvas_fbo = self.ctx.framebuffer([self._canvas], self._depth)
-        # clears depth only
-        self._depth_fbo = self.ctx.framebuffer(depth_attachment=self._depth)
-        self._targets = size
+        self._depth_fbo = self.ctx.framebuffer(depth_attachment=self._depth)  # depth only
+        self._reference: moderngl.Texture | None = None  # the frame, for band_statistics
+        self._plain_fbos: dict[str, moderngl.Framebuffer] = {}
+        self._face: _FaceTargets | None = None  # render_composited's, the face's box's size
+        self._plain: tuple[tuple[int, ...], np.ndarray] | None = None  # see _plain_frame
 
-    def _release_targets(self) -> None:
-        objs = [self._canvas_fbo, self._depth_fbo, self._canvas, self._depth, self._reference]
-        for fbo in self._plain_fbos.values():
-            objs += [fbo, *fbo.color_attachments]
-        for o in objs:
-            if o is not None:
-                o.release()
-        self._plain_fbos = {}
-        self._reference = None
+    def _face_targets(self, width: int, height: int) -> _FaceTargets:
+        """``render_composited``'s targets, at least (width, height) pixels (rounded up to
+        64, they only grow): the face is drawn at their origin, so they need only the
+        face's box, not the frame (llvmpipe's cost grows with the target's size)."""
+        t = self._face
+        if t is None or width > t.size[0] or height > t.size[1]:
+            w0, h0 = (0, 0) if t is None else t.size
+            size = (-(-max(w0, width) // 64) * 64, -(-max(h0, height) // 64) * 64)
+            if t is not None:
+                t.release()
+            t = self._face = _FaceTargets(self.ctx, size)
+        return t
 
     @property
     def gl_renderer(self) -> str:
@@ -707,7 +722,7 @@ class GLRenderer:
 
     def _plain_fbo(self, key: str) -> moderngl.Framebuffer:
         if key not in self._plain_fbos:
-            tex = self.ctx.texture(self._targets, 4, dtype=key)
+            tex = self.ctx.texture((self.width, self.height), 4, dtype=key)
             self._plain_fbos[key] = self.ctx.framebuffer([tex], self._depth)
         return self._plain_fbos[key]
 
@@ -718,15 +733,22 @@ class GLRenderer:
         """GPU colour-matching statistics (see :meth:`FaceDrawer.band_statistics`):
         ``(mean_face, std_face, mean_frame, std_frame)`` or None when the band is empty."""
         self.drawer.set_points(dst_points)
-        ref = self._reference_texture()
-        size = (self.width, self.height)
-        ref.write(np.ascontiguousarray(self._check_frame(frame)).tobytes(), viewport=(0, 0, *size))
-        return self.drawer.band_statistics(ref, size, band_px, self._depth_fbo, (0, 0, *size))
-
-    def _reference_texture(self) -> moderngl.Texture:
         if self._reference is None:
-            self._reference = self.ctx.texture(self._targets, 3)
-        return self._reference
+            self._reference = self.ctx.texture((self.width, self.height), 3)
+        ref = self._reference
+        ref.write(np.ascontiguousarray(self._check_frame(frame)).tobytes())
+        return self.drawer.band_statistics(ref, (self.width, self.height), band_px, self._depth_fbo)
+
+    def _plain_frame(self, colour: tuple[int, ...]) -> np.ndarray:
+        """A frame of the plain colour, kept for the next frame: a copy of it costs a
+        memcpy, filling a new one with an RGB triple about 20 ms at 1080p (numpy's
+        broadcast of a 3-vector)."""
+        if self._plain is None or self._plain[0] != colour:
+            frame = np.empty((self.height, self.width, 3), np.uint8)
+            frame[:] = np.asarray(colour, np.uint8)
+            frame.flags.writeable = False
+            self._plain = (colour, frame)
+        return self._plain[1]
 
     @_in_own_context
     def render_composited(
@@ -769,8 +791,7 @@ class GLRenderer:
             frame = self._check_frame(frame)
         if plain:
             colour = self.background if background is None else tuple(int(c) for c in background)
-            out = np.empty((h, w, 3), np.uint8)
-            out[:] = np.asarray(colour, np.uint8)
+            out = self._plain_frame(colour).copy()
         else:
             out = frame.copy()
         box = _clip_box(pts, (w, h)) if np.all(np.isfinite(pts)) else None
@@ -785,30 +806,30 @@ class GLRenderer:
         # in a box round it (live, studio.pipeline.live.rendering.BoxedCompositor) is the
         # whole frame's face byte for byte. The scissor keeps the frame's part of the box.
         ox, oy, fw, fh = _face_box(pts)
-        self._fit_targets(fw, fh)
+        t = self._face_targets(fw, fh)
         self.drawer.set_points(pts - np.array([ox, oy], np.float64))
         view = _pow2(max(fw, fh))
         inner = (x - ox, y - oy, bw, bh)  # the frame's part of the face's box, box pixels
-        fbo = self._canvas_fbo
+        fbo = t.fbo
         fbo.viewport = (0, 0, view, view)
         fbo.scissor = inner
         if plain:
             fbo.use()
             fbo.clear(*(c / 255.0 for c in colour), 1.0, viewport=inner)
         else:
-            self._canvas.write(
+            t.canvas.write(
                 np.ascontiguousarray(frame[y : y + bh, x : x + bw]).tobytes(), viewport=inner
             )
         gain, offset = (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
         depth = "less"
-        dfbo = self._depth_fbo
+        dfbo = t.depth_fbo
         dfbo.scissor = inner
         try:
             if colour_match != "none":
                 # the statistics pass reads a separate copy of the frame (sampling the canvas
                 # while it is a render target makes llvmpipe flush it) and leaves the resolved
                 # depths in the shared depth buffer, so the composite pass tests "equal"
-                ref = self._reference_texture()
+                ref = t.reference_texture()
                 ref.write(
                     np.ascontiguousarray(frame[y : y + bh, x : x + bw]).tobytes(), viewport=inner
                 )
@@ -845,7 +866,16 @@ class GLRenderer:
             return
         _make_current(self.ctx)
         self.drawer.release()
-        self._release_targets()
+        objs = [self._depth_fbo, self._depth, self._reference]
+        for fbo in self._plain_fbos.values():
+            objs += [fbo, *fbo.color_attachments]
+        for o in objs:
+            if o is not None:
+                o.release()
+        self._plain_fbos = {}
+        if self._face is not None:
+            self._face.release()
+            self._face = None
         if self._own_ctx:
             self.ctx.release()
         self.ctx = None

@@ -95,9 +95,10 @@ def test_a_face_moved_by_whole_pixels_into_another_frame_is_the_same_bytes(ctx, 
 
 
 def test_a_face_larger_than_its_frame(ctx):
-    """A face whose box is larger than the frame (the render targets grow): the frame's
-    part of it is the CPU oracle's to a level or two, and the same bytes as that part of
-    the face drawn whole in a larger frame."""
+    """A face whose box is larger than the frame, after a small one (the render targets
+    grow past the frame's size): the frame's part of it is the CPU oracle's to a level or
+    two, and the same bytes as that part of the face drawn whole in a larger frame (whose
+    targets were made at once at the large face's size)."""
     tex, tex_pts, tri, dst = _face(7, 3.2)
     small, big = (200, 150), (640, 560)
     off = np.array([220, 200])
@@ -109,13 +110,17 @@ def test_a_face_larger_than_its_frame(ctx):
     s_r = _renderer(ctx, small, tex, tex_pts, tri)
     b_r = _renderer(ctx, big, tex, tex_pts, tri)
     try:
+        c = pts_small.mean(0)
+        s_r.render_composited((pts_small - c) * 0.2 + c, crop, 4.0)  # a small face first
+        before = s_r._face.size
         first = s_r.render_composited(pts_small, crop, 4.0)
-        grown = s_r._targets
+        grown = s_r._face.size
         again = s_r.render_composited(pts_small, crop, 4.0)
         whole = b_r.render_composited(pts_small + off, frame, 4.0)
     finally:
         s_r.release()
         b_r.release()
+    assert before[0] < grown[0] and before[1] < grown[1]
     assert grown[0] > small[0] and grown[1] > small[1]
     np.testing.assert_array_equal(first, again)
     part = whole[off[1] : off[1] + small[1], off[0] : off[0] + small[0]]
@@ -125,3 +130,21 @@ def test_a_face_larger_than_its_frame(ctx):
     d = np.abs(first.astype(int) - cpu.astype(int))
     assert d.max() <= 2 and (d > 1).sum() <= 4
     assert (first != crop).any(axis=2).mean() > 0.5  # the face fills most of the frame
+
+
+def test_the_plain_frame_is_a_new_array_each_time(ctx):
+    """The plain background is copied from a kept frame: what a caller does to one output
+    never reaches the next, and a new colour makes a new frame."""
+    tex, tex_pts, tri, dst = _face(2, 1.5)
+    r = _renderer(ctx, (160, 120), tex, tex_pts, tri)
+    try:
+        a = r.render_composited(dst + [80, 60], None, 4.0, background=(1, 2, 3))
+        assert (a != (1, 2, 3)).any(axis=2).sum() > 500 and (a[0, 0] == (1, 2, 3)).all()
+        a[:] = 99
+        b = r.render_composited(dst + 5000.0, None, 4.0, background=(1, 2, 3))  # off-frame
+        c = r.render_composited(dst + 5000.0, None, 4.0, background=(7, 8, 9))
+    finally:
+        r.release()
+    np.testing.assert_array_equal(b, np.full((120, 160, 3), (1, 2, 3), np.uint8))
+    np.testing.assert_array_equal(c, np.full((120, 160, 3), (7, 8, 9), np.uint8))
+    assert b.flags.writeable and c.flags.writeable
