@@ -34,10 +34,10 @@ every pixel outside it is the canvas, untouched. The appearance change fades to 
 inside the face, over a band of ``EDGE_FADE`` of the base face size along the base mesh's
 border (:class:`AppearanceChange`: the border texels mix face and background, their
 change is noise), so nothing is carried onto the ring and there is no colour step. Where
-the mouth is drawn as strips (below), which carry no change, it fades to zero towards the
-inner lips too, over ``MOUTH_FADE`` of the face size (the lips' texels there mix lip and
-teeth: the change stopping at the strips drew speaker-a's inner lips as a white outline
-at appearance gain 2).
+the mouth is drawn as strips (below), which carry no change, and opens past the frame's, it
+fades to zero towards the inner lips too, over ``MOUTH_FADE`` of the face size (the lips'
+texels there mix lip and teeth: the change stopping at the strips drew speaker-a's inner
+lips as a white outline at appearance gain 2).
 
 Pixels the frame does not have. Where the manipulated mouth opens wider than the
 frame's, warping would stretch the frame's teeth. Instead the inner mouth is cut into
@@ -128,15 +128,22 @@ EDGE_FADE = 0.06
 """The appearance change fades to 0 over this fraction of the base face size inside the
 base mesh's border (:class:`AppearanceChange`)."""
 
-MOUTH_FADE = 0.03
-"""With the mouth's strips, the appearance change also fades to 0 over this fraction of the
-base face size towards the inner lips, and the low-pass leaves the inner mouth's texels out
-(:func:`change_for`): the strips are drawn without the change, and the lips'
-texels next to them carry the interior's (the base frame's mouth is nearly closed, and a
+MOUTH_FADE = 0.015
+"""Where the mouth opens past the frame's, the appearance change fades to 0 over this
+fraction of the base face size towards the inner lips (:func:`change_for`,
+:meth:`FillSource.mouth_opening`): the strips are drawn without the change, and the lips'
+texels next to them carry the interior's (the base frame's mouth is nearly closed, a
 tracked inner lip lying on the teeth's or the saliva's highlight puts it in the lip's
-texels), so at appearance gain 2 the change stopped at the strips' edge in a step:
-speaker-a's frame 94 showed the inner-lip polygon as a white outline
-(bench/mouth_crop.py, docs/images/mouth-crop-a.png)."""
+texels, and the low-pass spreads the interior's into them), so at appearance gain 2 the
+change stopped at the strips' edge in a step: speaker-a's frame 94 showed the inner-lip
+polygon as a white outline (bench/mouth_crop.py, docs/images/mouth-crop-a.png). Where the
+mouth closes (gain 0.5) the change at the lips' edge is what covers the teeth, and dlib
+read speaker-d's opening at 0.5 as 0.661 with the fade (0.634 without; acceptance
+0.35-0.65): there it is kept."""
+
+MOUTH_OPEN_RAMP = 0.01
+"""The fade is in in full once the gap's half height (the largest of the three pairs')
+reaches this fraction of the face size, smoothly from 0 (no gap)."""
 
 CHANGE_SIGMA = 0.012
 """The appearance change is low-passed (a Gaussian of this fraction of the base face size,
@@ -1039,8 +1046,9 @@ class AppearanceChange:
         The low-pass's standard deviation, texels (0: none).
     inner : (n, 2) float64, optional
         A polygon in the base frame drawn without the change (the mouth's strips' inner
-        lips): the texels inside it are left out of the low-pass, and the change fades to
-        0 towards it, a smoothstep of the texels' distance from it over ``inner_band``.
+        lips): where a frame's mouth opens past the canvas's (the ``opening`` of
+        :meth:`__call__`), the change is 0 inside it and fades to 0 towards it, times a
+        smoothstep of the texels' distance from it over ``inner_band``.
     """
 
     def __init__(
@@ -1057,16 +1065,15 @@ class AppearanceChange:
         self.inner = None if inner is None else np.asarray(inner, np.float64)
         self.inner_band = float(inner_band)
         fade = edge_fade(mask, band)
-        m = np.asarray(mask, bool)
+        self.mouth_fade = None
         if inner is not None:
-            d = polygon_distance(inner, m.shape)
-            m = m & (d > 0)
-            fade = fade * smoothstep(d / max(inner_band, 1e-6)).astype(np.float32)
+            d = polygon_distance(inner, np.asarray(mask).shape)
+            self.mouth_fade = smoothstep(d / max(inner_band, 1e-6)).astype(np.float32)
         k = texturer.modes.shape[0]
         c = texturer.shape[-1]
         modes = texturer.modes.reshape(k, *texturer.shape[:2], c)
         if sigma > 0 and k:
-            modes = lowpass_in_mask(modes, m, sigma)
+            modes = lowpass_in_mask(modes, mask, sigma)
         modes = modes * fade[None, :, :, None]
         self.modes = np.ascontiguousarray(modes.reshape(k, -1), np.float32)
         self.shape = texturer.shape
@@ -1087,16 +1094,25 @@ class AppearanceChange:
         return AppearanceChange(self.texturer, mask, band, sigma, inner, inner_band)
 
     def __call__(
-        self, out_appearance: np.ndarray, canvas_appearance: np.ndarray, with_fill: bool
+        self,
+        out_appearance: np.ndarray,
+        canvas_appearance: np.ndarray,
+        with_fill: bool,
+        opening: float = 0.0,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """The change ((hb, wb, 3) float32, faded, not clipped) and, when ``with_fill``,
-        the model's own texture ``A(out)`` (clipped to [0, 1]), else None."""
+        the model's own texture ``A(out)`` (clipped to [0, 1]), else None. ``opening``
+        (0..1): how far the change is faded towards ``inner`` (the mouth opened past the
+        frame, :meth:`FillSource.mouth_opening`); 0, or no ``inner``: not at all."""
         d = np.asarray(out_appearance, np.float32) - np.asarray(canvas_appearance, np.float32)
         if len(d):
             # einsum, not the BLAS pool: its threads fight llvmpipe's (20 ms against 0.3)
             delta = np.einsum("k,kn->n", d, self.modes).reshape(self.shape)
         else:
             delta = np.zeros(self.shape, np.float32)
+        if self.mouth_fade is not None and opening > 0:
+            a = np.float32(min(float(opening), 1.0))
+            delta = delta * ((1 - a) + a * self.mouth_fade)[..., None]
         fill = None
         if with_fill:  # Texturer's synthesis, without the BLAS pool (see above)
             tx = self.texturer
@@ -1114,8 +1130,8 @@ class AppearanceChange:
 def change_for(model: AAM, texturer: Texturer, fill: bool = True) -> AppearanceChange:
     """The renderers' :class:`AppearanceChange` for ``model``: the fade over ``EDGE_FADE``
     and the low-pass at ``CHANGE_SIGMA`` of the base face size; with ``fill`` and a template
-    whose mouth is drawn as strips, the inner mouth left out and the change faded to 0
-    towards it over ``MOUTH_FADE`` (:func:`mouth_polygon`)."""
+    whose mouth is drawn as strips, the fade to 0 towards the inner lips over
+    ``MOUTH_FADE`` for frames whose mouth opens past the canvas's (:func:`mouth_polygon`)."""
     fs = face_size(model.base.base_points)
     inner = mouth_polygon(model, fill)
     return AppearanceChange(
@@ -1255,6 +1271,19 @@ class FillSource:
         self.change = change.with_inner(inner, MOUTH_FADE * fs)
         self.patches = PatchFill(model, mesh.region_names)
 
+    def mouth_opening(self, canvas_points: np.ndarray, out_points: np.ndarray) -> float:
+        """0..1: how far the change is faded towards the inner lips for these shapes, a
+        smoothstep of the gap's half height (the widest pair's, output px) over
+        ``MOUTH_OPEN_RAMP`` of the canvas's face size; 0 without strips."""
+        st = self.mesh.strips
+        if st is None:
+            return 0.0
+        src = st.uncross(np.asarray(canvas_points, np.float64))
+        dst = st.uncross(np.asarray(out_points, np.float64))
+        half = float(st.half_gap(src, dst).max())
+        ramp = MOUTH_OPEN_RAMP * max(face_size(src), 1e-9)
+        return float(smoothstep(np.asarray(half / ramp)))
+
     @property
     def texture_shape(self) -> tuple[int, int]:
         """(h, w) of the fill texture (the patches' union box, or the base frame)."""
@@ -1278,7 +1307,8 @@ class FillSource:
         use = fill and any(on)
         pf = self.patches
         need_model = use and (not pf.active or any(o and not u for o, u in zip(on, pf.use)))
-        delta, model_fill = self.change(out_appearance, canvas_appearance, need_model)
+        opening = self.mouth_opening(canvas_points, out_points)
+        delta, model_fill = self.change(out_appearance, canvas_appearance, need_model, opening)
         if not use:
             return delta, None
         if not pf.active:

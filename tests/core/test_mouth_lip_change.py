@@ -1,6 +1,6 @@
-"""The appearance change at the inner lips when the mouth is drawn as strips
-(studio.core.render_video.FillSource, AppearanceChange.without): the strips are drawn
-without the change, so the change must fall to 0 at their edge. (Before, the lips'
+"""The appearance change at the inner lips when the mouth is drawn as strips and opens past
+the frame's (studio.core.render_video.change_for, FillSource.mouth_opening): the strips are
+drawn without the change, so the change must fall to 0 at their edge. (Before, the lips'
 texels next to the strips carried the full change, the interior's too through the
 low-pass: speaker-a's frame 94 at appearance gain 2 showed the inner-lip polygon as a white
 outline.)"""
@@ -68,6 +68,7 @@ def scene(synthetic_model):
     dst[[g[5], g[6], g[7]], 1] += 0.5 * o
     dst[[55, 56, 57, 58, 59], 1] += 0.5 * o.mean()
     dst[[5, 6, 7, 8, 9, 10, 11], 1] += 0.25 * o.mean()
+    assert renderer.fill_source.mouth_opening(src, dst) == 1.0
     out = renderer(canvas, src, dst, np.array([1.0]), np.array([0.0]))
     return model, renderer, canvas, src, dst, out
 
@@ -85,11 +86,11 @@ def _strip_pixels(renderer, src, dst, shape) -> np.ndarray:
 
 def test_the_change_falls_to_zero_at_the_strips_edge(scene):
     """On a flat canvas the output is the canvas plus the change: the strips are the canvas
-    exactly; the lip pixels touching them (within 1 px) differ from it by a tenth of the
-    full change at most, and nowhere does the output step between neighbouring pixels by
-    more than the fade's steepest slope (smoothstep: 1.5 / its width, ``MOUTH_FADE`` of
-    the face size, 4 px a texel here) allows. Before, the lips got the full change (76 /
-    64 / 51 levels) up to the strips: the inner-lip polygon drawn as a bright outline."""
+    exactly, and nowhere (the lip pixels touching them included) does the output step
+    between neighbouring pixels by more than the fade's steepest slope (smoothstep: 1.5 /
+    its width, ``MOUTH_FADE`` of the face size, 4 px a texel here) allows. Before, the
+    lips got the full change (76 / 64 / 51 levels) up to the strips: the inner-lip polygon
+    drawn as a bright outline."""
     model, renderer, canvas, src, dst, out = scene
     strips = _strip_pixels(renderer, src, dst, canvas.shape[:2])
     assert strips.sum() > 2000
@@ -100,10 +101,10 @@ def test_the_change_falls_to_zero_at_the_strips_edge(scene):
     assert near.sum() > 300
     full = np.floor(np.clip(np.array(CANVAS) / 255.0 + SHIFT, 0, 1) * 255 + 0.5) - CANVAS
     assert np.all(full >= 50)  # what the step was
-    assert np.abs(diff[near]).max() <= 0.1 * full.min()
     width_px = rv.MOUTH_FADE * rv.face_size(model.base.base_points) * 4.0
     slope = int(np.ceil(1.5 * full.max() / width_px)) + 1  # (+1: rounding)
-    assert slope <= 10
+    assert slope < 0.4 * full.min()  # (17 levels a pixel: a ramp, not the step)
+    assert np.abs(diff[near]).max() <= slope
     assert np.abs(np.diff(diff, axis=0)).max() <= slope
     assert np.abs(np.diff(diff, axis=1)).max() <= slope
     # the face far from the mouth and from the face's border: the full change
@@ -116,18 +117,18 @@ def test_the_change_falls_to_zero_at_the_strips_edge(scene):
 
 
 def test_the_change_rises_from_the_strips_edge_as_the_fade(scene):
-    """The renderer's change is the independent computation: the shift low-passed inside
-    the mask without the inner mouth (scipy's Gaussian, normalised by the mask's), times
-    the border's fade and a smoothstep of the distance from the inner mouth's texels over
-    ``MOUTH_FADE`` of the face size (scipy's exact distance transform)."""
+    """The renderer's change for a mouth opened past the frame is the independent
+    computation: the shift low-passed inside the mask (scipy's Gaussian, normalised by the
+    mask's), times the border's fade and a smoothstep of the distance from the inner-lip
+    polygon (OpenCV's) over ``MOUTH_FADE`` of the face size."""
     model, renderer, *_ = scene
-    delta, _ = renderer.fill_source.change(np.array([1.0]), np.array([0.0]), False)
+    delta, _ = renderer.fill_source.change(np.array([1.0]), np.array([0.0]), False, 1.0)
     mask = np.asarray(model.base.mask, bool)
     d_in = _polygon_distance(_mouth_polygon(model), mask.shape)
     inner = d_in == 0
     assert inner.sum() > 20
     fs = rv.face_size(model.base.base_points)
-    m = (mask & ~inner).astype(np.float64)
+    m = mask.astype(np.float64)
     sigma = rv.CHANGE_SIGMA * fs
     norm = gaussian_filter(m, sigma, mode="constant")
     low = np.stack(
@@ -141,8 +142,8 @@ def test_the_change_rises_from_the_strips_edge_as_the_fade(scene):
     # (cv2's border distance, 5x5 precise, differs from the exact one by < 0.1 px)
     assert np.abs(delta - expect).max() < 5e-3
     assert np.all(delta[inner] == 0)
-    ring = (d_in > 0.5) & (d_in < 0.5 * rv.MOUTH_FADE * fs) & (d_edge > rv.EDGE_FADE * fs + 2)
-    assert ring.sum() > 50
+    ring = (d_in > 0) & (d_in < 0.4 * rv.MOUTH_FADE * fs) & (d_edge > rv.EDGE_FADE * fs + 2)
+    assert ring.sum() > 20
     assert (delta[ring] < 0.5 * SHIFT).all()  # faded next to the mouth
 
 
@@ -154,7 +155,7 @@ def test_without_the_strips_the_change_is_the_renderers_own(synthetic_model):
     tex = _FakeTexturer(model.base.shape)
     inner = _polygon_distance(_mouth_polygon(model), model.base.shape) == 0
     assert inner.sum() > 20
-    lam = (np.array([1.0]), np.array([0.0]), False)
+    lam = (np.array([1.0]), np.array([0.0]), False, 1.0)
     renderer = rv.VideoRenderer(model, (400, 400), SimpleNamespace(fill=False), tex)
     assert renderer.mesh.strips is None
     for change in (renderer.change, rv.change_for(model, tex)):
@@ -167,3 +168,32 @@ def test_without_the_strips_the_change_is_the_renderers_own(synthetic_model):
     assert filled.fill_source.change is filled.change
     np.testing.assert_array_equal(filled.change(*lam)[0], rv.change_for(model, tex)(*lam)[0])
     assert np.all(filled.change(*lam)[0][inner] == 0)
+
+
+def test_the_fade_follows_the_gap_and_a_closing_mouth_keeps_the_change(scene):
+    """The fade is on in full once the gap's half height reaches ``MOUTH_OPEN_RAMP`` of the
+    face size, rises smoothly from none (no gap), and a mouth closed past the frame's (gain
+    0.5: the change at the lips' edge covers the teeth) keeps the change as it was."""
+    model, renderer, canvas, src, dst, _ = scene
+    fs_src = renderer.fill_source
+    g = model.template.groups["mouth_inner"]
+    lower = [g[5], g[6], g[7]]
+    ramp = rv.MOUTH_OPEN_RAMP * rv.face_size(src)
+    n = renderer.mesh.strips._normal(src, renderer.mesh.strips.sign)  # across the mouth
+    values = []
+    for half in np.linspace(0.0, 1.2 * ramp, 13):
+        d = src.copy()
+        d[lower] += 2 * half * n
+        values.append(fs_src.mouth_opening(src, d))
+    values = np.array(values)
+    t = np.linspace(0.0, 1.2, 13)
+    np.testing.assert_allclose(values, rv.smoothstep(t), atol=1e-6)
+    assert values[0] == 0.0 and values[-1] == 1.0
+    shut = src.copy()
+    shut[lower, 1] -= 0.5 * renderer.mesh.strips._opening(src, renderer.mesh.strips.sign)
+    assert fs_src.mouth_opening(src, shut) == 0.0
+    lam = (np.array([1.0]), np.array([0.0]))
+    mesh = renderer.mesh.frame(src, shut, canvas)
+    delta, _ = fs_src(canvas, src, shut, mesh, *lam)
+    plain, _ = rv.change_for(model, _FakeTexturer(model.base.shape), fill=False)(*lam, False)
+    np.testing.assert_array_equal(delta, plain)

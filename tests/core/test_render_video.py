@@ -283,8 +283,7 @@ def test_the_appearance_change_keeps_its_smooth_part_and_drops_its_fine_texture(
     fake = _FakeTexturer(np.full((hb, wb, 3), 0.5), mode[None])
     fs = rv.face_size(model.base.base_points)
     assert fs == pytest.approx(128.0)
-    # (without the mouth's strips' exclusion: tests/core/test_mouth_lip_change.py)
-    change = rv.change_for(model, fake, fill=False)
+    change = rv.change_for(model, fake)
     delta, _ = change(np.array([1.0]), np.array([0.0]), False)
     # deep inside the mask (beyond the fade and the blur's reach), the change is the shift
     dist = cv2.distanceTransform(model.base.mask.astype(np.uint8), cv2.DIST_L2, 5)
