@@ -18,7 +18,7 @@ import re
 import time
 from pathlib import Path
 
-from PySide6.QtCore import QByteArray, QSettings, Qt, QTimer, Signal
+from PySide6.QtCore import QByteArray, QEvent, QSettings, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QKeySequence
 from PySide6.QtWidgets import (
     QDockWidget,
@@ -295,6 +295,10 @@ class MainWindow(QMainWindow):
         self._pending_recovery: list = []  # recovered autosaves to discard once saved
         self.panels: dict[str, QWidget] = {}
         self.docks: dict[str, QDockWidget] = {}
+        #: the left dock's share of the two side-by-side docks' width: what a window resize
+        #: keeps; measured while the window keeps its width
+        self._dock_share: float | None = None
+        self._share_window_width = -1
         self.live = None  # the LiveWindows of the running live session
         self.setObjectName("StudioMainWindow")
         self.setDockOptions(
@@ -462,6 +466,9 @@ class MainWindow(QMainWindow):
             dock.raise_()
         self._first_docks = first
         self._size_docks()
+        for dock in self.docks.values():
+            dock.installEventFilter(self)
+        QTimer.singleShot(0, self._note_dock_share)  # (the first layout's share)
 
     def _size_docks(self) -> None:
         first = self._first_docks
@@ -1017,6 +1024,54 @@ class MainWindow(QMainWindow):
         self._size_docks()
 
     # ------------------------------------------------------------------ closing
+    def _side_by_side_docks(self) -> tuple[QDockWidget, QDockWidget] | None:
+        """A visible docked panel of the centre (left) area and one of the right area."""
+        found = {}
+        for dock in self.docks.values():
+            # (a dock behind another's tab reports visible, but resizing it does nothing)
+            if dock.isFloating() or not dock.isVisible() or dock.visibleRegion().isEmpty():
+                continue
+            area = self.dockWidgetArea(dock)
+            found.setdefault(area, dock)
+        left = found.get(Qt.DockWidgetArea.LeftDockWidgetArea)
+        right = found.get(Qt.DockWidgetArea.RightDockWidgetArea)
+        return None if left is None or right is None else (left, right)
+
+    def eventFilter(self, obj, ev) -> bool:  # noqa: N802
+        # a dock resized while the window keeps its width (a dragged splitter, a dock
+        # shown): the share the next window resize keeps
+        if ev.type() == QEvent.Type.Resize and self.width() == self._share_window_width:
+            self._note_dock_share()
+        return super().eventFilter(obj, ev)
+
+    def _note_dock_share(self) -> None:
+        pair = self._side_by_side_docks()
+        if pair is None:
+            return
+        left, right = pair
+        both = left.width() + right.width()
+        if both > 0:
+            self._dock_share = left.width() / both
+        self._share_window_width = self.width()
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        """A wider (or narrower) window shares the change between the video panels and
+        the right docks as they shared the window: Qt gave all of it to the right docks
+        (maximised at 1920 px the video views kept their 1600-px width and the settings
+        grew to 800 px). Applied once the window's layout has settled."""
+        super().resizeEvent(ev)
+        if ev.oldSize().width() > 0 and ev.size().width() != ev.oldSize().width():
+            QTimer.singleShot(30, self._keep_dock_share)
+
+    def _keep_dock_share(self) -> None:
+        pair = self._side_by_side_docks()
+        if pair is not None and self._dock_share is not None:
+            left, right = pair
+            both = left.width() + right.width()
+            left_w = round(both * self._dock_share)
+            self.resizeDocks(list(pair), [left_w, both - left_w], Qt.Orientation.Horizontal)
+        self._share_window_width = self.width()
+
     def closeEvent(self, ev) -> None:  # noqa: N802
         if not self.maybe_save():
             ev.ignore()

@@ -268,3 +268,26 @@ def test_the_status_bar_counts_a_running_job(window, qtbot):
     assert window.job_status.label.text() == "Auto-landmark suggested frames\u2026 3 / 20"
     release.set()
     assert window.ctx.jobs.wait_all(10)
+
+
+def test_a_maximised_window_gives_the_video_panels_their_share(session_window, qtbot):
+    """Maximised from 1600 to 1920 px, all 320 px went to the right dock (the settings
+    800 px wide, the three video views as small as before)."""
+    from PySide6.QtWidgets import QApplication
+
+    w = session_window
+    w.resize(1600, 1000)
+    for _ in range(5):
+        QApplication.processEvents()
+    left, right = w.docks["Tracking"], w.docks["Export"]
+    left.raise_()
+    right.raise_()
+    QApplication.processEvents()
+    share = left.width() / (left.width() + right.width())
+    assert 0.6 < share < 0.8  # (the window's 70 / 30 start)
+    for width in (1920, 1760, 1840):  # (the right docks above their minimum width)
+        w.resize(width, 1000)
+        qtbot.wait(200)  # (the share is restored once the window's layout settled)
+        now = left.width() / (left.width() + right.width())
+        assert abs(now - share) < 0.01, (width, share, now)
+        share = now
