@@ -56,6 +56,7 @@ from studio.core.render_cpu import (
     colour_transfer,
     default_band_px,
     distance_to_segments,
+    plain_image,
     prepare_texture,
 )
 from studio.errors import StudioError
@@ -741,11 +742,9 @@ class GLRenderer:
 
     def _plain_frame(self, colour: tuple[int, ...]) -> np.ndarray:
         """A frame of the plain colour, kept for the next frame: a copy of it costs a
-        memcpy, filling a new one with an RGB triple about 20 ms at 1080p (numpy's
-        broadcast of a 3-vector)."""
+        memcpy (making one: :func:`studio.core.render_cpu.plain_image`)."""
         if self._plain is None or self._plain[0] != colour:
-            frame = np.empty((self.height, self.width, 3), np.uint8)
-            frame[:] = np.asarray(colour, np.uint8)
+            frame = plain_image(self.height, self.width, colour)
             frame.flags.writeable = False
             self._plain = (colour, frame)
         return self._plain[1]

@@ -947,7 +947,7 @@ def test_stop_is_answered_without_waiting_for_the_frame_timeout(synthetic_model,
 @pytest.mark.parametrize("renderer", ["cpu", pytest.param("gl", marks=pytest.mark.gl)])
 def test_the_boxed_model_render_equals_the_whole_frame_render(synthetic_model, clip, renderer):
     """The model-only face drawn in a box round the face and pasted onto the background
-    is the whole-frame compositor's image: faces in the middle, at the frame's edges
+    is the whole-frame compositor's image byte for byte: faces in the middle, at the frame's edges
     (partly outside), and one that outgrows the box."""
     from studio.pipeline.live.rendering import BoxedCompositor, compose_options
     from studio.render.compositor import Compositor
@@ -969,7 +969,8 @@ def test_the_boxed_model_render_equals_the_whole_frame_render(synthetic_model, c
         a = full.compose(None, None, dst, lam).astype(int)
         b = boxed.compose(None, None, dst, lam).astype(int)
         assert b.shape == (H, W, 3)
-        assert np.abs(a - b).max() <= 1, (k, np.abs(a - b).max())
+        # exact: both draw the face in its own box's coordinates (studio.render.gl)
+        assert np.array_equal(a, b), (k, np.abs(a - b).max())
         assert (a != [10, 20, 30]).any(axis=2).sum() > 500  # a face was drawn
     assert boxed.remade == 1 and "outgrew" in boxed.notes[-1]
     assert boxed.box[0] * boxed.box[1] < W * H

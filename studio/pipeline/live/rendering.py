@@ -26,6 +26,7 @@ from studio.core.manipulate import (
     prepare,
 )
 from studio.core.model import AAM
+from studio.core.render_cpu import plain_image
 from studio.pipeline.live.settings import VIDEO_REFUSED, LiveValues, SettingsFrame
 
 
@@ -366,8 +367,7 @@ class FaceRenderer:
         except Exception as e:  # noqa: BLE001 - even then: a blank canvas, not the camera
             self.note(f"neutral rendering failed ({type(e).__name__}: {e})")
             assert self.size is not None
-            img = np.empty((self.size[1], self.size[0], 3), np.uint8)
-            img[:] = np.asarray(self.background, np.uint8)
+            img = plain_image(self.size[1], self.size[0], self.background)
             img.flags.writeable = False
             return img
 
