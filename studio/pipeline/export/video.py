@@ -164,6 +164,44 @@ def _model_and_file(model, model_file: ModelFile, what: str):
     return m, Path(file), sha256
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` name one file (the same inode where both exist, else the
+    same absolute path)."""
+    import os
+
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def _refuse_overwriting_inputs(out_path: Path, record: bool, video, model, target, track, s):
+    """An :class:`ExportError` when the output (or its record's files) would replace one of
+    the export's inputs: the source or background video, a model file, the track CSV. The
+    export writes its output atomically, so it would read the input to the end and then
+    put the stimulus in its place: the recording lost."""
+    outs = [out_path]
+    if record:
+        outs += [record_path_of(out_path), params_path_of(out_path)]
+    inputs = [("source video", video)]
+    for what, f in (("model", model), ("target model", target), ("track", track)):
+        if isinstance(f, (str, Path)):
+            inputs.append((what, Path(f)))
+    for what in ("background_video", "background_track"):
+        f = getattr(s, what, None)
+        if f:
+            inputs.append((what.replace("_", " "), Path(f)))
+    for out in outs:
+        for what, f in inputs:
+            if _same_file(out, f):
+                raise ExportError(
+                    f"{out}: is the export's {what}; writing there would replace it: "
+                    "choose another output name"
+                )
+
+
 def _export_video(
     video, model, track, out_path, settings, target_model, renderer, progress, cancel, record, files
 ) -> ExportResult:
@@ -174,6 +212,7 @@ def _export_video(
     m = s.manipulation
     out_path = Path(out_path)
     video = Path(video)
+    _refuse_overwriting_inputs(out_path, record, video, model, target_model, track, s)
     # the video opens (its first frames decoded, kept for the decode stage: prime) while
     # the models load; a model's error is still the one raised when both fail
     opening = Beside(lambda: VideoReader(video, prime=True, threads=DECODE_THREADS), "export-open")
