@@ -138,11 +138,11 @@ texels, and the low-pass spreads the interior's into them), so at appearance gai
 change stopped at the strips' edge in a step: speaker-a's frame 94 showed the inner-lip
 polygon as a white outline (bench/mouth_crop.py, docs/images/mouth-crop-a.png). Where the
 mouth closes (gain 0.5) the change at the lips' edge is what covers the teeth, and dlib
-read speaker-d's opening at 0.5 as 0.661 with the fade (0.634 without; acceptance
-0.35-0.65): there it is kept."""
+read speaker-d's opening at 0.5 as 0.661 with the fade always on (at 0.03; 0.634
+without; acceptance 0.35-0.65): there it is kept. 0.008 left a faint outline."""
 
 MOUTH_OPEN_RAMP = 0.01
-"""The fade is in in full once the gap's half height (the largest of the three pairs')
+"""The fade is on in full once the gap's half height (the largest of the three pairs')
 reaches this fraction of the face size, smoothly from 0 (no gap)."""
 
 CHANGE_SIGMA = 0.012
