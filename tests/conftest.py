@@ -224,3 +224,16 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         p = _CPU[nodeid]
         parts = " / ".join(f"{p.get(k, 0.0):.2f}" for k in ("setup", "call", "teardown"))
         tr.write_line(f"{secs:8.2f}s  ({parts})  {nodeid}")
+
+
+@pytest.fixture(scope="module")
+def gl_ctx():
+    """A standalone EGL OpenGL context for one test module (skips without one)."""
+    from studio.render.gl import GLUnavailable, create_context
+
+    try:
+        c = create_context()
+    except GLUnavailable as e:
+        pytest.skip(f"no EGL OpenGL context: {e}")
+    yield c
+    c.release()

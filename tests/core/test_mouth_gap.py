@@ -210,18 +210,6 @@ def test_the_cavity_starts_along_the_lips(synthetic_model):
     assert np.array_equal(s[9:12], s[6:9]) and np.array_equal(s[12:15], s[6:9])
 
 
-@pytest.fixture(scope="module")
-def gl_ctx():
-    from studio.render.gl import GLUnavailable, create_context
-
-    try:
-        c = create_context()
-    except GLUnavailable as e:
-        pytest.skip(f"no EGL OpenGL context: {e}")
-    yield c
-    c.release()
-
-
 @pytest.mark.gl
 @pytest.mark.parametrize("paint", [THIN_DARK, TONGUE], ids=["thin-dark", "tongue"])
 def test_the_gl_pass_draws_the_gap_as_the_oracle(synthetic_model, gl_ctx, paint):

@@ -146,18 +146,6 @@ def test_gl_falls_back_to_the_cpu_with_a_note(scene, monkeypatch):
             assert comp.notes == ["OpenGL unavailable (no EGL here); rendered on the CPU"]
 
 
-@pytest.fixture(scope="module")
-def gl_ctx():
-    from studio.render.gl import GLUnavailable, create_context
-
-    try:
-        c = create_context()
-    except GLUnavailable as e:
-        pytest.skip(f"no EGL OpenGL context: {e}")
-    yield c
-    c.release()
-
-
 @pytest.mark.gl
 def test_video_mode_gl_matches_the_cpu_oracle(scene, gl_ctx):
     model, canvas, pts, lam, values, out_pts, out_lam = scene

@@ -27,18 +27,6 @@ def scene(synthetic_set, synthetic_model):
     return model, canvas, model.shape_instance(p, q), p, q, lam
 
 
-@pytest.fixture(scope="module")
-def gl_ctx():
-    from studio.render.gl import GLUnavailable, create_context
-
-    try:
-        c = create_context()
-    except GLUnavailable as e:
-        pytest.skip(f"no EGL OpenGL context: {e}")
-    yield c
-    c.release()
-
-
 def _compositor(model, renderer, gl_ctx_or_none):
     comp = Compositor(model, (W, H), renderer=renderer, ctx=gl_ctx_or_none)
     assert comp.name == renderer

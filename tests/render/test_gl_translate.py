@@ -20,15 +20,8 @@ pytestmark = pytest.mark.gl
 
 
 @pytest.fixture(scope="module")
-def ctx():
-    from studio.render.gl import GLUnavailable, create_context
-
-    try:
-        c = create_context()
-    except GLUnavailable as e:
-        pytest.skip(f"no EGL OpenGL context: {e}")
-    yield c
-    c.release()
+def ctx(gl_ctx):
+    return gl_ctx
 
 
 def _face(seed, scale):

@@ -16,18 +16,6 @@ W, H = 200, 160
 
 
 @pytest.fixture(scope="module")
-def gl_ctx():
-    from studio.render.gl import GLUnavailable, create_context
-
-    try:
-        c = create_context()
-    except GLUnavailable as e:
-        pytest.skip(f"no EGL OpenGL context: {e}")
-    yield c
-    c.release()
-
-
-@pytest.fixture(scope="module")
 def scene(synthetic_set, synthetic_model):
     images, shapes, _, _ = synthetic_set
     model = synthetic_model
