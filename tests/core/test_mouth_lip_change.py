@@ -166,7 +166,11 @@ def test_without_the_strips_the_change_is_the_renderers_own(synthetic_model):
     # with the strips, the renderer's change is change_for's, made once
     filled = rv.VideoRenderer(model, (400, 400), SimpleNamespace(fill=True), tex)
     assert filled.fill_source.change is filled.change
-    np.testing.assert_array_equal(filled.change(*lam)[0], rv.change_for(model, tex)(*lam)[0])
+    # to float32 rounding, not bit for bit: two changes built apart may round the last bit
+    # apart (numpy's SIMD loops depend on the arrays' alignment; seen in CI: 6e-8)
+    np.testing.assert_allclose(
+        filled.change(*lam)[0], rv.change_for(model, tex)(*lam)[0], rtol=0, atol=1e-6
+    )
     assert np.all(filled.change(*lam)[0][inner] == 0)
 
 
@@ -196,4 +200,4 @@ def test_the_fade_follows_the_gap_and_a_closing_mouth_keeps_the_change(scene):
     mesh = renderer.mesh.frame(src, shut, canvas)
     delta, _ = fs_src(canvas, src, shut, mesh, *lam)
     plain, _ = rv.change_for(model, _FakeTexturer(model.base.shape), fill=False)(*lam, False)
-    np.testing.assert_array_equal(delta, plain)
+    np.testing.assert_allclose(delta, plain, rtol=0, atol=1e-6)  # float32 rounding (above)
