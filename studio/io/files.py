@@ -8,18 +8,22 @@ import io
 import struct
 import zipfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from studio.errors import StudioError
 
-__all__ = ["file_sha256", "read_npz"]
+__all__ = ["file_sha256", "read_npz", "same_file"]
 
 
-def file_sha256(path: str | Path, chunk_size: int = 1 << 20) -> str:
+def file_sha256(
+    path: str | Path, chunk_size: int = 1 << 20, stop: Callable[[], bool] | None = None
+) -> str | None:
     """SHA-256 of a file's contents as 64 lower-case hex digits (settings records, the
-    project's arrays check).
+    project's arrays check). ``stop``: asked before each block; when it answers True the
+    hashing ends and None is returned (a hash computed beside other work that failed).
 
     Raises
     ------
@@ -31,6 +35,8 @@ def file_sha256(path: str | Path, chunk_size: int = 1 << 20) -> str:
     try:
         with open(path, "rb") as f:
             while block := f.read(chunk_size):
+                if stop is not None and stop():
+                    return None
                 digest.update(block)
     except FileNotFoundError:
         raise StudioError("file not found", path) from None
@@ -39,6 +45,23 @@ def file_sha256(path: str | Path, chunk_size: int = 1 << 20) -> str:
     except OSError as e:
         raise StudioError(f"cannot be read ({e.strerror or e})", path) from None
     return digest.hexdigest()
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether ``a`` and ``b`` name one file: the same inode where both exist (a link, a
+    path with ``..``), else the same absolute path (``a`` need not exist yet)."""
+    import os
+
+    a, b = Path(a), Path(b)
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
 
 
 #: What reading a damaged ``.npz`` can raise, from the zip layer (bad zip, CRC, truncation),

@@ -75,7 +75,7 @@ def test_the_record_holds_the_source_hash_computed_beside_the_export(data, monke
             gate.set()
 
     monkeypatch.setattr(ST, "HASH_BLOCK", 1024)  # several blocks for the small test video
-    monkeypatch.setattr(ST, "open", lambda p, mode: _Gated(real_open(p, mode), gate), raising=False)
+    monkeypatch.setattr(F, "open", lambda p, mode: _Gated(real_open(p, mode), gate), raising=False)
     before = set(threading.enumerate())
     res = _export(data, data / "out.mp4", progress=progress)
     rec = json.loads(res.record_path.read_text(encoding="utf-8"))
@@ -99,7 +99,7 @@ def test_the_hash_runs_in_its_own_thread(tmp_path, monkeypatch):
         names.append(threading.current_thread().name)
         return real_open(p, *a, **kw)
 
-    monkeypatch.setattr(ST, "open", watched, raising=False)
+    monkeypatch.setattr(F, "open", watched, raising=False)
     h = HashBeside(path, "hash-me")
     assert h.result() == _sha(path)
     assert names == ["hash-me"]
@@ -128,7 +128,7 @@ def test_a_stopped_hash_leaves_within_a_block(tmp_path, monkeypatch):
             gate.wait(5)  # the first block waits until the test has stopped the hash
             return self.f.read(n)
 
-    monkeypatch.setattr(ST, "open", lambda p, mode: Slow(real_open(p, mode)), raising=False)
+    monkeypatch.setattr(F, "open", lambda p, mode: Slow(real_open(p, mode)), raising=False)
     h = HashBeside(path, "hash-stop")
     h._stop.set()
     gate.set()
@@ -148,7 +148,6 @@ def test_an_unreadable_source_is_one_line_naming_it(data, monkeypatch):
             raise PermissionError(13, "Permission denied")
         return real_open(p, mode, *a, **kw)
 
-    monkeypatch.setattr(ST, "open", refusing, raising=False)
     monkeypatch.setattr(F, "open", refusing, raising=False)
     before = set(threading.enumerate())
     with pytest.raises(StudioError) as e:

@@ -182,21 +182,9 @@ class HashBeside:
         self._beside = Beside(self._hash, name)
 
     def _hash(self) -> str | None:
-        import hashlib
-
         from studio.io.files import file_sha256
 
-        digest = hashlib.sha256()
-        try:
-            with open(self.path, "rb") as f:
-                while block := f.read(HASH_BLOCK):
-                    if self._stop.is_set():
-                        return None
-                    digest.update(block)
-        except OSError:
-            # the one-line error naming the file, worded as every record's hash words it
-            return file_sha256(self.path)
-        return digest.hexdigest()
+        return file_sha256(self.path, HASH_BLOCK, stop=self._stop.is_set)
 
     def result(self) -> str:
         value = self._beside.result()

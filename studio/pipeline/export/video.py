@@ -52,6 +52,7 @@ from studio.core.model import AAM
 from studio.core.threads import limit_blas_threads
 from studio.errors import Cancelled, StudioError
 from studio.io.atomic import atomic_path
+from studio.io.files import same_file
 
 from .frame import FrameRenderer, track_reference
 from .inputs import BackgroundVideo, _load_model, _track_points
@@ -164,19 +165,6 @@ def _model_and_file(model, model_file: ModelFile, what: str):
     return m, Path(file), sha256
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    """Whether ``a`` and ``b`` name one file (the same inode where both exist, else the
-    same absolute path)."""
-    import os
-
-    try:
-        if a.exists() and b.exists():
-            return os.path.samefile(a, b)
-    except OSError:
-        pass
-    return a.resolve() == b.resolve()
-
-
 def _refuse_overwriting_inputs(out_path: Path, record: bool, video, model, target, track, s):
     """An :class:`ExportError` when the output (or its record's files) would replace one of
     the export's inputs: the source or background video, a model file, the track CSV. The
@@ -195,7 +183,7 @@ def _refuse_overwriting_inputs(out_path: Path, record: bool, video, model, targe
             inputs.append((what.replace("_", " "), Path(f)))
     for out in outs:
         for what, f in inputs:
-            if _same_file(out, f):
+            if same_file(out, f):
                 raise ExportError(
                     f"{out}: is the export's {what}; writing there would replace it: "
                     "choose another output name"

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ from PySide6.QtWidgets import (
 )
 
 from studio.errors import StudioError
+from studio.io.files import same_file
 from studio.qt.panels.parameters import manipulation_summary
 from studio.qt.widgets import ResultLine
 
@@ -753,7 +753,7 @@ class ExportPanel(QWidget):
         except (StudioError, OSError) as e:
             self.ctx.report_error("Cannot export", e)
             return
-        if _same_file(out, clip.path):
+        if same_file(out, clip.path):
             self.ctx.report_error(
                 "Cannot export",
                 StudioError(
@@ -1113,16 +1113,6 @@ def _product(conds: dict) -> list[tuple]:
 
     values = [v if isinstance(v, list) else [v] for v in conds.values()]
     return list(itertools.product(*values))
-
-
-def _same_file(a: Path, b: Path | str) -> bool:
-    """True when ``a`` and ``b`` name one file (``a`` need not exist)."""
-    try:
-        if a.exists() and Path(b).exists():
-            return os.path.samefile(a, b)
-        return a.resolve() == Path(b).resolve()
-    except OSError:
-        return False
 
 
 def track_path_for(out: Path) -> Path:
