@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from studio.core import render_video as rv
-from studio.core.texture import Projector
 from studio.render.compositor import Compositor
+from tests.render.scenes import synthetic_face_scene
 
 pytestmark = pytest.mark.gl
 
@@ -17,16 +17,7 @@ W, H = 200, 160
 
 @pytest.fixture(scope="module")
 def scene(synthetic_set, synthetic_model):
-    images, shapes, _, _ = synthetic_set
-    model = synthetic_model
-    canvas = np.zeros((H, W, 3), np.uint8)
-    img = images[3]
-    h, w = min(H, img.shape[0]), min(W, img.shape[1])
-    canvas[:h, :w] = img[:h, :w]
-    pts = shapes[3]
-    lam = Projector(model)(canvas, pts)
-    p, q = model.shape.project(pts)
-    return model, canvas, model.shape_instance(p, q), p, q, lam
+    return synthetic_face_scene(synthetic_set, synthetic_model, (W, H))
 
 
 def _opened(model, p, q, g: float, eyes: float = 1.0):
