@@ -39,26 +39,33 @@ fades to zero towards the inner lips too, over ``MOUTH_FADE`` of the face size (
 texels there mix lip and teeth: the change stopping at the strips drew speaker-a's inner
 lips as a white outline at appearance gain 2).
 
-Pixels the frame does not have. Where the manipulated mouth opens wider than the
-frame's, warping would stretch the frame's teeth. Instead the inner mouth is cut into
-strips (:class:`MouthStrips`, for templates with an 8-point ``mouth_inner`` group such as
-iBUG-68): the upper teeth follow the upper lip and the tongue and lower teeth the lower
-lip, each at the canvas's own scale, split below the upper teeth when they hang right
+Pixels the frame does not have. Where the manipulated mouth opens wider than the frame's,
+warping would stretch the frame's teeth. Instead the inner mouth is cut into strips
+(:class:`MouthStrips`, for templates with an 8-point ``mouth_inner`` group such as
+iBUG-68): the upper teeth hang from the upper lip and the tongue and lower teeth follow the
+lower lip, each at the canvas's own scale, split below the upper teeth when they hang right
 under the upper lip above a cavity, else at the darkest line across the canvas's mouth
 (where the teeth meet, or the shadow under the upper teeth of an open mouth;
 :meth:`MouthStrips.split`); the gap that opens between them is the oral cavity, what a
 wider mouth shows between the rows: the dark just below the split line reflected (from the
-line down until the canvas brightens, the tongue's lit surface, the lower teeth or the lower
-lip, :meth:`MouthStrips.interior`, and back), each reflection drawn over at most
+line down until the canvas brightens, the tongue's lit surface, the lower teeth or the
+lower lip, :meth:`MouthStrips.interior`, and back), each reflection drawn over at most
 ``CAVITY_STRETCH[1]`` times its canvas depth, and in the gap's middle beyond the
 reflections the cavity colour (the darkest quarter of the canvas's mouth interior), faded
 in over at least ``CAVITY_RAMP`` of the face size. The tongue and the lower teeth are drawn
-once, with the lower lip. (Reflecting the interior down to the lower teeth drew speaker-e's
-tongue twice, mirrored, with the split's dark line repeated between: a fold across the
-mouth at gain 1.5; a few canvas rows of dark drawn into a wide gap were vertical streaks at
-gain 2; bench/mouth_crop.py, docs/images/mouth-crop.png.) Where the mouth closes more than
-the frame's, the strips keep their height and the canvas between them is left out. Inner
-lips that cross are drawn touching.
+once, with the lower lip. Where a gain raises the upper lip past the canvas's, the upper
+teeth stay with the skull (the similarity of the nose and the eyes' corners from the canvas
+to the output carries their lower edge) and the lip uncovers more of their crown: one row
+of the canvas's teeth, bright and without a catch-light, continued upwards under the lip's
+own shadow, at most ``UPPER_CROWN_MAX`` of the upper strip and ``UPPER_REVEAL_ROOM`` of the
+gap (carried up with the lip, speaker-b's teeth rose away from the nose and dlib read its
+widest mouths as narrower than the source's: 1.227 of the source's opening at gain 1.5,
+1.276 held; bench/lip_edges.py). (Reflecting the interior down to the lower teeth drew
+speaker-e's tongue twice, mirrored, with the split's dark line repeated between: a fold
+across the mouth at gain 1.5; a few canvas rows of dark drawn into a wide gap were vertical
+streaks at gain 2; bench/mouth_crop.py, docs/images/mouth-crop.png.) Where the mouth closes
+more than the frame's, the strips keep their height and the canvas between them is left
+out. Inner lips that cross are drawn touching.
 
 Where an eye opens wider than the frame's, a fill is blended in with the weight
 
@@ -167,9 +174,11 @@ UPPER_TEETH_LEVEL = 0.6
 """Across the mouth (whiteness, the least of R, G, B, averaged along its width), a sample
 is teeth from this far between the darkest and the whitest (:meth:`MouthStrips.split`)."""
 
-UPPER_TEETH_CONTRAST = 0.25
-"""Whiteness (0..1) between the darkest and the whitest across the mouth below which the
-mouth shows no teeth to keep up (:meth:`MouthStrips.split`)."""
+UPPER_TEETH_CONTRAST = (0.2, 0.3)
+"""Whiteness (0..1) between the darkest and the whitest across the mouth below the first of
+which the mouth shows no teeth to keep up, from the second surely (smoothly between: a
+hard 0.25 moved the split by 3 px between two frames whose teeth differed by 2 levels;
+:meth:`MouthStrips.split`)."""
 
 UPPER_GAP = (0.02, 0.04)
 """Teeth that start at most ``UPPER_GAP[0]`` of the face size below the upper inner lip
@@ -209,6 +218,39 @@ CAVITY_RAMP = 0.015
 """The cavity colour fades in over at least this fraction of the face size from each strip
 (the reflection's reach when the canvas has less dark to reflect: a hard edge at the
 upper teeth otherwise; :meth:`MouthStrips.vertices`)."""
+
+UPPER_REVEAL_ROOM = 0.6
+"""The upper teeth, held to the skull while the upper lip rises past the canvas's, come down
+into at most this fraction of the output's gap, so the cavity keeps the rest
+(:meth:`MouthStrips.vertices`)."""
+
+UPPER_CROWN_CONTRAST = (0.2, 0.6)
+"""The upper teeth a raised lip uncovers more of are the canvas's, held to the skull, once
+their whiteness stands this fraction of it above the mouth's darkest: from the first
+smoothly to the second (a relative measure: speaker-b's teeth in a dim frame reach 85 of
+255 over a cavity at 25; faded, so the teeth do not jump between frames;
+:meth:`MouthStrips._crown`)."""
+
+UPPER_CROWN_CENTRE = 16.0
+"""Whiteness levels (0..255) added to a row's score at the ends of ``UPPER_CROWN_ROW``'s
+range, linearly from 0 at its middle: rows alike (teeth are much the same down their
+length) give the middle, not whichever wins by a level, so the row stays put between frames
+(:meth:`MouthStrips._crown_row`)."""
+
+UPPER_CROWN_SOFTNESS = 4.0
+"""The soft minimum's temperature, in whiteness levels (0..255), over the rows the crown
+may continue (:meth:`MouthStrips._crown_row`: the row moves smoothly between frames)."""
+
+UPPER_CROWN_ROW = (0.15, 0.85)
+"""The row of the canvas's upper teeth that the crown a raised upper lip uncovers continues
+is chosen within these fractions of the way from the upper lip to the split (the lip's
+shadow on the teeth, dim, is not chosen); the crown's columns, the teeth and the dark lines between
+them, go on upwards, none of it stretched (:meth:`MouthStrips._crown_row`)."""
+
+UPPER_CROWN_MAX = 0.5
+"""The crown uncovered is at most this many times the canvas's upper strip high (a lip
+raised further would show the gum; beyond it the teeth rise with the lip: at 1.0 speaker-b's
+teeth at gain 2 grew to twice their height in the frame; :meth:`MouthStrips.vertices`)."""
 
 REFLECT_DEPTH = 0.5
 """The gap's middle samples the canvas this fraction of the way into the lower strip (the
@@ -386,9 +428,9 @@ def _strip(x: list[int], y: list[int]) -> list[list[int]]:
     return out
 
 
-def _soft_argmin(v: np.ndarray, t: np.ndarray) -> float:
-    """The soft minimum's position: ``t`` weighted by ``exp(-(v - min v) / SPLIT_SOFTNESS)``."""
-    w = np.exp(-(v - v.min()) / SPLIT_SOFTNESS)
+def _soft_argmin(v: np.ndarray, t: np.ndarray, softness: float = SPLIT_SOFTNESS) -> float:
+    """The soft minimum's position: ``t`` weighted by ``exp(-(v - min v) / softness)``."""
+    w = np.exp(-(v - v.min()) / softness)
     return float((w * t).sum() / w.sum())
 
 
@@ -401,6 +443,21 @@ def _crossing(t: np.ndarray, v: np.ndarray, lim: float, i: int) -> float:
     return float(t[i - 1] + np.clip(a, 0.0, 1.0) * (t[i] - t[i - 1]))
 
 
+def _similarity(a: np.ndarray, b: np.ndarray):
+    """The least-squares similarity (rotation, scale, shift) taking points ``a`` to ``b``
+    ((n, 2) each), as a function of (m, 2) points."""
+    ma, mb = a.mean(0), b.mean(0)
+    za = (a[:, 0] - ma[0]) + 1j * (a[:, 1] - ma[1])
+    zb = (b[:, 0] - mb[0]) + 1j * (b[:, 1] - mb[1])
+    k = complex(np.vdot(za, zb) / max(float(np.vdot(za, za).real), 1e-12))
+
+    def apply(p: np.ndarray) -> np.ndarray:
+        z = k * ((p[:, 0] - ma[0]) + 1j * (p[:, 1] - ma[1]))
+        return np.stack([z.real + mb[0], z.imag + mb[1]], axis=1)
+
+    return apply
+
+
 class MouthStrips:
     """The inner mouth as rigid teeth and a dark gap (see the module docstring).
 
@@ -408,13 +465,15 @@ class MouthStrips:
     positions 0 and 4, upper lip 1-3, lower lip 7-5) is cut along each upper/lower pair
     into strips that meet at the darkest point of the canvas between the lips
     (:meth:`split`: where the teeth meet, or the shadow under the upper teeth of an open
-    mouth): the upper one (the upper teeth, fixed to the skull) follows the upper lip
-    without stretching, the lower one (the tongue and the lower teeth, which move with
-    the jaw) the lower lip, and the gap between them, where the output opens wider than
-    the canvas, is the oral cavity: the dark of the canvas below the line where the strips
-    meet, reflected, drawn over at most ``CAVITY_STRETCH[1]`` times its depth, and the
-    cavity colour in the gap's middle beyond it (:meth:`vertices`). Where the output opens
-    less, the strips keep their height and the canvas around that line is left out.
+    mouth): the upper one (the upper teeth) hangs from the upper lip without stretching,
+    its lower edge held to the skull where the lip rises past the canvas's (the lip
+    uncovers more of the crown: a row of the teeth continued, :meth:`_crown`), the lower one
+    (the tongue and the lower teeth, which move with the jaw) the lower lip, and the gap
+    between them, where the output opens wider than the canvas, is the oral cavity: the dark
+    of the canvas below the line where the strips meet, reflected, drawn over at most
+    ``CAVITY_STRETCH[1]`` times its depth, and the cavity colour in the gap's middle beyond
+    it (:meth:`vertices`). Where the output opens less, the strips keep their height and the
+    canvas around that line is left out.
     """
 
     def __init__(self, template: Template, base_points: np.ndarray, first_vertex: int):
@@ -429,6 +488,8 @@ class MouthStrips:
         c = first_vertex + 6 + np.arange(3)  # the middle of the gap
         pa = first_vertex + 9 + np.arange(3)  # where the reflection from a ends
         pb = first_vertex + 12 + np.arange(3)  # where the reflection from b ends
+        k = first_vertex + 15 + np.arange(3)  # the end of the upper lip's shadow on the teeth
+        e = first_vertex + 18 + np.arange(3)  # the end of the crown a raised lip uncovers
         c0, c4 = self.corners
         up = [c0, *self.upper.tolist(), c4]
         ach = [c0, *a.tolist(), c4]
@@ -437,7 +498,11 @@ class MouthStrips:
         pach = [c0, *pa.tolist(), c4]
         pbch = [c0, *pb.tolist(), c4]
         lo = [c0, *self.lower.tolist(), c4]
-        self.upper_tris = np.asarray(_strip(up, ach), np.int32)
+        kch = [c0, *k.tolist(), c4]
+        ech = [c0, *e.tolist(), c4]
+        self.upper_tris = np.asarray(
+            _strip(up, kch) + _strip(kch, ech) + _strip(ech, ach), np.int32
+        )
         # (the cavity weight is 0 at the mouth's corners: giving the triangles between the
         # reflections' ends the middle's weight there too drew the cavity colour as a
         # hard-edged wedge into each corner on speaker-e's frame 122)
@@ -447,8 +512,19 @@ class MouthStrips:
         )
         self.lower_tris = np.asarray(_strip(bch, lo), np.int32)
         self.middle = np.concatenate([c, pa, pb])  # the vertices of the cavity's weight
-        self.n_vertices = 15
+        self.n_vertices = 21
+        # the points that move with the skull (the nose, the eyes' corners): the similarity
+        # from the canvas's to the output's carries the upper teeth
+        groups = template.groups
         bp = np.asarray(base_points, np.float64)
+        skull: list[int] = []
+        for name in ("nose_bridge", "nose_base"):
+            skull += [int(i) for i in groups.get(name, ())]
+        for name in ("right_eye", "left_eye"):
+            eye = np.asarray(groups.get(name, ()), np.int64)
+            if len(eye):
+                skull += [int(eye[np.argmin(bp[eye, 0])]), int(eye[np.argmax(bp[eye, 0])])]
+        self.skull = np.asarray(sorted(set(skull)), np.int64)
         self.sign = 1.0
         if self._opening(bp, 1.0).sum() < 0:
             self.sign = -1.0
@@ -521,8 +597,10 @@ class MouthStrips:
         (``UPPER_GAP``, ``UPPER_CAVITY``); None without teeth or when the run reaches the
         lower lip."""
         wh = self._profile(canvas, src, white=True)
-        if wh is None or wh.max() - wh.min() < UPPER_TEETH_CONTRAST:
+        lo_c, hi_c = UPPER_TEETH_CONTRAST
+        if wh is None or wh.max() - wh.min() <= lo_c:
             return None
+        sure = float(smoothstep(np.asarray((wh.max() - wh.min() - lo_c) / (hi_c - lo_c))))
         t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
         lim = wh.min() + UPPER_TEETH_LEVEL * (wh.max() - wh.min())
         bright = wh > lim
@@ -544,7 +622,7 @@ class MouthStrips:
         # faint line read as one run down to the lower lip's shadow)
         c0, c1 = UPPER_CAVITY
         w *= float(smoothstep(np.asarray(((1.0 - t1) * o / fs - c0) / (c1 - c0))))
-        return float(np.clip(f_up, 0.0, 1.0)), w
+        return float(np.clip(f_up, 0.0, 1.0)), w * sure
 
     def _profile(
         self,
@@ -562,6 +640,10 @@ class MouthStrips:
         if canvas is None or o.mean() < 4.0:
             return None
         rgb = self._samples(canvas, src)
+        memo = getattr(self, "_memo", None)
+        key = (per_pair, white or per_pair)
+        if memo is not None and memo[0] is canvas and memo[1] is src and key in memo[3]:
+            return memo[3][key]
         # per_pair: the whiteness (the least channel: teeth are bright in all three, a
         # pink tongue is not); else the luminance
         lum = rgb.min(axis=2) if per_pair or white else rgb @ [0.299, 0.587, 0.114]
@@ -573,7 +655,10 @@ class MouthStrips:
         for _ in range(2):  # the ends repeated (np.pad's "edge", at a tenth of its cost)
             prof = np.concatenate([prof[:1], prof, prof[-1:]])
             prof = 0.25 * prof[:-2] + 0.5 * prof[1:-1] + 0.25 * prof[2:]
-        return prof if per_pair else prof[:, 0]
+        prof = prof if per_pair else prof[:, 0]
+        if memo is not None and memo[0] is canvas and memo[1] is src:
+            memo[3][key] = prof  # (the split's and the crown's whiteness are one)
+        return prof
 
     def _samples(self, canvas: np.ndarray, src: np.ndarray) -> np.ndarray:
         """(SPLIT_SAMPLES, 13, 3) float64: the canvas across the mouth, bilinear, along
@@ -597,7 +682,7 @@ class MouthStrips:
         rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         rgb = rgb.reshape(len(t), -1, 3).astype(np.float64)
         if getattr(self, "_memo_on", False):
-            self._memo = (canvas, src, rgb)
+            self._memo = (canvas, src, rgb, {})
         return rgb
 
     def interior(self, canvas: np.ndarray | None, src: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -636,11 +721,12 @@ class MouthStrips:
         base: np.ndarray,
         canvas: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The fifteen strip vertices (3 below the upper lip, 3 above the lower, 3 in the
-        gap's middle, 3 where the reflection from the upper strip ends, 3 where the one
-        from the lower strip ends) in the canvas, the output and the base frame, each
-        (15, 2) float64, and how far (canvas px, (3,)) the gap's middle reaches into the
-        canvas's interior."""
+        """The 21 strip vertices (3 below the upper teeth, 3 above the lower strip, 3 in
+        the gap's middle, 3 where the reflection from the upper strip ends, 3 where the
+        one from the lower strip ends, 3 where the upper lip's shadow on the teeth ends, 3
+        where the crown a raised lip uncovers ends) in the canvas, the output and the base
+        frame, each (21, 2) float64, and how far (canvas px, (3,)) the gap's middle reaches
+        into the canvas's interior."""
         self._memo_on, self._memo = True, None  # the three profiles share their samples
         try:
             return self._vertices(src, dst, base, canvas)
@@ -652,32 +738,45 @@ class MouthStrips:
         o_d = np.maximum(self._opening(dst, self.sign), 0.0)
         h = np.minimum(o_c, o_d)  # the strips' heights together (across the mouth), px
         f = self.split(canvas, src)
+        teeth = self._crown(canvas, src, f)
         h_u = f * h
         h_l = h - h_u
         u, lo = self.upper, self.lower
 
+        def along(p: np.ndarray, px: np.ndarray, o: np.ndarray) -> np.ndarray:
+            # the points ``px`` (across the mouth) down from the upper lip, on the segment
+            # between the lips (its middle where the lips touch)
+            t = np.where(o > 1e-9, px / np.maximum(o, 1e-9), 0.5)[:, None]
+            return p[u] + t * (p[lo] - p[u])
+
         def cut(p: np.ndarray, o: np.ndarray) -> np.ndarray:
             # the points a strip's height from each lip, on the segment between them
-            safe = np.maximum(o, 1e-9)
-            t_u = np.where(o > 1e-9, h_u / safe, 0.5)[:, None]
-            t_l = np.where(o > 1e-9, h_l / safe, 0.5)[:, None]
-            a = p[u] + t_u * (p[lo] - p[u])
-            b = p[lo] - t_l * (p[lo] - p[u])
+            a = along(p, h_u, o)
+            b = along(p, o - h_l, o)
             return np.concatenate([a, b, 0.5 * (a + b)])
 
         s = cut(src, o_c)
         d = cut(dst, o_d)
         b = cut(base, o_c)  # the base frame follows the canvas's fractions
+        # the upper teeth are fixed to the skull: where the upper lip rises past the
+        # canvas's (its teeth's lower edge would rise with it, away from the nose), they
+        # keep their place under the nose and the lip uncovers more of their crown: the
+        # row UPPER_CROWN_ROW down their run continued upwards (k to e), under the lip's
+        # own shadow (up to k), never a stretch; within UPPER_REVEAL_ROOM of the gap
+        extra, k_px = self._reveal(src, dst, s[0:3], d[0:3], o_c, o_d, h, h_u, teeth)
+        d[0:3] = along(dst, h_u + extra, o_d)
+        d[6:9] = 0.5 * (d[0:3] + d[3:6])
+        o_g = o_d - extra  # the output's opening the gap is drawn over
         # the gap samples the canvas's dark interior below the split (before the tongue's
         # lit surface, the lower teeth, the lower lip: interior), reflected: it runs from
         # the split line down into it and back, so it has the frame's own texture and
         # colour and meets both strips without a step. Each reflection is drawn over at
         # most CAVITY_STRETCH[1] times its canvas depth (vertices pa, pb); between them the
         # gap is the cavity colour (cavity_weight), not a few canvas rows repeated
-        r = np.minimum(self.reflection(o_c, o_d, f), self.interior(canvas, src, f))
+        r = np.minimum(self.reflection(o_c, o_g, f), self.interior(canvas, src, f))
         s[6:9] = s[3:6] + r[:, None] * (src[lo] - s[3:6])
         depth = r * (1.0 - f) * np.minimum(o_c, o_d)  # canvas px
-        half = 0.5 * np.maximum(o_d - o_c, 0.0)
+        half = 0.5 * np.maximum(o_g - o_c, 0.0)
         # (one reach across the mouth, from the pairs' least depth: the cavity's edge runs
         # along the lips, where the pairs' own reaches drew it as a zigzag; at least
         # CAVITY_RAMP of the face size, over which the cavity colour fades in)
@@ -685,12 +784,108 @@ class MouthStrips:
         reach_px = max(CAVITY_STRETCH[1] * float(depth.min()), CAVITY_RAMP * fs)
         reach = np.clip(reach_px / np.maximum(half, 1e-9), 0.0, 1.0)
         reach = np.where(half > 1e-9, reach, 1.0)[:, None]
-        s = np.concatenate([s, s[6:9], s[6:9]])
+        k_s = along(src, k_px, o_c)
+        k_d = along(dst, k_px, o_d)
+        k_b = along(base, k_px, o_c)
+        s = np.concatenate([s, s[6:9], s[6:9], k_s, k_s])
         d = np.concatenate(
-            [d, d[0:3] + reach * (d[6:9] - d[0:3]), d[3:6] + reach * (d[6:9] - d[3:6])]
+            [
+                d,
+                d[0:3] + reach * (d[6:9] - d[0:3]),
+                d[3:6] + reach * (d[6:9] - d[3:6]),
+                k_d,
+                along(dst, k_px + extra, o_d),
+            ]
         )
-        b = np.concatenate([b, b[6:9], b[6:9]])
+        b = np.concatenate([b, b[6:9], b[6:9], k_b, k_b])
         return s, d, b, depth
+
+    def _crown(
+        self, canvas: np.ndarray | None, src: np.ndarray, f: np.ndarray
+    ) -> tuple[float, float] | None:
+        """(weight, row): how surely the canvas's upper strip (above the split ``f``) holds
+        the upper teeth hanging from the lip, and the row their crown continues
+        (:meth:`_crown_row`, a fraction of the way from the upper lip to the lower); None
+        without teeth. The teeth are the whitest across the mouth (the least of R, G, B;
+        from ``UPPER_TEETH_LEVEL`` of the way from the darkest), start within
+        ``UPPER_GAP`` of the face size under the lip, and the weight fades in with their
+        contrast (``UPPER_CROWN_CONTRAST``)."""
+        wh = self._profile(canvas, src, white=True)
+        if wh is None:
+            return None
+        c0, c1 = UPPER_CROWN_CONTRAST
+        rel = (wh.max() - wh.min()) / max(float(wh.max()), 1e-9)
+        w = float(smoothstep(np.asarray((rel - c0) / (c1 - c0))))
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        f_mean = float(f.mean())
+        lim = wh.min() + UPPER_TEETH_LEVEL * (wh.max() - wh.min())
+        bright = (wh > lim) & (t < f_mean)
+        if w <= 0.0 or not bright.any():
+            return None
+        i0 = int(np.argmax(bright))
+        t0 = min(_crossing(t, wh, lim, i0), f_mean)
+        o = float(np.maximum(self._opening(src, self.sign), 0.0).mean())
+        fs = max(face_size(src), 1e-9)
+        g0, g1 = UPPER_GAP
+        w *= 1.0 - float(smoothstep(np.asarray((t0 * o / fs - g0) / (g1 - g0))))
+        return w, self._crown_row(canvas, src, f_mean)
+
+    def _crown_row(self, canvas: np.ndarray, src: np.ndarray, f: float) -> float:
+        """The row of the upper teeth (a fraction of the way down the mouth) that a crown
+        uncovered above them continues: of the rows within ``UPPER_CROWN_ROW`` of the way
+        from the upper lip to the split ``f``, sampled along the mouth at 1 px,
+        the one that is bright (its median whiteness the rows' highest: teeth, not the dark
+        below them) and even (its brightest part standing least above its median: a
+        catch-light on a tooth continued upwards is a streak), nearest the range's middle
+        among rows alike (``UPPER_CROWN_CENTRE``), as a soft minimum
+        (``UPPER_CROWN_SOFTNESS``) so the row moves smoothly between frames."""
+        import cv2
+
+        lo, hi = UPPER_CROWN_ROW
+        u = np.linspace(0.0, 1.0, 9)
+        rows = (lo + u * (hi - lo)) * f
+        up, low = src[self.upper], src[self.lower]
+        p = up[None] + rows[:, None, None] * (low - up)[None]  # (9, 3, 2)
+        width = float(np.linalg.norm(p[0, 2] - p[0, 0]))
+        n = int(np.clip(np.ceil(width), 8, 1024))
+        s = np.linspace(0.0, 2.0, n)
+        k = np.minimum(s.astype(int), 1)
+        frac = (s - k)[None, :, None]
+        pts = p[:, k] + frac * (p[:, k + 1] - p[:, k])  # (9, n, 2), along each row
+        xy = pts.astype(np.float32).reshape(1, -1, 2)
+        rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        wh = rgb.reshape(len(rows), n, 3).min(axis=2).astype(np.float64)
+        m = max(1, n // 10)  # the middle 80% along the mouth (the corners are lip)
+        wh = wh[:, m:-m]
+        wh.sort(axis=1)
+        m_ = wh.shape[1]
+        med = wh[:, m_ // 2]
+        score = (wh[:, min(m_ - 1, int(0.98 * m_))] - med) + (med.max() - med)
+        score = score + UPPER_CROWN_CENTRE * np.abs(u - 0.5)  # ties: the range's middle
+        return _soft_argmin(score, rows, UPPER_CROWN_SOFTNESS)
+
+    def _reveal(self, src, dst, a_src, a_dst, o_c, o_d, h, h_u, teeth):
+        """(extra, k): per pair, how far (px across the mouth) the upper teeth come down
+        from under the drawn upper lip past the canvas's strip, held to the skull, and how
+        far below the lip the crown's continued row starts (the lip's shadow above it)."""
+        zero = np.zeros(3)
+        if teeth is None or len(self.skull) < 3:
+            return zero, zero
+        w, row = teeth
+        # the crown's row, and the lip's shadow above it, inside the upper strip
+        k_px = np.minimum(row * o_c, h_u)
+        held = _similarity(src[self.skull], dst[self.skull])(a_src)
+        n = self._normal(dst, self.sign)
+        extra = (held - a_dst) @ n  # how far below the lip-carried strip the skull puts it
+        room = UPPER_REVEAL_ROOM * np.maximum(o_d - h, 0.0)
+        crown = UPPER_CROWN_MAX * h_u  # (then the gum would show)
+        return w * np.clip(extra, 0.0, np.minimum(room, crown)), k_px
+
+    def gap_half(self, d: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """(3,) float64: half the height per pair (output px, across the mouth) of the gap
+        the strip vertices ``d`` (:meth:`vertices`) leave between the rows."""
+        n = self._normal(dst, self.sign)
+        return 0.5 * np.maximum((d[3:6] - d[0:3]) @ n, 0.0)
 
     def reflection(self, o_c: np.ndarray, o_d: np.ndarray, f: np.ndarray) -> np.ndarray:
         """(3,) float64: how far into the canvas's lower strip the gap's middle samples, as a
@@ -936,7 +1131,7 @@ class RingMesh:
             gap = self.kind == 2
             wc = np.zeros(len(src_all))
             st = self.strips
-            w_mid = st.cavity_weight(depth, face_size(src), st.half_gap(src, dst))
+            w_mid = st.cavity_weight(depth, face_size(src), st.gap_half(d, dst))
             wc[st.middle] = np.tile(w_mid, 3)
             weight[gap, :, 2] = wc[t[gap]]
         cavity = self.cavity_fallback

@@ -1,5 +1,5 @@
-"""The mouth strips' three profiles of one frame (the split, the upper teeth, the
-interior) share one sampling of the canvas (studio.core.render_video.MouthStrips)."""
+"""The mouth strips' four profiles of one frame (the split, the upper teeth, the crown,
+the interior) share one sampling of the canvas (studio.core.render_video.MouthStrips)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,9 @@ def test_one_frames_profiles_share_their_samples_and_give_the_same_strips(
     n_shared = len(calls)
     alone = strips._vertices(src, dst, mesh.base_points, canvas)  # no sharing
     n_alone = len(calls) - n_shared
-    assert n_shared == 1 and n_alone == 3  # split, upper teeth, interior
+    # the profiles (split, upper teeth, crown, interior: 4 alone) share one sampling; the
+    # crown's row is its own (along the mouth at 1 px), once either way
+    assert n_shared == 2 and n_alone == 5
     for a, b in zip(shared, alone):
         np.testing.assert_array_equal(a, b)
     assert strips._memo is None and not strips._memo_on  # nothing kept past the frame

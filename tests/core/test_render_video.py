@@ -681,13 +681,14 @@ def test_lower_teeth_seen_through_an_open_mouth_go_with_the_jaw(synthetic_model)
     assert (out[(dy >= 1) & (dy <= 0.5 * o)] < 130).all()
 
 
-def test_the_upper_teeth_follow_a_raised_thinner_upper_lip(synthetic_model):
+def test_the_upper_teeth_stay_under_a_raised_thinner_upper_lip(synthetic_model):
     """What a gain of 1.5 about the neutral face draws on speaker-b's widest mouths: the
     upper inner lip raised and the upper lip thinned (its outer edge raised less), the
-    lower lip dropped. The upper teeth keep the canvas's height right under the *drawn*
-    upper lip (the upper strip is carried whole with it: bench/lip_edges.py measures the
-    same on the export), the lip above the drawn inner lip stays lip, and below the teeth
-    the dark gap opens: a render that draws the shape, whatever dlib then reads."""
+    lower lip dropped. Right under the *drawn* upper lip its shadow on the teeth (moved up
+    with it), then the teeth, whole and not stretched, down to where the skull holds their
+    lower edge (the nose does not move here: the canvas's place; the lip uncovered more of
+    their crown, tests/core/test_mouth_crown.py); the lip above the drawn inner lip stays
+    lip, and below the teeth the dark gap opens: a render that draws the shape."""
     model, src, img = _teeth_scene(synthetic_model, ((0.14, 0.24), 5), ((0.24, 0.6), 240))
     g = model.template.groups["mouth_inner"]
     ring = rv.RingMesh(model)
@@ -710,11 +711,11 @@ def test_the_upper_teeth_follow_a_raised_thinner_upper_lip(synthetic_model):
     y = np.arange(int(np.floor(y_u - 0.5 * rise)), int(y_u + 1.5 * oc) + 1)
     col = out[y, x].min(1).astype(int)
     dy = y - y_u
-    teeth = (dy >= 0.24 * oc + 1) & (dy <= 0.6 * oc - 1)
-    assert teeth.sum() >= 12 and np.abs(col[teeth] - 240).max() <= 8  # whole, not stretched
+    teeth = (dy >= 0.24 * oc + 1) & (dy <= 0.6 * oc + rise - 1)
+    assert teeth.sum() >= 18 and np.abs(col[teeth] - 240).max() <= 8  # whole, not stretched
     shadow = (dy >= 0.14 * oc + 1) & (dy <= 0.24 * oc - 1)
     assert shadow.sum() >= 2 and col[shadow].max() < 60  # the lip's shadow, moved up with it
     lip = dy <= -1  # above the drawn inner lip: the (thinner) lip, not teeth
     assert lip.sum() >= 3 and col[lip].max() < 200
-    gap = (dy >= 0.6 * oc + 1) & (dy <= 1.0 * oc)  # below the teeth the gap: no teeth there
+    gap = (dy >= 0.6 * oc + rise + 1) & (dy <= 1.0 * oc + rise)  # below the teeth: the gap
     assert gap.sum() >= 8 and col[gap].max() < 130
