@@ -636,28 +636,39 @@ class MouthStrips:
         ``white``, its whiteness: the least of R, G, B); with ``per_pair``,
         (SPLIT_SAMPLES, 3): its whiteness around each upper/lower pair's line. None
         without a canvas or with the mouth (nearly) closed."""
-        o = self._opening(src, self.sign)
-        if canvas is None or o.mean() < 4.0:
+        prof = self._profiles(canvas, src)
+        if prof is None:
+            return None
+        if per_pair:
+            return prof[:, 2:5]
+        return prof[:, 1] if white else prof[:, 0]
+
+    def _profiles(self, canvas: np.ndarray | None, src: np.ndarray) -> np.ndarray | None:
+        """(SPLIT_SAMPLES, 5) float64: :meth:`_profile`'s luminance, whiteness and the
+        three pairs' whiteness as columns, computed together (inside :meth:`vertices`, once
+        per frame); None without a canvas or with the mouth (nearly) closed."""
+        if canvas is None:
+            return None
+        memo = getattr(self, "_memo", None)
+        if memo is not None and memo[0] is canvas and memo[1] is src and memo[3] is not None:
+            return memo[3]
+        if self._opening(src, self.sign).mean() < 4.0:
             return None
         rgb = self._samples(canvas, src)
-        memo = getattr(self, "_memo", None)
-        key = (per_pair, white or per_pair)
-        if memo is not None and memo[0] is canvas and memo[1] is src and key in memo[3]:
-            return memo[3][key]
-        # per_pair: the whiteness (the least channel: teeth are bright in all three, a
-        # pink tongue is not); else the luminance
-        lum = rgb.min(axis=2) if per_pair or white else rgb @ [0.299, 0.587, 0.114]
-        if per_pair:  # (n_t, 3): around each pair's line (a third of a segment each side)
-            prof = np.stack([lum[:, max(0, 6 * k - 2) : 6 * k + 3].mean(1) for k in range(3)], 1)
-        else:
-            prof = lum.mean(axis=1, keepdims=True)
-        prof = prof / 255.0
+        # the whiteness (the least channel: teeth are bright in all three, a pink tongue
+        # is not), and the luminance
+        lum = rgb @ [0.299, 0.587, 0.114]
+        wh = rgb.min(axis=2)
+        cols = [lum.mean(axis=1), wh.mean(axis=1)]
+        # per pair: around each pair's line (a third of a segment each side)
+        cols += [wh[:, max(0, 6 * k - 2) : 6 * k + 3].mean(1) for k in range(3)]
+        prof = np.stack(cols, axis=1) / 255.0
         for _ in range(2):  # the ends repeated (np.pad's "edge", at a tenth of its cost)
             prof = np.concatenate([prof[:1], prof, prof[-1:]])
             prof = 0.25 * prof[:-2] + 0.5 * prof[1:-1] + 0.25 * prof[2:]
-        prof = prof if per_pair else prof[:, 0]
+        memo = getattr(self, "_memo", None)
         if memo is not None and memo[0] is canvas and memo[1] is src:
-            memo[3][key] = prof  # (the split's and the crown's whiteness are one)
+            self._memo = (*memo[:3], prof)
         return prof
 
     def _samples(self, canvas: np.ndarray, src: np.ndarray) -> np.ndarray:
@@ -682,7 +693,7 @@ class MouthStrips:
         rgb = cv2.remap(canvas, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         rgb = rgb.reshape(len(t), -1, 3).astype(np.float64)
         if getattr(self, "_memo_on", False):
-            self._memo = (canvas, src, rgb, {})
+            self._memo = (canvas, src, rgb, None)
         return rgb
 
     def interior(self, canvas: np.ndarray | None, src: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -1085,10 +1096,9 @@ class RingMesh:
         lo, hi = FILL_STRETCH
         for region in self.regions:
             t = tri[region]
-            num = np.zeros(self.n_points)
-            den = np.zeros(self.n_points)
-            np.add.at(num, t.reshape(-1), np.repeat(a_dst[region], 3))
-            np.add.at(den, t.reshape(-1), np.repeat(a_src[region], 3))
+            idx = t.reshape(-1)
+            num = np.bincount(idx, np.repeat(a_dst[region], 3), self.n_points)
+            den = np.bincount(idx, np.repeat(a_src[region], 3), self.n_points)
             st = (num + eps) / (den + eps)
             out[region] = smoothstep((st[t] - lo) / (hi - lo))
         return out
