@@ -144,7 +144,11 @@ class ResultLine(QLabel):
         """Show ``text`` (plain), then links to ``path`` and its folder when given."""
         self.path = None if path is None else Path(path)
         self.plain = text
-        parts = [f"<span style='color:#888'>{time.strftime('%H:%M')}</span>", html.escape(text)]
+        # (lazily: studio.qt.panels imports the panels, which import this module)
+        from studio.qt.panels.style import hint_colour, readable
+
+        stamp = f"<span style='color:{hint_colour()}'>{time.strftime('%H:%M')}</span>"
+        parts = [stamp, html.escape(text)]
         if self.path is not None:
             f = QUrl.fromLocalFile(str(self.path)).toString()
             d = QUrl.fromLocalFile(str(self.path.parent)).toString()
@@ -152,7 +156,7 @@ class ResultLine(QLabel):
                 f"<a href='{html.escape(f)}'>{html.escape(self.path.name)}</a> "
                 f"(<a href='{html.escape(d)}'>folder</a>)"
             )
-        colour = "" if ok else " style='color:#c0392b'"
+        colour = "" if ok else f" style='color:{readable((192, 57, 43))}'"
         self.setText(f"<span{colour}>{' '.join(parts)}</span>")
         self.setToolTip("" if self.path is None else str(self.path))
         self.setVisible(True)

@@ -291,3 +291,22 @@ def test_a_maximised_window_gives_the_video_panels_their_share(session_window, q
         now = left.width() / (left.width() + right.width())
         assert abs(now - share) < 0.01, (width, share, now)
         share = now
+
+
+def test_a_result_lines_time_and_failure_are_readable(qtbot):
+    """The result line's time stamp (was #888: 3.2:1 on the window colour) and a failed
+    job's red both have at least 4.5:1 against the window."""
+    import re
+
+    from studio.qt.panels.style import contrast, window_rgb
+    from studio.qt.widgets import ResultLine
+
+    line = ResultLine()
+    qtbot.addWidget(line)
+    for ok in (True, False):
+        line.show_result("exported", "/tmp/out.mp4", ok=ok)
+        colours = _colours(line.text())
+        assert len(colours) == (1 if ok else 2)
+        for c in colours:
+            assert contrast(c, window_rgb()) >= 4.5, (ok, c)
+    assert re.search(r"\d\d:\d\d", line.text())
