@@ -13,16 +13,19 @@ Run it once with this checkout and once with ``PYTHONPATH=/tmp/<you>/old`` (a ``
 archive`` of the commit before) to get a before / after pair; bench/make_fill_crop.py
 stacks rows into one picture.
 
-docs/images/mouth-crop.png (rows: speaker-e frame 163 before / after, frame 122 before /
-after, speaker-b frame 73 before / after; before = commit 7a78d66, the gap reflecting the
-interior down to the lower teeth):
+docs/images/mouth-crop.png (rows: speaker-b frames 73 and 76, speaker-e frames 163 and
+122, each before / after; before = commit fe5faf8, the upper teeth carried up with a raised
+upper lip; after = 5bf6359, held to the skull, the lip uncovering more of their crown):
 
-    PYTHONPATH=/tmp/D/old .venv/bin/python bench/mouth_crop.py --clip speaker-e \
-        --frames 163,122 --label "before 7a78d66" --out B   (and --clip speaker-b --frames 73)
+    PYTHONPATH=/tmp/oldfe5 .venv/bin/python bench/mouth_crop.py --clip speaker-b \
+        --frames 73,76 --label "before fe5faf8" --out B   (and --clip speaker-e --frames 163,122)
     .venv/bin/python bench/mouth_crop.py ... --label after --out A   (this checkout)
     .venv/bin/python bench/make_fill_crop.py docs/images/mouth-crop.png \
-        B/speaker-e.mouth.f163.png A/speaker-e.mouth.f163.png B/...f122.png A/...f122.png \
-        B/speaker-b.mouth.f73.png A/speaker-b.mouth.f73.png
+        B/speaker-b.mouth.f73.png A/speaker-b.mouth.f73.png B/...f76.png A/...f76.png \
+        B/speaker-e.mouth.f163.png A/speaker-e.mouth.f163.png B/...f122.png A/...f122.png
+
+(Its version before, of the fifth session: speaker-e 163 and 122 and speaker-b 73 before and
+after 7a78d66's gap reflecting the interior down to the lower teeth; in git history.)
 
 docs/images/mouth-crop-a.png (speaker-a frame 94, speaker-d frame 165; before = 67e4e03,
 the appearance change stopping at the strips' edge: the inner-lip polygon as a white
