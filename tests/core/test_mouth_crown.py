@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from studio.core import render_video as rv
-from tests.core.test_mouth_gap import _render, _scene
+from tests.core.test_mouth_gap import _render, _scene, assert_gl_draws_as_the_oracle
 
 TEETH_END = 0.45
 MARK = (0.36, 0.40)
@@ -192,27 +192,10 @@ def test_the_teeth_move_with_the_head(synthetic_model):
 def test_the_gl_pass_draws_the_crown_as_the_oracle(synthetic_model, gl_ctx):
     """The crown's vertices are mesh data only: the GL pass draws the raised lip's mouth
     as the CPU oracle does (the texture unit's 8-bit filtering: at most 2 levels)."""
-    from studio.core.texture import Texturer
-    from studio.render.compositor import ComposeOptions
-    from studio.render.video_gl import VideoGL
-
     model = synthetic_model
     src, img = _scene(model, _teeth_paint())
-    ring, dst, mesh, _, _ = _raised(model, src, img)
-    h, w = img.shape[:2]
-    k = model.n_appearance_modes
-    tex = Texturer(model)
-    delta, _ = rv.change_for(model, tex)(np.zeros(k), np.zeros(k), False)
-    gl = VideoGL(model, (w, h), ComposeOptions(mode="video"), tex, ctx=gl_ctx)
-    try:
-        b = gl.draw(img, mesh, delta, None)
-    finally:
-        gl.close()
-    a = rv.render_video(img, mesh, delta, None)
-    d = np.abs(a.astype(int) - b.astype(int))
-    changed = (a != img).any(axis=2)
-    assert changed.sum() > 500
-    assert d.max() <= 2 and d[changed].mean() <= 0.5
+    _, _, mesh, _, _ = _raised(model, src, img)
+    assert_gl_draws_as_the_oracle(model, img, mesh, gl_ctx)
 
 
 def test_the_teeth_do_not_jump_between_frames(synthetic_model):

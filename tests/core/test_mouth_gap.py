@@ -216,13 +216,20 @@ def test_the_gl_pass_draws_the_gap_as_the_oracle(synthetic_model, gl_ctx, paint)
     """The gap's new vertices (the reflections' ends) and weights are mesh data only: the
     GL pass draws the mouth opened 2x as the CPU oracle does (the texture unit's 8-bit
     filtering: at most 2 levels, half a level on average over the changed pixels)."""
-    from studio.render.compositor import ComposeOptions
-    from studio.render.video_gl import VideoGL
-
     model = synthetic_model
     src, img = _scene(model, paint)
     _, dst, mesh, _ = _opened(model, src, img, 2.0)
     assert (mesh.weight[..., 2] == 1.0).any()  # a gap with its cavity colour
+    assert_gl_draws_as_the_oracle(model, img, mesh, gl_ctx)
+
+
+def assert_gl_draws_as_the_oracle(model, img, mesh, gl_ctx):
+    """The GL pass draws ``mesh`` on ``img`` (no appearance change) as the CPU oracle does:
+    at most 2 levels apart (the texture unit's 8-bit filtering), half a level on average
+    over the pixels the mesh changes (of which there are more than 500)."""
+    from studio.render.compositor import ComposeOptions
+    from studio.render.video_gl import VideoGL
+
     h, w = img.shape[:2]
     k = model.n_appearance_modes
     tex = Texturer(model)
