@@ -1310,10 +1310,10 @@ class AppearanceChange:
         (0..1): how far the change is faded towards ``inner`` (the mouth opened past the
         frame, :meth:`FillSource.mouth_opening`); 0, or no ``inner``: not at all."""
         d = np.asarray(out_appearance, np.float32) - np.asarray(canvas_appearance, np.float32)
-        if len(d):
+        if d.any():
             # einsum, not the BLAS pool: its threads fight llvmpipe's (20 ms against 0.3)
             delta = np.einsum("k,kn->n", d, self.modes).reshape(self.shape)
-        else:
+        else:  # (a shape gain alone: no change to synthesise, ~0.4 ms at 1080p)
             delta = np.zeros(self.shape, np.float32)
         if self.mouth_fade is not None and opening > 0:
             a = np.float32(min(float(opening), 1.0))

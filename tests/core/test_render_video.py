@@ -221,6 +221,39 @@ def test_no_seam_when_the_face_moves_against_the_head(setup, canvas):
     assert np.abs(out.astype(float) - canvas)[inner].mean() > 5
 
 
+def test_an_unchanged_appearance_is_not_synthesised_and_draws_the_same(setup, canvas, monkeypatch):
+    """A shape gain alone leaves the appearance parameters as tracked: the change is zero
+    without the modes' product (einsum not called; ~0.4 ms per 1080p frame), and the frame
+    drawn with it is the one drawn with the product of the zero difference."""
+    model, src, ring, tex = setup
+    k = model.n_appearance_modes
+    lam = np.linspace(-1.0, 1.0, k)
+    change = rv.change_for(model, tex)
+    calls = []
+    real = np.einsum
+
+    def counting(*a, **kw):
+        calls.append(a[0])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(np, "einsum", counting)
+    delta, _ = change(lam, lam.copy(), False)
+    assert calls == []
+    assert delta.dtype == np.float32 and not delta.any() and not np.signbit(delta).any()
+    moved, _ = change(1.5 * lam, lam, False)
+    assert calls and moved.any()  # (a changed appearance still is)
+    monkeypatch.undo()
+    product = np.einsum("k,kn->n", np.zeros(k, np.float32), change.modes).reshape(change.shape)
+    product = np.ascontiguousarray(np.repeat(product, 3 // product.shape[-1], axis=-1))
+    assert product.shape == delta.shape
+    dst = src.copy()
+    dst[:, 1] += 0.6 * (dst[:, 1] - dst[:, 1].mean()) / 10.0  # a shape change
+    mesh = ring.frame(src, dst, canvas)
+    np.testing.assert_array_equal(
+        rv.render_video(canvas, mesh, delta), rv.render_video(canvas, mesh, product)
+    )
+
+
 def test_the_appearance_change_is_added_in_the_base_frame(setup, canvas):
     model, src, _, _ = setup
     k = model.n_appearance_modes
