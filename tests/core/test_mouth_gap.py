@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from studio.core import mouth_strips as ms
 from studio.core import render_video as rv
 from studio.core.texture import Texturer
 
@@ -102,11 +103,11 @@ def test_no_canvas_row_is_drawn_over_more_than_the_stretch_where_the_texture_sho
     src, img = _scene(model, paint)
     ring, dst, mesh, _ = _opened(model, src, img, factor)
     depth = ring.strips.vertices(src, dst, model.base.base_points, img)[3]
-    ramp = rv.CAVITY_RAMP * rv.face_size(src)
-    bound = max(rv.CAVITY_STRETCH[1], ramp / depth.min())
+    ramp = ms.CAVITY_RAMP * rv.face_size(src)
+    bound = max(ms.CAVITY_STRETCH[1], ramp / depth.min())
     assert depth.min() > 1.0
     if paint is THIN_DARK:  # enough dark for the stretch's own bound
-        assert rv.CAVITY_STRETCH[1] * depth.min() >= ramp and bound == rv.CAVITY_STRETCH[1]
+        assert ms.CAVITY_STRETCH[1] * depth.min() >= ramp and bound == ms.CAVITY_STRETCH[1]
     gap = np.nonzero(ring.kind == 2)[0]
     d, s, w = mesh.dst[gap], mesh.src[gap], mesh.weight[gap, :, 2]
     e_d = np.stack([d[:, 1] - d[:, 0], d[:, 2] - d[:, 0]], axis=2)  # (n, 2, 2) columns
@@ -173,18 +174,18 @@ def test_the_cavity_weight(synthetic_model):
         t = min(max(t, 0.0), 1.0)
         return t * t * (3 - 2 * t)
 
-    lo, hi = rv.CAVITY_STRETCH
+    lo, hi = ms.CAVITY_STRETCH
     expect = [
-        1.0 - ss((d - 1.0) / (rv.CAVITY_DEPTH * scale)) * (1.0 - ss((h / d - lo) / (hi - lo)))
+        1.0 - ss((d - 1.0) / (ms.CAVITY_DEPTH * scale)) * (1.0 - ss((h / d - lo) / (hi - lo)))
         for d, h in zip(depth, half)
     ]
-    got = rv.MouthStrips.cavity_weight(depth, scale, half)
+    got = ms.MouthStrips.cavity_weight(depth, scale, half)
     assert np.allclose(got, expect, atol=1e-12)
     assert got[0] == pytest.approx(1.0)  # under a pixel of interior: all cavity
     assert got[3] == pytest.approx(1.0 - ss(19.0 / 9.0))  # 1:1, as before the stretch
     assert got[5] == pytest.approx(1.0)  # stretched 2x: all cavity
     # without the gap's height, the depth's weight alone
-    alone = rv.MouthStrips.cavity_weight(depth, scale)
+    alone = ms.MouthStrips.cavity_weight(depth, scale)
     assert np.allclose(alone, [1.0 - ss((d - 1.0) / 9.0) for d in depth], atol=1e-12)
 
 
@@ -200,7 +201,7 @@ def test_the_cavity_starts_along_the_lips(synthetic_model):
     s, d, b, depth = st.vertices(src, dst, model.base.base_points, img)
     reach = np.linalg.norm(d[9:12] - d[0:3], axis=1) / np.linalg.norm(d[6:9] - d[0:3], axis=1)
     half = st.half_gap(src, dst)
-    reach_px = max(rv.CAVITY_STRETCH[1] * depth.min(), rv.CAVITY_RAMP * rv.face_size(src))
+    reach_px = max(ms.CAVITY_STRETCH[1] * depth.min(), ms.CAVITY_RAMP * rv.face_size(src))
     assert np.allclose(reach, np.clip(reach_px / half, 0.0, 1.0), atol=1e-9)
     assert np.allclose(reach * half, reach_px, atol=1e-9)  # the same px for the three
     assert (reach < 1.0).all()  # the middle is cavity here

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from studio.core import mouth_strips as ms
 from studio.core import render_video as rv
 from studio.core.render_cpu import rasterise_triangles
 from studio.core.texture import Texturer
@@ -378,7 +379,7 @@ def test_the_mouth_opened_past_the_frame_does_not_stretch_its_teeth(setup, canva
     x = int(round(src[g[2], 0]))
     y_u = src[g[2], 1]
     f = ring.strips.split(img, src)[1]  # where the strips meet, a fraction of the opening
-    assert rv.SPLIT_RANGE[0] <= f <= rv.SPLIT_RANGE[1]
+    assert ms.SPLIT_RANGE[0] <= f <= ms.SPLIT_RANGE[1]
     rows = np.arange(int(np.ceil(y_u)) + 1, int(np.floor(y_u + f * o_c)))
     assert len(rows) >= 2
     # (a stretched stripe would be ~200 levels off; the sharp sampling overshoots a few)
@@ -477,7 +478,7 @@ def test_cavity_colour_is_the_darkest_quarter(setup, canvas):
     img[ys, xs] = (200, 180, 160)
     dark = np.arange(len(ys)) % 5 == 0  # a fifth of the interior: the darkest quarter
     img[ys[dark], xs[dark]] = (40, 10, 20)  # is all of it and some of the rest
-    col = rv.cavity_colour(img, src, ring.strips, np.zeros(3))
+    col = ms.cavity_colour(img, src, ring.strips, np.zeros(3))
     n = len(ys) // 4
     expect = dark.sum() * np.array([40, 10, 20]) + (n - dark.sum()) * np.array([200, 180, 160])
     assert np.allclose(col * 255, expect / n, atol=0.5 + 200 * 0.02)
@@ -485,7 +486,7 @@ def test_cavity_colour_is_the_darkest_quarter(setup, canvas):
     shut = src.copy()
     g = model.template.groups["mouth_inner"]
     shut[g, 1] = src[g, 1].mean()
-    assert np.array_equal(rv.cavity_colour(img, shut, ring.strips, np.ones(3)), np.ones(3))
+    assert np.array_equal(ms.cavity_colour(img, shut, ring.strips, np.ones(3)), np.ones(3))
 
 
 def test_stretched_eyes_blend_in_the_model(setup, canvas):
@@ -674,7 +675,7 @@ def test_upper_teeth_under_a_thin_line_stay_with_the_upper_lip(synthetic_model):
     model, src, img = _teeth_scene(synthetic_model, ((0.14, 0.24), 5), ((0.24, 0.6), 240))
     ring = rv.RingMesh(model)
     prof = ring.strips._profile(img, src)
-    t = np.linspace(0, 1, rv.SPLIT_SAMPLES)
+    t = np.linspace(0, 1, ms.SPLIT_SAMPLES)
     assert 0.14 <= t[np.argmin(prof)] <= 0.26  # the shadow is the darkest line
     f = ring.strips.split(img, src)
     assert np.all(f >= 0.6) and np.ptp(f) == 0
