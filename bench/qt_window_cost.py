@@ -41,30 +41,17 @@ VARIANTS = ("per-widget", "app-wide", "none")
 
 
 def one_window(data, folder: Path) -> None:
-    from PySide6.QtCore import QSettings
-    from PySide6.QtWidgets import QApplication, QMessageBox
+    from PySide6.QtWidgets import QApplication
 
-    from studio.document import Document
-    from studio.qt.context import StudioContext
-    from studio.qt.main_window import MainWindow
-    from tests.qt.preview_data import setup_document
+    from tests.qt.preview_data import close_main_window, session_main_window
 
-    doc = Document()
-    setup_document(doc, data)
-    doc.undo_stack.set_clean()
-    ctx = StudioContext(doc, show_dialogs=False)
-    settings = QSettings(str(folder / "s.ini"), QSettings.Format.IniFormat)
-    w = MainWindow(ctx, autosave_dir=folder / "autosave", settings=settings)
+    w = session_main_window(data, folder)
     w.show()
     for _ in range(3):
         QApplication.processEvents()
     w.docks["Parameters"].raise_()  # the per-mode sliders shown and polished
     QApplication.processEvents()
-    w.ask = lambda *a, **k: QMessageBox.StandardButton.Discard
-    w.close()
-    ctx.jobs.wait_all(30.0)
-    ctx.close_videos()
-    w.deleteLater()
+    close_main_window(w)
     QApplication.processEvents()
     gc.collect()
 

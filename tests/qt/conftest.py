@@ -144,29 +144,16 @@ def panel_ctx(qtbot, preview_data):
 def session_window(qtbot, preview_data, tmp_path):
     """A main window over a session holding ``preview_data``'s clip, models A and B and a
     track, saved state (clean). Questions fail the test."""
-    from PySide6.QtCore import QSettings
-    from PySide6.QtWidgets import QApplication, QMessageBox
+    from PySide6.QtWidgets import QApplication
 
-    from studio.document import Document
-    from studio.qt.context import StudioContext
-    from studio.qt.main_window import MainWindow
-    from tests.qt.preview_data import setup_document
+    from tests.qt.preview_data import close_main_window, session_main_window
 
-    doc = Document()
-    setup_document(doc, preview_data)
-    doc.undo_stack.set_clean()
-    ctx = StudioContext(doc, show_dialogs=False)
-    settings = QSettings(str(tmp_path / "session-window.ini"), QSettings.Format.IniFormat)
-    w = MainWindow(ctx, autosave_dir=tmp_path / "autosave", settings=settings)
+    w = session_main_window(preview_data, tmp_path, "session-window.ini")
     w.errors = []
-    ctx.error_reported.connect(lambda title, msg, details: w.errors.append((title, msg)))
+    w.ctx.error_reported.connect(lambda title, msg, details: w.errors.append((title, msg)))
     w.ask = lambda *a, **k: pytest.fail(f"unexpected question: {a[:2]}")
     w.show()
     qtbot.waitExposed(w)
     QApplication.processEvents()
     yield w
-    w.ask = lambda *a, **k: QMessageBox.StandardButton.Discard
-    w.close()
-    w.ctx.jobs.wait_all(30.0)
-    w.ctx.close_videos()
-    w.deleteLater()
+    close_main_window(w)

@@ -136,3 +136,32 @@ def studio_context(data: PreviewData):
     ctx.jobs.cancel_all()
     ctx.jobs.wait_all(30)
     ctx.close_videos()
+
+
+def session_main_window(data: PreviewData, folder: Path, settings_name: str = "s.ini"):
+    """A MainWindow (not shown) over a clean session holding the clip, models A and B and
+    the clip's track, its settings and autosave folder under ``folder``."""
+    from PySide6.QtCore import QSettings
+
+    from studio.document import Document
+    from studio.qt.context import StudioContext
+    from studio.qt.main_window import MainWindow
+
+    doc = Document()
+    setup_document(doc, data)
+    doc.undo_stack.set_clean()
+    ctx = StudioContext(doc, show_dialogs=False)
+    settings = QSettings(str(folder / settings_name), QSettings.Format.IniFormat)
+    return MainWindow(ctx, autosave_dir=folder / "autosave", settings=settings)
+
+
+def close_main_window(w) -> None:
+    """Close a :func:`session_main_window` without its questions (unsaved changes are
+    discarded), wait for its jobs and close its videos."""
+    from PySide6.QtWidgets import QMessageBox
+
+    w.ask = lambda *a, **k: QMessageBox.StandardButton.Discard
+    w.close()
+    w.ctx.jobs.wait_all(30.0)
+    w.ctx.close_videos()
+    w.deleteLater()

@@ -9,57 +9,30 @@ import subprocess
 import sys
 
 import pytest
-from PySide6.QtCore import QPoint, QPointF, QSettings, Qt
-from PySide6.QtGui import QWheelEvent
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QApplication
 
-from tests.qt.preview_data import setup_document
+from tests.qt.events import send_wheel
+from tests.qt.preview_data import close_main_window, session_main_window
 
 
 @pytest.fixture
 def pwindow(qtbot, preview_data, tmp_path):
     """A main window over a session with a clip, models A and B and a track."""
-    from studio.document import Document
-    from studio.qt.context import StudioContext
-    from studio.qt.main_window import MainWindow
-
-    doc = Document()
-    setup_document(doc, preview_data)
-    doc.undo_stack.set_clean()
-    ctx = StudioContext(doc, show_dialogs=False)
-    settings = QSettings(str(tmp_path / "s.ini"), QSettings.Format.IniFormat)
-    w = MainWindow(ctx, autosave_dir=tmp_path / "autosave", settings=settings)
+    w = session_main_window(preview_data, tmp_path)
     w.ask = lambda *a, **k: pytest.fail("unexpected question")
     w.show()
     qtbot.waitExposed(w)
     w.docks["Parameters"].raise_()
     QApplication.processEvents()
     yield w
-    from PySide6.QtWidgets import QMessageBox
-
-    w.ask = lambda *a, **k: QMessageBox.StandardButton.Discard
-    w.close()
-    ctx.jobs.wait_all(30.0)
-    ctx.close_videos()
-    w.deleteLater()
+    close_main_window(w)
 
 
 def wheel(widget, notches: int) -> None:
     """``notches`` wheel steps (down when negative) over the middle of ``widget``."""
-    pos = QPointF(widget.width() / 2, widget.height() / 2)
-    glob = QPointF(widget.mapToGlobal(pos.toPoint()))
     for _ in range(abs(notches)):
-        ev = QWheelEvent(
-            pos,
-            glob,
-            QPoint(0, 0),
-            QPoint(0, 120 if notches > 0 else -120),
-            Qt.MouseButton.NoButton,
-            Qt.KeyboardModifier.NoModifier,
-            Qt.ScrollPhase.NoScrollPhase,
-            False,
-        )
-        QApplication.sendEvent(widget, ev)
+        send_wheel(widget, up=notches > 0)
     QApplication.processEvents()
 
 
@@ -94,25 +67,10 @@ def test_the_wheel_is_left_to_the_panel(pwindow):
     panel = pwindow.panels["Parameters"]
     slider = panel.mode_rows["shape"][0].offset
 
-    def send(widget):
-        pos = QPointF(widget.width() / 2, widget.height() / 2)
-        ev = QWheelEvent(
-            pos,
-            QPointF(widget.mapToGlobal(pos.toPoint())),
-            QPoint(0, 0),
-            QPoint(0, -120),
-            Qt.MouseButton.NoButton,
-            Qt.KeyboardModifier.NoModifier,
-            Qt.ScrollPhase.NoScrollPhase,
-            False,
-        )
-        QApplication.sendEvent(widget, ev)
-        return ev.isAccepted()
-
     pwindow.panels["Export"].setFocus()
-    assert not send(slider) and slider.value() == 0
+    assert not send_wheel(slider, up=False) and slider.value() == 0
     slider.setFocus()
-    assert send(slider) and slider.value() < 0
+    assert send_wheel(slider, up=False) and slider.value() < 0
 
 
 def edits(doc, data):

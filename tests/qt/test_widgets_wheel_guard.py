@@ -11,8 +11,7 @@ any scroll area, keep the wheel.
 from __future__ import annotations
 
 import pytest
-from PySide6.QtCore import QPoint, QPointF, Qt
-from PySide6.QtGui import QWheelEvent
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import (
     QApplication,
     QComboBox,
@@ -26,23 +25,7 @@ from PySide6.QtWidgets import (
 )
 
 from studio.qt.widgets import install_wheel_guard
-
-
-def send_wheel(widget, up: bool = True) -> bool:
-    """One wheel notch over the middle of ``widget``; returns whether it was accepted."""
-    pos = QPointF(widget.width() / 2, widget.height() / 2)
-    ev = QWheelEvent(
-        pos,
-        QPointF(widget.mapToGlobal(pos.toPoint())),
-        QPoint(0, 0),
-        QPoint(0, 120 if up else -120),
-        Qt.MouseButton.NoButton,
-        Qt.KeyboardModifier.NoModifier,
-        Qt.ScrollPhase.NoScrollPhase,
-        False,
-    )
-    QApplication.sendEvent(widget, ev)
-    return ev.isAccepted()
+from tests.qt.events import send_wheel
 
 
 def value(w) -> float:
@@ -69,6 +52,12 @@ def panel(qtbot):
     """A scrollable panel (taller than its view) holding value widgets and a line edit,
     made after the guard was installed, shown."""
     install_wheel_guard()
+    return scroll_panel(qtbot)
+
+
+def scroll_panel(qtbot):
+    """(area, inner, layout, value widgets, line edit): value widgets and a line edit in a
+    scroll area taller than its view, shown."""
     area = QScrollArea()
     inner = QWidget()
     lay = QVBoxLayout(inner)
@@ -136,19 +125,7 @@ def test_widgets_made_later_are_guarded_when_they_appear(panel, qtbot):
 def test_widgets_made_before_the_guard_are_guarded(qtbot):
     """Widgets that exist (shown) when the guard is installed are guarded too (the style
     change re-polishes them); installing again changes nothing."""
-    area = QScrollArea()
-    inner = QWidget()
-    lay = QVBoxLayout(inner)
-    widgets = make_values()
-    for w in widgets:
-        lay.addWidget(w)
-    edit = QLineEdit()
-    lay.addWidget(edit)
-    area.setWidget(inner)
-    area.setWidgetResizable(True)
-    qtbot.addWidget(area)
-    area.show()
-    qtbot.waitExposed(area)
+    area, _, _, widgets, edit = scroll_panel(qtbot)  # (the area kept: it owns them)
     g = install_wheel_guard()
     assert install_wheel_guard() is g
     QApplication.processEvents()
