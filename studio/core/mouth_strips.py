@@ -312,10 +312,8 @@ class MouthStrips:
             return None
         sure = float(smoothstep(np.asarray((wh.max() - wh.min() - lo_c) / (hi_c - lo_c))))
         t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
-        lim = wh.min() + UPPER_TEETH_LEVEL * (wh.max() - wh.min())
-        bright = wh > lim
-        i0 = int(np.argmax(bright))  # the first teeth sample (there is one: max > lim)
-        t0 = _crossing(t, wh, lim, i0)
+        # (there is a first teeth sample: max > the level)
+        bright, lim, i0, _, w = self._teeth_start(wh, src)
         ends = np.nonzero(~bright[i0:])[0]
         if len(ends) == 0:  # the teeth reach the lower lip: not told from two rows meeting
             return None
@@ -324,15 +322,36 @@ class MouthStrips:
         nxt = np.nonzero(bright[i1:])[0]  # the next run (the lower teeth), if any
         i2 = i1 + int(nxt[0]) if len(nxt) else SPLIT_SAMPLES
         f_up = max(_soft_argmin(lum[i1:i2], t[i1:i2]), t1)
-        o = float(np.maximum(self._opening(src, self.sign), 0.0).mean())
-        fs = max(face_size(src), 1e-9)
-        g0, g1 = UPPER_GAP
-        w = 1.0 - float(smoothstep(np.asarray((t0 * o / fs - g0) / (g1 - g0))))
         # and a cavity below them, not just the lower lip's edge (two rows meeting at a
         # faint line read as one run down to the lower lip's shadow)
         c0, c1 = UPPER_CAVITY
-        w *= float(smoothstep(np.asarray(((1.0 - t1) * o / fs - c0) / (c1 - c0))))
+        w *= float(smoothstep(np.asarray((self._face_fraction(src, 1.0 - t1) - c0) / (c1 - c0))))
         return float(np.clip(f_up, 0.0, 1.0)), w * sure
+
+    def _face_fraction(self, src: np.ndarray, t: float) -> float:
+        """How far ``t`` of the way across the mouth is, in face sizes (the pairs' mean
+        opening)."""
+        o = float(np.maximum(self._opening(src, self.sign), 0.0).mean())
+        fs = max(face_size(src), 1e-9)
+        return t * o / fs
+
+    def _teeth_start(
+        self, wh: np.ndarray, src: np.ndarray, until: float = 1.0
+    ) -> tuple[np.ndarray, float, int, float, float]:
+        """Scanning the whiteness profile ``wh`` down from the upper inner lip: (which
+        samples are teeth, from ``UPPER_TEETH_LEVEL`` of the way from the darkest to the
+        whitest; that level; the first teeth sample; where the profile crosses the level
+        there, a fraction of the way down, at most ``until``; how surely teeth starting there
+        hang from the lip, within ``UPPER_GAP`` of the face size under it). The split's upper
+        teeth (:meth:`_upper_teeth`) and the crown (:meth:`_crown`) start alike."""
+        t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
+        lim = wh.min() + UPPER_TEETH_LEVEL * (wh.max() - wh.min())
+        bright = wh > lim
+        i0 = int(np.argmax(bright))
+        t0 = min(_crossing(t, wh, lim, i0), until)
+        g0, g1 = UPPER_GAP
+        hang = 1.0 - float(smoothstep(np.asarray((self._face_fraction(src, t0) - g0) / (g1 - g0))))
+        return bright, lim, i0, t0, hang
 
     def _profile(
         self,
@@ -539,16 +558,10 @@ class MouthStrips:
         w = float(smoothstep(np.asarray((rel - c0) / (c1 - c0))))
         t = np.linspace(0.0, 1.0, SPLIT_SAMPLES)
         f_mean = float(f.mean())
-        lim = wh.min() + UPPER_TEETH_LEVEL * (wh.max() - wh.min())
-        bright = (wh > lim) & (t < f_mean)
-        if w <= 0.0 or not bright.any():
+        bright, _, i0, _, hang = self._teeth_start(wh, src, until=f_mean)
+        if w <= 0.0 or not bright[i0] or t[i0] >= f_mean:  # no teeth above the split
             return None
-        i0 = int(np.argmax(bright))
-        t0 = min(_crossing(t, wh, lim, i0), f_mean)
-        o = float(np.maximum(self._opening(src, self.sign), 0.0).mean())
-        fs = max(face_size(src), 1e-9)
-        g0, g1 = UPPER_GAP
-        w *= 1.0 - float(smoothstep(np.asarray((t0 * o / fs - g0) / (g1 - g0))))
+        w *= hang
         return w, self._crown_row(canvas, src, f_mean)
 
     def _crown_row(self, canvas: np.ndarray, src: np.ndarray, f: float) -> float:
